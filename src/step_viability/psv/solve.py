@@ -1,0 +1,155 @@
+"""Solve the PSV problem for one initial state, with restarts, and turn it into a label.
+
+Labelling rule (also in ``docs/psv.md``):
+
+* **stable** — some attempt converges (IPOPT ``Solve_Succeeded`` or
+  ``Solved_To_Acceptable_Level``) and its margin m = |d_cp(S3)| − |d_cp(S2)| < 0: a
+  dynamically feasible two-step plan exists that brings the capture point closer to the
+  stance foot. The NLP asks for m ≤ −margin_tolerance when it can (elastic constraint), so
+  stable plans are not decided by round-off.
+* **unstable** — no attempt finds m < 0, and either some attempt converged (its m ≥ 0 is
+  the smallest margin found) or every attempt ended with IPOPT's
+  ``Infeasible_Problem_Detected`` (no admissible step at all; margin NaN).
+* **failed** — no attempt converged and infeasibility was not proven for all of them
+  (iteration limit, restoration failure, ...). A failure is an outcome, not a label.
+
+Attempts are tried in a fixed order of deterministic initial guesses (see
+``initial_guesses``) until one is stable or all ``settings.restarts`` were used, so the same
+state gives the same outcome in any process.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from step_viability.psv.capture_point import capture_point_offset
+from step_viability.psv.problem import PSVProblem
+from step_viability.robot.impact import relabel
+from step_viability.robot.model import N_Q, N_U
+
+CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+INFEASIBLE = "Infeasible_Problem_Detected"
+GUESS_DURATIONS = (0.35, 0.25, 0.5, 0.2, 0.65)
+
+
+@dataclass(frozen=True)
+class PSVOutcome:
+    """Everything recorded for one condition, whatever the result."""
+
+    status: str
+    margin: float
+    d_cp_S2: float
+    d_cp_S3: float
+    height_violation: float
+    cost: float
+    T1: float
+    T2: float
+    solver_status: str
+    iterations: int
+    attempts: int
+    wall_time_s: float
+    solution: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def label(self) -> int | None:
+        """1 = stable (positive class), 0 = unstable, None when failed."""
+        return {"stable": 1, "unstable": 0}.get(self.status)
+
+
+def initial_guesses(problem: PSVProblem, s1: np.ndarray) -> list[np.ndarray]:
+    """Deterministic starting points: each step moves the posture linearly from S1's posture to
+    its mirror image (legs swapped, a valid touchdown posture with S1's step length) in one of
+    ``GUESS_DURATIONS``; torques, accelerations and impulses start at zero."""
+    n = problem.settings.intervals_per_step
+    q_start = np.asarray(s1[:N_Q], dtype=float)
+    q_end = relabel(q_start)
+    tau = np.linspace(0.0, 1.0, n + 1)
+    path = q_start[:, None] + (q_end - q_start)[:, None] * tau[None, :]
+    lo, hi = problem.settings.step_duration
+    guesses = []
+    for duration in GUESS_DURATIONS[: problem.settings.restarts]:
+        duration = float(np.clip(duration, lo, hi))
+        velocity = np.repeat(((q_end - q_start) / duration)[:, None], n + 1, axis=1)
+        values = {"margin_slack": np.array([0.0]), "height_slack": np.array([0.0])}
+        for k in (1, 2):
+            values |= {
+                f"T{k}": np.array([duration]),
+                f"q{k}": path,
+                f"dq{k}": velocity,
+                f"ddq{k}": np.zeros((N_Q, n + 1)),
+                f"u{k}": np.zeros((N_U, n + 1)),
+                f"ddq_mid{k}": np.zeros((N_Q, n)),
+                f"u_mid{k}": np.zeros((N_U, n)),
+                f"dqe_plus{k}": np.concatenate([relabel(velocity[:, 0]), [0.0, 0.0]]),
+                f"impulse{k}": np.zeros(2),
+            }
+        values["dq1"] = values["dq1"].copy()
+        values["dq1"][:, 0] = s1[N_Q:]
+        guesses.append(problem.pack(values))
+    return guesses
+
+
+def _cp_distance(problem: PSVProblem, q: np.ndarray, dq: np.ndarray) -> float:
+    com = np.asarray(problem.model.com(q, dq)).ravel()
+    return abs(float(capture_point_offset(com[0], com[1], com[2], 0.0, problem.model.params.g)))
+
+
+def post_impact_states(problem: PSVProblem, sol: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """S2 and S3 (each 10 values q, q̇ after impact and relabelling) of a solution."""
+    states = []
+    for k in (1, 2):
+        q_minus = sol[f"q{k}"][:, -1]
+        states.append(np.concatenate([relabel(q_minus), relabel(sol[f"dqe_plus{k}"][:N_Q])]))
+    return states[0], states[1]
+
+
+def solve_psv(problem: PSVProblem, s1: np.ndarray) -> PSVOutcome:
+    """Label the post-impact state S1 = (q1..q5, q̇1..q̇5) with the PSV criterion."""
+    s1 = np.asarray(s1, dtype=float)
+    start = time.perf_counter()
+    iterations = 0
+    statuses: list[str] = []
+    best: tuple | None = None
+    for attempt, w0 in enumerate(initial_guesses(problem, s1), start=1):
+        result = problem.solver(x0=w0, p=s1, lbx=problem.lbw, ubx=problem.ubw,
+                                lbg=problem.lbg, ubg=problem.ubg)
+        stats = problem.solver.stats()
+        iterations += int(stats.get("iter_count", 0))
+        statuses.append(stats["return_status"])
+        if stats["return_status"] not in CONVERGED:
+            continue
+        sol = problem.unpack(np.asarray(result["x"]).ravel())
+        s2, s3 = post_impact_states(problem, sol)
+        d2 = _cp_distance(problem, s2[:N_Q], s2[N_Q:])
+        d3 = _cp_distance(problem, s3[:N_Q], s3[N_Q:])
+        margin = d3 - d2
+        settings = problem.settings
+        height_violation = float(sol["height_slack"][0])
+        cost = (float(result["f"]) - settings.margin_penalty * float(sol["margin_slack"][0])
+                - settings.height_penalty * height_violation)
+        viable = margin < 0 and height_violation <= settings.height_tolerance
+        rank = (not viable, height_violation, margin)
+        if best is None or rank < best[0]:
+            best = (rank, sol, margin, d2, d3, cost, stats["return_status"], height_violation)
+        if viable:
+            break
+    elapsed = time.perf_counter() - start
+    if best is not None:
+        rank, sol, margin, d2, d3, cost, solver_status, height_violation = best
+        return PSVOutcome(
+            status="unstable" if rank[0] else "stable", margin=margin, d_cp_S2=d2, d_cp_S3=d3,
+            height_violation=height_violation,
+            cost=cost, T1=float(sol["T1"][0]), T2=float(sol["T2"][0]),
+            solver_status=solver_status, iterations=iterations, attempts=len(statuses),
+            wall_time_s=elapsed, solution=sol,
+        )
+    proven_infeasible = all(status == INFEASIBLE for status in statuses)
+    nan = float("nan")
+    return PSVOutcome(
+        status="unstable" if proven_infeasible else "failed", margin=nan, d_cp_S2=nan,
+        d_cp_S3=nan, height_violation=nan, cost=nan, T1=nan, T2=nan, solver_status=statuses[-1],
+        iterations=iterations, attempts=len(statuses), wall_time_s=elapsed,
+    )

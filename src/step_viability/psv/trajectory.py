@@ -1,0 +1,119 @@
+"""The planned step 1 resampled at 1 kHz, its derived channels, and its re-simulation.
+
+Resampling follows the Hermite–Simpson collocation scheme (Kelly 2017, section 5.4): on
+each interval [t_j, t_j + h] (s = (t − t_j)/h) the derivative f of a state x is the
+quadratic through its node and midpoint values, and x is its integral:
+
+    f(s) = f_j + b s + c s²,   b = −3f_j + 4f_m − f_{j+1},   c = 2f_j − 4f_m + 2f_{j+1}
+    x(s) = x_j + h (f_j s + b s²/2 + c s³/3)
+
+applied to (q, f = q̇) and (q̇, f = q̈); the torque u is the quadratic through u_j, u_m,
+u_{j+1}.
+
+Samples are taken at t_i = i/f (f = 1000 Hz) for i = 0 … ⌊T·f⌋. Channels (names as in the
+paper): Q1..Q5, dQ1..dQ5, U1..U4, CoM_x, CoM_y, dCoM_x, dCoM_y, PSW_x, PSW_y, CP_x.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from step_viability.psv.capture_point import capture_point
+from step_viability.robot.model import N_Q, N_U, RobotModel, forward_dynamics
+
+SAMPLE_RATE_HZ = 1000.0
+CHANNELS = (
+    *(f"Q{i}" for i in range(1, 6)),
+    *(f"dQ{i}" for i in range(1, 6)),
+    *(f"U{i}" for i in range(1, 5)),
+    "CoM_x", "CoM_y", "dCoM_x", "dCoM_y", "PSW_x", "PSW_y", "CP_x",
+)
+
+
+def sample_times(duration: float, rate_hz: float = SAMPLE_RATE_HZ) -> np.ndarray:
+    """t_i = i / rate for i = 0 … ⌊duration · rate⌋."""
+    return np.arange(int(np.floor(duration * rate_hz + 1e-9)) + 1) / rate_hz
+
+
+def _hermite_simpson(x: np.ndarray, f: np.ndarray, f_mid: np.ndarray, times: np.ndarray,
+                     h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Values of x and of its derivative f at ``times``: f quadratic through f_j, f_m, f_{j+1}
+    on each interval, x its integral from x_j (x: (dim, N+1), f_mid: (dim, N))."""
+    n = x.shape[1] - 1
+    j = np.clip(np.floor(times / h + 1e-9).astype(int), 0, n - 1)
+    s = ((times - j * h) / h)[None, :]
+    f0, fm, f1 = f[:, j], f_mid[:, j], f[:, j + 1]
+    b = -3 * f0 + 4 * fm - f1
+    c = 2 * f0 - 4 * fm + 2 * f1
+    return x[:, j] + h * (f0 * s + b * s**2 / 2 + c * s**3 / 3), f0 + b * s + c * s**2
+
+
+def interpolate_step(solution: dict[str, np.ndarray], times: np.ndarray,
+                     k: int = 1) -> dict[str, np.ndarray]:
+    """q, q̇, u of step k at ``times``, consistent with the Hermite–Simpson transcription."""
+    q, dq, ddq = solution[f"q{k}"], solution[f"dq{k}"], solution[f"ddq{k}"]
+    duration = float(solution[f"T{k}"][0])
+    h = duration / (q.shape[1] - 1)
+    dq_mid = (dq[:, :-1] + dq[:, 1:]) / 2 + h / 8 * (ddq[:, :-1] - ddq[:, 1:])
+    q_t, _ = _hermite_simpson(q, dq, dq_mid, times, h)
+    dq_t, _ = _hermite_simpson(dq, ddq, solution[f"ddq_mid{k}"], times, h)
+    return {"q": q_t, "dq": dq_t, "u": torque_profile(solution, times, k)}
+
+
+def torque_profile(solution: dict[str, np.ndarray], times: np.ndarray, k: int = 1) -> np.ndarray:
+    """u(t) of step k: quadratic through u_j, u_m, u_{j+1} on each interval."""
+    u, u_mid = solution[f"u{k}"], solution[f"u_mid{k}"]
+    h = float(solution[f"T{k}"][0]) / (u.shape[1] - 1)
+    # the derivative of a quadratic's integral is the quadratic itself
+    return _hermite_simpson(np.zeros_like(u), u, u_mid, times, h)[1]
+
+
+def planned_channels(model: RobotModel, solution: dict[str, np.ndarray],
+                     rate_hz: float = SAMPLE_RATE_HZ) -> dict[str, np.ndarray]:
+    """All 1 kHz channels of step 1 of a PSV solution (each a 1-D float64 array)."""
+    times = sample_times(float(solution["T1"][0]), rate_hz)
+    path = interpolate_step(solution, times)
+    n = len(times)
+    q_dm, dq_dm = ca.DM(path["q"]), ca.DM(path["dq"])
+    com = np.asarray(model.com.map(n)(q_dm, dq_dm))
+    foot = np.asarray(model.swing_foot.map(n)(q_dm, dq_dm))
+    channels: dict[str, np.ndarray] = {}
+    for i in range(N_Q):
+        channels[f"Q{i + 1}"] = path["q"][i]
+        channels[f"dQ{i + 1}"] = path["dq"][i]
+    for i in range(N_U):
+        channels[f"U{i + 1}"] = path["u"][i]
+    channels |= {"CoM_x": com[0], "CoM_y": com[1], "dCoM_x": com[2], "dCoM_y": com[3],
+                 "PSW_x": foot[0], "PSW_y": foot[1],
+                 "CP_x": capture_point(com[0], com[1], com[2], model.params.g)}
+    return {name: np.ascontiguousarray(channels[name], dtype=np.float64) for name in CHANNELS}
+
+
+def resimulate_step(model: RobotModel, solution: dict[str, np.ndarray], dt: float = 1e-4,
+                    rate_hz: float = SAMPLE_RATE_HZ) -> float:
+    """Worst |q_sim − q_plan| [rad] over step 1 when the planned torques (``torque_profile``)
+    drive the full dynamics from S1 with RK4 at step ``dt`` (open loop), compared at
+    the 1 kHz samples."""
+    duration = float(solution["T1"][0])
+
+    def f(t: float, x: np.ndarray) -> np.ndarray:
+        u = torque_profile(solution, np.array([t]))[:, 0]
+        return np.concatenate([x[N_Q:], forward_dynamics(model, x[:N_Q], x[N_Q:], u)])
+
+    times = sample_times(duration, rate_hz)
+    plan = interpolate_step(solution, times)["q"]
+    x = np.concatenate([solution["q1"][:, 0], solution["dq1"][:, 0]])
+    substeps = int(round(1.0 / (rate_hz * dt)))
+    worst = 0.0
+    t = 0.0
+    for i in range(1, len(times)):
+        for _ in range(substeps):
+            k1 = f(t, x)
+            k2 = f(t + dt / 2, x + dt / 2 * k1)
+            k3 = f(t + dt / 2, x + dt / 2 * k2)
+            k4 = f(t + dt, x + dt * k3)
+            x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            t += dt
+        worst = max(worst, float(np.max(np.abs(x[:N_Q] - plan[:, i]))))
+    return worst
