@@ -2,17 +2,26 @@
 # which rejects unknown keys and bad values before any work starts.
 
 psv:
-  intervals_per_step: 20        # trapezoidal collocation intervals per step
+  intervals_per_step: 10        # Hermite-Simpson collocation intervals per step
   step_duration: [0.15, 0.8]    # bounds on each step's free duration [s]
   min_step_length: 0.02         # touchdown: swing foot at least this far ahead of the stance foot [m]
-  swing_clearance: 0.0          # swing foot height lower bound at interior nodes [m]
+  max_step_length: 0.38         # ... and at most this far: 2*sqrt(L^2 - min_com_height^2) [m]
+  max_angular_velocity: 20.0    # bound on every link's angular velocity along both steps [rad/s]
+  min_com_height: 0.231         # CoM height floor along both steps [m]
+  swing_clearance: 0.0          # swing-foot height lower bound at interior nodes [m]
   trunk_range: [-1.5707963, 0.7853982]  # bounds on the trunk angle Q3 along both steps [rad]
-  friction_coefficient: 1.0     # |Fx| <= mu * Fy at the stance foot; null disables
-  margin_tolerance: 0.001       # stable iff d_cp(S3) - d_cp(S2) <= -margin_tolerance [m]
-  margin_penalty: 1000.0        # weight of the elastic slack on the margin constraint
-  restarts: 3                   # initial guesses tried before giving up (>= 2)
+  friction_coefficient: 1.0     # |Fx| <= mu * Fy at the stance foot and at impact; null disables
+  margin_reference: S2          # margin = |d_cp(S3)| - |d_cp(<this>)|
+  margin_tolerance: 0.001       # the NLP asks for margin <= -margin_tolerance [m]
+  margin_penalty: 100.0         # weight of the elastic slack on the margin constraint
+  violation_penalty: 1000.0     # weight of the fall slack that relaxes posture and contact limits
+  violation_tolerance: 1.0e-4   # largest fall slack a stable plan may have
+  initial_guess_durations: [0.35, 0.25, 0.5]  # one solver attempt per guess [s]
+  restart_when_unstable: false  # keep trying guesses after a converged unstable attempt
   max_iter: 400
-  tol: 1.0e-6
+  tol: 1.0e-3
+  constraint_tolerance: 1.0e-4
+  mu_strategy: adaptive
 
 # Features of each step's series (docs/features.md). Every feature of a family is computed on
 # every series: 7 features x 4 series = 28 columns per paper family, named <series>__<label>.

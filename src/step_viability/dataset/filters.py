@@ -28,7 +28,7 @@ class FilterSpec:
     human_com_height_over_leg_length: float = 1.04
     min_com_vertical_velocity: float = -0.6
     max_capture_steps: int = 3
-    max_step_length: float = 0.30
+    max_step_length: float = 0.38
     min_step_time: float = 0.15
 
 

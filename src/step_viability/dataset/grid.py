@@ -39,7 +39,7 @@ class GridSpec:
 
     angle_step: float = 0.3140
     speed_step: float = 3.0
-    max_speed: float = 6.0
+    max_speed: float = 15.0
 
 
 def _lattice(lo_open: float, hi_closed: float, step: float) -> np.ndarray:

@@ -25,11 +25,11 @@ Scalar = TypeVar("Scalar", float, np.ndarray, ca.SX, ca.MX)
 
 
 def _sqrt(x):
-    return ca.sqrt(x) if isinstance(x, (ca.SX, ca.MX)) else np.sqrt(x)
+    return ca.sqrt(x) if isinstance(x, (ca.SX, ca.MX, ca.DM)) else np.sqrt(x)
 
 
 def _exp(x):
-    return ca.exp(x) if isinstance(x, (ca.SX, ca.MX)) else np.exp(x)
+    return ca.exp(x) if isinstance(x, (ca.SX, ca.MX, ca.DM)) else np.exp(x)
 
 
 def natural_frequency(com_height: Scalar, g: float = 9.81) -> Scalar:

@@ -10,7 +10,7 @@ subject to, on every step (Hermite–Simpson collocation, N intervals of h = T_k
 implicit dynamics, see ``_add_step``):
 
     M(q) q̈ + h(q, q̇) = B u                                     (nodes and midpoints)
-    |u| ≤ u_max,  T_min ≤ T_k ≤ T_max
+    |u| ≤ u_max,  |q̇_i| ≤ max_angular_velocity,  T_min ≤ T_k ≤ T_max
     y_sw(t_j) ≥ clearance (interior nodes);  y_sw(T) = 0,  ẏ_sw(T) ≤ 0,  ℓ_min ≤ x_sw(T) ≤ ℓ_max
     y_com ≥ min_com_height (the robot does not crouch its way out of a fall)
     q2 − q1 ≥ 0,  q4 − q5 ≥ 0 (no knee hyperextension);  Q3 within trunk_range
@@ -118,20 +118,21 @@ class PSVProblem:
         return w
 
 
-def _cp_offset(model: RobotModel, q: ca.SX, dq: ca.SX) -> ca.SX:
-    """Capture-point offset; the CoM height is floored at MIN_COM_HEIGHT so that IPOPT's
-    infeasible iterates never take the square root of a negative number."""
+def cp_offset(model: RobotModel, q: ca.SX | np.ndarray, dq: ca.SX | np.ndarray) -> ca.SX:
+    """Capture-point offset from the stance foot; the CoM height is floored at MIN_COM_HEIGHT
+    so that a fallen plan (or an infeasible iterate) never takes the root of a negative."""
     com = model.com(q, dq)
     height = ca.fmax(com[1], MIN_COM_HEIGHT)
     return capture_point_offset(com[0], height, com[2], 0.0, model.params.g)
 
 
-def _contact_constraints(cons: _Constraints, force: ca.SX, mu: float | None) -> None:
-    """F_y ≥ 0 and, with friction, −μ F_y ≤ F_x ≤ μ F_y."""
-    cons.add(force[1], 0.0, np.inf)
+def _contact_constraints(cons: _Constraints, force: ca.SX, mu: float | None,
+                         relaxation: ca.SX) -> None:
+    """F_y ≥ −σ·F_ref and, with friction, |F_x| ≤ μ F_y + σ·F_ref (``relaxation`` = σ·F_ref)."""
+    cons.add(force[1] + relaxation, 0.0, np.inf)
     if mu is not None:
-        cons.add(mu * force[1] - force[0], 0.0, np.inf)
-        cons.add(mu * force[1] + force[0], 0.0, np.inf)
+        cons.add(mu * force[1] - force[0] + relaxation, 0.0, np.inf)
+        cons.add(mu * force[1] + force[0] + relaxation, 0.0, np.inf)
 
 
 def _dynamics_residual(model: RobotModel, q: ca.SX, dq: ca.SX, ddq: ca.SX, u: ca.SX) -> ca.SX:
@@ -140,36 +141,35 @@ def _dynamics_residual(model: RobotModel, q: ca.SX, dq: ca.SX, ddq: ca.SX, u: ca
 
 
 def _add_step(layout: _Layout, cons: _Constraints, model: RobotModel, s: PSVSettings, k: int,
-              q0: ca.SX, dq0: ca.SX, height_slack: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+              q0: ca.SX, dq0: ca.SX, fall: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
     """Variables and constraints of step k starting at (q0, q̇0); returns (q_N, q̇_N, effort).
 
     Hermite–Simpson collocation in compressed form: node values q, q̇, q̈, u and midpoint
     values q̈_m, u_m are variables; the midpoint state is
     q_m = (q_j + q_{j+1})/2 + h/8 (q̇_j − q̇_{j+1}), q̇_m likewise from q̈; Simpson's rule
     links the nodes: q_{j+1} − q_j = h/6 (q̇_j + 4 q̇_m + q̇_{j+1}), and likewise for q̇.
+    ``fall`` is the violation slack σ that relaxes the posture and contact inequalities.
     """
     n = s.intervals_per_step
     p = model.params
     duration = layout.add(f"T{k}", (1,), *s.step_duration)
     q = layout.add(f"q{k}", (N_Q, n + 1), -ANGLE_BOUND, ANGLE_BOUND)
-    dq = layout.add(f"dq{k}", (N_Q, n + 1), -VELOCITY_BOUND, VELOCITY_BOUND)
+    dq = layout.add(f"dq{k}", (N_Q, n + 1), -s.max_angular_velocity, s.max_angular_velocity)
     ddq = layout.add(f"ddq{k}", (N_Q, n + 1), -ACCELERATION_BOUND, ACCELERATION_BOUND)
     u = layout.add(f"u{k}", (N_U, n + 1), -p.u_max, p.u_max)
     ddq_mid = layout.add(f"ddq_mid{k}", (N_Q, n), -ACCELERATION_BOUND, ACCELERATION_BOUND)
     u_mid = layout.add(f"u_mid{k}", (N_U, n), -p.u_max, p.u_max)
     h = duration / n
-    m_total = p.total_mass
+    weight = p.total_mass * p.g
 
     cons.add(q[:, 0] - q0)
     cons.add(dq[:, 0] - dq0)
     for j in range(n + 1):
         qj, dqj, ddqj = q[:, j], dq[:, j], ddq[:, j]
         cons.add(_dynamics_residual(model, qj, dqj, ddqj, u[:, j]))
-        if j > 0:
-            cons.add(model.com(qj, dqj)[1] + height_slack, s.min_com_height, np.inf)
         acc = model.com_acceleration(qj, dqj, ddqj)
-        _contact_constraints(cons, m_total * ca.vertcat(acc[0], acc[1] + p.g),
-                             s.friction_coefficient)
+        _contact_constraints(cons, p.total_mass * ca.vertcat(acc[0], acc[1] + p.g),
+                             s.friction_coefficient, fall * weight)
         if j < n:
             q_m = (qj + q[:, j + 1]) / 2 + h / 8 * (dqj - dq[:, j + 1])
             dq_m = (dqj + dq[:, j + 1]) / 2 + h / 8 * (ddqj - ddq[:, j + 1])
@@ -177,18 +177,21 @@ def _add_step(layout: _Layout, cons: _Constraints, model: RobotModel, s: PSVSett
             cons.add(q[:, j + 1] - qj - h / 6 * (dqj + 4 * dq_m + dq[:, j + 1]))
             cons.add(dq[:, j + 1] - dqj - h / 6 * (ddqj + 4 * ddq_mid[:, j] + ddq[:, j + 1]))
         if j > 0:
+            cons.add(model.com(qj, dqj)[1] + fall, s.min_com_height, np.inf)
             # knees, hip and trunk top stay above the ground
-            cons.add(model.points(qj)[1, 1:5], 0.0, np.inf)
-            cons.add(qj[1] - qj[0], 0.0, np.inf)
-            cons.add(qj[3] - qj[4], 0.0, np.inf)
-            cons.add(qj[2], *s.trunk_range)
+            cons.add(model.points(qj)[1, 1:5] + fall, 0.0, np.inf)
+            cons.add(qj[1] - qj[0] + fall, 0.0, np.inf)
+            cons.add(qj[3] - qj[4] + fall, 0.0, np.inf)
+            cons.add(qj[2] + fall, s.trunk_range[0], np.inf)
+            cons.add(qj[2] - fall, -np.inf, s.trunk_range[1])
             foot = model.swing_foot(qj, dqj)
             if j < n:
-                cons.add(foot[1], s.swing_clearance, np.inf)
+                cons.add(foot[1] + fall, s.swing_clearance, np.inf)
             else:
                 cons.add(foot[1])
-                cons.add(foot[3], -np.inf, 0.0)
-                cons.add(foot[0], s.min_step_length, s.max_step_length)
+                cons.add(foot[3] - fall, -np.inf, 0.0)
+                cons.add(foot[0] + fall, s.min_step_length, np.inf)
+                cons.add(foot[0] - fall, -np.inf, s.max_step_length)
     node_sq = ca.sum1(u**2) / p.u_max**2
     mid_sq = ca.sum1(u_mid**2) / p.u_max**2
     effort = h / 6 * (ca.sum2(node_sq[:, :-1]) + 4 * ca.sum2(mid_sq) + ca.sum2(node_sq[:, 1:]))
@@ -196,13 +199,14 @@ def _add_step(layout: _Layout, cons: _Constraints, model: RobotModel, s: PSVSett
 
 
 def _add_impact(layout: _Layout, cons: _Constraints, model: RobotModel, s: PSVSettings, k: int,
-                q_minus: ca.SX, dq_minus: ca.SX) -> tuple[ca.SX, ca.SX]:
+                q_minus: ca.SX, dq_minus: ca.SX, fall: ca.SX) -> tuple[ca.SX, ca.SX]:
     """Impact after step k; returns the relabelled post-impact state."""
     dqe = layout.add(f"dqe_plus{k}", (N_Q + 2,), -VELOCITY_BOUND, VELOCITY_BOUND)
     impulse = layout.add(f"impulse{k}", (2,), -IMPULSE_BOUND, IMPULSE_BOUND)
     cons.add(impact_residual(model, q_minus, dq_minus, dqe, impulse))
-    _contact_constraints(cons, impulse, s.friction_coefficient)
-    cons.add(dqe[N_Q + 1], 0.0, np.inf)
+    # impulses scale with momentum: reference m·(1 m/s)
+    _contact_constraints(cons, impulse, s.friction_coefficient, fall * model.params.total_mass)
+    cons.add(dqe[N_Q + 1] + fall, 0.0, np.inf)
     relabel = ca.DM(RELABEL)
     return ca.mtimes(relabel, q_minus), ca.mtimes(relabel, dqe[:N_Q])
 
@@ -212,19 +216,19 @@ def build_problem(settings: PSVSettings, model: RobotModel | None = None) -> PSV
     model = model or build_model()
     layout, cons = _Layout(), _Constraints()
     s1 = ca.SX.sym("S1", 2 * N_Q)
-    height_slack = layout.add("height_slack", (1,), 0.0, np.inf)
+    fall = layout.add("violation", (1,), 0.0, np.inf)
     margin_slack = layout.add("margin_slack", (1,), 0.0, np.inf)
     q_end1, dq_end1, effort1 = _add_step(layout, cons, model, settings, 1, s1[:N_Q], s1[N_Q:],
-                                         height_slack)
-    q_s2, dq_s2 = _add_impact(layout, cons, model, settings, 1, q_end1, dq_end1)
-    q_end2, dq_end2, effort2 = _add_step(layout, cons, model, settings, 2, q_s2, dq_s2,
-                                         height_slack)
-    q_s3, dq_s3 = _add_impact(layout, cons, model, settings, 2, q_end2, dq_end2)
-    margin = smooth_abs(_cp_offset(model, q_s3, dq_s3)) - smooth_abs(_cp_offset(model, q_s2, dq_s2))
+                                         fall)
+    q_s2, dq_s2 = _add_impact(layout, cons, model, settings, 1, q_end1, dq_end1, fall)
+    q_end2, dq_end2, effort2 = _add_step(layout, cons, model, settings, 2, q_s2, dq_s2, fall)
+    q_s3, dq_s3 = _add_impact(layout, cons, model, settings, 2, q_end2, dq_end2, fall)
+    q_ref, dq_ref = (q_s2, dq_s2) if settings.margin_reference == "S2" else (s1[:N_Q], s1[N_Q:])
+    margin = smooth_abs(cp_offset(model, q_s3, dq_s3)) - smooth_abs(cp_offset(model, q_ref, dq_ref))
     cons.add(margin + settings.margin_tolerance - margin_slack, -np.inf, 0.0)
 
     w = ca.vertcat(*layout.symbols)
-    penalty = settings.margin_penalty * margin_slack + settings.height_penalty * height_slack
+    penalty = settings.margin_penalty * margin_slack + settings.violation_penalty * fall
     nlp = {"x": w, "p": s1, "f": effort1 + effort2 + penalty,
            "g": ca.cse(ca.vertcat(*cons.exprs))}
     options = {

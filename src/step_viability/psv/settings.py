@@ -9,23 +9,32 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class PSVSettings(BaseModel):
-    """Discretisation, physical constraints, labelling rule and solver options of PSV."""
+    """Discretisation, physical constraints, labelling rule and solver options of PSV.
+
+    Lengths in m, durations in s, angles in rad; see docs/psv.md for each constraint.
+    ``min_com_height`` defaults to the dataset's CoM-height filter threshold
+    (0.74 · 1.04 · 0.30 m), so a viable plan never sinks below the states the dataset
+    starts from.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     intervals_per_step: int = Field(10, ge=4, le=200)
     step_duration: tuple[float, float] = (0.15, 0.8)
     min_step_length: float = Field(0.02, ge=0.0)
-    max_step_length: float = Field(0.30, gt=0.0)
+    max_step_length: float = Field(0.38, gt=0.0)
+    max_angular_velocity: float = Field(20.0, gt=0.0)
     min_com_height: float = Field(0.231, ge=0.0)
     swing_clearance: float = Field(0.0, ge=0.0)
     trunk_range: tuple[float, float] = (-math.pi / 2, math.pi / 4)
     friction_coefficient: float | None = Field(1.0, gt=0.0)
+    margin_reference: Literal["S2", "S1"] = "S2"
     margin_tolerance: float = Field(1e-3, ge=0.0)
     margin_penalty: float = Field(100.0, gt=0.0)
-    height_penalty: float = Field(1000.0, gt=0.0)
-    height_tolerance: float = Field(1e-4, ge=0.0)
-    restarts: int = Field(3, ge=2, le=10)
+    violation_penalty: float = Field(1000.0, gt=0.0)
+    violation_tolerance: float = Field(1e-4, ge=0.0)
+    initial_guess_durations: tuple[float, ...] = Field((0.35, 0.25, 0.5), min_length=2)
+    restart_when_unstable: bool = False
     max_iter: int = Field(400, ge=10)
     tol: float = Field(1e-3, gt=0.0)
     constraint_tolerance: float = Field(1e-4, gt=0.0)
@@ -38,6 +47,8 @@ class PSVSettings(BaseModel):
             raise ValueError(f"psv.step_duration must satisfy 0 < min < max, got {self.step_duration}")
         if not self.min_step_length < self.max_step_length:
             raise ValueError("psv.min_step_length must be below psv.max_step_length")
+        if not all(lo <= d <= hi for d in self.initial_guess_durations):
+            raise ValueError("psv.initial_guess_durations must lie within psv.step_duration")
         lo, hi = self.trunk_range
         if not lo < hi:
             raise ValueError(f"psv.trunk_range must satisfy min < max, got {self.trunk_range}")

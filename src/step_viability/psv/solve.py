@@ -2,20 +2,23 @@
 
 Labelling rule (also in ``docs/psv.md``):
 
-* **stable** — some attempt converges (IPOPT ``Solve_Succeeded`` or
-  ``Solved_To_Acceptable_Level``) and its margin m = |d_cp(S3)| − |d_cp(S2)| < 0: a
-  dynamically feasible two-step plan exists that brings the capture point closer to the
-  stance foot. The NLP asks for m ≤ −margin_tolerance when it can (elastic constraint), so
-  stable plans are not decided by round-off.
-* **unstable** — no attempt finds m < 0, and either some attempt converged (its m ≥ 0 is
-  the smallest margin found) or every attempt ended with IPOPT's
-  ``Infeasible_Problem_Detected`` (no admissible step at all; margin NaN).
+* **stable** — an attempt converges (IPOPT ``Solve_Succeeded`` or
+  ``Solved_To_Acceptable_Level``) with margin m = |d_cp(S3)| − |d_cp(S2)| < 0 and a CoM
+  height violation ≤ violation_tolerance: a dynamically feasible two-step plan exists that keeps
+  the CoM above min_com_height and brings the capture point closer to the stance foot. The
+  NLP asks for m ≤ −margin_tolerance when it can (elastic constraint), so stable plans are
+  not decided by round-off.
+* **unstable** — an attempt converges but its plan has m ≥ 0 or lets the CoM sink below
+  min_com_height (the robot falls); or every attempt ended with IPOPT's
+  ``Infeasible_Problem_Detected`` (no admissible step at all; margin NaN). A converged
+  unstable attempt ends the search unless ``restart_when_unstable`` is set, in which case
+  the remaining guesses also look for a viable plan and the best attempt is kept.
 * **failed** — no attempt converged and infeasibility was not proven for all of them
   (iteration limit, restoration failure, ...). A failure is an outcome, not a label.
 
 Attempts are tried in a fixed order of deterministic initial guesses (see
-``initial_guesses``) until one is stable or all ``settings.restarts`` were used, so the same
-state gives the same outcome in any process.
+``initial_guesses``) until one converges or all ``settings.restarts`` were used, so the
+same state gives the same outcome in any process.
 """
 
 from __future__ import annotations
@@ -25,14 +28,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from step_viability.psv.capture_point import capture_point_offset
-from step_viability.psv.problem import PSVProblem
+from step_viability.psv.problem import PSVProblem, cp_offset
 from step_viability.robot.impact import relabel
 from step_viability.robot.model import N_Q, N_U
 
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 INFEASIBLE = "Infeasible_Problem_Detected"
-GUESS_DURATIONS = (0.35, 0.25, 0.5, 0.2, 0.65)
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,7 @@ class PSVOutcome:
     margin: float
     d_cp_S2: float
     d_cp_S3: float
-    height_violation: float
+    violation: float
     cost: float
     T1: float
     T2: float
@@ -61,19 +62,17 @@ class PSVOutcome:
 
 def initial_guesses(problem: PSVProblem, s1: np.ndarray) -> list[np.ndarray]:
     """Deterministic starting points: each step moves the posture linearly from S1's posture to
-    its mirror image (legs swapped, a valid touchdown posture with S1's step length) in one of
-    ``GUESS_DURATIONS``; torques, accelerations and impulses start at zero."""
+    its mirror image (legs swapped, a valid touchdown posture with S1's step length) in each of
+    ``initial_guess_durations``; torques, accelerations, impulses and slacks start at zero."""
     n = problem.settings.intervals_per_step
     q_start = np.asarray(s1[:N_Q], dtype=float)
     q_end = relabel(q_start)
     tau = np.linspace(0.0, 1.0, n + 1)
     path = q_start[:, None] + (q_end - q_start)[:, None] * tau[None, :]
-    lo, hi = problem.settings.step_duration
     guesses = []
-    for duration in GUESS_DURATIONS[: problem.settings.restarts]:
-        duration = float(np.clip(duration, lo, hi))
+    for duration in problem.settings.initial_guess_durations:
         velocity = np.repeat(((q_end - q_start) / duration)[:, None], n + 1, axis=1)
-        values = {"margin_slack": np.array([0.0]), "height_slack": np.array([0.0])}
+        values = {"margin_slack": np.array([0.0]), "violation": np.array([0.0])}
         for k in (1, 2):
             values |= {
                 f"T{k}": np.array([duration]),
@@ -93,8 +92,7 @@ def initial_guesses(problem: PSVProblem, s1: np.ndarray) -> list[np.ndarray]:
 
 
 def _cp_distance(problem: PSVProblem, q: np.ndarray, dq: np.ndarray) -> float:
-    com = np.asarray(problem.model.com(q, dq)).ravel()
-    return abs(float(capture_point_offset(com[0], com[1], com[2], 0.0, problem.model.params.g)))
+    return abs(float(cp_offset(problem.model, q, dq)))
 
 
 def post_impact_states(problem: PSVProblem, sol: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -123,25 +121,26 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray) -> PSVOutcome:
             continue
         sol = problem.unpack(np.asarray(result["x"]).ravel())
         s2, s3 = post_impact_states(problem, sol)
-        d2 = _cp_distance(problem, s2[:N_Q], s2[N_Q:])
+        reference = s2 if problem.settings.margin_reference == "S2" else s1
+        d2 = _cp_distance(problem, reference[:N_Q], reference[N_Q:])
         d3 = _cp_distance(problem, s3[:N_Q], s3[N_Q:])
         margin = d3 - d2
         settings = problem.settings
-        height_violation = float(sol["height_slack"][0])
+        violation = float(sol["violation"][0])
         cost = (float(result["f"]) - settings.margin_penalty * float(sol["margin_slack"][0])
-                - settings.height_penalty * height_violation)
-        viable = margin < 0 and height_violation <= settings.height_tolerance
-        rank = (not viable, height_violation, margin)
+                - settings.violation_penalty * violation)
+        viable = margin < 0 and violation <= settings.violation_tolerance
+        rank = (not viable, violation, margin)
         if best is None or rank < best[0]:
-            best = (rank, sol, margin, d2, d3, cost, stats["return_status"], height_violation)
-        if viable:
+            best = (rank, sol, margin, d2, d3, cost, stats["return_status"], violation)
+        if viable or not settings.restart_when_unstable:
             break
     elapsed = time.perf_counter() - start
     if best is not None:
-        rank, sol, margin, d2, d3, cost, solver_status, height_violation = best
+        rank, sol, margin, d2, d3, cost, solver_status, violation = best
         return PSVOutcome(
             status="unstable" if rank[0] else "stable", margin=margin, d_cp_S2=d2, d_cp_S3=d3,
-            height_violation=height_violation,
+            violation=violation,
             cost=cost, T1=float(sol["T1"][0]), T2=float(sol["T2"][0]),
             solver_status=solver_status, iterations=iterations, attempts=len(statuses),
             wall_time_s=elapsed, solution=sol,
@@ -150,6 +149,6 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray) -> PSVOutcome:
     nan = float("nan")
     return PSVOutcome(
         status="unstable" if proven_infeasible else "failed", margin=nan, d_cp_S2=nan,
-        d_cp_S3=nan, height_violation=nan, cost=nan, T1=nan, T2=nan, solver_status=statuses[-1],
+        d_cp_S3=nan, violation=nan, cost=nan, T1=nan, T2=nan, solver_status=statuses[-1],
         iterations=iterations, attempts=len(statuses), wall_time_s=elapsed,
     )
