@@ -1,0 +1,139 @@
+"""Parameters of the modeling library: the ``model``, ``cv``, ``metrics``, ``importance``,
+``ablation`` and ``tuning`` sections of ``params.yaml``.
+
+Every section rejects unknown keys (``extra="forbid"``) and out-of-range values; pydantic's
+``ValidationError`` names the offending parameter by its path (e.g. ``model.n_estimators``),
+and the cross-field checks below put the parameter name in their message too.
+The defaults are the paper-like configuration (section 3.1: a random forest, K = 5).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+
+from step_viability.modeling.metrics import MetricName
+
+ImportanceMethod = Literal["mdi", "extra_trees", "permutation", "shap"]
+IMPORTANCE_METHODS: tuple[ImportanceMethod, ...] = ("mdi", "extra_trees", "permutation", "shap")
+
+ClassWeight = Literal["balanced", "balanced_subsample"] | None
+FeatureFraction = Annotated[float, Field(gt=0.0, le=1.0)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ForestParams(_Section):
+    """``model:`` hyper-parameters of the random forest (and of the Extra Trees used for
+    importance, which shares them)."""
+
+    n_estimators: int = Field(100, ge=1, description="number of trees")
+    max_depth: int | None = Field(None, ge=1, description="null grows trees to purity")
+    min_samples_leaf: int = Field(1, ge=1)
+    max_features: Literal["sqrt", "log2"] | FeatureFraction = Field(
+        "sqrt", description="features tried per split: 'sqrt', 'log2' or a fraction in (0, 1]"
+    )
+    class_weight: ClassWeight = None
+    criterion: Literal["gini", "entropy", "log_loss"] = "gini"
+    random_state: int = Field(0, description="seed of the forest (bootstrap and feature draws)")
+
+
+class CrossValidationParams(_Section):
+    """``cv:`` stratified K-fold; the shuffle seed fixes the fold of every row."""
+
+    n_splits: int = Field(5, ge=2)
+    seed: int = 0
+
+
+class MetricsParams(_Section):
+    """``metrics:`` a step is predicted stable iff ``p_stable > threshold``."""
+
+    threshold: float = Field(0.5, ge=0.0, lt=1.0)
+
+
+class ImportanceParams(_Section):
+    """``importance:`` permutation scoring and repeats, SHAP sample, top-k list length."""
+
+    permutation_scoring: MetricName = Field(
+        "roc_auc",
+        description="metric whose drop is measured (threshold metrics at metrics.threshold)",
+    )
+    permutation_repeats: int = Field(5, ge=1)
+    shap_sample_size: int | None = Field(
+        400, ge=1, description="held-out rows explained by SHAP (seeded draw); null = all rows"
+    )
+    seed: int = Field(0, description="seeds the permutations and the SHAP row draw")
+    top_k: int = Field(10, ge=1, description="features listed per method (paper Figure 5)")
+
+
+class AblationParams(_Section):
+    """``ablation:`` forests on the top-k features of each method against PCA-k (Table 3)."""
+
+    k: int = Field(5, ge=1, description="features kept per method and PCA components")
+    methods: tuple[ImportanceMethod, ...] = Field(IMPORTANCE_METHODS, min_length=1)
+    selection: Literal["nested", "full_data"] = Field(
+        "nested",
+        description="nested: rank inside each outer training fold (honest); "
+        "full_data: rank once on all rows (optimistic, as the paper)",
+    )
+
+    @field_validator("methods")
+    @classmethod
+    def _distinct_methods(
+        cls, methods: tuple[ImportanceMethod, ...]
+    ) -> tuple[ImportanceMethod, ...]:
+        if len(set(methods)) != len(methods):
+            raise ValueError(f"methods: duplicate entries in {list(methods)}")
+        return methods
+
+
+class SearchSpace(_Section):
+    """``tuning.search_space:`` inclusive [low, high] ranges; class_weight lists choices."""
+
+    n_estimators: tuple[int, int] = (50, 300)
+    max_depth: tuple[int, int] = (2, 32)
+    min_samples_leaf: tuple[int, int] = (1, 20)
+    max_features: tuple[FeatureFraction, FeatureFraction] = (0.1, 1.0)
+    class_weight: tuple[ClassWeight, ...] = Field((None, "balanced"), min_length=1)
+
+    @field_validator("n_estimators", "max_depth", "min_samples_leaf")
+    @classmethod
+    def _positive_int_range(cls, bounds: tuple[int, int], info: ValidationInfo) -> tuple[int, int]:
+        low, high = bounds
+        if low < 1 or low > high:
+            raise ValueError(f"{info.field_name}: need 1 <= low <= high, got [{low}, {high}]")
+        return bounds
+
+    @field_validator("max_features")
+    @classmethod
+    def _ordered_fraction_range(
+        cls, bounds: tuple[float, float], info: ValidationInfo
+    ) -> tuple[float, float]:
+        low, high = bounds
+        if low > high:
+            raise ValueError(f"{info.field_name}: need low <= high, got [{low}, {high}]")
+        return bounds
+
+
+class TuningParams(_Section):
+    """``tuning:`` Optuna TPE inside nested CV (outer folds = ``cv``)."""
+
+    n_trials: int = Field(20, ge=0, description="trials per study; 0 skips tuning")
+    inner_splits: int = Field(3, ge=2, description="stratified folds of the inner loop")
+    scoring: MetricName = Field("roc_auc", description="metric maximised by the inner loop")
+    seed: int = Field(0, description="TPE seed (study i uses seed + i) and inner-fold shuffle")
+    search_space: SearchSpace = SearchSpace()
+
+
+class ModelingParams(_Section):
+    """All sections the modeling library reads, as they appear at the top of params.yaml."""
+
+    model: ForestParams = ForestParams()
+    cv: CrossValidationParams = CrossValidationParams()
+    metrics: MetricsParams = MetricsParams()
+    importance: ImportanceParams = ImportanceParams()
+    ablation: AblationParams = AblationParams()
+    tuning: TuningParams = TuningParams()
