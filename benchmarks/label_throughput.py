@@ -1,0 +1,134 @@
+"""Labelling throughput of the Dask executor: conditions per second at each worker count,
+and the parallel efficiency between the smallest and the largest count.
+
+    python benchmarks/label_throughput.py --workers 1 2 --n 40 --json PATH
+
+Each worker count gets its own LocalCluster (single-threaded processes). A warm-up map of
+one item per worker builds the per-process caches (a compiled solver, say) first; then the
+timed map runs ``--n`` items end to end through ``map_to_parquet``: scheduling, result
+shards and consolidation included, cluster start-up excluded. ``--repeats`` keeps the best
+of several timed maps, which damps the noise of a shared machine.
+
+``--task module:function`` names the task; its module must also define ``RESULT_SCHEMA``
+and ``failure_row`` (the task-module convention of ``docs/compute.md``). Items are the
+first ``--n`` rows of ``--items`` (a parquet file with a ``condition_id`` column, e.g.
+``data/conditions.parquet``), or ``{"condition_id": i}`` for i < n without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from step_viability.compute import ComputeParams, map_to_parquet, start_local_cluster
+
+# Swap for "step_viability.dataset.labelling:label_condition" (with --items
+# data/conditions.parquet) once the PSV labelling task exists.
+DEFAULT_TASK = "step_viability.compute.synthetic:cpu_bound_task"
+
+
+def load_task(dotted: str) -> tuple[Callable[[Any], dict], pa.Schema, Callable[[Any, str], dict]]:
+    """The task function named ``module:function``, and its module's ``RESULT_SCHEMA`` and
+    ``failure_row``."""
+    module_name, _, function_name = dotted.partition(":")
+    if not function_name:
+        raise SystemExit(f"--task must look like module:function, got {dotted!r}")
+    module = importlib.import_module(module_name)
+    missing = [name for name in (function_name, "RESULT_SCHEMA", "failure_row")
+               if not hasattr(module, name)]
+    if missing:
+        raise SystemExit(f"module {module_name} lacks {missing}")
+    return getattr(module, function_name), module.RESULT_SCHEMA, module.failure_row
+
+
+def load_items(items_path: Path | None, n: int) -> list[dict[str, Any]]:
+    """The first ``n`` rows of ``items_path`` as dicts, or synthetic ``condition_id`` items."""
+    if items_path is None:
+        return [{"condition_id": i} for i in range(n)]
+    rows = pq.read_table(items_path).slice(0, n).to_pylist()
+    if len(rows) < n:
+        raise SystemExit(f"{items_path} has only {len(rows)} rows, --n asks for {n}")
+    return rows
+
+
+def measure(task: Callable[[Any], dict], schema: pa.Schema,
+            failure_row: Callable[[Any, str], dict], items: list[dict[str, Any]],
+            n_workers: int, repeats: int) -> dict[str, Any]:
+    """Best wall time of ``repeats`` timed maps of ``items`` on ``n_workers`` workers."""
+    with start_local_cluster(n_workers) as cluster, tempfile.TemporaryDirectory() as scratch:
+        settings = ComputeParams(scheduler_address=cluster.scheduler_address, retries=0)
+
+        def timed_map(run_items: list[dict[str, Any]], name: str) -> Any:
+            return map_to_parquet(task, run_items, schema=schema, failure_row=failure_row,
+                                  shard_dir=Path(scratch) / name / "shards",
+                                  output_path=Path(scratch) / name / "out.parquet",
+                                  fingerprint=name, settings=settings, progress=False)
+
+        timed_map(items[:n_workers], "warm-up")
+        runs = [timed_map(items, f"run-{repeat}") for repeat in range(repeats)]
+    best = min(runs, key=lambda summary: summary.wall_time_s)
+    return {"wall_time_s": best.wall_time_s,
+            "conditions_per_s": len(items) / best.wall_time_s,
+            "status_counts": best.status_counts}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Parse arguments, measure every worker count, print a table, write ``--json``."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--n", type=int, default=40, help="conditions per timed map")
+    parser.add_argument("--task", default=DEFAULT_TASK, help="module:function")
+    parser.add_argument("--items", type=Path, default=None, help="parquet of conditions")
+    parser.add_argument("--repeats", type=int, default=1, help="timed maps per worker count")
+    parser.add_argument("--json", type=Path, default=None, help="write the results here")
+    args = parser.parse_args(argv)
+    if min(args.workers) < 1 or args.n < max(args.workers) or args.repeats < 1:
+        parser.error("need --workers >= 1, --n >= the largest worker count, --repeats >= 1")
+
+    task, schema, failure_row = load_task(args.task)
+    items = load_items(args.items, args.n)
+    load_before = os.getloadavg()[0]
+    by_workers = {w: measure(task, schema, failure_row, items, w, args.repeats)
+                  for w in sorted(set(args.workers))}
+    throughput = {w: result["conditions_per_s"] for w, result in by_workers.items()}
+    base = min(throughput)
+    efficiency = {w: throughput[w] / (w / base * throughput[base]) for w in throughput}
+    results = {
+        "task": args.task,
+        "n_conditions": args.n,
+        "repeats": args.repeats,
+        "workers": sorted(throughput),
+        "conditions_per_s": {str(w): value for w, value in throughput.items()},
+        "wall_time_s": {str(w): r["wall_time_s"] for w, r in by_workers.items()},
+        "status_counts": {str(w): r["status_counts"] for w, r in by_workers.items()},
+        "parallel_efficiency": efficiency[max(throughput)] if len(throughput) > 1 else None,
+        "parallel_efficiency_by_workers": {str(w): value for w, value in efficiency.items()},
+        "cpu_count": os.cpu_count(),
+        "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
+        "python": platform.python_version(),
+    }
+
+    print(f"{args.task}, {args.n} conditions, best of {args.repeats}")
+    print(f"{'workers':>7}  {'cond/s':>8}  {'wall s':>7}  {'efficiency':>10}")
+    for w in sorted(throughput):
+        print(f"{w:>7}  {throughput[w]:>8.2f}  {by_workers[w]['wall_time_s']:>7.2f}  "
+              f"{efficiency[w]:>10.3f}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return results
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,274 @@
+"""Map an expensive per-condition task over many conditions on Dask distributed, with
+retries, failure rows, a progress bar, and resumable sharded parquet output.
+
+The task is any picklable ``fn(item) -> dict`` returning one result row per item; every
+item carries an integer ``condition_id`` (a mapping key or an attribute) and every row a
+``condition_id`` and a ``status``. Tasks run in single-threaded worker processes with
+``OMP_NUM_THREADS=1`` (IPOPT is not thread-safe), on a ``LocalCluster`` by default or on
+an existing cluster when a scheduler address is given.
+
+Per-process setup: a task that needs an expensive object (a compiled optimal-control
+problem, say) builds it in a module-level ``functools.lru_cache`` function, so each worker
+process builds it once, on its first task, and reuses it::
+
+    @functools.lru_cache(maxsize=1)
+    def _solver(settings_json: str) -> Solver:   # hashable arguments
+        return build_solver(json.loads(settings_json))
+
+    def label_condition(item: dict, settings_json: str) -> dict:
+        return _solver(settings_json).solve(item)
+
+and is passed as ``functools.partial(label_condition, settings_json=...)``. Only the driver
+(the process calling :func:`map_to_parquet`) writes files or logs to MLflow.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from numbers import Integral
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+from distributed import Client, Future, KilledWorker, LocalCluster, as_completed
+from tqdm.auto import tqdm
+
+from step_viability.compute.params import ComputeParams
+from step_viability.compute.shards import (
+    FAILED_STATUS,
+    ID_COLUMN,
+    STATUS_COLUMN,
+    open_shard_directory,
+)
+
+logger = logging.getLogger(__name__)
+
+SCHEDULER_ADDRESS_ENV = "DASK_SCHEDULER_ADDRESS"
+# Environment of LocalCluster worker processes: one thread for every numerical library.
+WORKER_ENVIRONMENT = {
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+}
+WORKER_WAIT_TIMEOUT_S = 120.0
+
+Item = Any
+Row = dict[str, Any]
+TaskFunction = Callable[[Item], Row]
+FailureRowFunction = Callable[[Item, str], Row]
+
+
+@dataclass(frozen=True)
+class MapSummary:
+    """What :func:`map_to_parquet` did: ``n_resumed`` rows came from shards of an earlier,
+    interrupted run, ``n_computed`` tasks ran now, ``status_counts`` counts the statuses of
+    the consolidated output."""
+
+    output_path: Path
+    n_items: int
+    n_resumed: int
+    n_computed: int
+    status_counts: dict[str, int]
+    wall_time_s: float
+
+
+def condition_id_of(item: Item) -> int:
+    """The integer ``condition_id`` of an item: a mapping key or an attribute."""
+    value = item[ID_COLUMN] if isinstance(item, Mapping) else getattr(item, ID_COLUMN)
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise TypeError(f"{ID_COLUMN} must be an integer, got {value!r}")
+    return int(value)
+
+
+def resolve_scheduler_address(settings: ComputeParams) -> str | None:
+    """The scheduler to use: ``settings.scheduler_address``, else ``DASK_SCHEDULER_ADDRESS``,
+    else ``None`` (start a LocalCluster)."""
+    return settings.scheduler_address or os.environ.get(SCHEDULER_ADDRESS_ENV) or None
+
+
+def start_local_cluster(n_workers: int) -> LocalCluster:
+    """A LocalCluster of ``n_workers`` single-threaded worker processes on 127.0.0.1, with
+    one thread for OpenMP/BLAS. Its HTTP server (the dashboard, if bokeh is installed)
+    takes a free port, logged at INFO. Callers close it (it is a context manager). Scripts
+    that start one need an ``if __name__ == "__main__":`` guard: workers are spawned."""
+    cluster = LocalCluster(
+        n_workers=n_workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        env=WORKER_ENVIRONMENT,
+    )
+    logger.info("LocalCluster of %d workers, dashboard %s", n_workers, cluster.dashboard_link)
+    return cluster
+
+
+@contextmanager
+def dask_client(settings: ComputeParams) -> Iterator[Client]:
+    """A client of the cluster ``settings`` selects (see :func:`resolve_scheduler_address`),
+    checked to have single-threaded workers with ``OMP_NUM_THREADS=1``. A LocalCluster
+    started here is closed on exit; an existing cluster is left running."""
+    address = resolve_scheduler_address(settings)
+    if address is None:
+        with start_local_cluster(settings.n_workers) as cluster, Client(cluster) as client:
+            check_workers(client)
+            yield client
+    else:
+        with Client(address) as client:
+            check_workers(client)
+            yield client
+
+
+def _omp_num_threads() -> str | None:
+    return os.environ.get("OMP_NUM_THREADS")
+
+
+def check_workers(client: Client) -> None:
+    """Wait for at least one worker, then raise ``RuntimeError`` unless every connected
+    worker has one thread and ``OMP_NUM_THREADS=1`` (the solver is not thread-safe)."""
+    client.wait_for_workers(1, timeout=WORKER_WAIT_TIMEOUT_S)
+    workers = client.scheduler_info(n_workers=-1)["workers"]
+    threaded = sorted(address for address, info in workers.items() if info["nthreads"] != 1)
+    if threaded:
+        raise RuntimeError(
+            f"workers {threaded} run several threads; start them with `dask worker "
+            "<scheduler> --nthreads 1` (the solver is not thread-safe)"
+        )
+    omp_threads = client.run(_omp_num_threads)
+    wrong = {address: value for address, value in omp_threads.items() if value != "1"}
+    if wrong:
+        raise RuntimeError(
+            f"workers need OMP_NUM_THREADS=1, found {wrong}; start them with "
+            "`OMP_NUM_THREADS=1 dask worker ...` (the nanny sets it by default)"
+        )
+
+
+def _validated_row(row: Any, condition_id: int, schema: pa.Schema, origin: str) -> Row:
+    """``row`` if it is a dict with this ``condition_id``, a string status and only schema
+    columns; ``TypeError``/``ValueError`` naming the ``origin`` otherwise."""
+    if not isinstance(row, dict):
+        raise TypeError(f"{origin} returned {type(row).__name__} for condition {condition_id}")
+    if row.get(ID_COLUMN) != condition_id:
+        raise ValueError(f"{origin} returned {ID_COLUMN}={row.get(ID_COLUMN)!r} for "
+                         f"condition {condition_id}")
+    if not isinstance(row.get(STATUS_COLUMN), str):
+        raise ValueError(f"{origin} returned no string {STATUS_COLUMN!r} for condition "
+                         f"{condition_id}")
+    unknown = sorted(set(row) - set(schema.names))
+    if unknown:
+        raise ValueError(f"{origin} returned columns {unknown} that are not in the schema")
+    return row
+
+
+def _failure_text(error: BaseException, retries: int) -> str:
+    """The error text of a failure row: the exception, and how often the task was tried
+    (a ``KilledWorker`` message already counts the worker deaths)."""
+    text = f"{type(error).__name__}: {error}"
+    if isinstance(error, KilledWorker):
+        return text
+    return f"{text} (gave up after {retries + 1} attempts)"
+
+
+def _row_of(future: Future, item: Item, schema: pa.Schema, failure_row: FailureRowFunction,
+            retries: int) -> Row:
+    """The validated row of a completed future: the task's result, or the failure row of a
+    task that kept raising. A cancelled or lost future stops the run (rerun to resume)."""
+    condition_id = condition_id_of(item)
+    if future.status == "finished":
+        return _validated_row(future.result(), condition_id, schema, "the task")
+    if future.status != "error":
+        raise RuntimeError(f"task for condition {condition_id} ended as {future.status!r}; "
+                           "rerun to resume")
+    text = _failure_text(future.exception(), retries)
+    row = _validated_row(failure_row(item, text), condition_id, schema, "failure_row")
+    if row[STATUS_COLUMN] != FAILED_STATUS:
+        raise ValueError(f"failure_row must return status {FAILED_STATUS!r}")
+    return row
+
+
+def map_to_parquet(
+    task: TaskFunction,
+    items: Sequence[Item],
+    *,
+    schema: pa.Schema,
+    failure_row: FailureRowFunction,
+    shard_dir: Path,
+    output_path: Path,
+    fingerprint: str,
+    settings: ComputeParams | None = None,
+    progress: bool = True,
+    description: str = "tasks",
+) -> MapSummary:
+    """Run ``task`` on every item not already done and write all rows to ``output_path``.
+
+    Rows are written to ``shard_dir`` in shards of ``settings.shard_size`` as they arrive
+    (declare it ``persist: true`` in DVC). On start, the ids whose latest shard row has a
+    status other than ``failed`` are skipped: an interrupted run, even by SIGKILL, resumes
+    where it stopped, and failed rows are tried again. Shards written for another
+    ``fingerprint`` (see :func:`~step_viability.compute.shards.fingerprint_of`) or schema
+    are deleted first.
+
+    A task that raises is retried ``settings.retries`` times by Dask; if it still raises,
+    ``failure_row(item, error_text)`` (which must return status ``failed``) takes its
+    place. ``output_path`` gets the latest row of every item, sorted by ``condition_id``,
+    byte-identical for equal rows whatever the interruptions. A progress bar shows ETA and
+    running status counts. No cluster is started when every item is already done.
+    """
+    started = time.perf_counter()
+    settings = settings or ComputeParams()
+    items_by_id: dict[int, Item] = {}
+    for item in items:
+        condition_id = condition_id_of(item)
+        if condition_id in items_by_id:
+            raise ValueError(f"duplicate {ID_COLUMN} {condition_id} among the items")
+        items_by_id[condition_id] = item
+
+    shards = open_shard_directory(shard_dir, schema, fingerprint, settings.shard_size)
+    done = {
+        condition_id: status
+        for condition_id, status in shards.latest_statuses().items()
+        if condition_id in items_by_id and status != FAILED_STATUS
+    }
+    pending = [items_by_id[i] for i in sorted(items_by_id.keys() - done.keys())]
+    status_counts = Counter(done.values())
+    logger.info("%d items: %d done in %s, %d to run", len(items_by_id), len(done), shard_dir,
+                len(pending))
+
+    if pending:
+        with (
+            dask_client(settings) as client,
+            tqdm(total=len(items_by_id), initial=len(done), desc=description, unit="task",
+                 disable=not progress, dynamic_ncols=True) as bar,
+        ):
+            futures = client.map(task, pending, retries=settings.retries, pure=False)
+            item_of_key = {future.key: item for future, item in zip(futures, pending,
+                                                                     strict=True)}
+            # Only the iterator keeps the futures, so each result is released on arrival.
+            completed = as_completed(futures)
+            del futures
+            try:
+                for future in completed:
+                    item = item_of_key.pop(future.key)
+                    row = _row_of(future, item, schema, failure_row, settings.retries)
+                    shards.add(row)
+                    status_counts[row[STATUS_COLUMN]] += 1
+                    bar.set_postfix(dict(sorted(status_counts.items())), refresh=False)
+                    bar.update(1)
+            finally:
+                shards.flush()
+
+    final_counts = shards.consolidate(items_by_id, output_path)
+    return MapSummary(
+        output_path=output_path,
+        n_items=len(items_by_id),
+        n_resumed=len(done),
+        n_computed=len(pending),
+        status_counts=final_counts,
+        wall_time_s=time.perf_counter() - started,
+    )

@@ -1,0 +1,274 @@
+"""Runs: one parent per pipeline execution, one child per stage, nested children below.
+
+Each DVC stage is its own process, so a stage finds the parent of its pipeline execution
+by the tag ``pipeline_key`` (a hash of the git commit, ``DVC_EXP_NAME`` and the content of
+``params.yaml``) or creates it. :func:`stage_run` opens the stage's run under it and writes
+the run-id record ``reports/runs/<stage>.json``, a DVC output, so a stage restored from
+DVC's run cache still points at the run that produced it. Only the driver logs: never
+call these from Dask workers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import subprocess
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from numbers import Real
+from pathlib import Path
+from typing import Any
+
+import mlflow
+from mlflow import MlflowClient
+from pydantic import BaseModel
+
+from step_viability.tracking.store import (
+    EXPERIMENT_NAME,
+    RELATIVE_TRACKING_URI,
+    ensure_experiment,
+    repository_root,
+    store_lock,
+    tracking_uri,
+    workspace_root,
+)
+
+PIPELINE_KEY_TAG = "pipeline_key"
+RUN_KIND_TAG = "run_kind"
+STAGE_TAG = "stage"
+GIT_COMMIT_TAG = "git_commit"
+EXPERIMENT_NAME_TAG = "dvc_exp_name"
+DVC_EXP_NAME_ENV = "DVC_EXP_NAME"
+PARAMS_FILE_NAME = "params.yaml"
+RUN_RECORD_DIR = Path("reports") / "runs"
+STAGE_NAME_PATTERN = re.compile(r"[\w@.+-]+")
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """Which MLflow run produced a stage's outputs. ``tracking_uri`` is relative to the
+    repository root (``sqlite:///mlflow.db``), so the record is valid in any clone."""
+
+    stage: str
+    run_id: str
+    parent_run_id: str
+    experiment_id: str
+    experiment_name: str
+    pipeline_key: str
+    tracking_uri: str
+
+    def write(self, path: Path) -> None:
+        """Write the record as sorted, indented JSON."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(asdict(self), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def read(cls, path: Path) -> RunRecord:
+        """Read a record written by :meth:`write`."""
+        return cls(**json.loads(path.read_text()))
+
+
+def run_record_path(stage_name: str, workspace: Path | None = None) -> Path:
+    """``<workspace>/reports/runs/<stage_name>.json``: declare it in the stage's ``outs``."""
+    return (workspace or workspace_root()) / RUN_RECORD_DIR / f"{stage_name}.json"
+
+
+def git_commit(directory: Path) -> str | None:
+    """The commit checked out in ``directory``, or ``None`` (no git, no commit yet)."""
+    try:
+        result = subprocess.run(["git", "-C", str(directory), "rev-parse", "--verify", "HEAD"],
+                                capture_output=True, text=True, check=False)
+    except FileNotFoundError:
+        return None
+    return result.stdout.strip() if result.returncode == 0 else None
+
+
+@dataclass(frozen=True)
+class PipelineExecution:
+    """What identifies one pipeline execution: the git commit, ``DVC_EXP_NAME`` and the
+    content of ``params.yaml`` of the workspace."""
+
+    git_commit: str | None
+    dvc_exp_name: str | None
+    params_text: str | None
+
+    @classmethod
+    def of(cls, workspace: Path) -> PipelineExecution:
+        """The execution running in ``workspace``, from git and the environment."""
+        params_path = workspace / PARAMS_FILE_NAME
+        return cls(git_commit=git_commit(workspace),
+                   dvc_exp_name=os.environ.get(DVC_EXP_NAME_ENV),
+                   params_text=params_path.read_text() if params_path.is_file() else None)
+
+    @property
+    def key(self) -> str:
+        """A short hash of the three: the ``pipeline_key`` tag."""
+        canonical = json.dumps(asdict(self), sort_keys=True)
+        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+def pipeline_key(workspace: Path | None = None) -> str:
+    """The identity of a pipeline execution in ``workspace``. Stages of one ``dvc repro``
+    or ``dvc exp run`` share it; a new commit, experiment or parameter value gives a new
+    one."""
+    return PipelineExecution.of(workspace or workspace_root()).key
+
+
+def _find_or_create_parent(
+    client: MlflowClient, experiment_id: str, execution: PipelineExecution
+) -> str:
+    """The id of the live parent run of ``execution``; created (tagged with its key, commit
+    and experiment name, with ``params.yaml`` as an artifact) when there is none. Call it
+    under the store lock."""
+    key = execution.key
+    found = client.search_runs(
+        [experiment_id],
+        filter_string=f"tags.{PIPELINE_KEY_TAG} = '{key}' and tags.{RUN_KIND_TAG} = 'pipeline'",
+        order_by=["attributes.start_time ASC"],
+        max_results=1,
+    )
+    if found:
+        return found[0].info.run_id
+    tags = {PIPELINE_KEY_TAG: key, RUN_KIND_TAG: "pipeline"}
+    if execution.git_commit:
+        tags[GIT_COMMIT_TAG] = execution.git_commit
+    if execution.dvc_exp_name:
+        tags[EXPERIMENT_NAME_TAG] = execution.dvc_exp_name
+    commit_label = execution.git_commit[:8] if execution.git_commit else "uncommitted"
+    label = execution.dvc_exp_name or commit_label
+    parent = client.create_run(experiment_id, tags=tags, run_name=f"pipeline {label} {key[:8]}")
+    if execution.params_text is not None:
+        client.log_text(parent.info.run_id, execution.params_text, PARAMS_FILE_NAME)
+    return parent.info.run_id
+
+
+def flatten(mapping: Mapping[str, Any] | BaseModel, prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: nested params or metrics as MLflow keys.
+    Pydantic models (params.yaml sections) count as mappings, at any level."""
+    if isinstance(mapping, BaseModel):
+        mapping = mapping.model_dump(mode="json")
+    flat: dict[str, Any] = {}
+    for key, value in mapping.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping | BaseModel):
+            flat.update(flatten(value, prefix=f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def log_params(params: Mapping[str, Any] | BaseModel) -> None:
+    """Log (nested) parameters, mappings or pydantic models such as params.yaml sections,
+    to the active run as dotted keys."""
+    flat = flatten(params)
+    if flat:
+        mlflow.log_params(flat)
+
+
+def log_metrics(metrics: Mapping[str, Any], step: int | None = None) -> None:
+    """Log (nested) numeric metrics to the active run as dotted keys; booleans count as
+    0/1, numpy scalars are accepted; anything else raises ``TypeError``."""
+    values: dict[str, float] = {}
+    for name, value in flatten(metrics).items():
+        if not isinstance(value, Real):
+            raise TypeError(f"metric {name!r} is not a number: {value!r}")
+        values[name] = float(value)
+    if values:
+        mlflow.log_metrics(values, step=step)
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write a {type(value).__name__} as JSON")
+
+
+def log_json_artifact(data: Any, artifact_file: str) -> None:
+    """Log ``data`` to the active run as a sorted, indented JSON artifact (numpy values and
+    paths are converted)."""
+    text = json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
+    mlflow.log_text(text, artifact_file)
+
+
+def log_figure_artifact(figure: Any, artifact_file: str, dpi: int = 150) -> None:
+    """Log a matplotlib figure to the active run as an image artifact (PNG for ``.png``)."""
+    mlflow.log_figure(figure, artifact_file, save_kwargs={"dpi": dpi, "bbox_inches": "tight"})
+
+
+@contextmanager
+def stage_run(
+    stage_name: str,
+    params: Mapping[str, Any] | BaseModel | None = None,
+    tags: Mapping[str, str] | None = None,
+    *,
+    record_path: Path | None = None,
+) -> Iterator[mlflow.ActiveRun]:
+    """Open the MLflow run of one DVC stage, under its pipeline execution's parent run.
+
+    Creates the store if needed (once, under an inter-process lock), finds or creates the
+    parent, points this process's MLflow at the store and the project's experiment, starts
+    the stage run (tags ``stage``, ``pipeline_key``, ``run_kind=stage`` and ``tags``), logs
+    ``params`` and writes the run-id record (default :func:`run_record_path`). The run, and
+    the parent, end ``FINISHED``, or ``FAILED`` if the block raises. Use one stage run per
+    process; log with :func:`log_metrics` and friends, or the ``mlflow`` API, inside.
+    """
+    if not STAGE_NAME_PATTERN.fullmatch(stage_name):
+        raise ValueError(f"stage name {stage_name!r} may only hold letters, digits, _@.+-")
+    root = repository_root()
+    workspace = workspace_root()
+    uri = tracking_uri(root)
+    execution = PipelineExecution.of(workspace)
+    key = execution.key
+    with store_lock(root):
+        client = MlflowClient(tracking_uri=uri)  # creates (migrates) a new store
+        experiment_id = ensure_experiment(client, root)
+        parent_run_id = _find_or_create_parent(client, experiment_id, execution)
+        client.update_run(parent_run_id, status="RUNNING")
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_experiment(experiment_id=experiment_id)
+    run_tags = {**(tags or {}), STAGE_TAG: stage_name, PIPELINE_KEY_TAG: key,
+                RUN_KIND_TAG: "stage"}
+    parent_status = "FAILED"
+    try:
+        with mlflow.start_run(run_name=stage_name, parent_run_id=parent_run_id,
+                              tags=run_tags) as run:
+            RunRecord(
+                stage=stage_name,
+                run_id=run.info.run_id,
+                parent_run_id=parent_run_id,
+                experiment_id=experiment_id,
+                experiment_name=EXPERIMENT_NAME,
+                pipeline_key=key,
+                tracking_uri=RELATIVE_TRACKING_URI,
+            ).write(record_path or run_record_path(stage_name, workspace))
+            log_params(params or {})
+            yield run
+        parent_status = "FINISHED"
+    finally:
+        client.set_terminated(parent_run_id, status=parent_status)
+
+
+@contextmanager
+def child_run(
+    name: str,
+    params: Mapping[str, Any] | BaseModel | None = None,
+    tags: Mapping[str, str] | None = None,
+) -> Iterator[mlflow.ActiveRun]:
+    """A run nested under the active run (a stage run, or another child): one per family,
+    per fold or per trial. It inherits the ``stage`` and ``pipeline_key`` tags, gets
+    ``run_kind=child`` and logs ``params``; give sibling children the same param and
+    metric names so the MLflow UI can compare them."""
+    active = mlflow.active_run()
+    if active is None:
+        raise RuntimeError("child_run needs an active run: open it inside stage_run")
+    inherited = {key: active.data.tags[key] for key in (STAGE_TAG, PIPELINE_KEY_TAG)
+                 if key in active.data.tags}
+    run_tags = {**(tags or {}), **inherited, RUN_KIND_TAG: "child"}
+    with mlflow.start_run(run_name=name, nested=True, tags=run_tags) as run:
+        log_params(params or {})
+        yield run

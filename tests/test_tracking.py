@@ -1,0 +1,194 @@
+"""MLflow tracking against a real SQLite store: stages are separate processes, as under
+DVC, and must meet under one parent run per pipeline execution."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mlflow import MlflowClient
+from mlflow.entities import Run
+
+from step_viability.compute import ComputeParams
+from step_viability.tracking import (
+    RunRecord,
+    child_run,
+    log_json_artifact,
+    log_metrics,
+    pipeline_key,
+    repository_root,
+    run_record_path,
+    stage_run,
+    tracking_uri,
+)
+
+TESTS_DIR = Path(__file__).resolve().parent
+FAMILIES = ("initial", "tsfresh")
+PARAMS_YAML = "compute:\n  n_workers: 2\nbalance:\n  n_per_class: 250\n"
+
+
+def run_stage(stage_name: str, fail: bool) -> None:
+    """Entry point of the stage subprocesses: a stage run with metrics, nested per-family
+    runs and a JSON artifact; raises at the end when ``fail``."""
+    with stage_run(stage_name, params={"balance": {"n_per_class": 250},
+                                       "compute": ComputeParams(n_workers=2)},
+                   tags={"owner": "tests"}):
+        log_metrics({"counts": {"stable": np.int64(3), "unstable": 2}, "stable_fraction": 0.6})
+        for family in FAMILIES:
+            with child_run(family, params={"family": family}):
+                log_metrics({"accuracy": 0.5 + 0.1 * FAMILIES.index(family)})
+        log_json_artifact({"n_rows": np.int64(5)}, "summary.json")
+        if fail:
+            raise RuntimeError("injected stage failure")
+
+
+def start_stage(stage_name: str, cwd: Path, fail: bool = False,
+                **env: str) -> subprocess.Popen[str]:
+    """Start :func:`run_stage` in a fresh process, in ``cwd``, with a clean MLflow/DVC
+    environment plus ``env``."""
+    clean = {key: value for key, value in os.environ.items()
+             if not key.startswith(("MLFLOW_", "DVC_"))}
+    path = os.pathsep.join(filter(None, [str(TESTS_DIR), os.environ.get("PYTHONPATH")]))
+    return subprocess.Popen(
+        [sys.executable, "-c", "import sys, test_tracking; "
+         "test_tracking.run_stage(sys.argv[1], sys.argv[2] == 'fail')",
+         stage_name, "fail" if fail else "ok"],
+        cwd=cwd, env={**clean, "PYTHONPATH": path, **env}, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+
+
+def finish(process: subprocess.Popen[str]) -> tuple[int, str]:
+    output, _ = process.communicate(timeout=180)
+    return process.returncode, output
+
+
+def make_workspace(directory: Path, params_yaml: str = PARAMS_YAML) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "dvc.yaml").write_text("stages: {}\n")
+    (directory / "params.yaml").write_text(params_yaml)
+    return directory
+
+
+def runs_by_kind(root: Path) -> dict[str, list[Run]]:
+    client = MlflowClient(tracking_uri(root))
+    experiment = client.get_experiment_by_name("step-viability")
+    runs: dict[str, list[Run]] = {}
+    for run in client.search_runs([experiment.experiment_id]):
+        runs.setdefault(run.data.tags["run_kind"], []).append(run)
+    return runs
+
+
+def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) -> None:
+    workspace = make_workspace(tmp_path / "repo")
+    (workspace / "stages").mkdir()
+    # Both start at once on a store that does not exist yet.
+    processes = [start_stage("label", workspace / "stages"), start_stage("balance", workspace)]
+    for process in processes:
+        returncode, output = finish(process)
+        assert returncode == 0, output
+
+    runs = runs_by_kind(workspace)
+    assert [len(runs[kind]) for kind in ("pipeline", "stage", "child")] == [1, 2, 4]
+    parent = runs["pipeline"][0]
+    assert parent.info.status == "FINISHED"
+    assert parent.data.tags["pipeline_key"] == pipeline_key(workspace)
+    stages = {run.data.tags["stage"]: run for run in runs["stage"]}
+    assert sorted(stages) == ["balance", "label"]
+    client = MlflowClient(tracking_uri(workspace))
+    assert [a.path for a in client.list_artifacts(parent.info.run_id)] == ["params.yaml"]
+
+    for name, run in stages.items():
+        assert run.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        assert run.data.tags["owner"] == "tests"
+        assert run.data.params == {"balance.n_per_class": "250", "compute.n_workers": "2",
+                                   "compute.retries": "2", "compute.shard_size": "64",
+                                   "compute.scheduler_address": "None"}
+        assert run.data.metrics == {"counts.stable": 3.0, "counts.unstable": 2.0,
+                                    "stable_fraction": 0.6}
+        record = RunRecord.read(workspace / "reports" / "runs" / f"{name}.json")
+        assert record == RunRecord(
+            stage=name, run_id=run.info.run_id, parent_run_id=parent.info.run_id,
+            experiment_id=run.info.experiment_id, experiment_name="step-viability",
+            pipeline_key=parent.data.tags["pipeline_key"], tracking_uri="sqlite:///mlflow.db")
+        summary = client.download_artifacts(run.info.run_id, "summary.json", str(tmp_path))
+        assert json.loads(Path(summary).read_text()) == {"n_rows": 5}
+        children = [child for child in runs["child"]
+                    if child.data.tags["mlflow.parentRunId"] == run.info.run_id]
+        assert sorted(child.data.params["family"] for child in children) == sorted(FAMILIES)
+        assert all(set(child.data.metrics) == {"accuracy"} for child in children)
+        assert all(child.data.tags["stage"] == name for child in children)
+    assert not (workspace / "stages" / "mlflow.db").exists()
+
+
+def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
+    tmp_path: Path,
+) -> None:
+    root = make_workspace(tmp_path / "repo")
+    experiment_dir = make_workspace(root / ".dvc" / "tmp" / "exps" / "tmp1",
+                                    PARAMS_YAML.replace("250", "4000"))
+    returncode, output = finish(start_stage("label", experiment_dir, fail=True,
+                                            DVC_ROOT=str(root), DVC_EXP_NAME="paper-scale"))
+    assert returncode != 0
+    assert "injected stage failure" in output
+
+    assert (root / "mlflow.db").exists()
+    assert not (experiment_dir / "mlflow.db").exists()
+    runs = runs_by_kind(root)
+    parent, stage = runs["pipeline"][0], runs["stage"][0]
+    assert parent.data.tags["dvc_exp_name"] == "paper-scale"
+    assert parent.info.run_name.startswith("pipeline paper-scale")
+    assert (stage.info.status, parent.info.status) == ("FAILED", "FAILED")
+    record = RunRecord.read(experiment_dir / "reports" / "runs" / "label.json")
+    assert (record.run_id, record.parent_run_id) == (stage.info.run_id, parent.info.run_id)
+    experiment = MlflowClient(tracking_uri(root)).get_experiment(record.experiment_id)
+    assert experiment.artifact_location == (root / "mlartifacts").as_uri()
+
+
+def test_tracking_uri_is_absolute_and_honours_dvc_root(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    workspace = make_workspace(tmp_path / "repo")
+    (workspace / "src" / "deep").mkdir(parents=True)
+    monkeypatch.chdir(workspace / "src" / "deep")
+    monkeypatch.delenv("DVC_ROOT", raising=False)
+    assert repository_root() == workspace
+    assert tracking_uri() == f"sqlite:///{workspace}/mlflow.db"
+    assert tracking_uri().startswith("sqlite:////")
+    assert run_record_path("train@initial") == workspace / "reports/runs/train@initial.json"
+
+    elsewhere = tmp_path / "real-root"
+    monkeypatch.setenv("DVC_ROOT", str(elsewhere))
+    assert tracking_uri() == f"sqlite:///{elsewhere}/mlflow.db"
+
+    monkeypatch.delenv("DVC_ROOT")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(FileNotFoundError, match="dvc.yaml"):
+        tracking_uri()
+
+
+def test_pipeline_key_changes_with_params_and_experiment_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("DVC_EXP_NAME", raising=False)
+    first = make_workspace(tmp_path / "a")
+    twin = make_workspace(tmp_path / "b")
+    baseline = pipeline_key(first)
+    assert pipeline_key(twin) == baseline  # same commit (none), params and experiment
+    monkeypatch.setenv("DVC_EXP_NAME", "exp-1")
+    assert pipeline_key(first) != baseline
+    monkeypatch.delenv("DVC_EXP_NAME")
+    (twin / "params.yaml").write_text(PARAMS_YAML.replace("250", "251"))
+    assert pipeline_key(twin) != baseline
+
+
+def test_logging_helpers_refuse_misuse() -> None:
+    with pytest.raises(RuntimeError, match="inside stage_run"), child_run("orphan"):
+        pass
+    with pytest.raises(TypeError, match="'counts.stable' is not a number"):
+        log_metrics({"counts": {"stable": "three"}})
