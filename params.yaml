@@ -2,8 +2,8 @@
 # which rejects unknown keys and bad values before any work starts.
 
 psv:
-  intervals_per_step: 10        # Hermite-Simpson collocation intervals per step
-  step_duration: [0.15, 0.8]    # bounds on each step's free duration [s]
+  intervals_per_step: 12        # Hermite-Simpson collocation intervals per step
+  step_duration: [0.15, 0.45]   # bounds on each step's free duration [s]
   min_step_length: 0.02         # touchdown: swing foot at least this far ahead of the stance foot [m]
   max_step_length: 0.38         # ... and at most this far: 2*sqrt(L^2 - min_com_height^2) [m]
   max_angular_velocity: 20.0    # bound on every link's angular velocity along both steps [rad/s]
@@ -11,12 +11,13 @@ psv:
   swing_clearance: 0.0          # swing-foot height lower bound at interior nodes [m]
   trunk_range: [-1.5707963, 0.7853982]  # bounds on the trunk angle Q3 along both steps [rad]
   friction_coefficient: 1.0     # |Fx| <= mu * Fy at the stance foot and at impact; null disables
+  acceleration_weight: 0.1      # weight of the acceleration regulariser in the cost (see docs/psv.md)
   margin_reference: S2          # margin = |d_cp(S3)| - |d_cp(<this>)|
   margin_tolerance: 0.001       # the NLP asks for margin <= -margin_tolerance [m]
   margin_penalty: 100.0         # weight of the elastic slack on the margin constraint
   violation_penalty: 1000.0     # weight of the fall slack that relaxes posture and contact limits
   violation_tolerance: 1.0e-4   # largest fall slack a stable plan may have
-  initial_guess_durations: [0.35, 0.25, 0.5]  # one solver attempt per guess [s]
+  initial_guess_durations: [0.3, 0.2, 0.4]  # one solver attempt per guess [s]
   restart_when_unstable: false  # keep trying guesses after a converged unstable attempt
   max_iter: 400
   tol: 1.0e-3

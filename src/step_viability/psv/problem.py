@@ -44,6 +44,7 @@ ANGLE_BOUND = np.pi
 VELOCITY_BOUND = 40.0
 ACCELERATION_BOUND = 2000.0
 IMPULSE_BOUND = 50.0
+ACC_REF = 100.0  # rad/s², scale of the acceleration regulariser
 SMOOTH_ABS_EPS = 1e-10
 MIN_COM_HEIGHT = 0.02
 
@@ -114,7 +115,8 @@ class PSVProblem:
         """Inverse of ``unpack``: assemble a decision vector from named arrays."""
         w = np.zeros(self.n_w)
         for name, (offset, shape) in self.blocks.items():
-            w[offset:offset + int(np.prod(shape))] = np.broadcast_to(values[name], shape).ravel(order="F")
+            block = np.broadcast_to(values[name], shape).ravel(order="F")
+            w[offset:offset + block.size] = block
         return w
 
 
@@ -192,8 +194,9 @@ def _add_step(layout: _Layout, cons: _Constraints, model: RobotModel, s: PSVSett
                 cons.add(foot[3] - fall, -np.inf, 0.0)
                 cons.add(foot[0] + fall, s.min_step_length, np.inf)
                 cons.add(foot[0] - fall, -np.inf, s.max_step_length)
-    node_sq = ca.sum1(u**2) / p.u_max**2
-    mid_sq = ca.sum1(u_mid**2) / p.u_max**2
+    node_sq = ca.sum1(u**2) / p.u_max**2 + s.acceleration_weight * ca.sum1(ddq**2) / ACC_REF**2
+    mid_sq = (ca.sum1(u_mid**2) / p.u_max**2
+              + s.acceleration_weight * ca.sum1(ddq_mid**2) / ACC_REF**2)
     effort = h / 6 * (ca.sum2(node_sq[:, :-1]) + 4 * ca.sum2(mid_sq) + ca.sum2(node_sq[:, 1:]))
     return q[:, n], dq[:, n], effort
 
@@ -224,7 +227,8 @@ def build_problem(settings: PSVSettings, model: RobotModel | None = None) -> PSV
     q_end2, dq_end2, effort2 = _add_step(layout, cons, model, settings, 2, q_s2, dq_s2, fall)
     q_s3, dq_s3 = _add_impact(layout, cons, model, settings, 2, q_end2, dq_end2, fall)
     q_ref, dq_ref = (q_s2, dq_s2) if settings.margin_reference == "S2" else (s1[:N_Q], s1[N_Q:])
-    margin = smooth_abs(cp_offset(model, q_s3, dq_s3)) - smooth_abs(cp_offset(model, q_ref, dq_ref))
+    margin = (smooth_abs(cp_offset(model, q_s3, dq_s3))
+              - smooth_abs(cp_offset(model, q_ref, dq_ref)))
     cons.add(margin + settings.margin_tolerance - margin_slack, -np.inf, 0.0)
 
     w = ca.vertcat(*layout.symbols)

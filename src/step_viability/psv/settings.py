@@ -19,8 +19,8 @@ class PSVSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    intervals_per_step: int = Field(10, ge=4, le=200)
-    step_duration: tuple[float, float] = (0.15, 0.8)
+    intervals_per_step: int = Field(12, ge=4, le=200)
+    step_duration: tuple[float, float] = (0.15, 0.45)
     min_step_length: float = Field(0.02, ge=0.0)
     max_step_length: float = Field(0.38, gt=0.0)
     max_angular_velocity: float = Field(20.0, gt=0.0)
@@ -28,12 +28,13 @@ class PSVSettings(BaseModel):
     swing_clearance: float = Field(0.0, ge=0.0)
     trunk_range: tuple[float, float] = (-math.pi / 2, math.pi / 4)
     friction_coefficient: float | None = Field(1.0, gt=0.0)
+    acceleration_weight: float = Field(0.1, ge=0.0)
     margin_reference: Literal["S2", "S1"] = "S2"
     margin_tolerance: float = Field(1e-3, ge=0.0)
     margin_penalty: float = Field(100.0, gt=0.0)
     violation_penalty: float = Field(1000.0, gt=0.0)
     violation_tolerance: float = Field(1e-4, ge=0.0)
-    initial_guess_durations: tuple[float, ...] = Field((0.35, 0.25, 0.5), min_length=2)
+    initial_guess_durations: tuple[float, ...] = Field((0.3, 0.2, 0.4), min_length=2)
     restart_when_unstable: bool = False
     max_iter: int = Field(400, ge=10)
     tol: float = Field(1e-3, gt=0.0)
@@ -44,7 +45,8 @@ class PSVSettings(BaseModel):
     def _ordered_ranges(self) -> PSVSettings:
         lo, hi = self.step_duration
         if not 0.0 < lo < hi:
-            raise ValueError(f"psv.step_duration must satisfy 0 < min < max, got {self.step_duration}")
+            raise ValueError(
+                f"psv.step_duration must satisfy 0 < min < max, got {self.step_duration}")
         if not self.min_step_length < self.max_step_length:
             raise ValueError("psv.min_step_length must be below psv.max_step_length")
         if not all(lo <= d <= hi for d in self.initial_guess_durations):

@@ -95,7 +95,8 @@ def _cp_distance(problem: PSVProblem, q: np.ndarray, dq: np.ndarray) -> float:
     return abs(float(cp_offset(problem.model, q, dq)))
 
 
-def post_impact_states(problem: PSVProblem, sol: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def post_impact_states(problem: PSVProblem,
+                       sol: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """S2 and S3 (each 10 values q, q̇ after impact and relabelling) of a solution."""
     states = []
     for k in (1, 2):
@@ -111,7 +112,7 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray) -> PSVOutcome:
     iterations = 0
     statuses: list[str] = []
     best: tuple | None = None
-    for attempt, w0 in enumerate(initial_guesses(problem, s1), start=1):
+    for w0 in initial_guesses(problem, s1):
         result = problem.solver(x0=w0, p=s1, lbx=problem.lbw, ubx=problem.ubw,
                                 lbg=problem.lbg, ubg=problem.ubg)
         stats = problem.solver.stats()

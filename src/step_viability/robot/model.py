@@ -166,6 +166,7 @@ def build_model(p: RobotParameters = RABBIT) -> RobotModel:
         momentum += p.m[i] * (rel[0] * v[1] - rel[1] * v[0]) + p.inertia[i] * dq[i]
 
     fun = ca.Function
+    origin = ca.SX.zeros(2)
     return RobotModel(
         params=p,
         mass_matrix=fun("mass_matrix", [q], [mass]),
@@ -175,10 +176,9 @@ def build_model(p: RobotParameters = RABBIT) -> RobotModel:
         com=fun("com", [q, dq], [ca.vertcat(com_pos, com_vel)]),
         com_acceleration=fun("com_acceleration", [q, dq, ddq], [com_acc]),
         swing_foot=fun("swing_foot", [q, dq], [ca.vertcat(foot_sw, foot_sw_vel)]),
-        ext_mass_matrix=fun("ext_mass_matrix", [q], [ca.substitute(ext_mass, base, ca.SX.zeros(2))]),
-        swing_foot_jacobian=fun(
-            "swing_foot_jacobian", [q], [ca.substitute(ca.jacobian(foot_sw_ext, qe), base, ca.SX.zeros(2))]
-        ),
+        ext_mass_matrix=fun("ext_mass_matrix", [q], [ca.substitute(ext_mass, base, origin)]),
+        swing_foot_jacobian=fun("swing_foot_jacobian", [q],
+                                [ca.substitute(ca.jacobian(foot_sw_ext, qe), base, origin)]),
         angular_momentum=fun("angular_momentum", [q, dq, point], [momentum]),
         B=ACTUATION_MAP,
     )

@@ -1,0 +1,97 @@
+"""The labelling task: one grid condition in, one step-table row out (runs on Dask workers).
+
+A row holds the condition id, the initial state S1 (``S1_Q1`` … ``S1_dQ5``), the PSV outcome
+(status, label, margin, capture-point distances, fall slack, cost, durations, IPOPT status,
+iterations, attempts, wall time) and, for converged plans, the 1 kHz channels of step 1 as
+list<double> columns named as in the paper (``Q3``, ``CoM_y``, ``PSW_x``, …). Everything is
+deterministic except ``wall_time_s``; see ``docs/dataset.md`` for the schema.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from step_viability.compute.executor import condition_id_of
+from step_viability.dataset.grid import STATE_COLUMNS
+from step_viability.psv.problem import cached_problem
+from step_viability.psv.settings import PSVSettings
+from step_viability.psv.solve import solve_psv
+from step_viability.psv.trajectory import CHANNELS, planned_channels
+
+INITIAL_STATE_COLUMNS = tuple(f"S1_{name}" for name in STATE_COLUMNS)
+OUTCOME_FIELDS = (
+    ("margin", pa.float64()),
+    ("d_cp_S2", pa.float64()),
+    ("d_cp_S3", pa.float64()),
+    ("violation", pa.float64()),
+    ("cost", pa.float64()),
+    ("T1", pa.float64()),
+    ("T2", pa.float64()),
+    ("solver_status", pa.string()),
+    ("iterations", pa.int64()),
+    ("attempts", pa.int64()),
+    ("wall_time_s", pa.float64()),
+)
+NONDETERMINISTIC_COLUMNS = ("wall_time_s",)
+
+RESULT_SCHEMA = pa.schema(
+    [
+        pa.field("condition_id", pa.int64(), nullable=False),
+        *(pa.field(name, pa.float64(), nullable=False) for name in INITIAL_STATE_COLUMNS),
+        pa.field("status", pa.string(), nullable=False),
+        pa.field("label", pa.int8()),
+        *(pa.field(name, kind) for name, kind in OUTCOME_FIELDS),
+        pa.field("n_samples", pa.int32()),
+        *(pa.field(name, pa.list_(pa.float64())) for name in CHANNELS),
+        pa.field("error", pa.string()),
+    ]
+)
+
+
+@functools.lru_cache(maxsize=2)
+def _problem(settings_json: str):
+    """The transcribed NLP, built once per worker process and settings."""
+    return cached_problem(PSVSettings.model_validate_json(settings_json))
+
+
+def condition_item(condition_id: int, state: np.ndarray) -> dict[str, Any]:
+    """The item a labelling task receives: its id and S1 as plain floats (picklable)."""
+    return {"condition_id": int(condition_id),
+            **{name: float(v) for name, v in zip(INITIAL_STATE_COLUMNS, state, strict=True)}}
+
+
+def _base_row(item: dict[str, Any], status: str) -> dict[str, Any]:
+    row: dict[str, Any] = {"condition_id": condition_id_of(item)}
+    row.update({name: float(item[name]) for name in INITIAL_STATE_COLUMNS})
+    row.update({"status": status, "label": None, "n_samples": None, "error": None})
+    row.update({name: None for name, _ in OUTCOME_FIELDS})
+    row.update({name: None for name in CHANNELS})
+    return row
+
+
+def label_condition(item: dict[str, Any], settings_json: str | None = None) -> dict[str, Any]:
+    """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``)."""
+    problem = _problem(settings_json or PSVSettings().model_dump_json())
+    s1 = np.array([item[name] for name in INITIAL_STATE_COLUMNS], dtype=float)
+    outcome = solve_psv(problem, s1)
+    row = _base_row(item, outcome.status)
+    row["label"] = outcome.label
+    for name, _ in OUTCOME_FIELDS:
+        value = getattr(outcome, name)
+        row[name] = None if isinstance(value, float) and np.isnan(value) else value
+    if outcome.solution is not None:
+        channels = planned_channels(problem.model, outcome.solution)
+        row["n_samples"] = len(channels["Q1"])
+        row.update({name: values.tolist() for name, values in channels.items()})
+    return row
+
+
+def failure_row(item: dict[str, Any], error_text: str) -> dict[str, Any]:
+    """The row of a task that kept raising: status ``failed``, the error kept."""
+    row = _base_row(item, "failed")
+    row["error"] = error_text
+    return row
