@@ -81,7 +81,9 @@ def test_post_impact_states_follow_the_impact_map(problem, viable_outcome):
     s2, _ = post_impact_states(problem, sol)
     expected = impact_map(problem.model, sol["q1"][:, -1], sol["dq1"][:, -1])
     np.testing.assert_allclose(s2[:5], expected.q, atol=1e-10)
-    np.testing.assert_allclose(s2[5:], expected.dq, atol=1e-3)
+    # the NLP meets the impact equations to constraint_tolerance (1e-4 in momentum units):
+    # a few mrad/s on the light tibiae
+    np.testing.assert_allclose(s2[5:], expected.dq, atol=5e-3)
 
 
 def test_planned_step_is_dynamically_consistent(problem, viable_outcome):

@@ -29,6 +29,7 @@ constraint's multiplier), the optimum has s = 0. See ``docs/psv.md``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -214,8 +215,35 @@ def _add_impact(layout: _Layout, cons: _Constraints, model: RobotModel, s: PSVSe
     return ca.mtimes(relabel, q_minus), ca.mtimes(relabel, dqe[:N_Q])
 
 
-def build_problem(settings: PSVSettings, model: RobotModel | None = None) -> PSVProblem:
-    """Transcribe the two-step problem with S1 as a parameter and create the IPOPT solver."""
+def ipopt_options(settings: PSVSettings) -> dict:
+    return {
+        "print_level": 0,
+        "sb": "yes",
+        "max_iter": settings.max_iter,
+        "tol": settings.tol,
+        "constr_viol_tol": settings.constraint_tolerance,
+        "linear_solver": "mumps",
+        "mu_strategy": settings.mu_strategy,
+    }
+
+
+def build_problem(settings: PSVSettings, model: RobotModel | None = None,
+                  backend: str | None = None) -> PSVProblem:
+    """Transcribe the two-step problem with S1 as a parameter and create the IPOPT solver.
+
+    ``backend`` (default: ``$STEP_VIABILITY_PSV_BACKEND``, else ``"compiled"`` when a C
+    compiler is on PATH, else ``"sx"``): ``"compiled"`` builds the block-structured NLP of
+    ``compiled.py`` with cached C code for its derivatives (≈ 2× less CPU per solve, ≈ 15 s
+    CPU to compile once per settings and machine); ``"sx"`` the fully expanded SX NLP below.
+    Both have the same variables, constraints and objective."""
+    from step_viability.psv import compiled
+
+    backend = backend or os.environ.get("STEP_VIABILITY_PSV_BACKEND") or (
+        "compiled" if compiled.compiler_available() else "sx")
+    if backend == "compiled":
+        return compiled.build_compiled_problem(settings, model, ipopt_options(settings))
+    if backend != "sx":
+        raise ValueError(f"unknown PSV backend {backend!r}")
     model = model or build_model()
     layout, cons = _Layout(), _Constraints()
     s1 = ca.SX.sym("S1", 2 * N_Q)
@@ -238,15 +266,7 @@ def build_problem(settings: PSVSettings, model: RobotModel | None = None) -> PSV
     options = {
         "expand": True,
         "print_time": False,
-        "ipopt": {
-            "print_level": 0,
-            "sb": "yes",
-            "max_iter": settings.max_iter,
-            "tol": settings.tol,
-            "constr_viol_tol": settings.constraint_tolerance,
-            "linear_solver": "mumps",
-            "mu_strategy": settings.mu_strategy,
-        },
+        "ipopt": ipopt_options(settings),
     }
     solver = ca.nlpsol("psv", "ipopt", nlp, options)
     return PSVProblem(

@@ -60,33 +60,54 @@ class PSVOutcome:
         return {"stable": 1, "unstable": 0}.get(self.status)
 
 
+def _hermite_path(q_start: np.ndarray, v_start: np.ndarray, q_end: np.ndarray, v_end: np.ndarray,
+                  duration: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Hermite path through (q_start, v_start) at t = 0 and (q_end, v_end) at t = duration,
+    sampled at n + 1 equally spaced nodes: positions and velocities, each (5, n + 1)."""
+    s = np.linspace(0.0, 1.0, n + 1)[None, :]
+    basis = (2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2)
+    slopes = ((6 * s**2 - 6 * s) / duration, 3 * s**2 - 4 * s + 1, (6 * s - 6 * s**2) / duration,
+              3 * s**2 - 2 * s)
+    terms = (q_start[:, None], duration * v_start[:, None], q_end[:, None],
+             duration * v_end[:, None])
+    path = sum(b * t for b, t in zip(basis, terms, strict=True))
+    velocity = sum(d * t for d, t in zip(slopes, (q_start[:, None], v_start[:, None],
+                                                  q_end[:, None], v_end[:, None]), strict=True))
+    return path, velocity
+
+
 def initial_guesses(problem: PSVProblem, s1: np.ndarray) -> list[np.ndarray]:
-    """Deterministic starting points: each step moves the posture linearly from S1's posture to
-    its mirror image (legs swapped, a valid touchdown posture with S1's step length) in each of
-    ``initial_guess_durations``; torques, accelerations, impulses and slacks start at zero."""
-    n = problem.settings.intervals_per_step
+    """Deterministic starting points, one per ``initial_guess_durations`` T: each step moves
+    the posture from S1's posture to its mirror image (legs swapped, a valid touchdown posture
+    with S1's step length) along a cubic Hermite path, leaving step 1 with S1's velocities and
+    arriving at the mean velocity (mirror − S1)/T; torques, accelerations, impulses and slacks
+    start at zero."""
+    settings = problem.settings
+    n = settings.intervals_per_step
     q_start = np.asarray(s1[:N_Q], dtype=float)
     q_end = relabel(q_start)
-    tau = np.linspace(0.0, 1.0, n + 1)
-    path = q_start[:, None] + (q_end - q_start)[:, None] * tau[None, :]
+    v_limit = settings.max_angular_velocity
     guesses = []
-    for duration in problem.settings.initial_guess_durations:
-        velocity = np.repeat(((q_end - q_start) / duration)[:, None], n + 1, axis=1)
+    for duration in settings.initial_guess_durations:
+        mean_velocity = (q_end - q_start) / duration
+        steps = {
+            1: _hermite_path(q_start, np.asarray(s1[N_Q:], dtype=float), q_end, mean_velocity,
+                             duration, n),
+            2: _hermite_path(q_start, mean_velocity, q_end, mean_velocity, duration, n),
+        }
         values = {"margin_slack": np.array([0.0]), "violation": np.array([0.0])}
-        for k in (1, 2):
+        for k, (path, velocity) in steps.items():
             values |= {
                 f"T{k}": np.array([duration]),
-                f"q{k}": path,
-                f"dq{k}": velocity,
+                f"q{k}": np.clip(path, -np.pi, np.pi),
+                f"dq{k}": np.clip(velocity, -v_limit, v_limit),
                 f"ddq{k}": np.zeros((N_Q, n + 1)),
                 f"u{k}": np.zeros((N_U, n + 1)),
                 f"ddq_mid{k}": np.zeros((N_Q, n)),
                 f"u_mid{k}": np.zeros((N_U, n)),
-                f"dqe_plus{k}": np.concatenate([relabel(velocity[:, 0]), [0.0, 0.0]]),
+                f"dqe_plus{k}": np.concatenate([relabel(mean_velocity), [0.0, 0.0]]),
                 f"impulse{k}": np.zeros(2),
             }
-        values["dq1"] = values["dq1"].copy()
-        values["dq1"][:, 0] = s1[N_Q:]
         guesses.append(problem.pack(values))
     return guesses
 
