@@ -39,6 +39,7 @@ from step_viability.psv.problem import (
     VELOCITY_BOUND,
     PSVProblem,
     cp_offset,
+    dynamics_residual,
     smooth_abs,
 )
 from step_viability.psv.settings import PSVSettings
@@ -81,10 +82,6 @@ def _sx_fun(name, xs, ps, out):
     )
 
 
-def _dyn(model, q, dq, ddq, u):
-    return ca.mtimes(model.mass_matrix(q), ddq) + model.bias(q, dq) - ca.mtimes(model.B, u)
-
-
 def _blocks(model: RobotModel, s: PSVSettings):
     """Layout of w and the constraint / objective blocks (in a fixed order)."""
     p = model.params
@@ -111,7 +108,9 @@ def _blocks(model: RobotModel, s: PSVSettings):
     # node: dynamics residual + stance contact
     acc = model.com_acceleration(q, dq, ddq)
     c_out, c_lo, c_hi = contact(p.total_mass * ca.vertcat(acc[0], acc[1] + p.g), f * weight)
-    node_f = _sx_fun("node", [q, dq, ddq, u, f], [], [_dyn(model, q, dq, ddq, u)] + c_out)
+    node_f = _sx_fun(
+        "node", [q, dq, ddq, u, f], [], [dynamics_residual(model, q, dq, ddq, u)] + c_out
+    )
     node_b = ([0.0] * N_Q + c_lo, [0.0] * N_Q + c_hi)
     # interval: midpoint dynamics + Simpson defects
     q1, dq1, ddq1, ddqm, um, T = (
@@ -130,7 +129,7 @@ def _blocks(model: RobotModel, s: PSVSettings):
         [q, dq, ddq, q1, dq1, ddq1, ddqm, um, T],
         [],
         [
-            _dyn(model, q_m, dq_m, ddqm, um),
+            dynamics_residual(model, q_m, dq_m, ddqm, um),
             q1 - q - h / 6 * (dq + 4 * dq_m + dq1),
             dq1 - dq - h / 6 * (ddq + 4 * ddqm + ddq1),
         ],

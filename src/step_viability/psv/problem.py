@@ -138,7 +138,7 @@ def _contact_constraints(cons: _Constraints, force: ca.SX, mu: float | None,
         cons.add(mu * force[1] + force[0] + relaxation, 0.0, np.inf)
 
 
-def _dynamics_residual(model: RobotModel, q: ca.SX, dq: ca.SX, ddq: ca.SX, u: ca.SX) -> ca.SX:
+def dynamics_residual(model: RobotModel, q: ca.SX, dq: ca.SX, ddq: ca.SX, u: ca.SX) -> ca.SX:
     """M(q) q̈ + h(q, q̇) − B u (implicit dynamics: no inverse of M)."""
     return ca.mtimes(model.mass_matrix(q), ddq) + model.bias(q, dq) - ca.mtimes(model.B, u)
 
@@ -169,14 +169,14 @@ def _add_step(layout: _Layout, cons: _Constraints, model: RobotModel, s: PSVSett
     cons.add(dq[:, 0] - dq0)
     for j in range(n + 1):
         qj, dqj, ddqj = q[:, j], dq[:, j], ddq[:, j]
-        cons.add(_dynamics_residual(model, qj, dqj, ddqj, u[:, j]))
+        cons.add(dynamics_residual(model, qj, dqj, ddqj, u[:, j]))
         acc = model.com_acceleration(qj, dqj, ddqj)
         _contact_constraints(cons, p.total_mass * ca.vertcat(acc[0], acc[1] + p.g),
                              s.friction_coefficient, fall * weight)
         if j < n:
             q_m = (qj + q[:, j + 1]) / 2 + h / 8 * (dqj - dq[:, j + 1])
             dq_m = (dqj + dq[:, j + 1]) / 2 + h / 8 * (ddqj - ddq[:, j + 1])
-            cons.add(_dynamics_residual(model, q_m, dq_m, ddq_mid[:, j], u_mid[:, j]))
+            cons.add(dynamics_residual(model, q_m, dq_m, ddq_mid[:, j], u_mid[:, j]))
             cons.add(q[:, j + 1] - qj - h / 6 * (dqj + 4 * dq_m + dq[:, j + 1]))
             cons.add(dq[:, j + 1] - dqj - h / 6 * (ddqj + 4 * ddq_mid[:, j] + ddq[:, j + 1]))
         if j > 0:
