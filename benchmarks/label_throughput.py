@@ -10,15 +10,19 @@ shards and consolidation included, cluster start-up excluded. ``--repeats`` keep
 of several timed maps, which damps the noise of a shared machine.
 
 ``--task module:function`` names the task; its module must also define ``RESULT_SCHEMA``
-and ``failure_row`` (the task-module convention of ``docs/compute.md``). Items are the
-first ``--n`` rows of ``--items`` (a parquet file with a ``condition_id`` column, e.g.
-``data/conditions.parquet``), or ``{"condition_id": i}`` for i < n without it.
+and ``failure_row`` (the task-module convention of ``docs/compute.md``). The default is the
+real PSV labelling task, given the ``psv:`` settings of ``--params`` when it takes a
+``settings_json`` argument. Items are ``--n`` conditions drawn (seeded by ``--seed``) from
+the pool ``--items`` (``data/conditions.parquet``, the conditions stage's output); when that
+file is missing the pool is built in memory from the ``dataset:`` section of ``--params``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
+import inspect
 import json
 import os
 import platform
@@ -28,19 +32,23 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from step_viability.compute import ComputeParams, map_to_parquet, start_local_cluster
+from step_viability.config import load_params
+from step_viability.dataset.pool import build_pool
+from step_viability.robot.model import build_model
 
-# Swap for "step_viability.dataset.labelling:label_condition" (with --items
-# data/conditions.parquet) once the PSV labelling task exists.
-DEFAULT_TASK = "step_viability.compute.synthetic:cpu_bound_task"
+DEFAULT_TASK = "step_viability.dataset.labelling:label_condition"
 
 
-def load_task(dotted: str) -> tuple[Callable[[Any], dict], pa.Schema, Callable[[Any, str], dict]]:
-    """The task function named ``module:function``, and its module's ``RESULT_SCHEMA`` and
-    ``failure_row``."""
+def load_task(dotted: str,
+              settings_json: str) -> tuple[Callable[[Any], dict], pa.Schema,
+                                           Callable[[Any, str], dict]]:
+    """The task function named ``module:function`` (given ``settings_json`` when it takes
+    that argument), and its module's ``RESULT_SCHEMA`` and ``failure_row``."""
     module_name, _, function_name = dotted.partition(":")
     if not function_name:
         raise SystemExit(f"--task must look like module:function, got {dotted!r}")
@@ -49,17 +57,24 @@ def load_task(dotted: str) -> tuple[Callable[[Any], dict], pa.Schema, Callable[[
                if not hasattr(module, name)]
     if missing:
         raise SystemExit(f"module {module_name} lacks {missing}")
-    return getattr(module, function_name), module.RESULT_SCHEMA, module.failure_row
+    task = getattr(module, function_name)
+    if "settings_json" in inspect.signature(task).parameters:
+        task = functools.partial(task, settings_json=settings_json)
+    return task, module.RESULT_SCHEMA, module.failure_row
 
 
-def load_items(items_path: Path | None, n: int) -> list[dict[str, Any]]:
-    """The first ``n`` rows of ``items_path`` as dicts, or synthetic ``condition_id`` items."""
-    if items_path is None:
-        return [{"condition_id": i} for i in range(n)]
-    rows = pq.read_table(items_path).slice(0, n).to_pylist()
-    if len(rows) < n:
-        raise SystemExit(f"{items_path} has only {len(rows)} rows, --n asks for {n}")
-    return rows
+def load_items(items_path: Path, params_path: Path, n: int, seed: int) -> list[dict[str, Any]]:
+    """``n`` pool rows drawn without replacement (seeded), as dicts sorted by condition id.
+    The pool is ``items_path``, or built from ``params_path`` when that file is missing."""
+    if items_path.is_file():
+        pool = pq.read_table(items_path)
+    else:
+        dataset = load_params(params_path).dataset
+        pool, _ = build_pool(dataset.grid, dataset.filters, build_model())
+    if len(pool) < n:
+        raise SystemExit(f"the pool has only {len(pool)} rows, --n asks for {n}")
+    rows = np.sort(np.random.default_rng(seed).choice(len(pool), size=n, replace=False))
+    return pool.take(rows).to_pylist()
 
 
 def measure(task: Callable[[Any], dict], schema: pa.Schema,
@@ -89,15 +104,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--n", type=int, default=40, help="conditions per timed map")
     parser.add_argument("--task", default=DEFAULT_TASK, help="module:function")
-    parser.add_argument("--items", type=Path, default=None, help="parquet of conditions")
+    parser.add_argument("--items", type=Path, default=Path("data/conditions.parquet"),
+                        help="parquet of pool conditions")
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--seed", type=int, default=0, help="seed of the condition draw")
     parser.add_argument("--repeats", type=int, default=1, help="timed maps per worker count")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
     if min(args.workers) < 1 or args.n < max(args.workers) or args.repeats < 1:
         parser.error("need --workers >= 1, --n >= the largest worker count, --repeats >= 1")
 
-    task, schema, failure_row = load_task(args.task)
-    items = load_items(args.items, args.n)
+    task, schema, failure_row = load_task(args.task,
+                                          load_params(args.params).psv.model_dump_json())
+    items = load_items(args.items, args.params, args.n, args.seed)
     load_before = os.getloadavg()[0]
     by_workers = {w: measure(task, schema, failure_row, items, w, args.repeats)
                   for w in sorted(set(args.workers))}

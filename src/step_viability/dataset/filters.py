@@ -7,49 +7,85 @@
 2. CoM vertical velocity:  ẏ_com(S1) > v_min (paper: −0.6 m/s).
 3. N-step capturability:  |x_cp(S1) − x_foot| ≤ d_N with N = max_capture_steps (paper: 3),
    the point-foot bound of Koolen et al. (``psv.capture_point``).
+
+The CoM of a state is computed per posture: its position depends on q only and its velocity
+is linear in q̇ (v = J(q) q̇), so millions of grid states that share a few thousand postures
+cost a few thousand CasADi evaluations and one matrix product.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import casadi as ca
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from step_viability.psv.capture_point import capturability_bound, capture_point_offset
 from step_viability.robot.model import N_Q, RobotModel
 
+FILTER_NAMES = ("com_height", "com_vertical_velocity", "capturability")
 
-@dataclass(frozen=True)
-class FilterSpec:
-    """Thresholds of the three filters."""
 
-    com_height_ratio: float = 0.74
-    human_com_height_over_leg_length: float = 1.04
-    min_com_vertical_velocity: float = -0.6
-    max_capture_steps: int = 3
-    max_step_length: float = 0.38
-    min_step_time: float = 0.15
+class FilterSpec(BaseModel):
+    """Thresholds of the three filters: the ``dataset.filters`` section of params.yaml."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    com_height_ratio: float = Field(0.74, gt=0.0, le=1.0,
+                                    description="fraction of the scaled human CoM height")
+    human_com_height_over_leg_length: float = Field(1.04, gt=0.0)
+    min_com_vertical_velocity: float = Field(-0.6, description="[m/s]")
+    max_capture_steps: int = Field(3, ge=1, description="N of the N-step capturability filter")
+    max_step_length: float = Field(0.38, gt=0.0, description="ℓ_max of d_N [m]")
+    min_step_time: float = Field(0.15, gt=0.0, description="Δt_min of d_N [s]")
 
 
 def com_states(model: RobotModel, states: np.ndarray) -> np.ndarray:
-    """Whole-body CoM (x, y, vx, vy) of many states at once; shape (n, 4)."""
+    """Whole-body CoM (x, y, vx, vy) of many states at once; shape (n, 4).
+
+    Consecutive rows with the same posture (the grid's order) share one evaluation of the
+    CoM position and of its velocity Jacobian.
+    """
+    states = np.asarray(states, dtype=float)
     if len(states) == 0:
         return np.zeros((0, 4))
-    mapped = model.com.map(len(states))
-    return np.asarray(mapped(ca.DM(states[:, :N_Q].T), ca.DM(states[:, N_Q:].T))).T
+    q, dq = states[:, :N_Q], states[:, N_Q:]
+    new_posture = np.concatenate([[True], np.any(q[1:] != q[:-1], axis=1)])
+    posture_of_row = np.cumsum(new_posture) - 1
+    postures = q[new_posture]
+    n = len(postures)
+    # Columns: q̇ = 0 (position), then q̇ = e_i (position + i-th Jacobian column).
+    unit_speeds = np.vstack([np.zeros(N_Q), np.eye(N_Q)])
+    mapped = model.com.map(n * len(unit_speeds))
+    out = np.asarray(mapped(ca.DM(np.repeat(postures, len(unit_speeds), axis=0).T),
+                            ca.DM(np.tile(unit_speeds, (n, 1)).T))).T
+    out = out.reshape(n, len(unit_speeds), 4)
+    position = out[:, 0, :2]                                   # (n, 2)
+    jacobian = out[:, 1:, 2:] - out[:, :1, 2:]                 # (n, N_Q, 2): ∂v/∂q̇_i
+    velocity = np.einsum("rj,rjk->rk", dq, jacobian[posture_of_row])
+    return np.hstack([position[posture_of_row], velocity])
+
+
+def capture_ratio(com: np.ndarray, spec: FilterSpec, g: float) -> np.ndarray:
+    """|x_cp − x_foot| / d_N of CoM states (n, 4): ≤ 1 exactly when the state passes the
+    capturability filter; near 1 means near the N-step capturability border."""
+    height = np.maximum(com[:, 1], 1e-9)
+    cp = np.abs(capture_point_offset(com[:, 0], height, com[:, 2], 0.0, g))
+    bound = capturability_bound(spec.max_capture_steps, height, spec.max_step_length,
+                                spec.min_step_time, g)
+    with np.errstate(divide="ignore"):  # a CoM at the ground: d_N = 0, ratio inf
+        return cp / bound
+
+
+def masks_of_com(model: RobotModel, com: np.ndarray, spec: FilterSpec) -> dict[str, np.ndarray]:
+    """Boolean mask of each filter (``FILTER_NAMES`` order, each independent) from CoM states."""
+    z_ref = spec.human_com_height_over_leg_length * model.params.leg_length
+    return {
+        "com_height": com[:, 1] > spec.com_height_ratio * z_ref,
+        "com_vertical_velocity": com[:, 3] > spec.min_com_vertical_velocity,
+        "capturability": capture_ratio(com, spec, model.params.g) <= 1.0,
+    }
 
 
 def filter_masks(model: RobotModel, states: np.ndarray, spec: FilterSpec) -> dict[str, np.ndarray]:
     """Boolean mask of each filter, in the order they are applied (each independent)."""
-    com = com_states(model, states)
-    z_ref = spec.human_com_height_over_leg_length * model.params.leg_length
-    height = np.maximum(com[:, 1], 1e-9)
-    cp = np.abs(capture_point_offset(com[:, 0], height, com[:, 2], 0.0, model.params.g))
-    bound = capturability_bound(spec.max_capture_steps, height, spec.max_step_length,
-                                spec.min_step_time, model.params.g)
-    return {
-        "com_height": com[:, 1] > spec.com_height_ratio * z_ref,
-        "com_vertical_velocity": com[:, 3] > spec.min_com_vertical_velocity,
-        "capturability": cp <= bound,
-    }
+    return masks_of_com(model, com_states(model, states), spec)

@@ -24,22 +24,31 @@ the impact. Positions lie on the lattice k·Δq (Δq = 0.3140 rad), velocities o
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from step_viability.robot.model import RobotModel
 
 STATE_COLUMNS = ("Q1", "Q2", "Q3", "Q4", "Q5", "dQ1", "dQ2", "dQ3", "dQ4", "dQ5")
 
 
-@dataclass(frozen=True)
-class GridSpec:
-    """Lattice steps and the (unpublished) velocity range."""
+class GridSpec(BaseModel):
+    """Lattice steps and the (unpublished) velocity range: the ``dataset.grid`` section of
+    params.yaml (see docs/dataset.md for the choice of ``max_speed``)."""
 
-    angle_step: float = 0.3140
-    speed_step: float = 3.0
-    max_speed: float = 15.0
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    angle_step: float = Field(0.3140, gt=0.0, le=1.0, description="position lattice [rad]")
+    speed_step: float = Field(3.0, gt=0.0, description="velocity lattice [rad/s]")
+    max_speed: float = Field(15.0, gt=0.0, description="largest joint speed magnitude [rad/s]")
+
+    @model_validator(mode="after")
+    def _at_least_one_speed(self) -> GridSpec:
+        if self.max_speed < self.speed_step:
+            raise ValueError(f"max_speed ({self.max_speed}) must be >= speed_step "
+                             f"({self.speed_step}): the grid would have no velocity")
+        return self
 
 
 def _lattice(lo_open: float, hi_closed: float, step: float) -> np.ndarray:

@@ -5,11 +5,20 @@ A row holds the condition id, the initial state S1 (``S1_Q1`` … ``S1_dQ5``), t
 iterations, attempts, wall time) and, for converged plans, the 1 kHz channels of step 1 as
 list<double> columns named as in the paper (``Q3``, ``CoM_y``, ``PSW_x``, …). Everything is
 deterministic except ``wall_time_s``; see ``docs/dataset.md`` for the schema.
+
+Fault injection (tests only): ``STEP_VIABILITY_FAULTS="once=3,17;always=5"`` makes the task of
+condition 3 and 17 raise :class:`InjectedFaultError` on its first attempt and condition 5 on
+every attempt, before any solve. Attempts are counted across worker processes with one file
+per attempt (``<condition_id>-<n>``) in ``STEP_VIABILITY_FAULT_DIR``, which must be set with
+it. The variables are read by the worker at each call; unset, the task is untouched.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
+import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,6 +46,8 @@ OUTCOME_FIELDS = (
     ("wall_time_s", pa.float64()),
 )
 NONDETERMINISTIC_COLUMNS = ("wall_time_s",)
+FAULTS_ENV = "STEP_VIABILITY_FAULTS"
+FAULT_DIR_ENV = "STEP_VIABILITY_FAULT_DIR"
 
 RESULT_SCHEMA = pa.schema(
     [
@@ -73,8 +84,52 @@ def _base_row(item: dict[str, Any], status: str) -> dict[str, Any]:
     return row
 
 
+class InjectedFaultError(RuntimeError):
+    """The error of a fault injected through ``STEP_VIABILITY_FAULTS``."""
+
+
+def parse_faults(spec: str) -> dict[str, frozenset[int]]:
+    """``"once=3,17;always=5"`` -> ``{"once": {3, 17}, "always": {5}}``."""
+    faults = {"once": frozenset(), "always": frozenset()}
+    for part in filter(None, (p.strip() for p in spec.split(";"))):
+        kind, _, ids = part.partition("=")
+        if kind not in faults:
+            raise ValueError(f"{FAULTS_ENV}: unknown fault kind {kind!r} (once, always)")
+        faults[kind] = frozenset(int(i) for i in ids.split(",") if i.strip())
+    return faults
+
+
+def record_attempt(directory: Path, condition_id: int) -> int:
+    """Create the next attempt file ``<condition_id>-<n>`` in ``directory``; return ``n``."""
+    for number in itertools.count(1):
+        try:
+            (directory / f"{condition_id}-{number}").open("x").close()
+        except FileExistsError:
+            continue
+        return number
+    raise AssertionError("unreachable")
+
+
+def inject_fault(condition_id: int) -> None:
+    """Raise :class:`InjectedFaultError` when ``STEP_VIABILITY_FAULTS`` asks for a fault on
+    this attempt of ``condition_id`` (see the module docstring); no-op when it is unset."""
+    spec = os.environ.get(FAULTS_ENV)
+    if not spec:
+        return
+    faults = parse_faults(spec)
+    if condition_id not in faults["once"] | faults["always"]:
+        return
+    directory = os.environ.get(FAULT_DIR_ENV)
+    if not directory:
+        raise RuntimeError(f"{FAULTS_ENV} needs {FAULT_DIR_ENV} (the attempt records)")
+    attempt = record_attempt(Path(directory), condition_id)
+    if condition_id in faults["always"] or attempt == 1:
+        raise InjectedFaultError(f"injected fault, condition {condition_id}, attempt {attempt}")
+
+
 def label_condition(item: dict[str, Any], settings_json: str | None = None) -> dict[str, Any]:
     """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``)."""
+    inject_fault(condition_id_of(item))
     problem = _problem(settings_json or PSVSettings().model_dump_json())
     s1 = np.array([item[name] for name in INITIAL_STATE_COLUMNS], dtype=float)
     outcome = solve_psv(problem, s1)

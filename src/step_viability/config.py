@@ -1,0 +1,194 @@
+"""The params.yaml schema: every stage reads its sections through :func:`load_params`, so a
+bad value stops the run, with a message naming the parameter, before any work starts.
+
+Top-level sections (unknown keys are rejected at every level):
+
+* ``psv`` — :class:`~step_viability.psv.settings.PSVSettings`, the labelling solver;
+* ``features`` — :class:`~step_viability.features.spec.FeaturesConfig`;
+* ``compute`` — :class:`~step_viability.compute.ComputeParams`, the Dask executor;
+* ``dataset`` — :class:`DatasetParams`: the grid, the filters, where to label and how to
+  balance (docs/dataset.md);
+* ``profile`` and ``profiles`` — the scale of a run: :class:`ProfileParams` by name
+  (``quick`` by default, ``paper`` for the paper's 4000 + 4000);
+* ``model``, ``cv``, ``metrics``, ``importance``, ``ablation``, ``tuning`` — the modeling
+  sections (:class:`~step_viability.modeling.spec.ModelingParams`), defaults when absent.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from step_viability.compute import ComputeParams
+from step_viability.dataset.filters import FilterSpec
+from step_viability.dataset.grid import GridSpec
+from step_viability.dataset.pool import CAPTURE_RATIO_COLUMN, POOL_SCHEMA
+from step_viability.features.spec import FeaturesConfig
+from step_viability.modeling.spec import (
+    AblationParams,
+    CrossValidationParams,
+    ForestParams,
+    ImportanceParams,
+    MetricsParams,
+    ModelingParams,
+    TuningParams,
+)
+from step_viability.psv.settings import PSVSettings
+
+POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
+
+
+class ParamsError(ValueError):
+    """A params.yaml that cannot be used; the message names every offending parameter."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LabelSamplingParams(_Section):
+    """``dataset.label_sampling``: where in the pool a labelled subset (``n_label`` set) is
+    drawn; with ``n_label: null`` the whole pool is labelled and this section is unused.
+
+    The subset is a stratified round-robin (``step_viability.dataset.sampling``): equal
+    shares over ``bins`` equal-width bins of the label-free pool column ``variable`` over
+    ``value_range`` (rows outside it are never drawn), and inside each bin equal shares
+    over the coverage cells of the ten initial-state variables. docs/dataset.md gives the
+    measurements behind the default: bins of the capture ratio d_cp/d_3, the distance to
+    the capturability border the paper aims at.
+    """
+
+    variable: Literal[POOL_QUANTITIES] = CAPTURE_RATIO_COLUMN  # type: ignore[valid-type]
+    value_range: tuple[float, float] = (0.0, 1.0)
+    bins: int = Field(5, ge=1)
+
+    @model_validator(mode="after")
+    def _ordered_range(self) -> LabelSamplingParams:
+        lo, hi = self.value_range
+        if not lo < hi:
+            raise ValueError(f"value_range must satisfy low < high, got {self.value_range}")
+        return self
+
+
+class DatasetParams(_Section):
+    """``dataset``: the grid and filters of section 2.3, the sampling, and the seed of every
+    random choice of the conditions, label and balance stages."""
+
+    grid: GridSpec = GridSpec()
+    filters: FilterSpec = FilterSpec()
+    label_sampling: LabelSamplingParams = LabelSamplingParams()
+    coverage_bins: int = Field(
+        2, ge=1, le=8,
+        description="equal-width bins per state variable; cells are their combinations")
+    seed: int = Field(0, ge=0)
+
+
+class ProfileParams(_Section):
+    """One scale of the pipeline: how many pool conditions to label (``null``: the whole
+    pool) and how many stable and unstable steps the balanced table keeps per class."""
+
+    n_label: int | None = Field(None, ge=1)
+    n_per_class: int = Field(ge=1)
+
+
+class Params(_Section):
+    """The whole params.yaml."""
+
+    psv: PSVSettings = PSVSettings()
+    features: FeaturesConfig
+    compute: ComputeParams = ComputeParams()
+    dataset: DatasetParams = DatasetParams()
+    profiles: dict[str, ProfileParams] = Field(min_length=1)
+    profile: str = "quick"
+    model: ForestParams = ForestParams()
+    cv: CrossValidationParams = CrossValidationParams()
+    metrics: MetricsParams = MetricsParams()
+    importance: ImportanceParams = ImportanceParams()
+    ablation: AblationParams = AblationParams()
+    tuning: TuningParams = TuningParams()
+
+    @field_validator("profile")
+    @classmethod
+    def _known_profile(cls, profile: str, info: ValidationInfo) -> str:
+        profiles = info.data.get("profiles")  # absent when profiles itself is invalid
+        if profiles is not None and profile not in profiles:
+            raise ValueError(f"profile: {profile!r} is not one of {', '.join(profiles)}")
+        return profile
+
+    @property
+    def active_profile(self) -> ProfileParams:
+        """The profile ``profile`` names."""
+        return self.profiles[self.profile]
+
+    @property
+    def modeling(self) -> ModelingParams:
+        """The modeling sections as one :class:`ModelingParams`."""
+        return ModelingParams(model=self.model, cv=self.cv, metrics=self.metrics,
+                              importance=self.importance, ablation=self.ablation,
+                              tuning=self.tuning)
+
+
+def _describe(error: dict[str, Any]) -> str:
+    """``dataset.filters.com_height_ratio: must be <= 1 (got 1.2)`` for one pydantic error."""
+    location = ".".join(str(part) for part in error["loc"])
+    context = error.get("ctx") or {}
+    bounds = {"greater_than": "gt", "greater_than_equal": "ge", "less_than": "lt",
+              "less_than_equal": "le"}
+    symbols = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
+    if error["type"] in bounds:
+        key = bounds[error["type"]]
+        message = f"must be {symbols[key]} {context[key]}"
+    elif error["type"] == "extra_forbidden":
+        message = "unknown parameter"
+    else:
+        message = error["msg"].removeprefix("Value error, ")
+    if error["type"] == "value_error" and message.startswith(f"{location}:"):
+        return message  # the validator already names the parameter
+    prefix = f"{location}: " if location else ""
+    if error["type"] == "extra_forbidden" or "input" not in error or isinstance(
+            error["input"], dict):
+        return f"{prefix}{message}"
+    return f"{prefix}{message} (got {error['input']!r})"
+
+
+def parse_params(data: Any, source: str = "params") -> Params:
+    """Validate a parsed params mapping; :class:`ParamsError` lists every bad parameter."""
+    if not isinstance(data, dict):
+        raise ParamsError(f"{source}: expected a mapping of sections, got {type(data).__name__}")
+    try:
+        return Params.model_validate(data)
+    except ValidationError as error:
+        lines = [_describe(item) for item in error.errors()]
+        raise ParamsError(f"{source}: invalid parameters:\n  " + "\n  ".join(lines)) from None
+
+
+def load_stage_params(path: Path | str = "params.yaml") -> Params:
+    """:func:`load_params` for a stage's ``main``: a bad file exits (status 2) with the
+    message, before the stage does any work."""
+    try:
+        return load_params(path)
+    except ParamsError as error:
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def load_params(path: Path | str = "params.yaml") -> Params:
+    """Read and validate ``path``; :class:`ParamsError` names each offending parameter."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as error:
+        raise ParamsError(f"{path}: cannot read parameters: {error}") from None
+    return parse_params(data, str(path))

@@ -1,0 +1,161 @@
+"""Labelling a subset of the pool with the PSV engine on Dask, and what the run reports.
+
+:func:`label_pool` runs :func:`~step_viability.dataset.labelling.label_condition` through
+:func:`~step_viability.compute.map_to_parquet` (shards, resume, retries, failure rows,
+progress bar), then splits the consolidated rows in two files: the labels without
+``wall_time_s`` (deterministic, byte-identical across reruns and interruptions) and the
+timing (``condition_id``, ``wall_time_s``), which is not.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from matplotlib.figure import Figure
+
+import step_viability
+from step_viability.compute import ComputeParams, MapSummary, fingerprint_of, map_to_parquet
+from step_viability.dataset.grid import GridSpec
+from step_viability.dataset.labelling import (
+    NONDETERMINISTIC_COLUMNS,
+    RESULT_SCHEMA,
+    condition_item,
+    failure_row,
+    label_condition,
+)
+from step_viability.dataset.pool import pool_states
+from step_viability.dataset.selection import border_bins
+from step_viability.dataset.storage import row_groups, write_batches, write_table
+from step_viability.psv.settings import PSVSettings
+
+PAPER_STABLE_FRACTION = 0.444
+# Bump when label_condition changes what a row means: old shards are then discarded.
+LABEL_TASK_VERSION = 1
+LABELS_SCHEMA = pa.schema([f for f in RESULT_SCHEMA if f.name not in NONDETERMINISTIC_COLUMNS])
+TIMING_SCHEMA = pa.schema([pa.field("condition_id", pa.int64(), nullable=False),
+                           pa.field("status", pa.string(), nullable=False),
+                           pa.field("wall_time_s", pa.float64())])
+SUMMARY_COLUMNS = ("condition_id", "status", "label", "error")
+
+
+@dataclass(frozen=True)
+class LabelRun:
+    """A finished labelling run: the executor's summary and the two files written."""
+
+    summary: MapSummary
+    labels_path: Path
+    timing_path: Path
+
+
+def solver_source_digest() -> str:
+    """SHA-256 of the source of the code that computes a label: the ``psv`` and ``robot``
+    packages and the labelling task module. Any edit there invalidates old shards."""
+    package = Path(step_viability.__file__).parent
+    files = sorted([*(package / "psv").glob("*.py"), *(package / "robot").glob("*.py"),
+                    package / "dataset" / "labelling.py"])
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(path.relative_to(package).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def label_fingerprint(psv: PSVSettings, grid: GridSpec) -> str:
+    """What gives a label row its meaning: the solver settings, the grid (condition ids
+    index it), the task version and the solver's source. Filters and the subset do not:
+    a row stays valid when they change."""
+    return fingerprint_of(psv, grid, {"label_task_version": LABEL_TASK_VERSION,
+                                      "source": solver_source_digest()})
+
+
+def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVSettings, grid: GridSpec,
+               compute: ComputeParams, shard_dir: Path, labels_path: Path, timing_path: Path,
+               progress: bool = True) -> LabelRun:
+    """Label the pool rows ``condition_ids`` and write ``labels_path`` (``LABELS_SCHEMA``,
+    sorted by condition id) and ``timing_path`` (``TIMING_SCHEMA``)."""
+    rows = pool.filter(pc.is_in(pool["condition_id"], pa.array(condition_ids, pa.int64())))
+    if len(rows) != len(set(condition_ids.tolist())):
+        raise ValueError("some condition ids are not in the pool")
+    states = pool_states(rows)
+    items = [condition_item(int(i), s) for i, s in
+             zip(rows["condition_id"].to_numpy(), states, strict=True)]
+    consolidated = shard_dir.parent / "consolidated.parquet"
+    summary = map_to_parquet(
+        functools.partial(label_condition, settings_json=psv.model_dump_json()), items,
+        schema=RESULT_SCHEMA, failure_row=failure_row, shard_dir=shard_dir,
+        output_path=consolidated, fingerprint=label_fingerprint(psv, grid), settings=compute,
+        progress=progress, description="label",
+    )
+    write_batches(row_groups(consolidated, LABELS_SCHEMA.names), LABELS_SCHEMA, labels_path)
+    write_table(pq.read_table(consolidated, columns=TIMING_SCHEMA.names), timing_path)
+    consolidated.unlink()
+    return LabelRun(summary=summary, labels_path=labels_path, timing_path=timing_path)
+
+
+def label_report(labels_path: Path, pool: pa.Table, variable: str,
+                 value_range: tuple[float, float], bins: int) -> dict[str, Any]:
+    """Deterministic figures of a labelled sample: counts per status, the stable fraction
+    of the converged rows against the paper's 44.4%, the stable fraction in each border
+    bin of ``variable``, and the failed rows with their errors."""
+    labels = pq.read_table(labels_path, columns=list(SUMMARY_COLUMNS))
+    status = np.array(labels["status"].to_pylist(), dtype=object)
+    counts = {name: int((status == name).sum()) for name in ("stable", "unstable", "failed")}
+    decided = counts["stable"] + counts["unstable"]
+    by_id = dict(zip(pool["condition_id"].to_pylist(), pool[variable].to_pylist(), strict=True))
+    values = np.array([by_id[i] for i in labels["condition_id"].to_pylist()])
+    border = border_bins(values, value_range, bins)
+    edges = np.linspace(*value_range, bins + 1)
+    per_bin = []
+    for b in range(bins):
+        in_bin = border == b
+        n_stable = int((in_bin & (status == "stable")).sum())
+        n_decided = int((in_bin & (status != "failed")).sum())
+        per_bin.append({"range": [float(edges[b]), float(edges[b + 1])],
+                        "n_labelled": n_decided, "n_stable": n_stable,
+                        "stable_fraction": n_stable / n_decided if n_decided else None})
+    failed = [(i, e) for i, s, e in zip(labels["condition_id"].to_pylist(), status,
+                                         labels["error"].to_pylist(), strict=True)
+              if s == "failed"]
+    return {
+        "n_labelled": len(labels),
+        "counts": counts,
+        "stable_fraction": counts["stable"] / decided if decided else None,
+        "paper_stable_fraction": PAPER_STABLE_FRACTION,
+        "stable_fraction_by_border_bin": {"variable": variable, "bins": per_bin},
+        "failed": [{"condition_id": i, "error": e} for i, e in failed],
+    }
+
+
+def timing_report(timing_path: Path) -> dict[str, Any]:
+    """Solver wall-time quantiles [s] of the rows that were solved (failed rows excluded)."""
+    timing = pq.read_table(timing_path)
+    times = timing["wall_time_s"].drop_null().to_numpy()
+    if not len(times):
+        return {"n": 0}
+    quantiles = np.quantile(times, [0.0, 0.1, 0.5, 0.9, 1.0])
+    return {"n": int(len(times)), "mean_s": float(times.mean()), "total_s": float(times.sum()),
+            **{f"q{int(q * 100):02d}_s": float(v)
+               for q, v in zip((0.0, 0.1, 0.5, 0.9, 1.0), quantiles, strict=True)}}
+
+
+def solver_time_figure(timing_path: Path) -> Figure:
+    """Histogram of the solver wall time per condition, stable and unstable stacked."""
+    timing = pq.read_table(timing_path).to_pydict()
+    figure = Figure(figsize=(6, 3.5))
+    axes = figure.subplots()
+    series = {status: [t for t, s in zip(timing["wall_time_s"], timing["status"], strict=True)
+                       if s == status and t is not None] for status in ("stable", "unstable")}
+    axes.hist(list(series.values()), bins=30, stacked=True, label=list(series))
+    axes.set_xlabel("PSV solve wall time per condition [s]")
+    axes.set_ylabel("conditions")
+    axes.legend()
+    axes.set_title(f"{sum(map(len, series.values()))} solved conditions")
+    return figure

@@ -1,0 +1,78 @@
+"""The pool of section 2.3: the grid of initial conditions, filtered, as a table.
+
+``condition_id`` is the row index of a state in the full grid (:func:`initial_conditions`
+order: posture, then velocity), so it names the same state for a given ``dataset.grid``
+whatever the filters. The pool table also carries label-free quantities of S1 that the
+sampling uses: the whole-body CoM state and the capture ratio d_cp/d_N.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from step_viability.dataset.filters import (
+    FILTER_NAMES,
+    FilterSpec,
+    capture_ratio,
+    com_states,
+    masks_of_com,
+)
+from step_viability.dataset.grid import GridSpec, grid_postures, initial_conditions
+from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.robot.model import RobotModel
+
+PAPER_POOL_SIZE = 74_618
+COM_COLUMNS = ("S1_CoM_x", "S1_CoM_y", "S1_dCoM_x", "S1_dCoM_y")
+CAPTURE_RATIO_COLUMN = "S1_capture_ratio"
+
+POOL_SCHEMA = pa.schema(
+    [
+        pa.field("condition_id", pa.int64(), nullable=False),
+        *(pa.field(name, pa.float64(), nullable=False) for name in INITIAL_STATE_COLUMNS),
+        *(pa.field(name, pa.float64(), nullable=False) for name in COM_COLUMNS),
+        pa.field(CAPTURE_RATIO_COLUMN, pa.float64(), nullable=False),
+    ]
+)
+
+
+def build_pool(grid: GridSpec, filters: FilterSpec,
+               model: RobotModel) -> tuple[pa.Table, dict[str, Any]]:
+    """The filtered pool (``POOL_SCHEMA``, sorted by ``condition_id``) and its report: the
+    number of states after the grid and after each filter in turn (``filter_order``), how
+    many pass each filter alone, and the pool size against the paper's 74,618."""
+    states = initial_conditions(grid, model)
+    com = com_states(model, states)
+    masks = masks_of_com(model, com, filters)
+    keep = np.ones(len(states), dtype=bool)
+    after_each: dict[str, int] = {}
+    for name in FILTER_NAMES:
+        keep &= masks[name]
+        after_each[name] = int(keep.sum())
+    ids = np.flatnonzero(keep)
+    pool_com = com[ids]
+    columns = {"condition_id": ids.astype(np.int64)}
+    columns |= {name: states[ids, j] for j, name in enumerate(INITIAL_STATE_COLUMNS)}
+    columns |= {name: pool_com[:, j] for j, name in enumerate(COM_COLUMNS)}
+    columns[CAPTURE_RATIO_COLUMN] = capture_ratio(pool_com, filters, model.params.g)
+    table = pa.table(columns, schema=POOL_SCHEMA)
+    report = {
+        "grid": grid.model_dump(),
+        "filters": filters.model_dump(),
+        "n_postures": int(len(grid_postures(grid, model.params.l))),
+        "n_grid_states": int(len(states)),
+        "filter_order": list(FILTER_NAMES),
+        "n_after_filter": after_each,
+        "n_passing_filter_alone": {name: int(masks[name].sum()) for name in FILTER_NAMES},
+        "pool_size": int(len(ids)),
+        "paper_pool_size": PAPER_POOL_SIZE,
+        "pool_over_paper": len(ids) / PAPER_POOL_SIZE,
+    }
+    return table, report
+
+
+def pool_states(table: pa.Table) -> np.ndarray:
+    """The initial states S1 of a pool (or label) table as an (n, 10) array."""
+    return np.column_stack([table[name].to_numpy() for name in INITIAL_STATE_COLUMNS])

@@ -1,0 +1,146 @@
+"""Which pool conditions get labelled, and which labelled steps make the balanced table.
+
+Both choices are :func:`~step_viability.dataset.sampling.stratified_round_robin` draws seeded
+by ``dataset.seed``, over coverage cells of the ten initial-state variables, whose bins span
+the pool's range of each variable (so the cells are the same for every stage):
+
+* :func:`label_subset` — ``n_label`` conditions, equal shares over the border bins of
+  ``dataset.label_sampling`` (bins of a label-free quantity of S1, the capture ratio
+  d_cp/d_N by default), then equal shares over coverage cells. ``n_label: null`` labels the
+  whole pool.
+* :func:`balanced_selection` — ``n_per_class`` stable and as many unstable labelled steps
+  (fewer when a class is short: both take the minority count), equal shares over coverage
+  cells within each class; failed rows never enter.
+
+:func:`coverage_report` compares a selection with the pool variable by variable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.dataset.sampling import cell_keys, equal_width_bins, stratified_round_robin
+
+COVERAGE_HISTOGRAM_BINS = 10
+STABLE, UNSTABLE = 1, 0
+
+
+@dataclass(frozen=True)
+class CoverageGrid:
+    """The coverage cells: ``bins`` equal-width bins per state variable over the pool's
+    [min, max] of that variable."""
+
+    lows: np.ndarray
+    highs: np.ndarray
+    bins: int
+
+    @classmethod
+    def of_pool(cls, pool: pa.Table, bins: int) -> CoverageGrid:
+        """The cells spanning ``pool``'s initial states."""
+        states = _states(pool)
+        return cls(lows=states.min(axis=0), highs=states.max(axis=0), bins=bins)
+
+    def cells(self, table: pa.Table) -> np.ndarray:
+        """The cell key of every row of ``table`` (a table with the S1 columns)."""
+        return cell_keys(equal_width_bins(_states(table), self.lows, self.highs, self.bins),
+                         self.bins)
+
+
+def _states(table: pa.Table) -> np.ndarray:
+    return np.column_stack([table[name].to_numpy() for name in INITIAL_STATE_COLUMNS])
+
+
+def border_bins(values: np.ndarray, value_range: tuple[float, float], bins: int) -> np.ndarray:
+    """Equal-width bin (0..bins−1) of each value over ``value_range``; −1 outside it."""
+    lo, hi = value_range
+    inside = (values >= lo) & (values <= hi)
+    index = equal_width_bins(values[:, None], np.array([lo]), np.array([hi]), bins)[:, 0]
+    return np.where(inside, index, -1)
+
+
+def label_subset(pool: pa.Table, n_label: int | None, variable: str,
+                 value_range: tuple[float, float], bins: int, coverage: CoverageGrid,
+                 seed: int) -> np.ndarray:
+    """The sorted condition ids to label: the whole pool when ``n_label`` is None, else
+    ``n_label`` (at most the rows with ``variable`` inside ``value_range``) spread equally
+    over ``bins`` bins of ``variable`` and, inside each, over coverage cells."""
+    ids = pool["condition_id"].to_numpy()
+    if n_label is None:
+        return np.sort(ids)
+    border = border_bins(pool[variable].to_numpy(), value_range, bins)
+    inside = np.flatnonzero(border >= 0)
+    picked = stratified_round_robin([border[inside], coverage.cells(pool.take(inside))],
+                                    n_label, seed)
+    return np.sort(ids[inside[picked]])
+
+
+@dataclass(frozen=True)
+class BalancedSelection:
+    """The condition ids of the balanced table and how they were reached."""
+
+    condition_ids: np.ndarray
+    n_per_class_requested: int
+    n_per_class: int
+    available: dict[str, int]
+
+    @property
+    def short(self) -> bool:
+        """True when the labelled sample had fewer than ``n_per_class_requested`` of a class."""
+        return self.n_per_class < self.n_per_class_requested
+
+
+def balanced_selection(labels: pa.Table, n_per_class: int, coverage: CoverageGrid,
+                       seed: int) -> BalancedSelection:
+    """Equal numbers of stable and unstable rows of ``labels`` (``label`` 1 / 0; failed rows,
+    whose label is null, are left out), ``n_per_class`` each or the minority count when a
+    class has fewer, spread over coverage cells within each class."""
+    label = labels["label"].to_numpy(zero_copy_only=False)
+    label = np.where(labels["label"].is_null().to_numpy(zero_copy_only=False), -1, label)
+    ids = labels["condition_id"].to_numpy()
+    cells = coverage.cells(labels)
+    available = {"stable": int((label == STABLE).sum()), "unstable": int((label == UNSTABLE).sum())}
+    n = min(n_per_class, *available.values())
+    chosen = []
+    for offset, value in enumerate((STABLE, UNSTABLE)):
+        rows = np.flatnonzero(label == value)
+        chosen.append(rows[stratified_round_robin([cells[rows]], n, seed + offset)])
+    return BalancedSelection(condition_ids=np.sort(ids[np.concatenate(chosen)]),
+                             n_per_class_requested=n_per_class, n_per_class=n,
+                             available=available)
+
+
+def coverage_report(selection: pa.Table, pool: pa.Table,
+                    columns: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """Per variable: the pool's and the selection's range, the share of the pool's distinct
+    grid values present in the selection (state variables only), the share of the
+    pool-occupied histogram bins (``COVERAGE_HISTOGRAM_BINS`` over the pool's range) that
+    the selection occupies, and the total-variation distance between the two histograms
+    (0: same marginal)."""
+    report = {}
+    for name in columns:
+        pool_values = pool[name].to_numpy()
+        values = selection[name].to_numpy()
+        lo, hi = float(pool_values.min()), float(pool_values.max())
+        edges = np.linspace(lo, hi, COVERAGE_HISTOGRAM_BINS + 1) if hi > lo else [lo, lo + 1]
+        pool_hist = np.histogram(pool_values, bins=edges)[0]
+        hist = np.histogram(values, bins=edges)[0]
+        lattice = name in INITIAL_STATE_COLUMNS  # grid values; other columns are continuous
+        pool_levels = np.unique(np.round(pool_values, 9))
+        levels = np.unique(np.round(values, 9))
+        report[name] = {
+            "pool_range": [lo, hi],
+            "selection_range": [float(values.min()), float(values.max())] if len(values)
+            else None,
+            "grid_values_covered": float(np.isin(pool_levels, levels).mean()) if lattice
+            else None,
+            "n_grid_values_pool": int(len(pool_levels)) if lattice else None,
+            "bins_covered": float((hist[pool_hist > 0] > 0).mean()),
+            "tv_distance": float(0.5 * np.abs(hist / max(hist.sum(), 1)
+                                              - pool_hist / pool_hist.sum()).sum()),
+        }
+    return report

@@ -1,0 +1,72 @@
+"""The balanced step table ``data/steps.parquet``: one row per selected step (schema in
+docs/dataset.md), read by the featurize stage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from step_viability.dataset.label_run import LABELS_SCHEMA, PAPER_STABLE_FRACTION
+from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.dataset.pool import CAPTURE_RATIO_COLUMN
+from step_viability.dataset.selection import (
+    BalancedSelection,
+    CoverageGrid,
+    balanced_selection,
+    coverage_report,
+)
+from step_viability.dataset.storage import row_groups, write_batches
+
+PAPER_N_PER_CLASS = 4000
+SELECTION_COLUMNS = ("condition_id", "status", "label", *INITIAL_STATE_COLUMNS)
+STEPS_SCHEMA = pa.schema(
+    [pa.field("label", pa.int8(), nullable=False) if f.name == "label" else f
+     for f in LABELS_SCHEMA if f.name != "error"]
+)
+
+
+def select_steps(labels_path: Path, n_per_class: int, coverage: CoverageGrid,
+                 seed: int) -> BalancedSelection:
+    """The balanced selection from the labelled rows of ``labels_path``."""
+    labels = pq.read_table(labels_path, columns=list(SELECTION_COLUMNS))
+    return balanced_selection(labels, n_per_class, coverage, seed)
+
+
+def write_steps(labels_path: Path, selection: BalancedSelection, steps_path: Path) -> None:
+    """Copy the selected rows of ``labels_path`` (sorted by condition id) into
+    ``steps_path`` with ``STEPS_SCHEMA``, one row group of labels at a time."""
+    wanted = pa.array(selection.condition_ids, pa.int64())
+    chosen = (group.filter(pc.is_in(group["condition_id"], wanted))
+              for group in row_groups(labels_path, STEPS_SCHEMA.names))
+    write_batches(chosen, STEPS_SCHEMA, steps_path)
+
+
+def balance_report(selection: BalancedSelection, labels_path: Path,
+                   pool: pa.Table) -> dict[str, Any]:
+    """Counts, whether a class was short, the labelled sample's stable fraction against
+    the paper's, and per-variable coverage of the selection against the pool."""
+    labels = pq.read_table(labels_path, columns=list(SELECTION_COLUMNS))
+    available = selection.available
+    decided = available["stable"] + available["unstable"]
+    chosen = pool.filter(pc.is_in(pool["condition_id"],
+                                  pa.array(selection.condition_ids, pa.int64())))
+    columns = (*INITIAL_STATE_COLUMNS, CAPTURE_RATIO_COLUMN)
+    return {
+        "n_per_class_requested": selection.n_per_class_requested,
+        "n_per_class": selection.n_per_class,
+        "n_steps": int(len(selection.condition_ids)),
+        "short_of_requested": selection.short,
+        "minority_class": min(available, key=available.get) if selection.short else None,
+        "labelled": {"n_rows": len(labels), **available,
+                     "failed_excluded": int(np.sum(np.array(labels["status"].to_pylist())
+                                                   == "failed"))},
+        "stable_fraction_labelled": available["stable"] / decided if decided else None,
+        "paper_stable_fraction": PAPER_STABLE_FRACTION,
+        "paper_n_per_class": PAPER_N_PER_CLASS,
+        "coverage": coverage_report(chosen, pool, columns),
+    }

@@ -1,0 +1,59 @@
+"""Stage balance: equal numbers of stable and unstable labelled steps, spread over the
+variable space, as the step table the featurize stage reads.
+
+    python stages/balance.py
+
+reads data/labels.parquet and data/conditions.parquet; writes data/steps.parquet and
+reports/dataset/balance.json (counts, a warning when a class had fewer than n_per_class, the
+stable fraction of the labelled sample against the paper's 44.4%, per-variable coverage).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from step_viability.config import load_stage_params
+from step_viability.dataset.selection import CoverageGrid
+from step_viability.dataset.steps import balance_report, select_steps, write_steps
+from step_viability.dataset.storage import write_json
+from step_viability.tracking import log_json_artifact, log_metrics, stage_run
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--conditions", type=Path, default=Path("data/conditions.parquet"))
+    parser.add_argument("--labels", type=Path, default=Path("data/labels.parquet"))
+    parser.add_argument("--out", type=Path, default=Path("data/steps.parquet"))
+    parser.add_argument("--report", type=Path, default=Path("reports/dataset/balance.json"))
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+
+    dataset, profile = params.dataset, params.active_profile
+    tracked = {"profile": params.profile, "n_per_class": profile.n_per_class,
+               "dataset": {"coverage_bins": dataset.coverage_bins, "seed": dataset.seed}}
+    with stage_run("balance", params=tracked):
+        pool = pq.read_table(args.conditions)
+        coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
+        selection = select_steps(args.labels, profile.n_per_class, coverage, dataset.seed)
+        write_steps(args.labels, selection, args.out)
+        report = balance_report(selection, args.labels, pool)
+        write_json(report, args.report)
+        log_json_artifact(report, "balance.json")
+        log_metrics({"n_per_class": report["n_per_class"], "n_steps": report["n_steps"],
+                     "short_of_requested": report["short_of_requested"],
+                     "labelled": {k: v for k, v in report["labelled"].items()}})
+    if selection.short:
+        print(f"warning: only {selection.n_per_class} steps per class (requested "
+              f"{selection.n_per_class_requested}): the labelled sample has "
+              f"{selection.available}; raise the profile's n_label", file=sys.stderr)
+    print(f"steps: {report['n_steps']} ({report['n_per_class']} per class)")
+
+
+if __name__ == "__main__":
+    main()

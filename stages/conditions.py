@@ -1,0 +1,45 @@
+"""Stage conditions: the grid of section 2.3 and its three filters, as the pool of conditions.
+
+    python stages/conditions.py
+
+writes data/conditions.parquet (the pool: condition_id, S1_Q1..S1_dQ5, the CoM state and the
+capture ratio of S1) and reports/dataset/conditions.json (counts after the grid and after each
+filter, the pool size against the paper's 74,618).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+from step_viability.config import load_stage_params
+from step_viability.dataset.pool import build_pool
+from step_viability.dataset.storage import write_json, write_table
+from step_viability.robot.model import build_model
+from step_viability.tracking import log_metrics, stage_run
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--out", type=Path, default=Path("data/conditions.parquet"))
+    parser.add_argument("--report", type=Path, default=Path("reports/dataset/conditions.json"))
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+
+    dataset = params.dataset
+    with stage_run("conditions", params={"dataset": {"grid": dataset.grid,
+                                                     "filters": dataset.filters}}):
+        table, report = build_pool(dataset.grid, dataset.filters, build_model())
+        write_table(table, args.out)
+        write_json(report, args.report)
+        log_metrics({key: report[key] for key in
+                     ("n_grid_states", "n_after_filter", "n_passing_filter_alone", "pool_size",
+                      "pool_over_paper", "n_postures")})
+    print(f"pool: {report['pool_size']} conditions (paper: {report['paper_pool_size']}), "
+          f"from {report['n_grid_states']} grid states")
+
+
+if __name__ == "__main__":
+    main()

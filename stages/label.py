@@ -1,0 +1,81 @@
+"""Stage label: the PSV engine over a coverage-stratified subset of the pool, on Dask.
+
+    python stages/label.py
+
+reads data/conditions.parquet; writes the result shards to data/labels/shards (resumable: a
+rerun after an interruption computes only what is missing), data/labels.parquet (one row per
+labelled condition, sorted by condition_id, failed rows included; no wall times, so reruns give
+identical bytes), data/labels/timing.parquet (wall times), reports/dataset/labels.json (counts,
+stable fraction) and reports/dataset/solver_time.{json,png}. Runs on a LocalCluster of
+compute.n_workers processes, or on compute.scheduler_address / DASK_SCHEDULER_ADDRESS.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from step_viability.config import load_stage_params
+from step_viability.dataset.label_run import (
+    label_pool,
+    label_report,
+    solver_time_figure,
+    timing_report,
+)
+from step_viability.dataset.selection import CoverageGrid, label_subset
+from step_viability.dataset.storage import write_json
+from step_viability.tracking import log_figure_artifact, log_json_artifact, log_metrics, stage_run
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--conditions", type=Path, default=Path("data/conditions.parquet"))
+    parser.add_argument("--shards", type=Path, default=Path("data/labels/shards"))
+    parser.add_argument("--out", type=Path, default=Path("data/labels.parquet"))
+    parser.add_argument("--timing", type=Path, default=Path("data/labels/timing.parquet"))
+    parser.add_argument("--reports", type=Path, default=Path("reports/dataset"))
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+
+    dataset, profile = params.dataset, params.active_profile
+    sampling = dataset.label_sampling
+    pool = pq.read_table(args.conditions)
+    coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
+    ids = label_subset(pool, profile.n_label, sampling.variable, sampling.value_range,
+                       sampling.bins, coverage, dataset.seed)
+    tracked = {"profile": params.profile, "n_label": profile.n_label, "psv": params.psv,
+               "dataset": {"label_sampling": sampling, "coverage_bins": dataset.coverage_bins,
+                           "seed": dataset.seed},
+               "compute": params.compute.model_dump(exclude={"scheduler_address"})}
+    with stage_run("label", params=tracked):
+        run = label_pool(pool, ids, params.psv, dataset.grid, params.compute, args.shards,
+                         args.out, args.timing, progress=not args.no_progress)
+        report = label_report(args.out, pool, sampling.variable, sampling.value_range,
+                              sampling.bins)
+        timing = timing_report(args.timing)
+        write_json(report, args.reports / "labels.json")
+        write_json(timing, args.reports / "solver_time.json")
+        figure = solver_time_figure(args.timing)
+        figure.savefig(args.reports / "solver_time.png", dpi=150, bbox_inches="tight")
+        log_figure_artifact(figure, "solver_time.png")
+        log_json_artifact(report, "labels.json")
+        log_json_artifact(timing, "solver_time.json")
+        stable_fraction = report["stable_fraction"]
+        log_metrics({"n_labelled": report["n_labelled"], "counts": report["counts"],
+                     **({"stable_fraction": stable_fraction} if stable_fraction is not None
+                        else {}),
+                     "n_resumed": run.summary.n_resumed, "n_computed": run.summary.n_computed,
+                     "wall_time_s": run.summary.wall_time_s,
+                     "solver_time": {k: v for k, v in timing.items() if k != "n"}})
+    print(f"labelled {report['n_labelled']} ({run.summary.n_resumed} resumed from shards, "
+          f"{run.summary.n_computed} computed): {report['counts']}, stable fraction "
+          f"{report['stable_fraction']} (paper {report['paper_stable_fraction']})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""Shared fixtures: a real Dask cluster started with the ``dask scheduler`` / ``dask worker``
+commands (the helpers of ``test_compute``), and a throw-away copy of the repository with a
+tiny, fast parameter set for end-to-end runs of the dataset stages."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from distributed import Client
+
+from test_compute import (
+    DASK_COMMAND,
+    STARTUP_DEADLINE_S,
+    free_port,
+    stop_process_group,
+    subprocess_environment,
+)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+
+# The tests' parameters: a coarse transcription (6 intervals a step) and a small grid
+# (speeds down to −6 rad/s), so a solve takes about a second and the pool a few seconds.
+TINY_OVERRIDES: dict[str, Any] = {
+    "psv": {"intervals_per_step": 6},
+    "dataset": {"grid": {"max_speed": 6.0}},
+    "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},
+    "profiles": {"tiny": {"n_label": 6, "n_per_class": 2}},
+    "profile": "tiny",
+}
+
+
+def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``overrides`` merged in, mapping by mapping."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def tiny_params(overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The repository's params.yaml with ``TINY_OVERRIDES`` (and ``overrides``) applied."""
+    params = yaml.safe_load((REPO_ROOT / "params.yaml").read_text())
+    return merge(merge(params, TINY_OVERRIDES), overrides or {})
+
+
+def make_workspace(directory: Path, params: dict[str, Any]) -> Path:
+    """A git repository holding the working tree of this repository (tracked and untracked,
+    not ignored files) with ``params`` as params.yaml, committed."""
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"],
+                           cwd=REPO_ROOT, check=True, capture_output=True).stdout
+    for name in filter(None, files.decode().split("\0")):
+        source = REPO_ROOT / name
+        if source.is_file():
+            (directory / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, directory / name)
+    (directory / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    git = ["git", "-c", "user.name=tests", "-c", "user.email=tests@example.invalid"]
+    for command in (["init", "-q"], ["add", "-A"], ["commit", "-q", "-m", "workspace"]):
+        subprocess.run([*git, *command], cwd=directory, check=True, capture_output=True)
+    return directory
+
+
+def stage_environment(**extra: str) -> dict[str, str]:
+    """The environment of stage subprocesses: the venv first on PATH (``python`` in
+    dvc.yaml), no MLflow/DVC/Dask settings inherited from the caller."""
+    clean = {key: value for key, value in subprocess_environment().items()
+             if not key.startswith(("MLFLOW_", "DVC_"))}
+    return {**clean, "PATH": f"{VENV_BIN}{os.pathsep}{clean.get('PATH', '')}", **extra}
+
+
+@pytest.fixture(scope="session")
+def dask_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A scheduler and two single-threaded workers on 127.0.0.1 (``dask scheduler`` and
+    ``dask worker``); yields the address once both workers are connected."""
+    log_dir = tmp_path_factory.mktemp("dask-cluster")
+    address = f"tcp://127.0.0.1:{free_port()}"
+    commands = [
+        [DASK_COMMAND, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
+         "--no-dashboard"],
+        *[[DASK_COMMAND, "worker", address, "--nthreads", "1", "--nworkers", "1",
+           "--no-dashboard", "--local-directory", str(log_dir / f"worker-{i}")]
+          for i in range(2)],
+    ]
+    processes: list[subprocess.Popen[bytes]] = []
+    try:
+        for number, command in enumerate(commands):
+            with open(log_dir / f"process-{number}.log", "wb") as log:
+                processes.append(subprocess.Popen(command, env=subprocess_environment(),
+                                                  stdout=log, stderr=subprocess.STDOUT,
+                                                  start_new_session=True))
+        with Client(address, timeout=STARTUP_DEADLINE_S) as client:
+            client.wait_for_workers(2, timeout=STARTUP_DEADLINE_S)
+        yield address
+    finally:
+        for process in reversed(processes):
+            stop_process_group(process)

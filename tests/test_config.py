@@ -1,0 +1,78 @@
+"""params.yaml validation: the repository's file loads, and bad values stop every dataset
+stage before any work, with a message naming the parameter."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from conftest import REPO_ROOT, merge, stage_environment
+from step_viability.config import ParamsError, load_params, parse_params
+
+
+def repo_params() -> dict[str, Any]:
+    return yaml.safe_load((REPO_ROOT / "params.yaml").read_text())
+
+
+def test_the_repository_params_load_with_quick_as_default() -> None:
+    params = load_params(REPO_ROOT / "params.yaml")
+    assert params.profile == "quick"
+    assert set(params.profiles) >= {"quick", "paper"}
+    assert params.profiles["paper"].n_label is None
+    assert params.profiles["paper"].n_per_class == 4000
+    assert params.dataset.grid.angle_step == pytest.approx(0.3140)
+    assert params.dataset.filters.max_capture_steps == 3
+    assert params.modeling.cv.n_splits >= 2  # the modeling sections, defaults when absent
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"profile": "fast"}, "profile: 'fast' is not one of tiny, quick, paper"),
+        ({"profiles": {"quick": {"n_per_class": -5}}}, "profiles.quick.n_per_class: must be >= 1"),
+        ({"profiles": {"quick": {"n_label": -1}}}, "profiles.quick.n_label: must be >= 1"),
+        ({"dataset": {"filters": {"com_height_ratio": 1.2}}},
+         "dataset.filters.com_height_ratio: must be <= 1"),
+        ({"dataset": {"grid": {"max_speed": 1.0}}}, "dataset.grid: .*max_speed"),
+        ({"dataset": {"label_sampling": {"variable": "S1_Q9"}}},
+         "dataset.label_sampling.variable"),
+        ({"compute": {"retries": -1}}, "compute.retries: must be >= 0"),
+        ({"dataset": {"seeds": 3}}, "dataset.seeds: unknown parameter"),
+        ({"psv": {"tol": 0}}, "psv.tol: must be > 0"),
+    ],
+)
+def test_bad_values_name_the_parameter(overrides: dict[str, Any], message: str) -> None:
+    with pytest.raises(ParamsError, match=message):
+        parse_params(merge(repo_params(), overrides))
+
+
+@pytest.mark.parametrize(
+    ("stage", "overrides", "message"),
+    [
+        ("label", {"profile": "fast"}, "profile: 'fast' is not one of"),
+        ("balance", {"profiles": {"quick": {"n_per_class": -5}}},
+         "profiles.quick.n_per_class: must be >= 1"),
+        ("conditions", {"dataset": {"filters": {"com_height_ratio": 1.5}}},
+         "dataset.filters.com_height_ratio: must be <= 1"),
+    ],
+)
+def test_stages_stop_before_any_work(stage: str, overrides: dict[str, Any], message: str,
+                                     tmp_path: Path) -> None:
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(merge(repo_params(), overrides)))
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    started = time.monotonic()
+    result = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "stages" / f"{stage}.py"), "--params", str(params)],
+        cwd=tmp_path, env=stage_environment(), capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert message in result.stderr
+    # Nothing was computed or written: no data, no reports, no MLflow store.
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["dvc.yaml", "params.yaml"]
+    assert time.monotonic() - started < 60

@@ -1,0 +1,192 @@
+"""The dataset stages end to end, for real: PSV solves on Dask (a LocalCluster and a
+``dask scheduler`` + two ``dask worker`` processes), MLflow in a SQLite store, ``dvc repro``
+in a throw-away git repository, SIGKILL and resume, injected faults.
+
+Parameters are the repository's with ``conftest.TINY_OVERRIDES``: six labelled conditions,
+a coarse transcription, a small grid.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+from mlflow import MlflowClient
+
+from conftest import make_workspace, stage_environment, tiny_params
+from step_viability.compute import ComputeParams
+from step_viability.config import load_params
+from step_viability.dataset.label_run import LABELS_SCHEMA, label_pool, label_report
+from step_viability.dataset.labelling import FAULT_DIR_ENV, FAULTS_ENV
+from step_viability.dataset.selection import CoverageGrid
+from step_viability.dataset.steps import STEPS_SCHEMA, select_steps, write_steps
+from step_viability.dataset.storage import write_table
+from step_viability.tracking import tracking_uri
+
+DVC = str(Path(sys.executable).with_name("dvc"))
+# The dataset stages and the featurize stage that reads their table. The modeling stages
+# downstream need more steps than the tests label (5-fold CV), so they are not targeted.
+TARGETS = ["featurize"]
+DEADLINE_S = 600.0  # a guard against hanging, not a performance assertion
+
+
+def sha256_of(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def run(command: list[str], cwd: Path, **env: str) -> subprocess.CompletedProcess[str]:
+    result = subprocess.run(command, cwd=cwd, env=stage_environment(**env), text=True,
+                            capture_output=True, timeout=DEADLINE_S)
+    assert result.returncode == 0, f"{command} failed:\n{result.stdout}\n{result.stderr}"
+    return result
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """A workspace after one uninterrupted ``dvc repro featurize`` (conditions, label,
+    balance and featurize@*), and that command's output."""
+    workspace = make_workspace(tmp_path_factory.mktemp("reference"), tiny_params())
+    return workspace, run([DVC, "repro", *TARGETS], workspace).stdout
+
+
+def test_dvc_repro_twice_does_nothing_the_second_time(reference: tuple[Path, str]) -> None:
+    workspace, first = reference
+    for stage in ("conditions", "label", "balance", "featurize@statistical"):
+        assert f"Running stage '{stage}'" in first
+    steps = pq.read_table(workspace / "data" / "steps.parquet")
+    assert steps.schema.equals(STEPS_SCHEMA)
+    assert len(steps) >= 2 and set(steps["label"].to_pylist()) == {0, 1}
+    assert steps["label"].to_pylist().count(0) == steps["label"].to_pylist().count(1)
+    assert all(len(q3) == n for q3, n in zip(steps["Q3"].to_pylist(),
+                                              steps["n_samples"].to_pylist(), strict=True))
+
+    second = run([DVC, "repro", *TARGETS], workspace).stdout
+    assert "Running stage" not in second, second
+    status = run([DVC, "status", *TARGETS], workspace).stdout
+    assert "Data and pipelines are up to date" in status, status
+
+
+def test_one_parent_run_with_a_child_per_stage(reference: tuple[Path, str]) -> None:
+    workspace, _ = reference
+    client = MlflowClient(tracking_uri(workspace))
+    experiment = client.get_experiment_by_name("step-viability")
+    runs = client.search_runs([experiment.experiment_id])
+    parents = [r for r in runs if r.data.tags.get("run_kind") == "pipeline"]
+    stages = {r.data.tags["stage"]: r for r in runs if r.data.tags.get("run_kind") == "stage"}
+    assert len(parents) == 1
+    assert {"conditions", "label", "balance"} <= set(stages)
+    assert {r.data.tags["mlflow.parentRunId"] for r in stages.values()} == {parents[0].info.run_id}
+    conditions, label = stages["conditions"].data, stages["label"].data
+    assert conditions.metrics["pool_size"] > 0
+    assert conditions.params["dataset.grid.max_speed"] == "6.0"
+    assert label.metrics["n_labelled"] == 6
+    assert sum(label.metrics[f"counts.{s}"] for s in ("stable", "unstable", "failed")) == 6
+    assert label.params["psv.intervals_per_step"] == "6"
+    artifacts = {a.path for a in client.list_artifacts(stages["label"].info.run_id)}
+    assert {"solver_time.png", "labels.json", "solver_time.json"} <= artifacts
+    assert (workspace / "reports" / "dataset" / "solver_time.png").stat().st_size > 1000
+    record = (workspace / "reports" / "runs" / "label.json").read_text()
+    assert stages["label"].info.run_id in record
+
+
+def test_sigkill_then_rerun_gives_the_uninterrupted_file(reference: tuple[Path, str],
+                                                         tmp_path: Path) -> None:
+    reference_dir, _ = reference
+    workspace = make_workspace(tmp_path, tiny_params())
+    run([sys.executable, "stages/conditions.py"], workspace)
+    shards = workspace / "data" / "labels" / "shards"
+    log = open(workspace / "label.log", "w")  # noqa: SIM115 (closed below)
+    stage = subprocess.Popen([sys.executable, "stages/label.py", "--no-progress"], cwd=workspace,
+                             env=stage_environment(), stdout=log, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+    try:
+        deadline = time.monotonic() + DEADLINE_S
+        while len(list(shards.glob("shard-*.parquet"))) < 2:
+            assert stage.poll() is None, (workspace / "label.log").read_text()
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        os.killpg(stage.pid, signal.SIGKILL)  # the stage and its LocalCluster
+        stage.wait(timeout=60)
+    finally:
+        log.close()
+    n_done = len(list(shards.glob("shard-*.parquet")))
+    assert 2 <= n_done < 6
+    assert not (workspace / "data" / "labels.parquet").exists()
+
+    resumed = run([sys.executable, "stages/label.py", "--no-progress"], workspace).stdout
+    assert f"({n_done} resumed from shards, {6 - n_done} computed)" in resumed
+    labels = workspace / "data" / "labels.parquet"
+    assert sha256_of(labels) == sha256_of(reference_dir / "data" / "labels.parquet")
+    ids = pq.read_table(labels)["condition_id"].to_pylist()
+    assert ids == sorted(set(ids)) and len(ids) == 6
+
+
+def test_labels_through_a_scheduler_address_equal_the_local_ones(
+    reference: tuple[Path, str], dask_address: str, tmp_path: Path
+) -> None:
+    workspace, _ = reference
+    params = load_params(workspace / "params.yaml")
+    pool = pq.read_table(workspace / "data" / "conditions.parquet")
+    local = pq.read_table(workspace / "data" / "labels.parquet")
+    ids = local["condition_id"].to_numpy()[:4]
+    remote = label_pool(pool, ids, params.psv, params.dataset.grid,
+                        ComputeParams(scheduler_address=dask_address, shard_size=3),
+                        tmp_path / "shards", tmp_path / "labels.parquet",
+                        tmp_path / "timing.parquet", progress=False)
+    assert remote.summary.n_computed == 4
+    write_table(local.filter(pc.is_in(local["condition_id"], pa.array(ids))),
+                tmp_path / "local.parquet", LABELS_SCHEMA)
+    assert sha256_of(tmp_path / "labels.parquet") == sha256_of(tmp_path / "local.parquet")
+    assert pq.read_schema(tmp_path / "labels.parquet").equals(LABELS_SCHEMA)
+
+
+def test_a_retried_fault_heals_and_a_permanent_one_is_a_failed_row_balance_drops(
+    reference: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    workspace, _ = reference
+    params = load_params(workspace / "params.yaml")
+    pool = pq.read_table(workspace / "data" / "conditions.parquet")
+    local = pq.read_table(workspace / "data" / "labels.parquet")
+    ids = local["condition_id"].to_numpy()[:3]
+    healed, broken, untouched = (int(i) for i in ids)
+    attempts = tmp_path / "attempts"
+    attempts.mkdir()
+    monkeypatch.delenv("DASK_SCHEDULER_ADDRESS", raising=False)
+    monkeypatch.setenv(FAULTS_ENV, f"once={healed};always={broken}")
+    monkeypatch.setenv(FAULT_DIR_ENV, str(attempts))
+    labels_path = tmp_path / "labels.parquet"
+    label_pool(pool, ids, params.psv, params.dataset.grid,
+               ComputeParams(n_workers=2, retries=2, shard_size=1), tmp_path / "shards",
+               labels_path, tmp_path / "timing.parquet", progress=False)
+
+    def attempts_of(condition_id: int) -> int:
+        return len(list(attempts.glob(f"{condition_id}-*")))
+
+    assert (attempts_of(healed), attempts_of(broken), attempts_of(untouched)) == (2, 3, 0)
+    rows = {row["condition_id"]: row for row in pq.read_table(labels_path).to_pylist()}
+    expected = {row["condition_id"]: row for row in local.to_pylist()}
+    assert rows[healed] == expected[healed]  # the retry gave the fault-free row
+    assert rows[untouched] == expected[untouched]
+    assert rows[broken]["status"] == "failed" and rows[broken]["label"] is None
+    assert "InjectedFaultError: injected fault, condition" in rows[broken]["error"]
+    assert "gave up after 3 attempts" in rows[broken]["error"]
+
+    report = label_report(labels_path, pool, "S1_dCoM_y", (-0.6, -0.2), 2)
+    assert report["counts"]["failed"] == 1
+    assert [f["condition_id"] for f in report["failed"]] == [broken]
+    selection = select_steps(labels_path, 5, CoverageGrid.of_pool(pool, 2), seed=0)
+    assert broken not in selection.condition_ids.tolist()
+    write_steps(labels_path, selection, tmp_path / "steps.parquet")
+    steps = pq.read_table(tmp_path / "steps.parquet")
+    assert broken not in steps["condition_id"].to_pylist()
+    assert np.all(steps["label"].is_valid().to_numpy(zero_copy_only=False))
