@@ -1,4 +1,73 @@
 stages:
+  conditions:
+    cmd: python stages/conditions.py
+    deps:
+      - stages/conditions.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset
+      - src/step_viability/robot
+      - src/step_viability/psv/capture_point.py
+    params:
+      - dataset.grid
+      - dataset.filters
+    outs:
+      - data/conditions.parquet
+      - reports/runs/conditions.json
+    metrics:
+      - reports/dataset/conditions.json:
+          cache: false
+
+  label:
+    cmd: python stages/label.py
+    deps:
+      - stages/label.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset
+      - src/step_viability/psv
+      - src/step_viability/robot
+      - src/step_viability/compute
+      - data/conditions.parquet
+    params:
+      - psv
+      - profile
+      - profiles
+      - dataset.label_sampling
+      - dataset.coverage_bins
+      - dataset.seed
+    outs:
+      - data/labels/shards:
+          persist: true
+          cache: false
+      - data/labels.parquet
+      - reports/runs/label.json
+      - reports/dataset/solver_time.json:
+          cache: false
+      - reports/dataset/solver_time.png:
+          cache: false
+    metrics:
+      - reports/dataset/labels.json:
+          cache: false
+
+  balance:
+    cmd: python stages/balance.py
+    deps:
+      - stages/balance.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset
+      - data/labels.parquet
+      - data/conditions.parquet
+    params:
+      - profile
+      - profiles
+      - dataset.coverage_bins
+      - dataset.seed
+    outs:
+      - data/steps.parquet
+      - reports/runs/balance.json
+    metrics:
+      - reports/dataset/balance.json:
+          cache: false
+
   # One branch per family of params.yaml features.families (featurize@statistical, ...): editing
   # a family changes only its own params key, so only its branch reruns.
   featurize:
@@ -15,3 +84,124 @@ stages:
       outs:
         - data/features/${key}.parquet
         - data/features/${key}.issues.json
+
+  # One branch per feature family plus the baseline on the 10 initial-state values (train@initial).
+  # DVC cannot add a literal to ${features.families}: a new family needs its line here too.
+  train:
+    foreach:
+      initial:
+        input: data/steps.parquet
+      statistical:
+        input: data/features/statistical.parquet
+      temporal:
+        input: data/features/temporal.parquet
+      advanced:
+        input: data/features/advanced.parquet
+    do:
+      cmd: python stages/train.py --name ${key} --n-jobs 2
+      deps:
+        - ${item.input}
+        - stages/train.py
+        - src/step_viability/modeling
+        - src/step_viability/report/results.py
+      params:
+        - model
+        - cv
+        - metrics
+      outs:
+        - reports/oof/${key}.csv
+        - models/${key}.skops
+        - reports/runs/train@${key}.json
+      metrics:
+        - reports/metrics/${key}.json:
+            cache: false
+      plots:
+        - reports/plots/roc_${key}.csv:
+            cache: false
+            x: fpr
+            y: tpr
+
+  # The stages below read every family of features.families from data/features (a directory
+  # dependency: a new family's table reruns them).
+  importance:
+    cmd: python stages/importance.py --n-jobs 2
+    deps:
+      - data/features
+      - stages/importance.py
+      - src/step_viability/modeling
+      - src/step_viability/report/results.py
+      - src/step_viability/report/figures.py
+    params:
+      - features.families
+      - model
+      - cv
+      - metrics
+      - importance
+    outs:
+      - reports/importance:
+          cache: false
+      - reports/runs/importance.json
+
+  ablate:
+    cmd: python stages/ablate.py --n-jobs 2
+    deps:
+      - data/features
+      - stages/ablate.py
+      - src/step_viability/modeling
+      - src/step_viability/report/results.py
+    params:
+      - features.families
+      - model
+      - cv
+      - metrics
+      - importance
+      - ablation
+    outs:
+      - reports/ablation:
+          cache: false
+      - reports/runs/ablate.json
+    metrics:
+      - reports/metrics/ablation.json:
+          cache: false
+
+  tune:
+    cmd: python stages/tune.py --n-jobs 2
+    deps:
+      - data/features
+      - stages/tune.py
+      - src/step_viability/modeling
+      - src/step_viability/report/results.py
+    params:
+      - features.families
+      - model
+      - cv
+      - metrics
+      - tuning
+    outs:
+      - reports/tuning.json:
+          cache: false
+      - reports/runs/tune.json
+
+  report:
+    cmd: python stages/report.py
+    deps:
+      - stages/report.py
+      - src/step_viability/report
+      - reports/metrics
+      - reports/plots
+      - reports/importance
+      - reports/ablation
+      - reports/tuning.json
+      - reports/dataset
+      - data/steps.parquet
+    params:
+      - profile
+      - features.families
+    outs:
+      - reports/report.md:
+          cache: false
+      - reports/figures:
+          cache: false
+      - reports/findings.json:
+          cache: false
+      - reports/runs/report.json

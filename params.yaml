@@ -72,3 +72,86 @@ features:
         params: {windows: {min: 8, max_fraction: 0.25, factor: 1.2}, corrected: false, unbiased: false}
       - name: dfa
         params: {windows: {min: 4, max_fraction: 0.1, factor: 1.2}, order: 1, overlap: false}
+
+# Dask executor (docs/compute.md). scheduler_address (or DASK_SCHEDULER_ADDRESS) selects an
+# existing cluster; otherwise a LocalCluster of n_workers single-threaded processes is used.
+compute:
+  n_workers: 2
+  scheduler_address: null
+  retries: 2
+  shard_size: 32
+
+# Dataset of section 2.3 (docs/dataset.md): grid, filters, where to label, coverage cells, seed.
+dataset:
+  grid:
+    angle_step: 0.3140            # position lattice [rad] (paper)
+    speed_step: 3.0               # velocity lattice [rad/s] (paper)
+    max_speed: 15.0               # unpublished: 15 gives a pool of 91,502 (12 gives 49,597; paper 74,618)
+  filters:
+    com_height_ratio: 0.74        # CoM height > 74% of the human CoM height scaled to the robot
+    human_com_height_over_leg_length: 1.04   # Winter: CoM at 0.55 H, hip at 0.53 H
+    min_com_vertical_velocity: -0.6          # [m/s]
+    max_capture_steps: 3          # N-step capturability, N <= 3
+    max_step_length: 0.38         # l_max of d_N [m]
+    min_step_time: 0.15           # dt_min of d_N [s]
+  label_sampling:                 # where a subset (the profile's n_label set) is drawn: docs/dataset.md
+    variable: S1_dCoM_y           # CoM vertical velocity of S1 [m/s]: the border of the -0.6 filter
+    value_range: [-0.6, -0.2]     # measured: 25-60% unstable here, 4-14% above
+    bins: 2                       # equal shares over [-0.6, -0.4] and [-0.4, -0.2]
+  coverage_bins: 2                # equal-width bins per state variable: 2^10 coverage cells
+  seed: 0
+
+# Scale of a run: switch with `profile: paper` or `dvc exp run -S profile=paper`.
+# n_label: pool conditions to label (null = the whole pool); n_per_class: balanced steps per class.
+profiles:
+  tiny:                           # a smoke run of the whole pipeline (5-fold CV needs >= 5 per class)
+    n_label: 30
+    n_per_class: 10
+  quick:                          # the default: the whole dvc repro in minutes on 2 cores
+    n_label: 700
+    n_per_class: 250
+  paper:                          # section 2.3: the whole pool, 4000 + 4000
+    n_label: null
+    n_per_class: 4000
+profile: quick
+
+# Modeling (docs/modeling.md; schema step_viability.modeling.spec). Paper-like defaults: a
+# 100-tree forest, stratified K = 5; tuning kept short so the quick profile runs in minutes.
+model:
+  n_estimators: 100
+  max_depth: null               # grow to purity
+  min_samples_leaf: 1
+  max_features: sqrt
+  class_weight: null
+  criterion: gini
+  random_state: 0
+cv:
+  n_splits: 5
+  seed: 0
+metrics:
+  threshold: 0.5                # predicted stable iff p_stable > threshold
+importance:
+  permutation_scoring: roc_auc
+  permutation_repeats: 5
+  shap_sample_size: 400         # held-out rows explained by SHAP; null = all
+  seed: 0
+  top_k: 10                     # paper Figure 5
+ablation:
+  k: 5                          # top-k features and PCA components (Table 3)
+  methods:
+    - mdi
+    - extra_trees
+    - permutation
+    - shap
+  selection: nested             # nested (honest) | full_data (the paper's, optimistic)
+tuning:
+  n_trials: 10                  # per study; 0 skips the tune stage
+  inner_splits: 3
+  scoring: roc_auc
+  seed: 0
+  search_space:
+    n_estimators: [50, 300]
+    max_depth: [2, 32]
+    min_samples_leaf: [1, 20]
+    max_features: [0.1, 1.0]
+    class_weight: [null, balanced]

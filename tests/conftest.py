@@ -14,15 +14,8 @@ from typing import Any
 
 import pytest
 import yaml
-from distributed import Client
 
-from test_compute import (
-    DASK_COMMAND,
-    STARTUP_DEADLINE_S,
-    free_port,
-    stop_process_group,
-    subprocess_environment,
-)
+from test_compute import dask_cluster, subprocess_environment
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -84,25 +77,5 @@ def stage_environment(**extra: str) -> dict[str, str]:
 def dask_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A scheduler and two single-threaded workers on 127.0.0.1 (``dask scheduler`` and
     ``dask worker``); yields the address once both workers are connected."""
-    log_dir = tmp_path_factory.mktemp("dask-cluster")
-    address = f"tcp://127.0.0.1:{free_port()}"
-    commands = [
-        [DASK_COMMAND, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
-         "--no-dashboard"],
-        *[[DASK_COMMAND, "worker", address, "--nthreads", "1", "--nworkers", "1",
-           "--no-dashboard", "--local-directory", str(log_dir / f"worker-{i}")]
-          for i in range(2)],
-    ]
-    processes: list[subprocess.Popen[bytes]] = []
-    try:
-        for number, command in enumerate(commands):
-            with open(log_dir / f"process-{number}.log", "wb") as log:
-                processes.append(subprocess.Popen(command, env=subprocess_environment(),
-                                                  stdout=log, stderr=subprocess.STDOUT,
-                                                  start_new_session=True))
-        with Client(address, timeout=STARTUP_DEADLINE_S) as client:
-            client.wait_for_workers(2, timeout=STARTUP_DEADLINE_S)
+    with dask_cluster(tmp_path_factory.mktemp("dask-cluster"), subprocess_environment()) as address:
         yield address
-    finally:
-        for process in reversed(processes):
-            stop_process_group(process)

@@ -144,19 +144,18 @@ def subprocess_environment() -> dict[str, str]:
     return {**inherited, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
 
 
-@pytest.fixture(scope="module")
-def cluster_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A scheduler and two single-threaded workers on 127.0.0.1, started with the dask
-    commands; yields the scheduler address once both workers are connected."""
-    log_dir = tmp_path_factory.mktemp("dask-cluster")
+@contextlib.contextmanager
+def dask_cluster(log_dir: Path, env: dict[str, str], n_workers: int = 2) -> Iterator[str]:
+    """A scheduler and ``n_workers`` single-threaded workers on 127.0.0.1, started with the
+    ``dask scheduler`` / ``dask worker`` commands; yields the scheduler address once every
+    worker is connected, and stops them all on exit."""
     address = f"tcp://127.0.0.1:{free_port()}"
-    env = {**subprocess_environment(), WORKER_MARKER_ENV: EXTERNAL_WORKER_MARKER}
     commands = [
         [DASK_COMMAND, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
          "--no-dashboard"],
         *[[DASK_COMMAND, "worker", address, "--nthreads", "1", "--nworkers", "1",
            "--no-dashboard", "--name", f"test-worker-{i}",
-           "--local-directory", str(log_dir / f"worker-{i}")] for i in range(2)],
+           "--local-directory", str(log_dir / f"worker-{i}")] for i in range(n_workers)],
     ]
     processes: list[subprocess.Popen[bytes]] = []
     try:
@@ -166,11 +165,19 @@ def cluster_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
                                                   stderr=subprocess.STDOUT,
                                                   start_new_session=True))
         with Client(address, timeout=STARTUP_DEADLINE_S) as client:
-            client.wait_for_workers(2, timeout=STARTUP_DEADLINE_S)
+            client.wait_for_workers(n_workers, timeout=STARTUP_DEADLINE_S)
         yield address
     finally:
         for process in reversed(processes):
             stop_process_group(process)
+
+
+@pytest.fixture(scope="module")
+def cluster_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A two-worker cluster whose workers mark the attempts they record as external."""
+    env = {**subprocess_environment(), WORKER_MARKER_ENV: EXTERNAL_WORKER_MARKER}
+    with dask_cluster(tmp_path_factory.mktemp("dask-cluster"), env) as address:
+        yield address
 
 
 def test_cluster_address_gives_the_local_cluster_file(

@@ -79,3 +79,39 @@ def sign_convention_figure(model: RobotModel) -> Figure:
     ax.set_ylabel("y [m]")
     fig.tight_layout()
     return fig
+
+
+PLANNED_STEP_CHANNELS = ("Q1", "Q2", "Q3", "Q4", "Q5", "CoM_x", "CoM_y", "PSW_x", "PSW_y",
+                         "CP_x")
+
+
+def planned_step_figure(model: RobotModel, steps: dict[str, dict[str, np.ndarray]],
+                        n_snapshots: int = 4) -> Figure:
+    """One panel per planned step (title → its 1 kHz channels ``PLANNED_STEP_CHANNELS``):
+    postures at ``n_snapshots`` evenly spaced samples (fainter = earlier), the CoM and
+    swing-foot paths, and the capture point ``CP_x`` on the ground at each snapshot (the
+    last one filled), the stance foot at the origin."""
+    fig = Figure(figsize=(5.0 * len(steps), 4.4))
+    axes = fig.subplots(1, len(steps), squeeze=False)
+    for ax, (title, channels) in zip(axes[0], steps.items(), strict=True):
+        n = len(channels["Q1"])
+        samples = np.unique(np.linspace(0, n - 1, n_snapshots).round().astype(int))
+        for i, sample in enumerate(samples):
+            alpha = 0.25 + 0.75 * (i + 1) / len(samples)
+            q = np.array([channels[f"Q{j}"][sample] for j in range(1, N_Q + 1)])
+            draw_posture(ax, model, q, alpha=alpha, linewidth=2.0)
+            last = i == len(samples) - 1
+            ax.plot(channels["CP_x"][sample], 0.0, "D", ms=6, color="tab:green", alpha=alpha,
+                    mfc="tab:green" if last else "none",
+                    label="capture point CP_x" if last else None)
+        ax.plot(channels["CoM_x"], channels["CoM_y"], ":", color="k", lw=1, label="CoM path")
+        ax.plot(channels["PSW_x"], channels["PSW_y"], "--", color=SWING_COLOR, lw=1,
+                label="swing foot path")
+        ax.axhline(0.0, color="0.3", lw=1)
+        ax.set_aspect("equal")
+        ax.set_title(f"{title}\n{n} samples at 1 kHz", fontsize=9)
+        ax.set_xlabel("x [m] (stance foot at 0)")
+        ax.set_ylabel("y [m]")
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig

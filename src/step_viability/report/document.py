@@ -1,0 +1,468 @@
+"""The Markdown report ``reports/report.md``: this project's dataset, Table 2, importance,
+Table 3, tuning, planned steps and solver time beside the paper's, with the paper's
+conclusions checked (``step_viability.report.findings``) and the figures it shows in
+``reports/figures/``.
+
+:func:`write_report` reads the result files of the train, importance, ablate and tune stages
+(``step_viability.report.results.Layout``), the dataset reports when present, and the step
+table for the stick figures; the text holds no run ids or times, so equal results give an
+equal report.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+
+from step_viability.modeling import METRIC_NAMES, PCA_ARM
+from step_viability.report import findings, paper
+from step_viability.report.figures import (
+    label_of,
+    roc_figure,
+    save_png,
+    series_importance_figure,
+    shap_summary_figure,
+    top_features_figure,
+    tuning_figure,
+)
+from step_viability.report.results import (
+    ID_COLUMN,
+    INITIAL,
+    LABEL_COLUMN,
+    Layout,
+    read_json,
+    read_optional_json,
+    write_json,
+)
+from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
+
+METRIC_LABELS = {"balanced_accuracy": "Balanced accuracy", "precision": "Precision",
+                 "recall": "Recall", "f1": "F1 score", "specificity": "Specificity",
+                 "npv": "NPV", "roc_auc": "ROC AUC", "average_precision": "Average precision"}
+FULL_ARM = "full"
+# Table 3's column order (MDI, Perm., ET, PCA), with this project's SHAP arm before PCA.
+ARM_ORDER = ("mdi", "permutation", "extra_trees", "shap", PCA_ARM)
+DATASET_REPORTS = ("conditions", "labels", "balance", "solver_time")
+
+
+@dataclass(frozen=True)
+class ReportInputs:
+    """Everything the report shows, read from the stages' files (:func:`load_inputs`)."""
+
+    profile: str
+    families: tuple[str, ...]
+    train: dict[str, dict[str, Any]]            # name → metrics file (families + initial)
+    rocs: dict[str, pd.DataFrame]                # name → OOF ROC points
+    importance: dict[str, Any]
+    shap: pd.DataFrame
+    ablation: dict[str, Any]
+    ablation_details: dict[str, Any]
+    ablation_roc: pd.DataFrame
+    tuning: dict[str, Any]
+    dataset: dict[str, Mapping[str, Any] | None]  # conditions, labels, balance, solver_time
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return (*self.families, INITIAL)
+
+    def metrics(self, name: str) -> dict[str, float]:
+        return self.train[name]["metrics"]
+
+
+def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> ReportInputs:
+    """Read the result files of every stage the report needs; the dataset reports are
+    optional (``None`` when absent)."""
+    names = (*families, INITIAL)
+    shap_tables = [pd.read_csv(layout.shap(f)).assign(family=f) for f in families]
+    return ReportInputs(
+        profile=profile,
+        families=tuple(families),
+        train={name: read_json(layout.metrics(name)) for name in names},
+        rocs={name: pd.read_csv(layout.roc(name)) for name in names},
+        importance=read_json(layout.importance),
+        shap=pd.concat(shap_tables, ignore_index=True),
+        ablation=read_json(layout.ablation_metrics),
+        ablation_details=read_json(layout.ablation_details),
+        ablation_roc=pd.read_csv(layout.ablation_roc),
+        tuning=read_json(layout.tuning),
+        dataset={name: read_optional_json(layout.dataset_dir / f"{name}.json")
+                 for name in DATASET_REPORTS},
+    )
+
+
+# --- formatting ----------------------------------------------------------------------------
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _num(value: float | None, digits: int = 4) -> str:
+    return "—" if value is None or (isinstance(value, float) and np.isnan(value)) \
+        else f"{value:.{digits}f}"
+
+
+def _signed(value: float) -> str:
+    return f"{value:+.4f}"
+
+
+def _percent(value: float | None) -> str:
+    return "—" if value is None else f"{100 * value:.1f}%"
+
+
+def _image(file_name: str, caption: str) -> str:
+    return f"![{caption}](figures/{file_name})\n\n*{caption}*"
+
+
+def _arm_order(arms: Sequence[str]) -> list[str]:
+    known = [arm for arm in ARM_ORDER if arm in arms]
+    return known + [arm for arm in arms if arm not in ARM_ORDER]
+
+
+def _verdict(comparison: Mapping[str, Any], subject: str, reference: str) -> str:
+    verb = "beats" if comparison["beats"] else "does **not** beat"
+    return (f"{subject} {verb} {reference}: ROC AUC {comparison['roc_auc']:.4f} vs "
+            f"{comparison['reference_roc_auc']:.4f} ({_signed(comparison['delta_roc_auc'])}), "
+            f"balanced accuracy {comparison['balanced_accuracy']:.4f} vs "
+            f"{comparison['reference_balanced_accuracy']:.4f} "
+            f"({_signed(comparison['delta_balanced_accuracy'])}); higher on "
+            f"{comparison['n_metrics_higher']} of {len(METRIC_NAMES)} metrics.")
+
+
+# --- sections ------------------------------------------------------------------------------
+
+
+def dataset_section(inputs: ReportInputs) -> str:
+    """Pool size, stable fraction, balance and coverage beside the paper's."""
+    conditions, labels, balance = (inputs.dataset[k] for k in ("conditions", "labels",
+                                                               "balance"))
+    rows = []
+    if conditions:
+        rows.append(["pool (conditions passing the filters)", f"{conditions['pool_size']:,}",
+                     f"{paper.PAPER_POOL_SIZE:,}",
+                     f"{conditions['pool_size'] / paper.PAPER_POOL_SIZE:.2f}× the paper's"])
+    if labels:
+        counts = labels["counts"]
+        rows.append(["conditions labelled by PSV", f"{labels['n_labelled']:,}",
+                     f"{paper.PAPER_POOL_SIZE:,} (the whole pool)",
+                     ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))])
+        rows.append(["stable fraction of the labelled", _percent(labels["stable_fraction"]),
+                     _percent(paper.PAPER_STABLE_FRACTION), "failed solves excluded"])
+    if balance:
+        short = " (short of the requested " \
+                f"{balance['n_per_class_requested']})" if balance["short_of_requested"] else ""
+        rows.append(["balanced steps per class", f"{balance['n_per_class']:,}{short}",
+                     f"{paper.PAPER_N_PER_CLASS:,}", f"{balance['n_steps']:,} steps"])
+        coverage = balance["coverage"]
+        covered = [v["grid_values_covered"] for v in coverage.values()
+                   if v.get("grid_values_covered") is not None]
+        rows.append(["coverage of the pool's grid values (mean over the state variables)",
+                     _percent(float(np.mean(covered)) if covered else None),
+                     "\"uniform coverage\"",
+                     f"max total-variation distance to the pool's marginals "
+                     f"{max(v['tv_distance'] for v in coverage.values()):.3f}"])
+    missing = [f"`reports/dataset/{k}.json`" for k in ("conditions", "labels", "balance")
+               if not inputs.dataset[k]]
+    text = ["## Dataset", ""]
+    if rows:
+        text += [_table(["quantity", "this project", "paper", "note"], rows), ""]
+    if missing:
+        text += [f"Not available: {', '.join(missing)} (the dataset stages did not run here).",
+                 ""]
+    summaries = [[name, train["data"]["n_rows"], train["data"]["n_stable"],
+                  train["data"]["n_features"],
+                  ", ".join(f"`{c}` (non-finite in {n})" for c, n in
+                            train["data"]["dropped_columns"].items()) or "none"]
+                 for name, train in inputs.train.items()]
+    text += ["Design matrices (a column non-finite in any row is dropped, rows never are):", "",
+             _table(["name", "steps", "stable", "features", "dropped columns"], summaries), ""]
+    return "\n".join(text)
+
+
+def table2_section(inputs: ReportInputs, comparisons: Mapping[str, Mapping[str, Any]]) -> str:
+    """Table 2 beside the paper's, the baseline verdicts (``comparisons``:
+    :func:`findings.families_vs_baseline`) and Figure 3."""
+    header = ["metric"] + [f"{name} {who}" for name in inputs.names for who in ("ours", "paper")]
+    rows = [[METRIC_LABELS[m]] + [cell for name in inputs.names for cell in
+                                   (_num(inputs.metrics(name)[m]),
+                                    _num(paper.TABLE2.get(name, {}).get(m)))]
+            for m in METRIC_NAMES]
+    verdicts = [f"- {_verdict(c, f'**{name}**', 'the initial-condition baseline')}"
+                for name, c in comparisons.items()]
+    n_beat = sum(c["beats"] for c in comparisons.values())
+    return "\n".join([
+        "## Classifiers (paper Table 2, Figure 3)", "",
+        "Random forest, stratified 5-fold CV, metrics on the pooled out-of-fold predictions "
+        "(stable = positive). Paper values from its Table 2.", "",
+        _table(header, rows), "",
+        f"**Does every family beat the baseline?** {n_beat} of {len(comparisons)} do "
+        "(paper: all three).", "", *verdicts, "",
+        _image("roc_families.png", "Out-of-fold ROC curves of the families and the "
+                                   "initial-condition baseline (paper Figure 3)"), "",
+    ])
+
+
+def importance_section(inputs: ReportInputs, dominant: Mapping[str, Any]) -> str:
+    """Per-series percentages per family and method, the dominant series, Figures 4–5 and the
+    SHAP summary."""
+    by_series = pd.DataFrame(inputs.importance["by_series"])
+    methods = inputs.importance["methods"]
+    text = ["## Feature importance (paper Figures 4–5)", "",
+            "Percent of each method's importance per series (the features of a series "
+            "summed); MDI and Extra Trees on the fold forests' training rows, permutation "
+            "(ROC AUC drop) and SHAP on held-out rows.", ""]
+    for family in inputs.families:
+        rows = by_series[by_series["family"] == family]
+        table = rows.pivot_table(index="series", columns="method", values="percent",
+                                 aggfunc="sum").reindex(columns=methods).fillna(0.0)
+        table = table.loc[table.mean(axis=1).sort_values(ascending=False, kind="stable").index]
+        text += [f"**{family}**", "",
+                 _table(["series", *map(label_of, methods), "mean"],
+                        [[s, *(f"{v:.1f}" for v in r), f"{r.mean():.1f}"]
+                         for s, r in table.iterrows()]), ""]
+    overall = dominant["overall"]
+    ranking = ", ".join(f"{e['series']} ({e['mean_percent']:.1f}%)" for e in overall[:4])
+    leaders = "; ".join(
+        f"{family}: " + ", ".join(
+            f"{label_of(m)} → {per_method[m]['series']} ({per_method[m]['percent']:.0f}%)"
+            for m in methods)
+        for family, per_method in ((f, dominant["leader_per_method"][f])
+                                   for f in inputs.families))
+    first = "matches" if dominant["first_matches_paper"] else "does **not** match"
+    both = "match" if dominant["top_two_match_paper"] else "do **not** match"
+    text += [
+        f"**Which series dominate?** Averaged over families and methods: {ranking}. "
+        f"The paper names {' then '.join(dominant['paper'])}: our first series {first} its "
+        f"first, and our first two {both} its two.", "",
+        f"Leading series per family and method: {leaders}.", "",
+        _image("importance_by_series.png", "Aggregated importance per series (paper Figure 4)"),
+        "", _image("importance_top_features.png",
+                   f"Top {inputs.importance['top_k']} features per family and method "
+                   "(paper Figure 5)"), "",
+        _image("shap_summary.png", "SHAP summary of held-out predictions (not in the paper)"),
+        "",
+    ]
+    return "\n".join(text)
+
+
+def _selected(arm: Mapping[str, Any]) -> str:
+    counts = Counter(feature for fold in arm["features"] for feature in fold)
+    n_folds = len(arm["features"])
+    return ", ".join(f"`{f}` ({n}/{n_folds})" for f, n in counts.most_common())
+
+
+def table3_section(inputs: ReportInputs,
+                   comparisons: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
+    """Table 3 beside the paper's per family, the top-k vs PCA verdicts (``comparisons``:
+    :func:`findings.top_k_vs_pca`) and Figure 6."""
+    families = inputs.ablation["families"]
+    k, selection = inputs.ablation["k"], inputs.ablation["selection"]
+    repeated = paper.repeated_table3_arms()
+    n_beat = sum(c["beats"] for arms in comparisons.values() for c in arms.values())
+    n_all = sum(len(arms) for arms in comparisons.values())
+    text = [
+        f"## Top-{k} and PCA-{k} classifiers (paper Table 3, Figure 6)", "",
+        f"Forests on the top-{k} features of each method and on {k} principal components "
+        f"(standardise → PCA → forest, fitted per training split), on the same folds. "
+        "The paper's columns are its top-5 and PCA-5 results. "
+        f"Selection: `{selection}`"
+        + (" — the ranking is recomputed inside each outer training fold, so no held-out "
+           "label chooses the features (the paper ranked once on all data, which is "
+           "optimistic)." if selection == "nested" else " — one ranking on all rows, as the "
+           "paper (optimistic)."), "",
+        f"**Note on the paper's Table 3.** Its {', '.join(label_of(a) for a in repeated)} "
+        "columns are identical, to four decimals, in all three families, while PCA differs: "
+        "three feature spaces giving the same eight numbers for three different selections "
+        "is most likely a transcription error (one family's columns repeated). The paper's "
+        "values are shown as printed; only one family's can be the real ones.", "",
+    ]
+    for family in inputs.families:
+        arms = families[family]
+        arm_names = _arm_order(list(arms))
+        header = ["metric", *(f"{label_of(a)} {w}" for a in arm_names for w in ("ours", "paper")),
+                  "all features ours"]
+        paper_arms = paper.TABLE3.get(family, {})
+        rows = [[METRIC_LABELS[m],
+                 *(c for a in arm_names for c in (_num(arms[a][m]),
+                                                   _num(paper_arms.get(a, {}).get(m)))),
+                 _num(inputs.metrics(family)[m])] for m in METRIC_NAMES]
+        details = inputs.ablation_details[family]
+        variance = np.mean(details["pca_explained_variance"])
+        text += [f"### {family}", "", _table(header, rows), "",
+                 f"PCA-{k} keeps {100 * variance:.1f}% of the standardised variance "
+                 "(mean over folds).", ""]
+        text += ["- " + _verdict(comparisons[family][arm], f"top-{k} by **{label_of(arm)}**",
+                                 f"PCA-{k}") for arm in arm_names if arm != PCA_ARM]
+        text += ["", "Features selected (folds choosing each):", ""]
+        text += [f"- {label_of(arm)}: {_selected(details['arms'][arm])}"
+                 for arm in arm_names if arm != PCA_ARM]
+        text += [""]
+    text += [f"**Do the top-{k} selections beat PCA-{k}?** {n_beat} of {n_all} "
+             "(family, method) pairs do (paper: all of its nine).", "",
+             _image("roc_ablation.png", f"Out-of-fold ROC curves of the top-{k} forests, PCA-{k} "
+                                        "and all features, per family (paper Figure 6)"), ""]
+    return "\n".join(text)
+
+
+def tuning_section(inputs: ReportInputs) -> str:
+    """The nested-CV tuning result against the untuned forest."""
+    tuning = inputs.tuning
+    if tuning["skipped"]:
+        return ("## Hyper-parameter tuning\n\nSkipped: `tuning.n_trials` is 0 "
+                "(set it to run Optuna inside nested CV).\n")
+    scoring = tuning["scoring"]
+    rows = []
+    for family in inputs.families:
+        result = tuning["families"][family]
+        untuned, nested = inputs.metrics(family)[scoring], result["nested"]["metrics"][scoring]
+        params = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                           for k, v in sorted(result["best_params"].items()))
+        rows.append([family, _num(untuned), _num(nested), _signed(nested - untuned),
+                     _num(result["best_inner_score"]), params])
+    return "\n".join([
+        "## Hyper-parameter tuning (not in the paper)", "",
+        f"Optuna TPE, {tuning['n_trials']} trials per study, inner {tuning['inner_splits']}-fold "
+        f"CV maximising {scoring}; the outer folds are the classifiers' folds, so the nested "
+        "score is an honest estimate of tuning-then-training (the best inner score is a "
+        "maximum over trials, hence optimistic).", "",
+        _table(["family", f"untuned {scoring}", f"nested tuned {scoring}", "difference",
+                "best inner (all rows)", "best parameters (all rows)"], rows), "",
+        _image("tuning_trials.png", "Optuna trials per study"), "",
+    ])
+
+
+def steps_section(steps: Mapping[str, Mapping[str, Any]]) -> str:
+    """The stick-figure picture of one stable and one unstable planned step."""
+    lines = [f"- {title}: condition {info['condition_id']}, PSV margin "
+             f"{_num(info['margin'], 4)} m, {info['n_samples']} samples"
+             for title, info in steps.items()]
+    return "\n".join([
+        "## Planned steps", "",
+        "The step of each class whose PSV margin is the median of its class (postures at "
+        "evenly spaced instants, fainter = earlier; diamonds: the capture point CP_x on the "
+        "ground, filled at touchdown).", "", *lines, "",
+        _image("planned_steps.png", "One stable and one unstable planned step"), "",
+    ])
+
+
+def solver_time_section(solver_time: Mapping[str, Any] | None, has_figure: bool) -> str:
+    """Solver wall-time quantiles of the labelling run, when available."""
+    if not solver_time or not solver_time.get("n"):
+        return ("## PSV solver time\n\nNot available (`reports/dataset/solver_time.json` "
+                "missing or empty).\n")
+    quantiles = [[q, f"{solver_time[f'{q}_s']:.3f}"] for q in ("q00", "q10", "q50", "q90",
+                                                                "q100")]
+    text = ["## PSV solver time", "",
+            f"{solver_time['n']:,} solved conditions, mean {solver_time['mean_s']:.3f} s, total "
+            f"{solver_time['total_s'] / 3600:.2f} CPU-h (wall time per condition, one "
+            "process each).", "", _table(["quantile", "seconds"], quantiles), ""]
+    if has_figure:
+        text += [_image("solver_time.png", "PSV solve time per condition"), ""]
+    return "\n".join(text)
+
+
+# --- figures and the whole report ----------------------------------------------------------
+
+
+def planned_steps(steps_path: Path) -> dict[str, dict[str, Any]]:
+    """Per class (``stable``/``unstable``), the step whose margin is closest to its class's
+    median (ties: lowest condition id): its id, margin, sample count and channels."""
+    index = pq.read_table(steps_path, columns=[ID_COLUMN, LABEL_COLUMN, "margin"]).to_pandas()
+    chosen = {}
+    for title, label in (("stable", 1), ("unstable", 0)):
+        rows = index[index[LABEL_COLUMN] == label].sort_values(ID_COLUMN)
+        if rows.empty:
+            continue
+        distance = (rows["margin"] - rows["margin"].median()).abs()
+        chosen[title] = rows.loc[distance.idxmin()]
+    ids = [int(row[ID_COLUMN]) for row in chosen.values()]
+    table = pq.read_table(steps_path, columns=[ID_COLUMN, *PLANNED_STEP_CHANNELS],
+                          filters=[(ID_COLUMN, "in", ids)])
+    channels = {int(i): row for i, row in zip(table[ID_COLUMN].to_pylist(), table.to_pylist(),
+                                              strict=True)}
+    return {title: {"condition_id": int(row[ID_COLUMN]), "margin": float(row["margin"]),
+                    "n_samples": len(channels[int(row[ID_COLUMN])]["Q1"]),
+                    "channels": {c: np.asarray(channels[int(row[ID_COLUMN])][c])
+                                 for c in PLANNED_STEP_CHANNELS}}
+            for title, row in chosen.items()}
+
+
+def draw_figures(inputs: ReportInputs, steps: Mapping[str, Mapping[str, Any]],
+                 robot: Any) -> dict[str, Any]:
+    """Every figure of the report, by file name."""
+    ablation_panels = {}
+    for family in inputs.families:
+        rows = inputs.ablation_roc[inputs.ablation_roc["family"] == family]
+        curves = dict(list(rows.groupby("arm", sort=False)))
+        ablation_panels[family] = {**{arm: curves[arm] for arm in _arm_order(list(curves))},
+                                   FULL_ARM: inputs.rocs[family]}
+    importance = inputs.importance
+    figures = {
+        "roc_families.png": roc_figure({"families and baseline": inputs.rocs},
+                                       "Out-of-fold ROC (paper Figure 3)"),
+        "roc_ablation.png": roc_figure(ablation_panels, "Top-k, PCA and all features "
+                                                        "(paper Figure 6)"),
+        "importance_by_series.png": series_importance_figure(
+            pd.DataFrame(importance["by_series"])),
+        "importance_top_features.png": top_features_figure(pd.DataFrame(importance["top"])),
+        "shap_summary.png": shap_summary_figure(inputs.shap),
+        "planned_steps.png": planned_step_figure(
+            robot, {f"{title} (condition {info['condition_id']})": info["channels"]
+                    for title, info in steps.items()}),
+    }
+    if not inputs.tuning["skipped"]:
+        trials = pd.DataFrame([{"family": family, **trial}
+                               for family, result in inputs.tuning["families"].items()
+                               for trial in result["trials"]])
+        figures["tuning_trials.png"] = tuning_figure(trials, inputs.tuning["scoring"])
+    return figures
+
+
+def write_report(layout: Layout, families: Sequence[str], profile: str,
+                 robot: Any) -> dict[str, Any]:
+    """Write ``reports/report.md``, its figures in ``reports/figures/`` and
+    ``reports/findings.json``; returns the findings (the three checked conclusions)."""
+    inputs = load_inputs(layout, families, profile)
+    steps = planned_steps(layout.steps)
+    figures_dir = layout.figures_dir
+    if figures_dir.exists():
+        shutil.rmtree(figures_dir)  # no figure of an earlier run survives
+    for file_name, figure in draw_figures(inputs, steps, robot).items():
+        save_png(figure, figures_dir / file_name)
+    solver_png = layout.dataset_dir / "solver_time.png"
+    if solver_png.is_file():
+        shutil.copyfile(solver_png, figures_dir / "solver_time.png")
+
+    dominant = findings.dominant_series(pd.DataFrame(inputs.importance["by_series"]))
+    result = {
+        "families_vs_baseline": findings.families_vs_baseline(
+            {name: inputs.metrics(name) for name in inputs.names}, INITIAL),
+        "top_k_vs_pca": findings.top_k_vs_pca(inputs.ablation["families"]),
+        "dominant_series": dominant,
+        "paper_table3_repeated_arms": list(paper.repeated_table3_arms()),
+    }
+    sections = [
+        "# Step viability: this project's results beside the paper's", "",
+        f"Profile `{inputs.profile}`. Generated by `dvc repro` (stage `report`) from the "
+        "result files under `reports/`; paper: Igual et al., *Time Series Classification "
+        "for Predicting Biped Robot Step Viability*, Sensors 2024, 24(22), 7107. MLflow run "
+        "ids of every stage: `reports/runs/*.json`.", "",
+        dataset_section(inputs), table2_section(inputs, result["families_vs_baseline"]),
+        importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
+        tuning_section(inputs), steps_section(steps),
+        solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
+    ]
+    layout.report.parent.mkdir(parents=True, exist_ok=True)
+    layout.report.write_text("\n".join(sections).rstrip() + "\n")
+    write_json(result, layout.findings)
+    return result

@@ -1,0 +1,246 @@
+"""The result files of the modeling stages (train, importance, ablate, tune) and how the
+report reads them back: one place for the paths (``dvc.yaml`` declares the same ones), the
+design matrices the classifiers see, and the table writers.
+
+Design matrices (:func:`load_design`):
+
+- a feature family ``<family>``: ``data/features/<family>.parquet`` (``condition_id``,
+  ``label``, ``<series>__<feature>`` columns);
+- the baseline ``initial``: the ten initial-state values ``S1_Q1`` … ``S1_dQ5`` of
+  ``data/steps.parquet``, each its own "series".
+
+**Non-finite values** (the feature stage writes NaN where a feature is undefined, see
+docs/features.md): a column holding NaN or ±inf in any row is dropped, for every row, and
+listed with its count of non-finite rows in the metrics file and the report. Rows are never
+dropped: the balanced table stays balanced and every model of a family sees the same steps.
+Imputation was rejected: PCA and the library's finiteness check refuse NaN, a per-fold
+imputer would make the fold estimators pipelines (the importance methods need the forests
+themselves), and an imputed value is a feature value no step ever had.
+
+Tables are written deterministically (sorted JSON keys, CSV in row order with
+round-tripping floats), so a rerun with the same inputs gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+
+from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.dataset.storage import write_json
+from step_viability.modeling import METRIC_NAMES, Evaluation
+
+INITIAL = "initial"
+ID_COLUMN = "condition_id"
+LABEL_COLUMN = "label"
+
+__all__ = [
+    "ID_COLUMN",
+    "INITIAL",
+    "LABEL_COLUMN",
+    "SKOPS_TRUSTED_TYPES",
+    "Design",
+    "Layout",
+    "evaluation_record",
+    "finite_design",
+    "load_design",
+    "load_model",
+    "read_json",
+    "read_optional_json",
+    "save_model",
+    "shap_table",
+    "write_csv",
+    "write_json",
+]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Every input and output path of the modeling and report stages, under ``root`` (the
+    workspace: the directory of ``dvc.yaml``)."""
+
+    root: Path = Path(".")
+
+    @property
+    def steps(self) -> Path:
+        return self.root / "data" / "steps.parquet"
+
+    def features(self, family: str) -> Path:
+        return self.root / "data" / "features" / f"{family}.parquet"
+
+    def oof(self, name: str) -> Path:
+        return self.root / "reports" / "oof" / f"{name}.csv"
+
+    def metrics(self, name: str) -> Path:
+        return self.root / "reports" / "metrics" / f"{name}.json"
+
+    def roc(self, name: str) -> Path:
+        return self.root / "reports" / "plots" / f"roc_{name}.csv"
+
+    def model(self, name: str) -> Path:
+        return self.root / "models" / f"{name}.skops"
+
+    @property
+    def importance_dir(self) -> Path:
+        return self.root / "reports" / "importance"
+
+    @property
+    def importance(self) -> Path:
+        return self.importance_dir / "importance.json"
+
+    def shap(self, family: str) -> Path:
+        return self.importance_dir / f"shap_{family}.csv"
+
+    @property
+    def ablation_metrics(self) -> Path:
+        return self.metrics("ablation")
+
+    @property
+    def ablation_dir(self) -> Path:
+        return self.root / "reports" / "ablation"
+
+    @property
+    def ablation_details(self) -> Path:
+        return self.ablation_dir / "details.json"
+
+    @property
+    def ablation_oof(self) -> Path:
+        return self.ablation_dir / "oof.csv"
+
+    @property
+    def ablation_roc(self) -> Path:
+        return self.ablation_dir / "roc.csv"
+
+    @property
+    def tuning(self) -> Path:
+        return self.root / "reports" / "tuning.json"
+
+    @property
+    def tuning_trials(self) -> Path:
+        return self.root / "reports" / "tuning_trials.csv"
+
+    @property
+    def dataset_dir(self) -> Path:
+        return self.root / "reports" / "dataset"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "reports" / "report.md"
+
+    @property
+    def figures_dir(self) -> Path:
+        return self.root / "reports" / "figures"
+
+    @property
+    def findings(self) -> Path:
+        return self.root / "reports" / "findings.json"
+
+    def run_record(self, stage: str) -> Path:
+        return self.root / "reports" / "runs" / f"{stage}.json"
+
+
+@dataclass(frozen=True)
+class Design:
+    """The classifier's inputs for one name (a family or ``initial``): ``X`` indexed by
+    ``condition_id``, ``y`` (1 = stable) aligned with it, and the columns dropped for
+    non-finite values (name → number of non-finite rows)."""
+
+    name: str
+    X: pd.DataFrame
+    y: pd.Series
+    dropped: dict[str, int]
+
+    def summary(self) -> dict[str, Any]:
+        """Rows, kept features, stable rows and the dropped columns, JSON-ready."""
+        return {"n_rows": len(self.X), "n_features": self.X.shape[1],
+                "n_stable": int(self.y.sum()), "dropped_columns": dict(self.dropped)}
+
+
+def finite_design(name: str, table: pd.DataFrame) -> Design:
+    """Split ``table`` (``condition_id``, ``label``, feature columns) into a :class:`Design`,
+    dropping every column that is non-finite in any row (module docstring); rows sorted by
+    ``condition_id``."""
+    table = table.sort_values(ID_COLUMN, kind="stable").set_index(ID_COLUMN)
+    features = table.drop(columns=LABEL_COLUMN).astype(float)
+    non_finite = (~np.isfinite(features.to_numpy())).sum(axis=0)
+    dropped = {c: int(n) for c, n in zip(features.columns, non_finite, strict=True) if n}
+    if len(dropped) == features.shape[1]:
+        raise ValueError(f"{name}: every feature column has non-finite values: {dropped}")
+    return Design(name, features.drop(columns=list(dropped)),
+                  table[LABEL_COLUMN].astype(int), dropped)
+
+
+def load_design(layout: Layout, name: str) -> Design:
+    """The design matrix of a family, or of ``initial`` (module docstring)."""
+    if name == INITIAL:
+        columns = [ID_COLUMN, LABEL_COLUMN, *INITIAL_STATE_COLUMNS]
+        table = pq.read_table(layout.steps, columns=columns).to_pandas()
+    else:
+        table = pq.read_table(layout.features(name)).to_pandas()
+    return finite_design(name, table)
+
+
+def evaluation_record(evaluation: Evaluation) -> dict[str, Any]:
+    """``{"metrics": {8 metrics}, "folds": {"fold_0": {8 metrics}, ...}}`` for a metrics
+    file (DVC reads the nested numbers)."""
+    folds = {
+        f"fold_{int(row['fold'])}": {name: float(row[name]) for name in METRIC_NAMES}
+        for _, row in evaluation.fold_metrics.iterrows()
+    }
+    return {"metrics": {name: float(evaluation.metrics[name]) for name in METRIC_NAMES},
+            "folds": folds}
+
+
+def write_csv(table: pd.DataFrame, path: Path) -> None:
+    """Write ``table`` without its index, floats round-tripping (``repr`` precision)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table.to_csv(path, index=False, lineterminator="\n")
+
+
+def read_json(path: Path) -> Any:
+    """The parsed JSON file at ``path``."""
+    return json.loads(path.read_text())
+
+
+def read_optional_json(path: Path) -> Mapping[str, Any] | None:
+    """The parsed JSON file at ``path``, or ``None`` when it does not exist."""
+    return read_json(path) if path.is_file() else None
+
+
+# skops refuses to load types it does not know are safe; a forest needs its tree class.
+SKOPS_TRUSTED_TYPES = ("sklearn.tree._tree.Tree",)
+
+
+def save_model(model: Any, path: Path) -> None:
+    """Save a fitted scikit-learn model with skops (no pickle)."""
+    import skops.io
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    skops.io.dump(model, path)
+
+
+def load_model(path: Path) -> Any:
+    """Load a model saved by :func:`save_model`, trusting only :data:`SKOPS_TRUSTED_TYPES`
+    beyond skops' defaults."""
+    import skops.io
+
+    return skops.io.load(path, trusted=list(SKOPS_TRUSTED_TYPES))
+
+
+def shap_table(shap_values: pd.DataFrame, X: pd.DataFrame) -> pd.DataFrame:
+    """Tidy SHAP values for a summary plot: one row per (explained step, feature) with
+    ``row_id``, ``feature``, ``shap`` (stable class) and the feature's ``value``."""
+    def tidy(wide: pd.DataFrame, value_name: str) -> pd.DataFrame:
+        return wide.rename_axis("row_id").reset_index().melt(
+            id_vars="row_id", var_name="feature", value_name=value_name)
+
+    return tidy(shap_values, "shap").merge(
+        tidy(X.loc[shap_values.index, shap_values.columns], "value"),
+        on=["row_id", "feature"], how="left", validate="one_to_one")

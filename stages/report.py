@@ -1,0 +1,53 @@
+"""Stage report: reports/report.md, this project's results beside the paper's.
+
+    python stages/report.py
+
+Reads the train, importance, ablate and tune results, reports/dataset/*.json when present and
+data/steps.parquet (two planned steps for the stick figure); writes reports/report.md, its
+figures in reports/figures/ and reports/findings.json (the paper's three conclusions, checked:
+families vs the initial baseline, top-k vs PCA-k, the dominant series). MLflow: run ``report``
+with the findings as metrics and the report and figures as artifacts.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+import mlflow
+
+from step_viability.config import load_stage_params
+from step_viability.report.document import write_report
+from step_viability.report.results import Layout
+from step_viability.robot.model import build_model
+from step_viability.tracking import log_metrics, stage_run
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+    layout = Layout(args.root)
+
+    families = list(params.features.families)
+    with stage_run("report", params={"profile": params.profile, "families": families},
+                   record_path=layout.run_record("report")):
+        found = write_report(layout, families, params.profile, build_model())
+        log_metrics({
+            "families_beating_baseline": sum(c["beats"] for c in
+                                             found["families_vs_baseline"].values()),
+            "top_k_beating_pca": sum(c["beats"] for arms in found["top_k_vs_pca"].values()
+                                     for c in arms.values()),
+            "dominant_series_match_paper": found["dominant_series"]["top_two_match_paper"],
+        })
+        mlflow.log_artifact(str(layout.report))
+        mlflow.log_artifact(str(layout.findings))
+        mlflow.log_artifacts(str(layout.figures_dir), artifact_path="figures")
+    print(f"report: {layout.report}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""Stage train@<name>: a random forest on one feature family, or on the initial state.
+
+    python stages/train.py --name statistical     # data/features/statistical.parquet
+    python stages/train.py --name initial         # the 10 S1_* values of data/steps.parquet
+
+Stratified K-fold CV (``cv``) of ``make_forest(model)``; writes the out-of-fold
+predictions reports/oof/<name>.csv, the 8 metrics pooled and per fold
+reports/metrics/<name>.json (plus the data summary and the columns dropped for non-finite
+values), the ROC points reports/plots/roc_<name>.csv and the forest refitted on every row,
+models/<name>.skops. MLflow: run ``train@<name>`` with the 8 metrics, one child per fold with
+the same names, the files as artifacts.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+import mlflow
+
+from step_viability.config import load_stage_params
+from step_viability.modeling import assign_folds, cross_validate, evaluate, make_forest
+from step_viability.report.figures import roc_figure
+from step_viability.report.results import (
+    Layout,
+    evaluation_record,
+    load_design,
+    save_model,
+    write_csv,
+    write_json,
+)
+from step_viability.tracking import child_run, log_figure_artifact, log_metrics, stage_run
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--name", required=True, help="'initial' or a key of features.families")
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
+    parser.add_argument("--n-jobs", type=int, default=1, help="forest threads")
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+    layout, name = Layout(args.root), args.name
+    if name != "initial" and name not in params.features.families:
+        parser.error(f"--name {name!r}: not 'initial' nor one of {list(params.features.families)}")
+
+    modeling = params.modeling
+    design = load_design(layout, name)
+    stage = f"train@{name}"
+    tracked = {"name": name, "model": modeling.model, "cv": modeling.cv,
+               "metrics": modeling.metrics}
+    with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
+        folds = assign_folds(design.y, modeling.cv)
+        cv_result = cross_validate(design.X, design.y, make_forest(modeling.model, args.n_jobs),
+                                   folds)
+        evaluation = evaluate(cv_result.oof, modeling.metrics.threshold)
+        model = make_forest(modeling.model, args.n_jobs).fit(design.X, design.y)
+
+        write_csv(cv_result.oof, layout.oof(name))
+        write_csv(evaluation.roc, layout.roc(name))
+        record = {"name": name, **evaluation_record(evaluation), "data": design.summary()}
+        write_json(record, layout.metrics(name))
+        save_model(model, layout.model(name))
+
+        mlflow.log_params({"n_rows": len(design.X), "n_features": design.X.shape[1]})
+        log_metrics(evaluation.metrics)
+        for fold, fold_metrics in record["folds"].items():
+            with child_run(f"{name}/{fold}", params={"name": name, "fold": fold}):
+                log_metrics(fold_metrics)
+        for path in (layout.metrics(name), layout.oof(name), layout.model(name)):
+            mlflow.log_artifact(str(path))
+        log_figure_artifact(roc_figure({name: {name: evaluation.roc}}, "Out-of-fold ROC"),
+                            f"roc_{name}.png")
+    summary = ", ".join(f"{k} {v:.4f}" for k, v in evaluation.metrics.items())
+    print(f"{stage}: {len(design.X)} rows, {design.X.shape[1]} features "
+          f"({len(design.dropped)} dropped); {summary}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,475 @@
+"""The modeling stages end to end — train@<name>, importance, ablate, tune, report — on a
+tiny synthetic workspace: step table and feature tables shaped like the real ones, small
+forests, MLflow in a SQLite store of the workspace. Checks the declared DVC outputs, the 8
+metrics everywhere, the metrics against scikit-learn on the stored out-of-fold predictions,
+the MLflow run tree, the report and its figures, and reruns giving identical bytes."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import yaml
+from mlflow import MlflowClient
+from sklearn.metrics import (
+    average_precision_score,
+    balanced_accuracy_score,
+    confusion_matrix,
+    f1_score,
+    precision_score,
+    recall_score,
+    roc_auc_score,
+)
+
+from conftest import VENV_BIN, make_workspace, stage_environment
+from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
+from step_viability.report import document, findings, paper
+from step_viability.report.results import Layout, load_model, write_json
+from step_viability.report.stick import PLANNED_STEP_CHANNELS
+from step_viability.tracking import RunRecord, tracking_uri
+
+REPO = Path(__file__).resolve().parents[1]
+FAMILIES = ("statistical", "temporal", "advanced")
+NAMES = (*FAMILIES, "initial")
+SERIES = ("Q3", "CoM_y", "PSW_x", "PSW_y")
+N_PER_CLASS = 30
+NAN_COLUMN = "PSW_y__f2"          # one NaN: the column must go, the rows must stay
+ARMS = (*IMPORTANCE_METHODS, "pca")
+N_TRIALS, N_SPLITS = 2, 5
+MODELING_OVERRIDES = {
+    "model": {"n_estimators": 12},
+    "importance": {"permutation_repeats": 2, "shap_sample_size": 20, "top_k": 5},
+    "ablation": {"k": 3},
+    "tuning": {"n_trials": N_TRIALS, "inner_splits": 2,
+               "search_space": {"n_estimators": [5, 15], "max_depth": [2, 8]}},
+}
+
+
+def load_stage(name: str) -> ModuleType:
+    """``stages/<name>.py`` as a module (the stages are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"stage_{name}", REPO / "stages" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_params(workspace: Path, overrides: dict[str, Any]) -> Path:
+    """The repository's params.yaml with ``overrides`` replacing whole sections."""
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    for section, values in overrides.items():
+        params[section] = {**params.get(section, {}), **values}
+    path = workspace / "params.yaml"
+    path.write_text(yaml.safe_dump(params, sort_keys=False))
+    return path
+
+
+def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> Layout:
+    """A workspace (a dvc.yaml stub unless present, params.yaml) with data/steps.parquet and
+    the three feature tables: 30 stable and 30 unstable steps whose label depends mostly on
+    the trunk (Q3) and then the swing foot (PSW_x)."""
+    root.mkdir(parents=True, exist_ok=True)
+    if not (root / "dvc.yaml").exists():
+        (root / "dvc.yaml").write_text("stages: {}\n")
+    write_params(root, overrides)
+    layout = Layout(root)
+    rng = np.random.default_rng(7)
+    n = 2 * N_PER_CLASS
+    condition_id = np.sort(rng.choice(10_000, n, replace=False)).astype(np.int64)
+    label = np.repeat([0, 1], N_PER_CLASS)[rng.permutation(n)].astype(np.int8)
+    lean = np.where(label == 1, -1.0, 1.0) + rng.normal(0, 0.8, n)
+    reach = np.where(label == 1, 1.0, -1.0) + rng.normal(0, 1.5, n)
+
+    steps = {"condition_id": condition_id, "label": label,
+             "margin": np.where(label == 1, -1, 1) * rng.uniform(0.001, 0.05, n)}
+    steps |= {c: rng.normal(0, 0.3, n) + (0.2 * lean if c == "S1_Q3" else 0)
+              for c in INITIAL_STATE_COLUMNS}
+    lengths = rng.integers(150, 300, n)
+    channels: dict[str, list[np.ndarray]] = {c: [] for c in PLANNED_STEP_CHANNELS}
+    for i, length in enumerate(lengths):
+        t = np.linspace(0, 1, length)
+        q = {"Q1": 0.25 - 0.5 * t, "Q2": 0.1 - 0.3 * t, "Q3": -0.1 * lean[i] * t,
+             "Q4": -0.2 + 0.5 * t, "Q5": -0.4 + 0.6 * t}
+        for name, values in q.items():
+            channels[name].append(values)
+        channels["CoM_x"].append(-0.1 + 0.2 * t)
+        channels["CoM_y"].append(0.55 - 0.02 * (t - 0.5) ** 2)
+        channels["PSW_x"].append(-0.15 + (0.3 + 0.03 * reach[i]) * t)
+        channels["PSW_y"].append(0.04 * np.sin(np.pi * t))
+        channels["CP_x"].append(-0.05 + (0.25 + 0.05 * lean[i]) * t)
+    table = pa.table({**steps, **{c: pa.array(v, pa.list_(pa.float64()))
+                                  for c, v in channels.items()}})
+    layout.steps.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, layout.steps)
+
+    weights = {"Q3": lean, "PSW_x": reach, "CoM_y": rng.normal(size=n), "PSW_y": rng.normal(size=n)}
+    for f, family in enumerate(FAMILIES):
+        columns = {"condition_id": condition_id, "label": label}
+        for series in SERIES:
+            for j in range(3):
+                columns[f"{series}__f{j}"] = (weights[series] * (1 + 0.3 * j)
+                                              + rng.normal(0, 0.5 + 0.2 * f, n))
+        columns[NAN_COLUMN] = columns[NAN_COLUMN].copy()
+        columns[NAN_COLUMN][3] = np.nan
+        path = layout.features(family)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(columns), path)
+    return layout
+
+
+def run_stages(layout: Layout, stages: dict[str, list[list[str]]]) -> None:
+    for name, argvs in stages.items():
+        module = load_stage(name)
+        for argv in argvs:
+            module.main([*argv, "--root", str(layout.root),
+                         "--params", str(layout.root / "params.yaml")])
+
+
+ALL_STAGES = {"train": [["--name", name] for name in NAMES], "importance": [[]], "ablate": [[]],
+              "tune": [[]], "report": [[]]}
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
+    """The workspace after every modeling stage ran once, in process, from its directory
+    (so the MLflow store is the workspace's ``mlflow.db``)."""
+    root = tmp_path_factory.mktemp("pipeline") / "ws"
+    layout = synthetic_workspace(root, MODELING_OVERRIDES)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(root)
+        for key in [k for k in os.environ if k.startswith(("MLFLOW_", "DVC_"))]:
+            patch.delenv(key)
+        run_stages(layout, ALL_STAGES)
+        yield layout
+
+
+# --- outputs -------------------------------------------------------------------------------
+
+
+def declared_outputs() -> dict[str, list[str]]:
+    """Per stage of this issue, the paths dvc.yaml declares as outs, metrics and plots
+    (``train`` expanded over its foreach keys)."""
+    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+
+    def paths(body: dict[str, Any], key: str = "") -> list[str]:
+        entries = [e for kind in ("outs", "metrics", "plots") for e in body.get(kind, [])]
+        names = [next(iter(e)) if isinstance(e, dict) else e for e in entries]
+        return [name.replace("${key}", key) for name in names]
+
+    declared = {f"train@{key}": paths(stages["train"]["do"], key)
+                for key in stages["train"]["foreach"]}
+    declared |= {name: paths(stages[name]) for name in ("importance", "ablate", "tune", "report")}
+    return declared
+
+
+def test_dvc_yaml_trains_every_family_and_the_baseline() -> None:
+    assert set(yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["train"]["foreach"]) \
+        == set(NAMES)
+
+
+def test_every_declared_output_exists(workspace: Layout) -> None:
+    declared = declared_outputs()
+    missing = [p for paths in declared.values() for p in paths
+               if not (workspace.root / p).exists()]
+    assert not missing
+    for stage in declared:
+        record = RunRecord.read(workspace.run_record(stage))
+        assert record.stage == stage
+
+
+def test_metrics_files_hold_the_8_metrics_for_every_model(workspace: Layout) -> None:
+    for name in NAMES:
+        record = json.loads(workspace.metrics(name).read_text())
+        assert set(record["metrics"]) == set(METRIC_NAMES)
+        assert all(math.isfinite(v) for v in record["metrics"].values())
+        assert set(record["folds"]) == {f"fold_{k}" for k in range(N_SPLITS)}
+        assert all(set(fold) == set(METRIC_NAMES) for fold in record["folds"].values())
+    ablation = json.loads(workspace.ablation_metrics.read_text())
+    assert set(ablation["families"]) == set(FAMILIES)
+    for arms in ablation["families"].values():
+        assert set(arms) == set(ARMS)
+        assert all(set(m) == set(METRIC_NAMES) and all(math.isfinite(v) for v in m.values())
+                   for m in arms.values())
+    tuning = json.loads(workspace.tuning.read_text())
+    assert not tuning["skipped"]
+    for result in tuning["families"].values():
+        assert set(result["nested"]["metrics"]) == set(METRIC_NAMES)
+        assert len(result["trials"]) == (N_SPLITS + 1) * N_TRIALS
+
+
+def sklearn_metrics(y_true: np.ndarray, p_stable: np.ndarray) -> dict[str, float]:
+    """The 8 metrics by scikit-learn's functions (predicted stable iff p_stable > 0.5)."""
+    y_pred = (p_stable > 0.5).astype(int)
+    tn, fp, fn, tp = confusion_matrix(y_true, y_pred, labels=[0, 1]).ravel()
+    return {
+        "balanced_accuracy": balanced_accuracy_score(y_true, y_pred),
+        "precision": precision_score(y_true, y_pred, zero_division=0),
+        "recall": recall_score(y_true, y_pred, zero_division=0),
+        "f1": f1_score(y_true, y_pred, zero_division=0),
+        "specificity": tn / (tn + fp),
+        "npv": tn / (tn + fn) if tn + fn else 0.0,
+        "roc_auc": roc_auc_score(y_true, p_stable),
+        "average_precision": average_precision_score(y_true, p_stable),
+    }
+
+
+def assert_metrics_match(stored: dict[str, float], oof: pd.DataFrame) -> None:
+    expected = sklearn_metrics(oof["y_true"].to_numpy(), oof["p_stable"].to_numpy())
+    for name in METRIC_NAMES:
+        assert stored[name] == pytest.approx(expected[name], abs=1e-12), name
+
+
+def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: Layout) -> None:
+    for name in NAMES:
+        oof = pd.read_csv(workspace.oof(name))
+        record = json.loads(workspace.metrics(name).read_text())
+        assert len(oof) == 2 * N_PER_CLASS and oof["row_id"].is_unique
+        assert_metrics_match(record["metrics"], oof)
+        for fold, rows in oof.groupby("fold"):
+            assert_metrics_match(record["folds"][f"fold_{fold}"], rows)
+        roc = pd.read_csv(workspace.roc(name))
+        assert np.trapezoid(roc["tpr"], roc["fpr"]) == pytest.approx(record["metrics"]["roc_auc"])
+    ablation = json.loads(workspace.ablation_metrics.read_text())["families"]
+    for (family, arm), rows in pd.read_csv(workspace.ablation_oof).groupby(["family", "arm"]):
+        assert_metrics_match(ablation[family][arm], rows)
+
+
+def test_non_finite_column_is_dropped_and_no_row_is(workspace: Layout) -> None:
+    for family in FAMILIES:
+        data = json.loads(workspace.metrics(family).read_text())["data"]
+        assert data["dropped_columns"] == {NAN_COLUMN: 1}
+        assert data["n_rows"] == 2 * N_PER_CLASS and data["n_features"] == 11
+    assert json.loads(workspace.metrics("initial").read_text())["data"]["n_features"] == 10
+
+
+def test_saved_forest_reproduces_its_training_predictions(workspace: Layout) -> None:
+    model = load_model(workspace.model("initial"))
+    table = pq.read_table(workspace.steps, columns=["condition_id", *INITIAL_STATE_COLUMNS])
+    X = table.to_pandas().sort_values("condition_id").set_index("condition_id")
+    assert list(model.feature_names_in_) == list(INITIAL_STATE_COLUMNS)
+    assert model.predict_proba(X).shape == (2 * N_PER_CLASS, 2)
+
+
+# --- MLflow --------------------------------------------------------------------------------
+
+
+def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
+        workspace: Layout) -> None:
+    client = MlflowClient(tracking_uri(workspace.root))
+    experiment = client.get_experiment_by_name("step-viability")
+    runs = client.search_runs([experiment.experiment_id], max_results=5000)
+    by_kind: dict[str, list] = {}
+    for run in runs:
+        by_kind.setdefault(run.data.tags.get("run_kind"), []).append(run)
+    assert len(by_kind["pipeline"]) == 1
+    parent = by_kind["pipeline"][0].info.run_id
+    stages = {run.data.tags["stage"]: run for run in by_kind["stage"]}
+    assert set(stages) == set(declared_outputs())
+    assert all(run.data.tags["mlflow.parentRunId"] == parent for run in stages.values())
+    for stage, run in stages.items():
+        assert RunRecord.read(workspace.run_record(stage)).run_id == run.info.run_id
+        assert run.info.status == "FINISHED"
+
+    children: dict[str, list] = {}
+    for run in by_kind["child"]:
+        children.setdefault(run.data.tags["mlflow.parentRunId"], []).append(run)
+
+    def with_8_metrics(run) -> bool:
+        return set(METRIC_NAMES) <= set(run.data.metrics)
+
+    model_runs = [stages[f"train@{name}"] for name in NAMES]
+    model_runs += [c for name in NAMES for c in children[stages[f"train@{name}"].info.run_id]]
+    model_runs += children[stages["ablate"].info.run_id]
+    model_runs += children[stages["importance"].info.run_id]
+    tune_children = children[stages["tune"].info.run_id]
+    model_runs += tune_children
+    assert len(children[stages["ablate"].info.run_id]) == len(FAMILIES) * len(ARMS)
+    assert all(with_8_metrics(run) for run in model_runs)
+    train_stage = stages["train@statistical"]
+    assert {train_stage.data.metrics[m] for m in METRIC_NAMES} == set(
+        json.loads(workspace.metrics("statistical").read_text())["metrics"].values())
+    for family_run in tune_children:
+        trials = children[family_run.info.run_id]
+        assert len(trials) == (N_SPLITS + 1) * N_TRIALS
+        assert all("inner_score" in t.data.metrics and "n_estimators" in t.data.params
+                   for t in trials)
+    artifacts = {a.path for a in client.list_artifacts(stages["report"].info.run_id, "figures")}
+    assert "figures/roc_families.png" in artifacts
+
+
+# --- report --------------------------------------------------------------------------------
+
+EXPECTED_FIGURES = {"roc_families.png", "roc_ablation.png", "importance_by_series.png",
+                    "importance_top_features.png", "shap_summary.png", "planned_steps.png",
+                    "tuning_trials.png"}
+
+
+def test_report_and_every_figure_exist(workspace: Layout) -> None:
+    text = workspace.report.read_text()
+    linked = set(re.findall(r"\]\(figures/([\w.-]+)\)", text))
+    assert linked == EXPECTED_FIGURES
+    for name in linked:
+        assert (workspace.figures_dir / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for name in ("importance/by_series.png", "importance/top_features.png",
+                 "importance/shap_summary.png"):
+        assert (workspace.root / "reports" / name).is_file()
+    assert "transcription error" in text
+    assert "Not available" in text  # no dataset reports in this workspace
+    for heading in ("## Dataset", "## Classifiers (paper Table 2", "## Feature importance",
+                    "## Top-3 and PCA-3", "## Hyper-parameter tuning", "## Planned steps",
+                    "## PSV solver time"):
+        assert heading in text
+
+
+def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layout) -> None:
+    text = workspace.report.read_text()
+    baseline = json.loads(workspace.metrics("initial").read_text())["metrics"]
+    for family in FAMILIES:
+        ours = json.loads(workspace.metrics(family).read_text())["metrics"]
+        beats = all(ours[m] > baseline[m] for m in ("roc_auc", "balanced_accuracy"))
+        verb = "beats" if beats else "does **not** beat"
+        assert (f"**{family}** {verb} the initial-condition baseline: ROC AUC "
+                f"{ours['roc_auc']:.4f} vs {baseline['roc_auc']:.4f}") in text
+    ablation = json.loads(workspace.ablation_metrics.read_text())["families"]
+    n_beat = sum(all(arms[a][m] > arms["pca"][m] for m in ("roc_auc", "balanced_accuracy"))
+                 for arms in ablation.values() for a in arms if a != "pca")
+    assert f"{n_beat} of {len(FAMILIES) * len(IMPORTANCE_METHODS)} (family, method)" in text
+    found = json.loads(workspace.findings.read_text())
+    importance = pd.DataFrame(json.loads(workspace.importance.read_text())["by_series"])
+    mean = importance.groupby("series")["percent"].sum() / importance.groupby(
+        ["family", "method"]).ngroups
+    assert found["dominant_series"]["overall"][0]["series"] == mean.idxmax()
+    assert mean.idxmax() == "Q3"  # the synthetic label is driven by Q3 first
+
+
+def digest(paths: list[Path]) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
+
+
+def test_rerun_gives_identical_bytes(workspace: Layout) -> None:
+    outputs = [workspace.oof("initial"), workspace.metrics("initial"), workspace.roc("initial"),
+               workspace.report, workspace.findings, *sorted(workspace.figures_dir.iterdir())]
+    before = digest(outputs)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(workspace.root)
+        run_stages(workspace, {"train": [["--name", "initial"]], "report": [[]]})
+    assert digest(outputs) == before
+
+
+def test_tune_with_zero_trials_writes_a_skip_record(tmp_path: Path) -> None:
+    layout = synthetic_workspace(tmp_path / "ws", {**MODELING_OVERRIDES,
+                                                  "tuning": {"n_trials": 0}})
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(layout.root)
+        run_stages(layout, {"tune": [[]]})
+    record = json.loads(layout.tuning.read_text())
+    assert record["skipped"] is True and record["n_trials"] == 0
+
+
+# --- findings and paper data ---------------------------------------------------------------
+
+
+def test_compare_needs_both_headline_metrics_higher() -> None:
+    reference = dict.fromkeys(METRIC_NAMES, 0.8)
+    better_auc_only = {**reference, "roc_auc": 0.9, "balanced_accuracy": 0.79}
+    verdict = findings.compare(better_auc_only, reference)
+    assert not verdict["beats"] and verdict["n_metrics_higher"] == 1
+    assert verdict["delta_roc_auc"] == pytest.approx(0.1)
+    assert findings.compare({**reference, "roc_auc": 0.9, "balanced_accuracy": 0.81},
+                            reference)["beats"]
+
+
+def test_dominant_series_averages_over_families_and_methods() -> None:
+    rows = [("a", "mdi", "Q3", 60.0), ("a", "mdi", "PSW_x", 40.0),
+            ("a", "shap", "Q3", 20.0), ("a", "shap", "PSW_x", 80.0),
+            ("b", "mdi", "Q3", 70.0), ("b", "mdi", "PSW_x", 30.0)]
+    frame = pd.DataFrame(rows, columns=["family", "method", "series", "percent"])
+    result = findings.dominant_series(frame)
+    assert [e["series"] for e in result["overall"]] == ["Q3", "PSW_x"]
+    assert result["overall"][0]["mean_percent"] == pytest.approx(50.0)
+    assert result["leader_per_method"]["a"]["shap"]["series"] == "PSW_x"
+    assert result["per_family"]["a"][0] == {"series": "PSW_x", "mean_percent": 60.0}
+    assert result["top_two_match_paper"] and result["first_matches_paper"]
+
+
+def test_paper_tables_as_printed() -> None:
+    assert paper.TABLE2["statistical"]["roc_auc"] == 0.9526
+    assert paper.TABLE2["initial"]["specificity"] == 0.6800
+    assert paper.TABLE3["temporal"]["pca"]["roc_auc"] == 0.8707
+    assert all(list(column) == list(METRIC_NAMES) for column in paper.TABLE2.values())
+    assert paper.repeated_table3_arms() == ("mdi", "permutation", "extra_trees")
+    assert (paper.PAPER_POOL_SIZE, paper.PAPER_STABLE_FRACTION) == (74_618, 0.444)
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
+        workspace: Layout) -> None:
+    inputs = document.load_inputs(workspace, FAMILIES, "quick")
+    coverage = {"S1_Q1": {"grid_values_covered": 0.5, "tv_distance": 0.1},
+                "S1_Q2": {"grid_values_covered": 1.0, "tv_distance": 0.3},
+                "S1_capture_ratio": {"grid_values_covered": None, "tv_distance": 0.2}}
+    dataset = {
+        "conditions": {"pool_size": 91_502},
+        "labels": {"n_labelled": 800, "counts": {"stable": 300, "unstable": 480, "failed": 20},
+                   "stable_fraction": 300 / 780},
+        "balance": {"n_per_class": 250, "n_per_class_requested": 250, "n_steps": 500,
+                    "short_of_requested": False, "coverage": coverage},
+        "solver_time": {"n": 780, "mean_s": 0.8, "total_s": 624.0, "q00_s": 0.2,
+                        "q10_s": 0.3, "q50_s": 0.7, "q90_s": 1.4, "q100_s": 5.0},
+    }
+    text = document.dataset_section(replace(inputs, dataset=dataset))
+    assert "| pool (conditions passing the filters) | 91,502 | 74,618 | 1.23× the paper's |" \
+        in text
+    assert "| stable fraction of the labelled | 38.5% | 44.4% |" in text
+    assert "| balanced steps per class | 250 | 4,000 | 500 steps |" in text
+    assert "| 75.0% |" in text and "0.300" in text and "Not available" not in text
+    timing = document.solver_time_section(dataset["solver_time"], has_figure=True)
+    assert "| q50 | 0.700 |" in timing and "figures/solver_time.png" in timing
+
+
+@pytest.mark.slow
+def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> None:
+    """``dvc repro`` of this issue's stages (the dataset and feature stages dropped from
+    dvc.yaml, their outputs written synthetically): every stage runs and a second repro has
+    nothing to do."""
+    root = make_workspace(tmp_path / "repo", yaml.safe_load((REPO / "params.yaml").read_text()))
+    pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
+    mine = ("train", "importance", "ablate", "tune", "report")
+    pipeline["stages"] = {name: pipeline["stages"][name] for name in mine}
+    (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
+    layout = synthetic_workspace(root, MODELING_OVERRIDES)
+    (layout.dataset_dir).mkdir(parents=True)
+    write_json({"pool_size": 91_502}, layout.dataset_dir / "conditions.json")
+    environment = stage_environment(PYTHONPATH=str(REPO / "src"))
+    dvc = [str(VENV_BIN / "dvc")]
+    if not (root / ".dvc").is_dir():
+        subprocess.run([*dvc, "init", "-q"], cwd=root, check=True, env=environment)
+    first = subprocess.run([*dvc, "repro"], cwd=root, env=environment, capture_output=True,
+                           text=True)
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert "| pool (conditions passing the filters) | 91,502 |" in layout.report.read_text()
+    second = subprocess.run([*dvc, "repro"], cwd=root, env=environment, capture_output=True,
+                            text=True, check=True)
+    assert "Running stage" not in second.stdout
+    metrics = subprocess.run([*dvc, "metrics", "show", "--json"], cwd=root, env=environment,
+                             capture_output=True, text=True, check=True)
+    assert "roc_auc" in metrics.stdout
