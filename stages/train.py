@@ -8,7 +8,8 @@ predictions reports/oof/<name>.csv, the 8 metrics pooled and per fold
 reports/metrics/<name>.json (plus the data summary and the columns dropped for non-finite
 values), the ROC points reports/plots/roc_<name>.csv and the forest refitted on every row,
 models/<name>.skops. MLflow: run ``train@<name>`` with the 8 metrics, one child per fold with
-the same names, the files as artifacts.
+the same names, the files as artifacts and the forest as an MLflow model (skops, with its
+signature and an input example).
 """
 
 from __future__ import annotations
@@ -18,11 +19,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import mlflow
+from mlflow.models import infer_signature
 
 from step_viability.config import load_stage_params
 from step_viability.modeling import assign_folds, cross_validate, evaluate, make_forest
 from step_viability.report.figures import roc_figure
 from step_viability.report.results import (
+    SKOPS_TRUSTED_TYPES,
     Layout,
     evaluation_record,
     load_design,
@@ -68,8 +71,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         for fold, fold_metrics in record["folds"].items():
             with child_run(f"{name}/{fold}", params={"name": name, "fold": fold}):
                 log_metrics(fold_metrics)
-        for path in (layout.metrics(name), layout.oof(name), layout.model(name)):
+        for path in (layout.metrics(name), layout.oof(name)):
             mlflow.log_artifact(str(path))
+        mlflow.sklearn.log_model(
+            model, name="model", signature=infer_signature(design.X, model.predict(design.X)),
+            input_example=design.X.head(2), serialization_format="skops",
+            skops_trusted_types=list(SKOPS_TRUSTED_TYPES))
         log_figure_artifact(roc_figure({name: {name: evaluation.roc}}, "Out-of-fold ROC"),
                             f"roc_{name}.png")
     summary = ", ".join(f"{k} {v:.4f}" for k, v in evaluation.metrics.items())
