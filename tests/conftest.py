@@ -27,6 +27,7 @@ TINY_OVERRIDES: dict[str, Any] = {
     "dataset": {"grid": {"max_speed": 6.0}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},
     "profiles": {"tiny": {"n_label": 6, "n_per_class": 2}},
+    "cv": {"n_splits": 2},
     "profile": "tiny",
 }
 
@@ -50,11 +51,14 @@ def tiny_params(overrides: dict[str, Any] | None = None) -> dict[str, Any]:
 
 def make_workspace(directory: Path, params: dict[str, Any]) -> Path:
     """A git repository holding the working tree of this repository (tracked and untracked,
-    not ignored files) with ``params`` as params.yaml, committed."""
+    not ignored files) with ``params`` as params.yaml, committed; without the results of
+    this repository's own runs (``dvc.lock``, ``reports/``), so the pipeline starts afresh."""
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"],
                            cwd=REPO_ROOT, check=True, capture_output=True).stdout
     for name in filter(None, files.decode().split("\0")):
         source = REPO_ROOT / name
+        if name == "dvc.lock" or name.startswith("reports/"):
+            continue
         if source.is_file():
             (directory / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(source, directory / name)

@@ -45,11 +45,23 @@ def test_the_repository_params_load_with_quick_as_default() -> None:
         ({"compute": {"retries": -1}}, "compute.retries: must be >= 0"),
         ({"dataset": {"seeds": 3}}, "dataset.seeds: unknown parameter"),
         ({"psv": {"tol": 0}}, "psv.tol: must be > 0"),
+        ({"dataset": {"grid": {"max_speed": 24.0}}},
+         "dataset.grid.max_speed .* must not exceed psv.max_angular_velocity"),
+        ({"profiles": {"tiny": {"n_per_class": 3}}},
+         "profiles.tiny.n_per_class must be at least cv.n_splits"),
     ],
 )
 def test_bad_values_name_the_parameter(overrides: dict[str, Any], message: str) -> None:
     with pytest.raises(ParamsError, match=message):
         parse_params(merge(repo_params(), overrides))
+
+
+def test_a_default_profile_missing_from_profiles_is_rejected() -> None:
+    params = repo_params()
+    del params["profile"]
+    del params["profiles"]["quick"]
+    with pytest.raises(ParamsError, match="profile: 'quick' is not one of"):
+        parse_params(params)
 
 
 @pytest.mark.parametrize(

@@ -111,7 +111,7 @@ class Params(_Section):
     compute: ComputeParams = ComputeParams()
     dataset: DatasetParams = DatasetParams()
     profiles: dict[str, ProfileParams] = Field(min_length=1)
-    profile: str = "quick"
+    profile: str = Field("quick", validate_default=True)
     model: ForestParams = ForestParams()
     cv: CrossValidationParams = CrossValidationParams()
     metrics: MetricsParams = MetricsParams()
@@ -126,6 +126,21 @@ class Params(_Section):
         if profiles is not None and profile not in profiles:
             raise ValueError(f"profile: {profile!r} is not one of {', '.join(profiles)}")
         return profile
+
+    @model_validator(mode="after")
+    def _consistent_sections(self) -> Params:
+        """Cross-section checks that would otherwise fail only after labelling."""
+        if self.dataset.grid.max_speed > self.psv.max_angular_velocity:
+            raise ValueError(
+                f"dataset.grid.max_speed ({self.dataset.grid.max_speed}) must not exceed "
+                f"psv.max_angular_velocity ({self.psv.max_angular_velocity}): those "
+                "conditions would start outside the solver's speed bounds")
+        too_small = [name for name, p in self.profiles.items() if p.n_per_class < self.cv.n_splits]
+        if too_small:
+            raise ValueError(
+                f"profiles.{too_small[0]}.n_per_class must be at least cv.n_splits "
+                f"({self.cv.n_splits}) for stratified cross-validation")
+        return self
 
     @property
     def active_profile(self) -> ProfileParams:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ from step_viability.dataset.labelling import (
 from step_viability.dataset.pool import pool_states
 from step_viability.dataset.selection import border_bins
 from step_viability.dataset.storage import row_groups, write_batches, write_table
+from step_viability.psv.problem import resolve_backend
 from step_viability.psv.settings import PSVSettings
 
 PAPER_STABLE_FRACTION = 0.444
@@ -57,10 +59,11 @@ class LabelRun:
 
 def solver_source_digest() -> str:
     """SHA-256 of the source of the code that computes a label: the ``psv`` and ``robot``
-    packages and the labelling task module. Any edit there invalidates old shards."""
+    packages, the labelling task module and the grid (condition ids index it). Any edit
+    there invalidates old shards."""
     package = Path(step_viability.__file__).parent
     files = sorted([*(package / "psv").glob("*.py"), *(package / "robot").glob("*.py"),
-                    package / "dataset" / "labelling.py"])
+                    package / "dataset" / "labelling.py", package / "dataset" / "grid.py"])
     digest = hashlib.sha256()
     for path in files:
         digest.update(path.relative_to(package).as_posix().encode() + b"\0")
@@ -68,12 +71,13 @@ def solver_source_digest() -> str:
     return digest.hexdigest()
 
 
-def label_fingerprint(psv: PSVSettings, grid: GridSpec) -> str:
-    """What gives a label row its meaning: the solver settings, the grid (condition ids
-    index it), the task version and the solver's source. Filters and the subset do not:
-    a row stays valid when they change."""
+def label_fingerprint(psv: PSVSettings, grid: GridSpec, backend: str) -> str:
+    """What gives a label row its meaning: the solver settings and backend (with the C
+    flags), the grid (condition ids index it), the task version and the solver's source.
+    Filters and the subset do not: a row stays valid when they change."""
     return fingerprint_of(psv, grid, {"label_task_version": LABEL_TASK_VERSION,
-                                      "source": solver_source_digest()})
+                                      "source": solver_source_digest(), "backend": backend,
+                                      "cflags": os.environ.get("STEP_VIABILITY_CFLAGS", "")})
 
 
 def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVSettings, grid: GridSpec,
@@ -88,10 +92,13 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVSettings, grid
     items = [condition_item(int(i), s) for i, s in
              zip(rows["condition_id"].to_numpy(), states, strict=True)]
     consolidated = shard_dir.parent / "consolidated.parquet"
+    backend = resolve_backend()  # decided once here, so every worker uses the same one
     summary = map_to_parquet(
-        functools.partial(label_condition, settings_json=psv.model_dump_json()), items,
+        functools.partial(label_condition, settings_json=psv.model_dump_json(),
+                          backend=backend), items,
         schema=RESULT_SCHEMA, failure_row=failure_row, shard_dir=shard_dir,
-        output_path=consolidated, fingerprint=label_fingerprint(psv, grid), settings=compute,
+        output_path=consolidated, fingerprint=label_fingerprint(psv, grid, backend),
+        settings=compute,
         progress=progress, description="label",
     )
     write_batches(row_groups(consolidated, LABELS_SCHEMA.names), LABELS_SCHEMA, labels_path)

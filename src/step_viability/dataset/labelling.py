@@ -64,9 +64,9 @@ RESULT_SCHEMA = pa.schema(
 
 
 @functools.lru_cache(maxsize=2)
-def _problem(settings_json: str):
+def _problem(settings_json: str, backend: str | None):
     """The transcribed NLP, built once per worker process and settings."""
-    return cached_problem(PSVSettings.model_validate_json(settings_json))
+    return cached_problem(PSVSettings.model_validate_json(settings_json), backend)
 
 
 def condition_item(condition_id: int, state: np.ndarray) -> dict[str, Any]:
@@ -127,10 +127,11 @@ def inject_fault(condition_id: int) -> None:
         raise InjectedFaultError(f"injected fault, condition {condition_id}, attempt {attempt}")
 
 
-def label_condition(item: dict[str, Any], settings_json: str | None = None) -> dict[str, Any]:
+def label_condition(item: dict[str, Any], settings_json: str | None = None,
+                    backend: str | None = None) -> dict[str, Any]:
     """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``)."""
     inject_fault(condition_id_of(item))
-    problem = _problem(settings_json or PSVSettings().model_dump_json())
+    problem = _problem(settings_json or PSVSettings().model_dump_json(), backend)
     s1 = np.array([item[name] for name in INITIAL_STATE_COLUMNS], dtype=float)
     outcome = solve_psv(problem, s1)
     row = _base_row(item, outcome.status)

@@ -521,6 +521,9 @@ def build_compiled_problem(
     ``enable_fd`` only lets casadi construct (never evaluate, since ``calc_lam_x`` and
     ``calc_lam_p`` are off) the gradient function it builds for the final multipliers."""
     s = settings
+    if model is not None and model.params != build_model().params:
+        # the compiled library is cached by settings and source, not by robot parameters
+        raise ValueError("the compiled backend supports the Table 1 robot only: use backend='sx'")
     model = model or build_model()
     L, fns, lbg, ubg = _nlp_functions(model, s)
     flags = os.environ.get("STEP_VIABILITY_CFLAGS", "-O2").split()

@@ -4,7 +4,7 @@ Given the post-impact state S1 = (q, q̇) (an NLP *parameter*), find durations T
 torques u(t) for step 1 (S1 → heel strike → impact → S2) and step 2 (S2 → heel strike →
 impact → S3) that minimise
 
-    J = Σ_k ∫₀^{T_k} ‖u‖² / u_max² dt  +  ρ·s
+    J = Σ_k ∫₀^{T_k} (‖u‖²/u_max² + w_a ‖q̈‖²/a_ref²) dt  +  ρ_m s_m + ρ_v σ
 
 subject to, on every step (Hermite–Simpson collocation, N intervals of h = T_k/N,
 implicit dynamics, see ``_add_step``):
@@ -18,13 +18,14 @@ implicit dynamics, see ``_add_step``):
     rigid impact at each heel strike (extended coordinates), impulse F_y ≥ 0, |F_x| ≤ μ F_y,
     lift-off: the trailing foot's vertical velocity after impact ≥ 0
 
+where every posture, contact and touchdown inequality is relaxed by the fall slack σ ≥ 0,
 and the elastic viability constraint
 
-    |d_cp(S3)| − |d_cp(S2)| + margin_tolerance ≤ s,   s ≥ 0,
+    |d_cp(S3)| − |d_cp(S2)| + margin_tolerance ≤ s_m,   s_m ≥ 0,
 
-with d_cp the capture-point offset from the stance foot (``capture_point.py``). The penalty
-ρ·s is exact: when a trajectory with margin ≤ −tolerance exists (and ρ exceeds the
-constraint's multiplier), the optimum has s = 0. See ``docs/psv.md``.
+with d_cp the capture-point offset from the stance foot (``capture_point.py``). The
+penalties are exact: when a plan with σ = 0 and margin ≤ −tolerance exists (and ρ exceeds
+the constraints' multipliers), the optimum has σ = s_m = 0. See ``docs/psv.md``.
 """
 
 from __future__ import annotations
@@ -227,6 +228,18 @@ def ipopt_options(settings: PSVSettings) -> dict:
     }
 
 
+def resolve_backend(backend: str | None = None) -> str:
+    """``backend``, else ``$STEP_VIABILITY_PSV_BACKEND``, else ``"compiled"`` when a C compiler
+    is on PATH, else ``"sx"``."""
+    from step_viability.psv import compiled
+
+    backend = backend or os.environ.get("STEP_VIABILITY_PSV_BACKEND") or (
+        "compiled" if compiled.compiler_available() else "sx")
+    if backend not in ("compiled", "sx"):
+        raise ValueError(f"unknown PSV backend {backend!r}: use 'compiled' or 'sx'")
+    return backend
+
+
 def build_problem(settings: PSVSettings, model: RobotModel | None = None,
                   backend: str | None = None) -> PSVProblem:
     """Transcribe the two-step problem with S1 as a parameter and create the IPOPT solver.
@@ -238,12 +251,8 @@ def build_problem(settings: PSVSettings, model: RobotModel | None = None,
     Both have the same variables, constraints and objective."""
     from step_viability.psv import compiled
 
-    backend = backend or os.environ.get("STEP_VIABILITY_PSV_BACKEND") or (
-        "compiled" if compiled.compiler_available() else "sx")
-    if backend == "compiled":
+    if resolve_backend(backend) == "compiled":
         return compiled.build_compiled_problem(settings, model, ipopt_options(settings))
-    if backend != "sx":
-        raise ValueError(f"unknown PSV backend {backend!r}")
     model = model or build_model()
     layout, cons = _Layout(), _Constraints()
     s1 = ca.SX.sym("S1", 2 * N_Q)
@@ -283,6 +292,7 @@ def build_problem(settings: PSVSettings, model: RobotModel | None = None,
 
 
 @lru_cache(maxsize=2)
-def cached_problem(settings: PSVSettings) -> PSVProblem:
-    """One transcription per process and settings (IPOPT is not thread-safe: use processes)."""
-    return build_problem(settings)
+def cached_problem(settings: PSVSettings, backend: str | None = None) -> PSVProblem:
+    """One transcription per process, settings and backend (IPOPT is not thread-safe: use
+    processes)."""
+    return build_problem(settings, backend=backend)

@@ -3,13 +3,14 @@
 Labelling rule (also in ``docs/psv.md``):
 
 * **stable** — an attempt converges (IPOPT ``Solve_Succeeded`` or
-  ``Solved_To_Acceptable_Level``) with margin m = |d_cp(S3)| − |d_cp(S2)| < 0 and a CoM
-  height violation ≤ violation_tolerance: a dynamically feasible two-step plan exists that keeps
-  the CoM above min_com_height and brings the capture point closer to the stance foot. The
+  ``Solved_To_Acceptable_Level``) with margin m = |d_cp(S3)| − |d_cp(S2)| < 0 and a fall
+  slack σ ≤ violation_tolerance: a dynamically feasible two-step plan exists that keeps every
+  posture, contact and touchdown limit (CoM above min_com_height, trunk range, unilateral
+  contact, ...) and brings the capture point closer to the stance foot. The
   NLP asks for m ≤ −margin_tolerance when it can (elastic constraint), so stable plans are
   not decided by round-off.
-* **unstable** — an attempt converges but its plan has m ≥ 0 or lets the CoM sink below
-  min_com_height (the robot falls); or every attempt ended with IPOPT's
+* **unstable** — an attempt converges but its plan has m ≥ 0 or needs σ > 0 to break a
+  posture, contact or touchdown limit (the robot falls); or every attempt ended with IPOPT's
   ``Infeasible_Problem_Detected`` (no admissible step at all; margin NaN). A converged
   unstable attempt ends the search unless ``restart_when_unstable`` is set, in which case
   the remaining guesses also look for a viable plan and the best attempt is kept.
@@ -17,8 +18,8 @@ Labelling rule (also in ``docs/psv.md``):
   (iteration limit, restoration failure, ...). A failure is an outcome, not a label.
 
 Attempts are tried in a fixed order of deterministic initial guesses (see
-``initial_guesses``) until one converges or all ``settings.restarts`` were used, so the
-same state gives the same outcome in any process.
+``initial_guesses``, one per ``initial_guess_durations``) until one converges or all were
+used, so the same state gives the same outcome in any process (for a fixed backend).
 """
 
 from __future__ import annotations
