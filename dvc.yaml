@@ -38,6 +38,8 @@ stages:
       - data/labels/shards:
           persist: true
           cache: false
+      - data/labels/timing.parquet:   # wall times: not deterministic, so not cached
+          cache: false
       - data/labels.parquet
       - reports/runs/label.json
       - reports/dataset/solver_time.json:

@@ -34,7 +34,7 @@ from pydantic import (
 from step_viability.compute import ComputeParams
 from step_viability.dataset.filters import FilterSpec
 from step_viability.dataset.grid import GridSpec
-from step_viability.dataset.pool import CAPTURE_RATIO_COLUMN, POOL_SCHEMA
+from step_viability.dataset.pool import POOL_SCHEMA
 from step_viability.features.spec import FeaturesConfig
 from step_viability.modeling.spec import (
     AblationParams,
@@ -66,13 +66,14 @@ class LabelSamplingParams(_Section):
     shares over ``bins`` equal-width bins of the label-free pool column ``variable`` over
     ``value_range`` (rows outside it are never drawn), and inside each bin equal shares
     over the coverage cells of the ten initial-state variables. docs/dataset.md gives the
-    measurements behind the default: bins of the capture ratio d_cp/d_3, the distance to
-    the capturability border the paper aims at.
+    measurements behind the default: two bins of the initial CoM vertical velocity over
+    [−0.6, −0.2] m/s, next to the −0.6 m/s filter, where the labelled stable fraction is
+    25–60% (the capture ratio d_cp/d_3 separated the classes far less).
     """
 
-    variable: Literal[POOL_QUANTITIES] = CAPTURE_RATIO_COLUMN  # type: ignore[valid-type]
-    value_range: tuple[float, float] = (0.0, 1.0)
-    bins: int = Field(5, ge=1)
+    variable: Literal[POOL_QUANTITIES] = "S1_dCoM_y"  # type: ignore[valid-type]
+    value_range: tuple[float, float] = (-0.6, -0.2)
+    bins: int = Field(2, ge=1)
 
     @model_validator(mode="after")
     def _ordered_range(self) -> LabelSamplingParams:

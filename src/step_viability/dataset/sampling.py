@@ -13,9 +13,9 @@ Two kinds of strata are used (docs/dataset.md):
 * **coverage cells** — the ten initial-state variables each cut into ``bins`` equal-width
   bins over the pool's range; a cell is a combination of bins. Equal shares over cells
   spread a selection over the variable space instead of following the pool's density.
-* **border bins** — equal-width bins of the capture ratio d_cp/d_N (the capture-point
-  distance over the N-step capturability bound), over [min_ratio, 1]: equal shares over
-  them put as many labels near the capturability border as far from it.
+* **border bins** — equal-width bins of a label-free pool quantity (``dataset.label_sampling``;
+  by default the initial CoM vertical velocity over [−0.6, −0.2] m/s, or e.g. the capture
+  ratio d_cp/d_N): equal shares over them put as many labels in each band.
 """
 
 from __future__ import annotations

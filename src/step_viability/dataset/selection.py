@@ -5,8 +5,8 @@ by ``dataset.seed``, over coverage cells of the ten initial-state variables, who
 the pool's range of each variable (so the cells are the same for every stage):
 
 * :func:`label_subset` — ``n_label`` conditions, equal shares over the border bins of
-  ``dataset.label_sampling`` (bins of a label-free quantity of S1, the capture ratio
-  d_cp/d_N by default), then equal shares over coverage cells. ``n_label: null`` labels the
+  ``dataset.label_sampling`` (bins of a label-free quantity of S1, the initial CoM
+  vertical velocity by default), then equal shares over coverage cells. ``n_label: null`` labels the
   whole pool.
 * :func:`balanced_selection` — ``n_per_class`` stable and as many unstable labelled steps
   (fewer when a class is short: both take the minority count), equal shares over coverage
