@@ -12,9 +12,7 @@ threshold; Figure 6). MLflow: one child per (family, arm) with the same 8 metric
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import mlflow
 import pandas as pd
@@ -25,6 +23,7 @@ from step_viability.report.results import (
     Layout,
     evaluation_record,
     load_design,
+    stage_parser,
     write_csv,
     write_json,
 )
@@ -32,10 +31,7 @@ from step_viability.tracking import child_run, log_metrics, stage_run
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
-    parser.add_argument("--n-jobs", type=int, default=1, help="worker processes / threads")
+    parser = stage_parser(__doc__, n_jobs_help="worker processes / threads")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout, modeling = Layout(args.root), params.modeling

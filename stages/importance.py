@@ -15,9 +15,7 @@ by_series.png, top_features.png, shap_summary.png. MLflow: one child per family 
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import mlflow
 import pandas as pd
@@ -42,6 +40,7 @@ from step_viability.report.results import (
     Layout,
     load_design,
     shap_table,
+    stage_parser,
     write_csv,
     write_json,
 )
@@ -49,10 +48,7 @@ from step_viability.tracking import child_run, log_figure_artifact, log_metrics,
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
-    parser.add_argument("--n-jobs", type=int, default=1, help="forest threads")
+    parser = stage_parser(__doc__)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout, modeling = Layout(args.root), params.modeling

@@ -11,23 +11,19 @@ with the findings as metrics and the report and figures as artifacts.
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import mlflow
 
 from step_viability.config import load_stage_params
 from step_viability.report.document import write_report
-from step_viability.report.results import Layout
+from step_viability.report.results import Layout, stage_parser
 from step_viability.robot.model import build_model
 from step_viability.tracking import log_metrics, stage_run
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
+    parser = stage_parser(__doc__, n_jobs_help=None)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout = Layout(args.root)

@@ -14,9 +14,7 @@ signature and an input example).
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import mlflow
 from mlflow.models import infer_signature
@@ -30,6 +28,7 @@ from step_viability.report.results import (
     evaluation_record,
     load_design,
     save_model,
+    stage_parser,
     write_csv,
     write_json,
 )
@@ -37,11 +36,8 @@ from step_viability.tracking import child_run, log_figure_artifact, log_metrics,
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = stage_parser(__doc__)
     parser.add_argument("--name", required=True, help="'initial' or a key of features.families")
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
-    parser.add_argument("--n-jobs", type=int, default=1, help="forest threads")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout, name = Layout(args.root), args.name

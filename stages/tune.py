@@ -14,9 +14,7 @@ scores, ``best_params`` of the all-rows study and every trial (``study`` = ``out
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import mlflow
@@ -25,7 +23,13 @@ import pandas as pd
 
 from step_viability.config import load_stage_params
 from step_viability.modeling import TrialCallback, tune
-from step_viability.report.results import Layout, evaluation_record, load_design, write_json
+from step_viability.report.results import (
+    Layout,
+    evaluation_record,
+    load_design,
+    stage_parser,
+    write_json,
+)
 from step_viability.tracking import child_run, log_metrics, log_params, stage_run
 
 ALL_ROWS_STUDY = "all rows"
@@ -48,10 +52,7 @@ def trial_logger(family: str) -> TrialCallback:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
-    parser.add_argument("--n-jobs", type=int, default=1, help="forest threads")
+    parser = stage_parser(__doc__)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout, modeling = Layout(args.root), params.modeling

@@ -23,6 +23,7 @@ round-tripping floats), so a rerun with the same inputs gives the same bytes.
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -59,6 +60,17 @@ __all__ = [
     "write_csv",
     "write_json",
 ]
+
+
+def stage_parser(doc: str, n_jobs_help: str | None = "forest threads") -> argparse.ArgumentParser:
+    """The arguments of every modeling stage: ``--params``, ``--root`` (the workspace) and,
+    when ``n_jobs_help`` is given, ``--n-jobs``; the description is the first line of ``doc``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
+    if n_jobs_help is not None:
+        parser.add_argument("--n-jobs", type=int, default=1, help=n_jobs_help)
+    return parser
 
 
 @dataclass(frozen=True)
