@@ -207,3 +207,40 @@ stages:
       - reports/findings.json:
           cache: false
       - reports/runs/report.json
+
+  # The champion (docs/serving.md): selection by champion.rule, refit, latency profile,
+  # MLflow registry. latency.json is measured, hence not cached, which also turns DVC's run
+  # cache off for this stage: a restored stage would skip the registration.
+  register:
+    cmd: python stages/register.py --n-jobs 2
+    deps:
+      - stages/register.py
+      - src/step_viability/serving
+      - src/step_viability/features
+      - src/step_viability/modeling
+      - src/step_viability/report/results.py
+      - src/step_viability/report/figures.py
+      - data/steps.parquet
+      - data/features
+      - reports/oof
+      - reports/ablation
+      - reports/importance/importance.json
+    params:
+      - features
+      - model
+      - cv
+      - importance
+      - ablation
+      - champion
+    outs:
+      - models/champion
+      - reports/serving/latency.json:
+          cache: false
+      - reports/serving/registry.json:
+          cache: false
+      - reports/serving/champion.png:
+          cache: false
+      - reports/runs/register.json
+    metrics:
+      - reports/serving/champion.json:
+          cache: false

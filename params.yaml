@@ -155,3 +155,18 @@ tuning:
     min_samples_leaf: [1, 20]
     max_features: [0.1, 1.0]
     class_weight: [null, balanced]
+
+# The champion, picked and registered by the register stage (docs/serving.md; schema
+# step_viability.serving.spec): which trained forest is served, its operating point, what the
+# served model accepts and where it is registered.
+champion:
+  rule: best_top_k              # best_top_k | best_overall | latency_budget
+  latency_budget_ms: 0.5        # single-step p99 bound of rule latency_budget [ms]
+  roc_auc_tie: 0.0              # candidates this close to the best ROC AUC are tied
+  target_specificity: 0.95      # threshold: the lowest with out-of-fold specificity >= this
+  min_samples: 150              # shortest planned step accepted (psv.step_duration min at 1 kHz)
+  model_name: step-viability
+  alias: champion
+  latency_calls: 2000           # single-step calls of the latency profile
+  latency_batch: 256            # steps per call for the batch throughput
+  latency_seed: 0

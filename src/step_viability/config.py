@@ -11,7 +11,8 @@ Top-level sections (unknown keys are rejected at every level):
 * ``profile`` and ``profiles`` — the scale of a run: :class:`ProfileParams` by name
   (``quick`` by default, ``paper`` for the paper's 4000 + 4000);
 * ``model``, ``cv``, ``metrics``, ``importance``, ``ablation``, ``tuning`` — the modeling
-  sections (:class:`~step_viability.modeling.spec.ModelingParams`), defaults when absent.
+  sections (:class:`~step_viability.modeling.spec.ModelingParams`), defaults when absent;
+* ``champion`` — :class:`~step_viability.serving.spec.ChampionParams`, the register stage.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from step_viability.modeling.spec import (
     TuningParams,
 )
 from step_viability.psv.settings import PSVSettings
+from step_viability.serving.spec import ChampionParams
 
 POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
 
@@ -119,6 +121,7 @@ class Params(_Section):
     importance: ImportanceParams = ImportanceParams()
     ablation: AblationParams = AblationParams()
     tuning: TuningParams = TuningParams()
+    champion: ChampionParams = ChampionParams()
 
     @field_validator("profile")
     @classmethod

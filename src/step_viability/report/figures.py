@@ -179,3 +179,35 @@ def tuning_figure(trials: pd.DataFrame, scoring: str) -> Figure:
     figure.suptitle("Optuna trials (nested CV; lines: best so far)")
     figure.tight_layout()
     return figure
+
+
+def champion_figure(roc: pd.DataFrame, operating_point: Mapping[str, float],
+                    times_ms: np.ndarray, reference_ms: np.ndarray | None, title: str) -> Figure:
+    """Left: the champion's out-of-fold ROC with its operating point. Right: histogram of the
+    single-step latency from raw series [ms], with the scikit-learn path if given."""
+    figure = Figure(figsize=(10, 4))
+    left, right = figure.subplots(1, 2)
+    left.plot(roc["fpr"], roc["tpr"], label="out-of-fold ROC")
+    left.plot([1 - operating_point["specificity"]], [operating_point["recall"]], "o",
+              color="C3", label=f"threshold {operating_point['threshold']:.3g}: specificity "
+              f"{operating_point['specificity']:.3f}, recall {operating_point['recall']:.3f}")
+    left.plot([0, 1], [0, 1], ":", color="grey")
+    left.set_xlabel("false-positive rate (unstable predicted stable)")
+    left.set_ylabel("true-positive rate")
+    left.legend(loc="lower right", fontsize=8)
+    left.set_title(title)
+    series = {"compiled forest": times_ms}
+    if reference_ms is not None:
+        series["scikit-learn forest"] = reference_ms
+    edges = np.geomspace(min(t.min() for t in series.values()),
+                         max(t.max() for t in series.values()), 60)
+    for label, times in series.items():
+        right.hist(times, bins=edges, alpha=0.7,
+                   label=f"{label}: p50 {np.percentile(times, 50):.3f}, "
+                   f"p99 {np.percentile(times, 99):.3f} ms")
+    right.set_xscale("log")
+    right.set_xlabel("single-step prediction from raw series [ms]")
+    right.set_ylabel("calls")
+    right.legend(fontsize=8)
+    right.set_title("In-process latency")
+    return figure

@@ -1,0 +1,160 @@
+"""The served classifier: a planned step's raw series → features → flat forest → P(stable).
+
+A *step* is what the robot's planner has before it takes the step: the series of
+``StepClassifier.series`` (e.g. Q3, CoM_y, PSW_x, PSW_y) sampled at 1 kHz, all of the same
+length N >= ``min_samples``, every sample finite. :func:`validated_steps` turns a batch of
+such steps (a mapping or a table with one cell per series and step) into arrays, and raises
+:class:`StepInputError` naming the first problem it finds; the classifier computes only the
+champion's feature columns (``ExtractionPlan.select``) and evaluates the forest with
+:func:`~step_viability.serving.forest.predict_stable`.
+
+Decision: the step is predicted stable iff ``p_stable > threshold`` (the convention of
+``metrics.threshold``); the threshold is the operating point chosen by the register stage.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from step_viability.features.extract import ExtractionPlan, extract
+from step_viability.features.registry import BoundFeature
+from step_viability.serving.forest import FlatForest, predict_stable
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class StepInputError(ValueError):
+    """A request the classifier cannot answer: the message names the problem."""
+
+
+@dataclass(frozen=True)
+class ColumnFeature:
+    """One input column of the forest: ``feature`` computed on series ``series_index``."""
+
+    column: str
+    series_index: int
+    feature: BoundFeature
+
+
+@dataclass(frozen=True, eq=False)
+class StepClassifier:
+    """Features ``plan`` (its ``columns`` are the forest's inputs, in order) over the series
+    ``plan.series``, the flat ``forest`` and the decision ``threshold``."""
+
+    plan: ExtractionPlan
+    forest: FlatForest
+    threshold: float
+    min_samples: int
+
+    def __post_init__(self) -> None:
+        if len(self.plan.columns) != self.forest.n_features:
+            raise ValueError(f"the plan computes {len(self.plan.columns)} columns, the forest "
+                             f"takes {self.forest.n_features}")
+
+    @property
+    def series(self) -> tuple[str, ...]:
+        return self.plan.series
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return self.plan.columns
+
+    def column_features(self) -> list[ColumnFeature]:
+        """For every forest input, the feature and the series it is computed on."""
+        n_tasks = len(self.plan.tasks)
+        cells = (np.arange(len(self.series) * n_tasks) if self.plan.column_cells is None
+                 else self.plan.column_cells)
+        return [ColumnFeature(column, int(cell // n_tasks), self.plan.tasks[cell % n_tasks].feature)
+                for column, cell in zip(self.columns, cells, strict=True)]
+
+    def features(self, step: FloatArray) -> FloatArray:
+        """The forest's inputs for one validated step ``(n_series, N)``; raises
+        :class:`StepInputError` when a feature is undefined for it (a constant series, say)."""
+        values = extract(self.plan, step)[0]
+        undefined = [c for c, v in zip(self.columns, values, strict=True) if not np.isfinite(v)]
+        if undefined:
+            raise StepInputError(f"features undefined for this step: {', '.join(undefined)} "
+                                 "(a constant or degenerate series?)")
+        return values
+
+    def predict_proba(self, steps: Sequence[FloatArray]) -> FloatArray:
+        """``p_stable`` of every validated step (see :func:`validated_steps`)."""
+        X = np.empty((len(steps), len(self.columns)))
+        for i, step in enumerate(steps):
+            try:
+                X[i] = self.features(step)
+            except StepInputError as error:
+                raise StepInputError(f"step {i}: {error}") from None
+        return predict_stable(self.forest, X)
+
+    def predict_step(self, series: Mapping[str, Any]) -> float:
+        """``p_stable`` of one step given as ``{series name: samples}``: the robot's call."""
+        return float(self.predict_proba(validated_steps([series], self.series,
+                                                        self.min_samples))[0])
+
+
+def _samples(value: Any, where: str) -> FloatArray:
+    """``value`` as a flat float64 array of finite samples, or :class:`StepInputError`."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        raise StepInputError(f"{where}: no samples (null, or the series is missing from this "
+                             "step)")
+    if isinstance(value, (str, bytes, Mapping)) or np.isscalar(value) or value is None:
+        raise StepInputError(f"{where}: expected an array of numbers, got {type(value).__name__}")
+    try:
+        array = np.asarray(value)
+    except ValueError:
+        raise StepInputError(f"{where}: expected a flat array of numbers, got nested arrays "
+                             "of different lengths") from None
+    if array.ndim != 1:
+        raise StepInputError(f"{where}: expected a flat array of numbers, got shape "
+                             f"{array.shape}")
+    if array.dtype.kind not in "iuf":
+        odd = next((v for v in array if isinstance(v, bool | np.bool_) or not isinstance(
+            v, int | float | np.integer | np.floating)), array[0] if array.size else None)
+        raise StepInputError(f"{where}: expected numbers, got {odd!r} "
+                             f"({type(odd).__name__})")
+    array = array.astype(np.float64)
+    if not np.isfinite(array).all():
+        bad = int(np.flatnonzero(~np.isfinite(array))[0])
+        raise StepInputError(f"{where}: sample {bad} is {array[bad]} (NaN and infinity are "
+                             "not allowed)")
+    return array
+
+
+def validated_steps(rows: Sequence[Mapping[str, Any]], series: Sequence[str],
+                    min_samples: int) -> list[FloatArray]:
+    """Each row ``{series name: samples}`` as a ``(len(series), N)`` array in ``series``
+    order; raises :class:`StepInputError` for an empty batch, a missing or extra series, a
+    sample that is not a finite number, a series shorter than ``min_samples`` or series of
+    different lengths within a step."""
+    if len(rows) == 0:
+        raise StepInputError("empty batch: send at least one step")
+    expected = list(series)
+    steps = []
+    for i, row in enumerate(rows):
+        names = list(row)
+        missing = [s for s in expected if s not in row]
+        extra = [s for s in names if s not in expected]
+        if missing or extra:
+            raise StepInputError(
+                f"step {i}: " + "; ".join(
+                    part for part in (f"missing series {missing}" if missing else "",
+                                      f"unexpected series {extra}" if extra else "") if part)
+                + f" (expected exactly {expected})")
+        arrays = [_samples(row[s], f"step {i}, series {s!r}") for s in expected]
+        lengths = {s: a.size for s, a in zip(expected, arrays, strict=True)}
+        if len(set(lengths.values())) > 1:
+            raise StepInputError(f"step {i}: series of different lengths {lengths}; every "
+                                 "series of a step is sampled at the same instants")
+        n = arrays[0].size
+        if n < min_samples:
+            raise StepInputError(f"step {i}: {n} samples; at least {min_samples} are needed "
+                                 f"({min_samples} ms at 1 kHz)")
+        steps.append(np.stack(arrays))
+    return steps

@@ -1,0 +1,76 @@
+"""Latency profile of a classifier, from raw series to P(stable), measured in process.
+
+Single step: the wall time of ``classifier.predict_step(series)`` (validation, the
+champion's features, the forest) for ``calls`` steps drawn with replacement from the given
+steps; p50/p95/p99/max in milliseconds (``time.perf_counter_ns``). Batch: steps per second
+of ``predict_proba`` on batches of ``batch`` validated steps. The scikit-learn reference path
+computes the same features and calls ``RandomForestClassifier.predict_proba`` instead.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from sklearn.ensemble import RandomForestClassifier
+
+from step_viability.serving.classifier import StepClassifier, validated_steps
+
+RawStep = Mapping[str, Any]
+
+
+def timings_ms(predict: Callable[[RawStep], float], steps: Sequence[RawStep], calls: int,
+               seed: int, warm_up: int = 20) -> np.ndarray:
+    """Wall time [ms] of ``predict`` on ``calls`` steps drawn (seeded) from ``steps``."""
+    order = np.random.default_rng(seed).integers(0, len(steps), calls)
+    for i in order[:warm_up]:
+        predict(steps[i])
+    out = np.empty(calls)
+    for j, i in enumerate(order):
+        start = time.perf_counter_ns()
+        predict(steps[i])
+        out[j] = (time.perf_counter_ns() - start) / 1e6
+    return out
+
+
+def quantiles_ms(times: np.ndarray, prefix: str = "") -> dict[str, float]:
+    """``p50_ms``, ``p95_ms``, ``p99_ms``, ``max_ms``, ``mean_ms`` of ``times`` [ms]."""
+    p50, p95, p99 = np.percentile(times, [50, 95, 99])
+    return {f"{prefix}p50_ms": float(p50), f"{prefix}p95_ms": float(p95),
+            f"{prefix}p99_ms": float(p99), f"{prefix}max_ms": float(times.max()),
+            f"{prefix}mean_ms": float(times.mean())}
+
+
+def sklearn_step_predictor(classifier: StepClassifier,
+                           forest: RandomForestClassifier) -> Callable[[RawStep], float]:
+    """The reference path: the classifier's validation and features, scikit-learn's forest."""
+    def predict(series: RawStep) -> float:
+        step = validated_steps([series], classifier.series, classifier.min_samples)[0]
+        return float(forest.predict_proba(classifier.features(step)[np.newaxis])[0, 1])
+
+    return predict
+
+
+def batch_throughput(classifier: StepClassifier, steps: Sequence[RawStep], batch: int,
+                     seed: int, repeats: int = 5) -> float:
+    """Best of ``repeats`` steps-per-second of validating and predicting ``batch`` steps."""
+    order = np.random.default_rng(seed).integers(0, len(steps), batch)
+    rows = [steps[i] for i in order]
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        classifier.predict_proba(validated_steps(rows, classifier.series,
+                                                 classifier.min_samples))
+        best = min(best, time.perf_counter() - start)
+    return batch / best
+
+
+def latency_profile(classifier: StepClassifier, steps: Sequence[RawStep], calls: int,
+                    batch: int, seed: int) -> dict[str, float]:
+    """Single-step quantiles and batch throughput of the fast path (module docstring)."""
+    times = timings_ms(classifier.predict_step, steps, calls, seed)
+    return {**quantiles_ms(times), "calls": calls, "n_distinct_steps": len(steps),
+            "batch_size": batch,
+            "batch_steps_per_s": batch_throughput(classifier, steps, batch, seed)}

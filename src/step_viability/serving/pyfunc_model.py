@@ -1,0 +1,86 @@
+"""The MLflow pyfunc of the champion, logged as models-from-code (this file is the model).
+
+Input: one row per planned step, one column per series of the champion (e.g. ``Q3``,
+``CoM_y``, ``PSW_x``, ``PSW_y``), each cell the series' samples at 1 kHz. Output: one row
+per step, ``p_stable`` (the forest's probability of a stable step) and ``stable``
+(``p_stable > threshold``, the operating point chosen by the register stage).
+
+Every request is validated (``serving.classifier.validated_steps``) before any feature is
+computed; a bad one raises ``MlflowException`` with ``INVALID_PARAMETER_VALUE`` and a message
+naming the problem, which the scoring server answers with HTTP 400 (it would answer 500 to
+any other exception, and lets NaN and extra columns through to the model by itself).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from mlflow.exceptions import MlflowException
+from mlflow.models import set_model
+from mlflow.protos.databricks_pb2 import INVALID_PARAMETER_VALUE
+from mlflow.pyfunc import PythonModel, PythonModelContext
+
+from step_viability.serving.champion import load_classifier
+from step_viability.serving.classifier import StepClassifier, StepInputError, validated_steps
+
+CHAMPION_ARTIFACT = "champion"
+
+
+def _is_batch_column(value: Any) -> bool:
+    return (isinstance(value, np.ndarray) and value.ndim == 2) or (
+        isinstance(value, list) and bool(value) and isinstance(value[0], list | np.ndarray))
+
+
+def _rows(model_input: Any) -> list[Mapping[str, Any]]:
+    """The steps of a request as ``{series: samples}`` mappings: a table (one row per step),
+    a list of such mappings, one mapping, or a mapping of columns of steps (``inputs``)."""
+    if isinstance(model_input, pd.DataFrame):
+        repeated = model_input.columns[model_input.columns.duplicated()].unique().tolist()
+        if repeated:
+            raise StepInputError(f"series given more than once: {repeated}")
+        return model_input.to_dict(orient="records")
+    if isinstance(model_input, Mapping):
+        if model_input and all(_is_batch_column(v) for v in model_input.values()):
+            counts = {k: len(v) for k, v in model_input.items()}
+            if len(set(counts.values())) > 1:
+                raise StepInputError(f"columns hold different numbers of steps: {counts}")
+            return [{k: v[i] for k, v in model_input.items()}
+                    for i in range(next(iter(counts.values())))]
+        return [model_input]
+    if isinstance(model_input, list) and all(isinstance(r, Mapping) for r in model_input):
+        return model_input
+    raise StepInputError(f"expected a table of steps (one column per series), got "
+                         f"{type(model_input).__name__}")
+
+
+class StepViabilityModel(PythonModel):
+    """Raw series → features → compiled forest (module docstring)."""
+
+    classifier: StepClassifier
+
+    def load_context(self, context: PythonModelContext) -> None:
+        self.classifier = load_classifier(Path(context.artifacts[CHAMPION_ARTIFACT]))
+        # Compile the numba kernels now, not on the first request.
+        n = max(self.classifier.min_samples, 64)
+        warm_up = {s: np.sin(np.linspace(0.0, 3.0 + i, n)) for i, s in
+                   enumerate(self.classifier.series)}
+        self.classifier.predict_step(warm_up)
+
+    # No type hints: MLflow would read them as an input schema and warn; the signature
+    # logged with the model is the schema.
+    def predict(self, context, model_input, params=None):  # noqa: ANN001, ANN201
+        classifier = self.classifier
+        try:
+            steps = validated_steps(_rows(model_input), classifier.series,
+                                    classifier.min_samples)
+            p_stable = classifier.predict_proba(steps)
+        except StepInputError as error:
+            raise MlflowException(str(error), error_code=INVALID_PARAMETER_VALUE) from None
+        return pd.DataFrame({"p_stable": p_stable, "stable": p_stable > classifier.threshold})
+
+
+set_model(StepViabilityModel())

@@ -1,0 +1,111 @@
+"""The champion in the MLflow registry: the pyfunc logged as models-from-code, one version
+per distinct artifact, the alias pointing at it, and its tags.
+
+A version is identified by ``artifact_digest`` (SHA-256 of ``champion.json`` and the
+byte-reproducible ``forest.skops``): registering an artifact that already has a version
+moves the alias to it and refreshes its latency tags instead of creating a new version, so
+rerunning the register stage on unchanged inputs leaves the registry as it was. Model-version
+metrics are empty with a SQLite store, so the latency profile lives in the version's tags
+(``latency.<key>``), its description and a JSON artifact of the run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from importlib.metadata import version as installed_version
+from pathlib import Path
+from typing import Any
+
+import mlflow
+import pandas as pd
+from mlflow import MlflowClient
+from mlflow.entities.model_registry import ModelVersion
+from mlflow.models import ModelSignature
+from mlflow.types import DataType
+from mlflow.types.schema import ColSpec, Schema
+
+import step_viability
+from step_viability.serving import pyfunc_model
+
+DIGEST_TAG = "artifact_digest"
+LATENCY_TAG_PREFIX = "latency."
+SERVED_PACKAGES = ("mlflow", "numba", "numpy", "pandas", "pydantic", "scikit-learn", "skops")
+
+
+def signature() -> ModelSignature:
+    """Outputs only: ``p_stable`` and ``stable``. An input schema would make MLflow drop
+    extra columns before the model sees them (and coerce some types), so the model could not
+    reject a request with an unexpected series; the input is described by the input
+    example, the ``input_series`` metadata and docs/serving.md, and validated by the model."""
+    return ModelSignature(outputs=Schema([ColSpec(DataType.double, "p_stable"),
+                                          ColSpec(DataType.boolean, "stable")]))
+
+
+def log_served_model(artifact_dir: Path, series: Sequence[str],
+                     input_example: pd.DataFrame) -> mlflow.models.model.ModelInfo:
+    """Log the pyfunc in the active run: this package's code, the artifact directory, the
+    signature, an input example (one step), the input series as metadata and pinned
+    requirements (no inference by re-import)."""
+    return mlflow.pyfunc.log_model(
+        name="model", python_model=pyfunc_model.__file__,
+        artifacts={pyfunc_model.CHAMPION_ARTIFACT: str(artifact_dir)},
+        code_paths=[str(Path(step_viability.__file__).parent)],
+        signature=signature(), input_example=input_example,
+        metadata={"input_series": list(series), "sample_rate_hz": 1000},
+        pip_requirements=[f"{p}=={installed_version(p)}" for p in SERVED_PACKAGES])
+
+
+def version_with_digest(client: MlflowClient, name: str, digest: str) -> ModelVersion | None:
+    """The version of ``name`` registered for ``digest``, if any."""
+    if client.search_registered_models(filter_string=f"name = '{name}'") == []:
+        return None
+    for version in client.search_model_versions(f"name = '{name}'"):
+        if version.tags.get(DIGEST_TAG) == digest:
+            return version
+    return None
+
+
+def latency_tags(profile: Mapping[str, Any]) -> dict[str, str]:
+    return {f"{LATENCY_TAG_PREFIX}{key}": f"{value:.6g}" if isinstance(value, float) else str(value)
+            for key, value in profile.items()}
+
+
+def register_version(client: MlflowClient, model_uri: str, name: str, alias: str,
+                     tags: Mapping[str, str], description: str) -> ModelVersion:
+    """A new version of ``name`` from ``model_uri`` with ``tags`` and ``description``, and
+    ``alias`` moved to it."""
+    if client.search_registered_models(filter_string=f"name = '{name}'") == []:
+        client.create_registered_model(name, description="Predicted step viability from the "
+                                       "planned step's series (step-viability project)")
+    version = mlflow.register_model(model_uri, name, tags=dict(tags))
+    client.update_model_version(name, version.version, description=description)
+    client.set_registered_model_alias(name, alias, version.version)
+    return client.get_model_version(name, version.version)
+
+
+def refresh_version(client: MlflowClient, version: ModelVersion, alias: str,
+                    tags: Mapping[str, str], description: str) -> ModelVersion:
+    """Point ``alias`` at an existing ``version`` and update its tags and description."""
+    for key, value in tags.items():
+        client.set_model_version_tag(version.name, version.version, key, value)
+    client.update_model_version(version.name, version.version, description=description)
+    client.set_registered_model_alias(version.name, alias, version.version)
+    return client.get_model_version(version.name, version.version)
+
+
+def describe_version(candidate: str, provenance: Mapping[str, str],
+                     point: Mapping[str, float],
+                     profile: Mapping[str, Any]) -> str:
+    """The version's description: rule, features, operating point, latency, provenance."""
+    return "\n".join([
+        f"Champion `{candidate}`, chosen by rule `{provenance['selection_rule']}`.",
+        f"Features: {provenance['features']} (series {provenance['sensors']}).",
+        f"Operating point: stable iff p_stable > {point['threshold']:.4g}; out-of-fold "
+        f"specificity {point['specificity']:.4f}, recall {point['recall']:.4f}, ROC AUC "
+        f"{point['roc_auc']:.4f}.",
+        f"Latency (in process, raw series → P(stable)): p50 {profile['p50_ms']:.4f} ms, "
+        f"p95 {profile['p95_ms']:.4f} ms, p99 {profile['p99_ms']:.4f} ms; batch "
+        f"{profile['batch_steps_per_s']:.0f} steps/s; forest {profile['forest_skops_bytes']} "
+        "bytes (skops).",
+        f"Dataset sha256 {provenance['dataset_sha256'][:16]}…, params sha256 "
+        f"{provenance['params_sha256'][:16]}…, git {provenance['git_commit'][:12]}."])

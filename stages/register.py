@@ -1,0 +1,146 @@
+"""Stage register: choose the champion, refit it, profile it and register it in MLflow.
+
+    python stages/register.py
+
+Candidates and rule: ``champion:`` of params.yaml (docs/serving.md). Writes the artifact
+models/champion/{champion.json,forest.skops}, reports/serving/champion.json (DVC metrics:
+every candidate's out-of-fold ROC AUC, the champion, its operating point),
+reports/serving/latency.json (the latency profile; measured, so not cached, which also keeps
+DVC's run cache from skipping the registration), reports/serving/registry.json (name,
+version, alias, model URI) and reports/serving/champion.png. MLflow: run ``register`` with
+the operating point and latency as metrics, the pyfunc (models-from-code) logged when its
+artifact is new, registered as a version of ``champion.model_name`` with the alias
+``champion.alias``, the profile in the version's tags and description.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+
+import mlflow
+import pandas as pd
+from mlflow import MlflowClient
+
+from step_viability.config import load_stage_params
+from step_viability.modeling import roc_points
+from step_viability.report.figures import champion_figure, save_png
+from step_viability.report.results import Layout, stage_parser, write_json
+from step_viability.serving.champion import (
+    FOREST_FILE,
+    SPEC_FILE,
+    artifact_digest,
+    candidate_p99,
+    champion_spec,
+    fit_candidate,
+    load_candidates,
+    raw_steps,
+    save_champion,
+)
+from step_viability.serving.latency import latency_profile, timings_ms
+from step_viability.serving.registry import (
+    DIGEST_TAG,
+    describe_version,
+    latency_tags,
+    log_served_model,
+    refresh_version,
+    register_version,
+    version_with_digest,
+)
+from step_viability.serving.selection import operating_point, select_champion
+from step_viability.tracking import log_metrics, stage_run
+from step_viability.tracking.runs import git_commit
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = stage_parser(__doc__)
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+    layout, settings, modeling = Layout(args.root), params.champion, params.modeling
+    champion_dir = layout.root / "models" / "champion"
+    serving_dir = layout.root / "reports" / "serving"
+
+    tracked = {"champion": settings, "model": modeling.model, "ablation": modeling.ablation}
+    with stage_run("register", params=tracked, record_path=layout.run_record("register")):
+        candidates = load_candidates(layout, params.features, modeling)
+        steps = raw_steps(layout.steps, params.features.series)
+        p99 = (candidate_p99(layout, candidates, params.features, modeling, settings, steps)
+               if settings.rule == "latency_budget" else None)
+        selection = select_champion(candidates, settings, p99)
+        champion = selection.champion
+        point = operating_point(champion.oof["y_true"], champion.oof["p_stable"],
+                                settings.target_specificity)
+        forest = fit_candidate(layout, champion, modeling, args.n_jobs)
+        spec = champion_spec(champion, params.features, point, settings.min_samples)
+        save_champion(spec, forest, champion_dir)
+        classifier = spec.classifier(forest)
+
+        hashed = {"features": params.features, "model": modeling.model, "cv": modeling.cv,
+                  "importance": modeling.importance, "ablation": modeling.ablation,
+                  "register": settings}
+        provenance = {
+            "selection_rule": settings.rule, "candidate": champion.name,
+            "features": ",".join(champion.features), "sensors": ",".join(champion.sensors),
+            "dataset_sha256": _sha256(layout.steps.read_bytes()),
+            "features_sha256": _sha256(layout.features(champion.family).read_bytes()),
+            "params_sha256": _sha256(json.dumps(
+                {k: v.model_dump(mode="json") for k, v in hashed.items()},
+                sort_keys=True).encode()),
+            "threshold": f"{point['threshold']:.6g}",
+            "oof_specificity": f"{point['specificity']:.6g}",
+            "oof_recall": f"{point['recall']:.6g}", "oof_roc_auc": f"{point['roc_auc']:.6g}"}
+        write_json({"rule": selection.rule, "champion": champion.name, "provenance": provenance,
+                    "operating_point": point, "candidates": selection.table},
+                   serving_dir / "champion.json")
+
+        times = timings_ms(classifier.predict_step, steps, settings.latency_calls,
+                           settings.latency_seed)
+        profile = {**latency_profile(classifier, steps, settings.latency_calls,
+                                     settings.latency_batch, settings.latency_seed),
+                   "forest_skops_bytes": (champion_dir / FOREST_FILE).stat().st_size,
+                   "flat_forest_bytes": classifier.forest.nbytes,
+                   "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes}
+        write_json(profile, serving_dir / "latency.json")
+        figure = champion_figure(roc_points(champion.oof["y_true"].to_numpy(),
+                                            champion.oof["p_stable"].to_numpy()),
+                                 point, times, None, champion.name)
+        save_png(figure, serving_dir / "champion.png")
+
+        digest = artifact_digest(champion_dir)
+        tags = {**provenance, "git_commit": git_commit(layout.root) or "unknown",
+                **latency_tags(profile), DIGEST_TAG: digest}
+        description = describe_version(spec.candidate, tags, point, profile)
+        client = MlflowClient()
+        existing = version_with_digest(client, settings.model_name, digest)
+        mlflow.log_params({"candidate": champion.name, "artifact_digest": digest})
+        log_metrics({"operating_point": point, "latency": profile})
+        for path in (serving_dir / "champion.json", serving_dir / "latency.json",
+                     champion_dir / SPEC_FILE):
+            mlflow.log_artifact(str(path))
+        if existing is None:
+            example = pd.DataFrame([{s: steps[0][s].tolist() for s in spec.series}])
+            info = log_served_model(champion_dir, spec.series, example)
+            version = register_version(client, info.model_uri, settings.model_name,
+                                       settings.alias, tags, description)
+        else:
+            version = refresh_version(client, existing, settings.alias, tags, description)
+        registry = {"name": version.name, "version": int(version.version),
+                    "alias": settings.alias, "new_version": existing is None,
+                    "model_uri": f"models:/{version.name}@{settings.alias}",
+                    "source": version.source, "artifact_digest": digest}
+        write_json(registry, serving_dir / "registry.json")
+    print(f"champion {champion.name} ({', '.join(champion.features)}): OOF ROC AUC "
+          f"{point['roc_auc']:.4f}, threshold {point['threshold']:.3g} (specificity "
+          f"{point['specificity']:.3f}, recall {point['recall']:.3f}); single-step p50 "
+          f"{profile['p50_ms']:.3f} ms, p99 {profile['p99_ms']:.3f} ms; registry "
+          f"{registry['model_uri']} = version {registry['version']}"
+          + ("" if registry["new_version"] else " (unchanged artifact, no new version)"))
+
+
+if __name__ == "__main__":
+    main()
