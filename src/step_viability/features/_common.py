@@ -15,7 +15,7 @@ Batch = npt.NDArray[np.float64]
 Values = npt.NDArray[np.float64]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=False)  # explicit: never inherit a caller's fastmath
 def row_deviations(row: npt.NDArray[np.float64], out: npt.NDArray[np.float64]) -> None:
     """``out = x - μ`` for one series, computed as ``(x_i - x_1) - mean(x - x_1)``.
 
@@ -33,7 +33,7 @@ def row_deviations(row: npt.NDArray[np.float64], out: npt.NDArray[np.float64]) -
         out[i] = (row[i] - first) - mean
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=False)  # explicit: never inherit a caller's fastmath
 def fit_slope(xs: npt.NDArray[np.float64], ys: npt.NDArray[np.float64], count: int) -> float:
     """Least-squares slope of ``ys[:count]`` on ``xs[:count]``; NaN for fewer than two points."""
     if count < 2:
