@@ -234,6 +234,7 @@ stages:
       - champion
     outs:
       - models/champion
+      - reports/serving/example_request.json
       - reports/serving/latency.json:
           cache: false
       - reports/serving/registry.json:
@@ -243,4 +244,22 @@ stages:
       - reports/runs/register.json
     metrics:
       - reports/serving/champion.json:
+          cache: false
+
+  # The champion as C (docs/serving.md), compiled and checked against Python on every
+  # balanced step; the check's timing is measured, hence not cached.
+  export:
+    cmd: python stages/export.py
+    deps:
+      - stages/export.py
+      - src/step_viability/serving
+      - src/step_viability/features
+      - models/champion
+      - data/steps.parquet
+    params:
+      - features.series
+    outs:
+      - models/embedded
+      - reports/runs/export.json
+      - reports/serving/embedded.json:
           cache: false

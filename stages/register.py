@@ -5,9 +5,11 @@
 Candidates and rule: ``champion:`` of params.yaml (docs/serving.md). Writes the artifact
 models/champion/{champion.json,forest.skops}, reports/serving/champion.json (DVC metrics:
 every candidate's out-of-fold ROC AUC, the champion, its operating point),
-reports/serving/latency.json (the latency profile; measured, so not cached, which also keeps
-DVC's run cache from skipping the registration), reports/serving/registry.json (name,
-version, alias, model URI) and reports/serving/champion.png. MLflow: run ``register`` with
+reports/serving/example_request.json (a request body for the scoring server: the first
+balanced step), reports/serving/latency.json (the latency profile; measured, so not cached,
+which also keeps DVC's run cache from skipping the registration),
+reports/serving/registry.json (name, version, alias, model URI) and
+reports/serving/champion.png. MLflow: run ``register`` with
 the operating point and latency as metrics, the pyfunc (models-from-code) logged when its
 artifact is new, registered as a version of ``champion.model_name`` with the alias
 ``champion.alias``, the profile in the version's tags and description.
@@ -95,13 +97,15 @@ def main(argv: Sequence[str] | None = None) -> None:
             "oof_specificity": f"{point['specificity']:.6g}",
             "oof_recall": f"{point['recall']:.6g}", "oof_roc_auc": f"{point['roc_auc']:.6g}"}
         write_json({"rule": selection.rule, "champion": champion.name, "provenance": provenance,
+                    "folds_using_each_feature": champion.fold_agreement(modeling.cv.n_splits),
+                    "n_folds": modeling.cv.n_splits,
                     "operating_point": point, "candidates": selection.table},
                    serving_dir / "champion.json")
 
         times = timings_ms(classifier.predict_step, steps, settings.latency_calls,
                            settings.latency_seed)
-        profile = {**latency_profile(classifier, steps, settings.latency_calls,
-                                     settings.latency_batch, settings.latency_seed),
+        profile = {**latency_profile(classifier, steps, times, settings.latency_batch,
+                                     settings.latency_seed),
                    "forest_skops_bytes": (champion_dir / FOREST_FILE).stat().st_size,
                    "flat_forest_bytes": classifier.forest.nbytes,
                    "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes}
@@ -122,9 +126,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         for path in (serving_dir / "champion.json", serving_dir / "latency.json",
                      champion_dir / SPEC_FILE):
             mlflow.log_artifact(str(path))
+        example = [{s: steps[0][s].tolist() for s in spec.series}]
+        write_json({"dataframe_records": example}, serving_dir / "example_request.json")
         if existing is None:
-            example = pd.DataFrame([{s: steps[0][s].tolist() for s in spec.series}])
-            info = log_served_model(champion_dir, spec.series, example)
+            info = log_served_model(champion_dir, spec.series, pd.DataFrame(example))
             version = register_version(client, info.model_uri, settings.model_name,
                                        settings.alias, tags, description)
         else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import time
@@ -35,6 +36,7 @@ from step_viability.features.synthetic import synthetic_step
 from step_viability.report.results import Layout, canonical_skops, load_model, save_model
 from step_viability.serving.champion import load_champion, raw_steps
 from step_viability.serving.classifier import StepInputError, validated_steps
+from step_viability.serving.embedded import compile_harness, run_harness
 from step_viability.serving.forest import flatten_forest, predict_stable
 from step_viability.serving.selection import (
     ALL_FEATURES,
@@ -57,7 +59,7 @@ OVERRIDES: dict[str, Any] = {
 }
 MODELING_STAGES = {
     "train": [["--name", family] for family in ("statistical", "temporal", "advanced")],
-    "importance": [[]], "ablate": [[]], "register": [[]],
+    "importance": [[]], "ablate": [[]], "register": [[]], "export": [[]],
 }
 
 
@@ -261,6 +263,25 @@ def test_skops_files_are_byte_reproducible(tmp_path: Path) -> None:
     assert paths[0].read_bytes() == paths[1].read_bytes()
     assert np.array_equal(load_model(paths[0]).predict_proba(X), forest.predict_proba(X))
     assert canonical_skops(paths[0].read_bytes()) == paths[0].read_bytes()
+
+
+def test_c_export_gives_the_labels_of_python_on_every_held_out_step(
+        workspace: Layout, held_out: Any, tmp_path: Path) -> None:
+    """The sources the export stage wrote, compiled again with gcc here."""
+    sources = workspace.root / "models" / "embedded"
+    for path in sources.iterdir():
+        shutil.copy(path, tmp_path)
+    executable = compile_harness(tmp_path)
+    spec, forest = load_champion(workspace.root / "models" / "champion")
+    classifier = spec.classifier(forest)
+    steps = validated_steps(held_out[0], SERIES, classifier.min_samples)
+    expected = classifier.predict_proba(steps)
+    p_c, labels = run_harness(executable, steps)
+    assert np.array_equal(labels, (expected > spec.threshold).astype(int))
+    assert np.max(np.abs(p_c - expected)) <= 1e-6
+    check = json.loads((workspace.root / "reports" / "serving" / "embedded.json").read_text())
+    assert check["labels_equal"] and check["n_steps"] == N_STEPS and check["c_us_per_step"] > 0
+    assert "generated" in (sources / "step_viability.c").read_text()[:400].lower()
 
 
 # --- input validation ------------------------------------------------------------------------
@@ -481,7 +502,7 @@ def test_malformed_requests_get_4xx_with_a_message(server: str) -> None:
 
 @pytest.mark.slow
 def test_dvc_repro_registers_once(tmp_path: Path) -> None:
-    """``dvc repro`` of featurize → … → register on synthetic steps: the alias loads, its
+    """``dvc repro`` of featurize → … → register → export on synthetic steps: the alias loads, its
     tags hold the latency profile, and a second repro registers nothing new."""
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     for section, values in OVERRIDES.items():
@@ -490,7 +511,7 @@ def test_dvc_repro_registers_once(tmp_path: Path) -> None:
     root = make_workspace(tmp_path / "repo", params)
     pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
     pipeline["stages"]["train"]["foreach"].pop("initial")
-    keep = ("featurize", "train", "importance", "ablate", "register")
+    keep = ("featurize", "train", "importance", "ablate", "register", "export")
     pipeline["stages"] = {name: pipeline["stages"][name] for name in keep}
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     steps, label = labelled_steps(N_STEPS, seed=1)

@@ -48,10 +48,11 @@ def load_candidates(layout: Layout, features: FeaturesConfig,
                     modeling: ModelingParams) -> list[Candidate]:
     """Every candidate of ``serving.selection``, in tie-break order: per family of
     ``features.families``, the full-family forest (reports/oof/<family>.csv) then each
-    method's top-k (reports/ablation/oof.csv; features: the method's full-data top-k of
-    reports/importance/importance.json)."""
+    method's top-k (reports/ablation/oof.csv and details.json; features: the method's
+    full-data top-k of reports/importance/importance.json)."""
     ranking = pd.DataFrame(read_json(layout.importance)["features"])
     ablation_oof = pd.read_csv(layout.ablation_oof)
+    details = read_json(layout.ablation_details)
     k = modeling.ablation.k
     candidates = []
     for family in features.families:
@@ -65,8 +66,9 @@ def load_candidates(layout: Layout, features: FeaturesConfig,
             if len(top) != k or arm.empty:
                 raise ValueError(f"{family}/{method}: the importance and ablate results do not "
                                  f"hold its top-{k}; rerun those stages")
+            folds = tuple(tuple(f) for f in details[family]["arms"][method]["features"])
             candidates.append(Candidate(family, method, tuple(top["feature"]),
-                                        arm.reset_index(drop=True)))
+                                        arm.reset_index(drop=True), folds))
     return candidates
 
 

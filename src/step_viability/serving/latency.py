@@ -67,10 +67,10 @@ def batch_throughput(classifier: StepClassifier, steps: Sequence[RawStep], batch
     return batch / best
 
 
-def latency_profile(classifier: StepClassifier, steps: Sequence[RawStep], calls: int,
+def latency_profile(classifier: StepClassifier, steps: Sequence[RawStep], times_ms: np.ndarray,
                     batch: int, seed: int) -> dict[str, float]:
-    """Single-step quantiles and batch throughput of the fast path (module docstring)."""
-    times = timings_ms(classifier.predict_step, steps, calls, seed)
-    return {**quantiles_ms(times), "calls": calls, "n_distinct_steps": len(steps),
-            "batch_size": batch,
+    """The quantiles of single-step ``times_ms`` (from :func:`timings_ms` on ``steps``) and
+    the batch throughput of the fast path (module docstring)."""
+    return {**quantiles_ms(times_ms), "calls": int(times_ms.size),
+            "n_distinct_steps": len(steps), "batch_size": batch,
             "batch_steps_per_s": batch_throughput(classifier, steps, batch, seed)}

@@ -37,12 +37,21 @@ def series_of(column: str) -> str:
 @dataclass(frozen=True, eq=False)
 class Candidate:
     """A trainable model: ``features`` of ``family`` (``method`` ranked them, or
-    ``ALL_FEATURES``), scored by the out-of-fold ``oof`` (``y_true``, ``p_stable``)."""
+    ``ALL_FEATURES``), scored by the out-of-fold ``oof`` (``y_true``, ``p_stable``), whose
+    fold models used ``fold_features`` (empty: ``features`` in every fold)."""
 
     family: str
     method: str
     features: tuple[str, ...]
     oof: pd.DataFrame
+    fold_features: tuple[tuple[str, ...], ...] = ()
+
+    def fold_agreement(self, n_folds: int) -> dict[str, int]:
+        """For each deployed feature, how many of the ``n_folds`` fold models used it: how
+        far the refit departs from what was scored."""
+        if not self.fold_features:
+            return dict.fromkeys(self.features, n_folds)
+        return {f: sum(f in fold for fold in self.fold_features) for f in self.features}
 
     @property
     def name(self) -> str:

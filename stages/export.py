@@ -1,0 +1,81 @@
+"""Stage export: the champion as C for the robot, compiled and checked against Python.
+
+    python stages/export.py
+
+Reads models/champion; writes models/embedded/ (step_viability.h, step_viability.c,
+harness.c, Makefile: the champion's features and forest, docs/serving.md) and
+reports/serving/embedded.json (the check and the timing; measured, so not cached). The
+check compiles the sources with gcc in a temporary directory and runs the harness on every
+balanced step of data/steps.parquet: the labels must equal the served classifier's and the
+probabilities agree to 1e-6, or the stage fails. MLflow: run ``export`` with the agreement
+and the time per step as metrics and the sources as artifacts.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import mlflow
+import numpy as np
+
+from step_viability.config import load_stage_params
+from step_viability.report.results import Layout, stage_parser, write_json
+from step_viability.serving.champion import load_classifier, raw_steps
+from step_viability.serving.classifier import validated_steps
+from step_viability.serving.embedded import (
+    compile_harness,
+    run_harness,
+    time_harness,
+    write_c_sources,
+)
+from step_viability.tracking import log_metrics, stage_run
+
+TOLERANCE = 1e-6
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = stage_parser(__doc__, n_jobs_help=None)
+    parser.add_argument("--cc", default="gcc", help="C compiler of the check")
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+    layout = Layout(args.root)
+    out_dir = layout.root / "models" / "embedded"
+
+    with stage_run("export", params={"cc": args.cc},
+                   record_path=layout.run_record("export")):
+        classifier = load_classifier(layout.root / "models" / "champion")
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        sources = write_c_sources(classifier, out_dir)
+        steps = validated_steps(raw_steps(layout.steps, params.features.series),
+                                classifier.series, classifier.min_samples)
+        expected = classifier.predict_proba(steps)
+        with tempfile.TemporaryDirectory() as build:
+            for path in sources:
+                shutil.copy(path, build)
+            executable = compile_harness(Path(build), args.cc)
+            p_c, labels_c = run_harness(executable, steps)
+            us_per_step = time_harness(executable, steps)
+        largest = float(np.max(np.abs(p_c - expected)))
+        same_labels = bool(np.array_equal(labels_c, (expected > classifier.threshold)))
+        check = {"n_steps": len(steps), "labels_equal": same_labels,
+                 "max_abs_diff": largest, "tolerance": TOLERANCE,
+                 "c_us_per_step": us_per_step, "compiler": args.cc,
+                 "files": sorted(p.name for p in sources)}
+        write_json(check, layout.root / "reports" / "serving" / "embedded.json")
+        log_metrics({"max_abs_diff": largest, "labels_equal": float(same_labels),
+                     "c_us_per_step": us_per_step})
+        mlflow.log_artifacts(str(out_dir), "embedded")
+        if not same_labels or largest > TOLERANCE:
+            raise SystemExit(f"error: the C export disagrees with Python: labels equal "
+                             f"{same_labels}, max |Δp| {largest:.3g} (tolerance {TOLERANCE})")
+    print(f"exported {len(classifier.columns)} features and {classifier.forest.n_trees} trees "
+          f"to {out_dir}: {len(steps)} steps, labels equal, max |Δp| {largest:.3g}, "
+          f"{us_per_step:.2f} µs per step")
+
+
+if __name__ == "__main__":
+    main()
