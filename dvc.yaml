@@ -105,6 +105,7 @@ stages:
         - ${item.input}
         - stages/train.py
         - src/step_viability/modeling
+        - src/step_viability/persistence.py
         - src/step_viability/report/results.py
       params:
         - model
@@ -195,6 +196,7 @@ stages:
       - reports/ablation
       - reports/tuning.json
       - reports/dataset
+      - reports/serving/champion.json
       - data/steps.parquet
     params:
       - profile
@@ -215,6 +217,8 @@ stages:
     cmd: python stages/register.py --n-jobs 2
     deps:
       - stages/register.py
+      - src/step_viability/__init__.py
+      - src/step_viability/persistence.py
       - src/step_viability/serving
       - src/step_viability/features
       - src/step_viability/modeling
@@ -252,8 +256,10 @@ stages:
     cmd: python stages/export.py
     deps:
       - stages/export.py
+      - src/step_viability/persistence.py
       - src/step_viability/serving
       - src/step_viability/features
+      - src/step_viability/report/results.py
       - models/champion
       - data/steps.parquet
     params:

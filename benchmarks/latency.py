@@ -47,9 +47,8 @@ from step_viability.config import load_params
 from step_viability.dataset.label_run import label_pool
 from step_viability.dataset.selection import CoverageGrid, label_subset
 from step_viability.modeling import classification_metrics
-from step_viability.serving import embedded
-from step_viability.serving.champion import load_champion
-from step_viability.serving.classifier import validated_steps
+from step_viability.serving import embedded, harness
+from step_viability.serving.artifact import load_champion
 from step_viability.serving.latency import quantiles_ms, sklearn_step_predictor, timings_ms
 from step_viability.tracking import tracking_uri
 
@@ -150,7 +149,7 @@ def main() -> None:
              for _, row in table.iterrows()]
     y_true = table["label"].to_numpy().astype(int)
 
-    validated = validated_steps(steps, spec.series, spec.min_samples)
+    validated = classifier.validated(steps)
     p_fast = classifier.predict_proba(validated)
     X = np.stack([classifier.features(step) for step in validated])
     p_sklearn = forest.predict_proba(X)[:, 1]
@@ -175,9 +174,9 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as directory:
         embedded.write_c_sources(classifier, directory)
-        executable = embedded.compile_harness(directory)
-        p_c, labels_c = embedded.run_harness(executable, validated)
-        c_us = embedded.time_harness(executable, validated)
+        executable = harness.compile_harness(directory)
+        p_c, labels_c = harness.run_harness(executable, validated)
+        c_us = harness.time_harness(executable, validated)
 
     point = classification_metrics(y_true, p_fast, spec.threshold)
     result: dict[str, Any] = {

@@ -23,14 +23,10 @@ import numpy as np
 
 from step_viability.config import load_stage_params
 from step_viability.report.results import Layout, stage_parser, write_json
-from step_viability.serving.champion import load_classifier, raw_steps
-from step_viability.serving.classifier import validated_steps
-from step_viability.serving.embedded import (
-    compile_harness,
-    run_harness,
-    time_harness,
-    write_c_sources,
-)
+from step_viability.serving.artifact import load_classifier
+from step_viability.serving.champion import raw_steps
+from step_viability.serving.embedded import write_c_sources
+from step_viability.serving.harness import compile_harness, run_harness, time_harness
 from step_viability.tracking import log_metrics, stage_run
 
 TOLERANCE = 1e-6
@@ -42,16 +38,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout = Layout(args.root)
-    out_dir = layout.root / "models" / "embedded"
+    out_dir = layout.embedded_dir
 
     with stage_run("export", params={"cc": args.cc},
                    record_path=layout.run_record("export")):
-        classifier = load_classifier(layout.root / "models" / "champion")
+        classifier = load_classifier(layout.champion_dir)
         if out_dir.exists():
             shutil.rmtree(out_dir)
         sources = write_c_sources(classifier, out_dir)
-        steps = validated_steps(raw_steps(layout.steps, params.features.series),
-                                classifier.series, classifier.min_samples)
+        steps = classifier.validated(raw_steps(layout.steps, params.features.series))
         expected = classifier.predict_proba(steps)
         with tempfile.TemporaryDirectory() as build:
             for path in sources:
@@ -65,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                  "max_abs_diff": largest, "tolerance": TOLERANCE,
                  "c_us_per_step": us_per_step, "compiler": args.cc,
                  "files": sorted(p.name for p in sources)}
-        write_json(check, layout.root / "reports" / "serving" / "embedded.json")
+        write_json(check, layout.serving_dir / "embedded.json")
         log_metrics({"max_abs_diff": largest, "labels_equal": float(same_labels),
                      "c_us_per_step": us_per_step})
         mlflow.log_artifacts(str(out_dir), "embedded")

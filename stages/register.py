@@ -17,8 +17,6 @@ artifact is new, registered as a version of ``champion.model_name`` with the ali
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Sequence
 
 import mlflow
@@ -29,18 +27,22 @@ from step_viability.config import load_stage_params
 from step_viability.modeling import roc_points
 from step_viability.report.figures import champion_figure, save_png
 from step_viability.report.results import Layout, stage_parser, write_json
+from step_viability.serving.artifact import FOREST_FILE, SPEC_FILE, artifact_digest, save_champion
 from step_viability.serving.champion import (
-    FOREST_FILE,
-    SPEC_FILE,
-    artifact_digest,
     candidate_p99,
     champion_spec,
+    check_step_lengths,
     fit_candidate,
     load_candidates,
+    provenance,
     raw_steps,
-    save_champion,
 )
-from step_viability.serving.latency import latency_profile, timings_ms
+from step_viability.serving.latency import (
+    latency_profile,
+    pyfunc_timings_ms,
+    quantiles_ms,
+    timings_ms,
+)
 from step_viability.serving.registry import (
     DIGEST_TAG,
     describe_version,
@@ -55,22 +57,21 @@ from step_viability.tracking import log_metrics, stage_run
 from step_viability.tracking.runs import git_commit
 
 
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout, settings, modeling = Layout(args.root), params.champion, params.modeling
-    champion_dir = layout.root / "models" / "champion"
-    serving_dir = layout.root / "reports" / "serving"
+    champion_dir, serving_dir = layout.champion_dir, layout.serving_dir
+    steps = raw_steps(layout.steps, params.features.series)
+    try:
+        check_step_lengths(steps, settings, layout.steps)
+    except ValueError as error:
+        parser.exit(2, f"error: {error}\n")
 
     tracked = {"champion": settings, "model": modeling.model, "ablation": modeling.ablation}
     with stage_run("register", params=tracked, record_path=layout.run_record("register")):
         candidates = load_candidates(layout, params.features, modeling)
-        steps = raw_steps(layout.steps, params.features.series)
         p99 = (candidate_p99(layout, candidates, params.features, modeling, settings, steps)
                if settings.rule == "latency_budget" else None)
         selection = select_champion(candidates, settings, p99)
@@ -78,71 +79,64 @@ def main(argv: Sequence[str] | None = None) -> None:
         point = operating_point(champion.oof["y_true"], champion.oof["p_stable"],
                                 settings.target_specificity)
         forest = fit_candidate(layout, champion, modeling, args.n_jobs)
-        spec = champion_spec(champion, params.features, point, settings.min_samples)
+        spec = champion_spec(champion, params.features, point, settings)
         save_champion(spec, forest, champion_dir)
         classifier = spec.classifier(forest)
-
-        hashed = {"features": params.features, "model": modeling.model, "cv": modeling.cv,
-                  "importance": modeling.importance, "ablation": modeling.ablation,
-                  "register": settings}
-        provenance = {
-            "selection_rule": settings.rule, "candidate": champion.name,
-            "features": ",".join(champion.features), "sensors": ",".join(champion.sensors),
-            "dataset_sha256": _sha256(layout.steps.read_bytes()),
-            "features_sha256": _sha256(layout.features(champion.family).read_bytes()),
-            "params_sha256": _sha256(json.dumps(
-                {k: v.model_dump(mode="json") for k, v in hashed.items()},
-                sort_keys=True).encode()),
-            "threshold": f"{point['threshold']:.6g}",
-            "oof_specificity": f"{point['specificity']:.6g}",
-            "oof_recall": f"{point['recall']:.6g}", "oof_roc_auc": f"{point['roc_auc']:.6g}"}
-        write_json({"rule": selection.rule, "champion": champion.name, "provenance": provenance,
+        origin = provenance(layout, champion, point, {
+            "features": params.features, "model": modeling.model, "cv": modeling.cv,
+            "importance": modeling.importance, "ablation": modeling.ablation,
+            "champion": settings}, settings.rule)
+        write_json({"rule": selection.rule, "champion": champion.name, "provenance": origin,
                     "folds_using_each_feature": champion.fold_agreement(modeling.cv.n_splits),
                     "n_folds": modeling.cv.n_splits,
                     "operating_point": point, "candidates": selection.table},
-                   serving_dir / "champion.json")
-
-        times = timings_ms(classifier.predict_step, steps, settings.latency_calls,
-                           settings.latency_seed)
-        profile = {**latency_profile(classifier, steps, times, settings.latency_batch,
-                                     settings.latency_seed),
-                   "forest_skops_bytes": (champion_dir / FOREST_FILE).stat().st_size,
-                   "flat_forest_bytes": classifier.forest.nbytes,
-                   "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes}
-        write_json(profile, serving_dir / "latency.json")
-        figure = champion_figure(roc_points(champion.oof["y_true"].to_numpy(),
-                                            champion.oof["p_stable"].to_numpy()),
-                                 point, times, None, champion.name)
-        save_png(figure, serving_dir / "champion.png")
-
-        digest = artifact_digest(champion_dir)
-        tags = {**provenance, "git_commit": git_commit(layout.root) or "unknown",
-                **latency_tags(profile), DIGEST_TAG: digest}
-        description = describe_version(spec.candidate, tags, point, profile)
-        client = MlflowClient()
-        existing = version_with_digest(client, settings.model_name, digest)
-        mlflow.log_params({"candidate": champion.name, "artifact_digest": digest})
-        log_metrics({"operating_point": point, "latency": profile})
-        for path in (serving_dir / "champion.json", serving_dir / "latency.json",
-                     champion_dir / SPEC_FILE):
-            mlflow.log_artifact(str(path))
+                   layout.champion_record)
         example = [{s: steps[0][s].tolist() for s in spec.series}]
         write_json({"dataframe_records": example}, serving_dir / "example_request.json")
+
+        digest = artifact_digest(champion_dir)
+        client = MlflowClient()
+        version = existing = version_with_digest(client, settings.model_name, digest)
         if existing is None:
             info = log_served_model(champion_dir, spec.series, pd.DataFrame(example))
             version = register_version(client, info.model_uri, settings.model_name,
-                                       settings.alias, tags, description)
-        else:
-            version = refresh_version(client, existing, settings.alias, tags, description)
+                                       {**origin, DIGEST_TAG: digest})
+
+        times = timings_ms(classifier.predict_step, steps, settings.latency_calls,
+                           settings.latency_seed)
+        served = mlflow.pyfunc.load_model(f"models:/{version.name}/{version.version}")
+        pyfunc_times = pyfunc_timings_ms(served, steps, settings.latency_calls,
+                                         settings.latency_seed)
+        profile = {**latency_profile(classifier, steps, times, settings.latency_batch,
+                                     settings.latency_seed),
+                   **quantiles_ms(pyfunc_times, "pyfunc_"),
+                   "forest_skops_bytes": (champion_dir / FOREST_FILE).stat().st_size,
+                   "flat_forest_bytes": classifier.forest.nbytes,
+                   "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes}
+        tags = {**origin, "git_commit": git_commit(layout.root) or "unknown",
+                **latency_tags(profile), DIGEST_TAG: digest}
+        version = refresh_version(client, version, settings.alias, tags,
+                                  describe_version(spec.candidate, tags, point, profile))
+        write_json(profile, serving_dir / "latency.json")
+        save_png(champion_figure(roc_points(champion.oof["y_true"].to_numpy(),
+                                            champion.oof["p_stable"].to_numpy()),
+                                 point, times, pyfunc_times, champion.name),
+                 serving_dir / "champion.png")
         registry = {"name": version.name, "version": int(version.version),
                     "alias": settings.alias, "new_version": existing is None,
                     "model_uri": f"models:/{version.name}@{settings.alias}",
                     "source": version.source, "artifact_digest": digest}
         write_json(registry, serving_dir / "registry.json")
+        mlflow.log_params({"candidate": champion.name, "artifact_digest": digest})
+        log_metrics({"operating_point": point, "latency": profile})
+        for path in (layout.champion_record, serving_dir / "latency.json",
+                     champion_dir / SPEC_FILE):
+            mlflow.log_artifact(str(path))
     print(f"champion {champion.name} ({', '.join(champion.features)}): OOF ROC AUC "
           f"{point['roc_auc']:.4f}, threshold {point['threshold']:.3g} (specificity "
           f"{point['specificity']:.3f}, recall {point['recall']:.3f}); single-step p50 "
-          f"{profile['p50_ms']:.3f} ms, p99 {profile['p99_ms']:.3f} ms; registry "
+          f"{profile['p50_ms']:.3f} ms, p99 {profile['p99_ms']:.3f} ms (pyfunc p99 "
+          f"{profile['pyfunc_p99_ms']:.3f} ms); registry "
           f"{registry['model_uri']} = version {registry['version']}"
           + ("" if registry["new_version"] else " (unchanged artifact, no new version)"))
 

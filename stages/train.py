@@ -21,13 +21,12 @@ from mlflow.models import infer_signature
 
 from step_viability.config import load_stage_params
 from step_viability.modeling import assign_folds, cross_validate, evaluate, make_forest
+from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
 from step_viability.report.results import (
-    SKOPS_TRUSTED_TYPES,
     Layout,
     evaluation_record,
     load_design,
-    save_model,
     stage_parser,
     write_csv,
     write_json,

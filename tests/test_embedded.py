@@ -27,6 +27,7 @@ from step_viability.features.registry import FEATURES, BoundFeature, bind_featur
 from step_viability.features.spec import FeaturesConfig
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.serving import embedded
+from step_viability.serving import harness as c_harness
 from step_viability.serving.classifier import StepClassifier, StepInputError
 from step_viability.serving.forest import FlatForest, flatten_forest
 
@@ -111,12 +112,13 @@ def _classifier(entries: list[dict[str, Any]], columns: list[str] | None = None,
     plan = plan_family(config, "f")
     if columns is not None:
         plan = plan.select(columns)
-    return StepClassifier(plan, forest or _one_leaf_forest(len(plan.columns)), threshold, 150)
+    return StepClassifier(plan, forest or _one_leaf_forest(len(plan.columns)), threshold,
+                          150, 10_000)
 
 
 def _build(classifier: StepClassifier, directory: Path, gcc: str, **options: Any) -> Path:
     embedded.write_c_sources(classifier, directory, **options)
-    return embedded.compile_harness(directory, cc=gcc, flags=STRICT)
+    return c_harness.compile_harness(directory, cc=gcc, flags=STRICT)
 
 
 def _steps(lengths: list[int], seed: int) -> list[npt.NDArray[np.float64]]:
@@ -159,8 +161,8 @@ def test_every_feature_matches_python(gcc: str, tmp_path: Path,
     classifier = _classifier(_all_entries())
     assert {c.feature.name for c in classifier.column_features()} == set(FEATURES)
     harness = _build(classifier, tmp_path, gcc)
-    assert embedded.harness_columns(harness) == list(classifier.columns)
-    values = embedded.harness_features(harness, feature_steps)
+    assert c_harness.harness_columns(harness) == list(classifier.columns)
+    values = c_harness.harness_features(harness, feature_steps)
     _assert_features_match(classifier, values, feature_steps)
     # most features follow Python operation by operation: the bulk agrees bit for bit
     python = np.array([extract(classifier.plan, step)[0] for step in feature_steps])
@@ -180,7 +182,7 @@ def test_runtime_tables_match_python(gcc: str, tmp_path: Path,
     source = embedded.c_sources(classifier, table_samples=16)["step_viability.c"]
     assert "sv_polynomial_basis(size" in source and "sv_log_expected_rs(size" in source
     harness = _build(classifier, tmp_path, gcc, table_samples=16)
-    _assert_features_match(classifier, embedded.harness_features(harness, feature_steps),
+    _assert_features_match(classifier, c_harness.harness_features(harness, feature_steps),
                            feature_steps)
 
 
@@ -226,11 +228,11 @@ def test_classifier_labels_and_probabilities(
     1e-12; in practice bit for bit)."""
     classifier, harness, held_out = trained
     p_python = classifier.predict_proba(held_out)
-    p_c, labels = embedded.run_harness(harness, held_out)
+    p_c, labels = c_harness.run_harness(harness, held_out)
     np.testing.assert_array_equal(labels, (p_python > classifier.threshold).astype(int))
     np.testing.assert_allclose(p_c, p_python, rtol=0.0, atol=1e-12)
     assert 0 < labels.sum() < len(labels)  # both classes: the threshold is exercised
-    _assert_features_match(classifier, embedded.harness_features(harness, held_out), held_out)
+    _assert_features_match(classifier, c_harness.harness_features(harness, held_out), held_out)
 
 
 def test_undefined_steps_and_timing(
@@ -243,10 +245,10 @@ def test_undefined_steps_and_timing(
     short = held_out[1][:, :100]
     with pytest.raises(StepInputError):
         classifier.predict_proba([constant])
-    p, labels = embedded.run_harness(harness, [constant, short, held_out[2]])
+    p, labels = c_harness.run_harness(harness, [constant, short, held_out[2]])
     assert np.isnan(p[:2]).all() and labels[:2].tolist() == [-1, -1]
     assert p[2] == classifier.predict_proba([held_out[2]])[0]
-    assert embedded.time_harness(harness, held_out[:5], repeats=3) > 0.0
+    assert c_harness.time_harness(harness, held_out[:5], repeats=3) > 0.0
 
 
 def test_generated_files(gcc: str, tmp_path: Path,
@@ -269,14 +271,14 @@ def test_generated_files(gcc: str, tmp_path: Path,
     if shutil.which("make") is None:
         pytest.skip("make is not on the PATH")
     subprocess.run(["make", "-s", "CC=" + gcc], cwd=tmp_path, check=True, capture_output=True)
-    assert embedded.run_harness(tmp_path / "harness", trained[2][:3])[0].tolist() == \
-        embedded.run_harness(trained[1], trained[2][:3])[0].tolist()
+    assert c_harness.run_harness(tmp_path / "harness", trained[2][:3])[0].tolist() == \
+        c_harness.run_harness(trained[1], trained[2][:3])[0].tolist()
 
 
 def _with_feature(feature: BoundFeature) -> StepClassifier:
     plan = ExtractionPlan(tuple(SERIES), (FeatureTask("f", feature),),
                           tuple(f"{s}__f" for s in SERIES))
-    return StepClassifier(plan, _one_leaf_forest(len(SERIES)), 0.5, 150)
+    return StepClassifier(plan, _one_leaf_forest(len(SERIES)), 0.5, 150, 10_000)
 
 
 def test_rejects_bad_input(tmp_path: Path) -> None:
@@ -297,16 +299,41 @@ def test_rejects_bad_input(tmp_path: Path) -> None:
         embedded.c_sources(_with_feature(
             BoundFeature("quantile", {"q": 0.1, "method": "cubic"}, FEATURES["quantile"].function)))
     with pytest.raises(FileNotFoundError, match="not found"):
-        embedded.compile_harness(tmp_path, cc="no-such-compiler-here")
+        c_harness.compile_harness(tmp_path, cc="no-such-compiler-here")
 
 
 def test_harness_rejects_bad_steps(
         trained: tuple[StepClassifier, Path, list[npt.NDArray[np.float64]]]) -> None:
     harness, held_out = trained[1], trained[2]
     with pytest.raises(ValueError, match="expected 4 series"):
-        embedded.run_harness(harness, [held_out[0][:3]])
+        c_harness.run_harness(harness, [held_out[0][:3]])
     with pytest.raises(ValueError, match=r"\(n_series, N\)"):
-        embedded.run_harness(harness, [held_out[0].ravel()])
+        c_harness.run_harness(harness, [held_out[0].ravel()])
     truncated = subprocess.run([str(harness)], input="1\n200 1 2 3\n", capture_output=True,
                                text=True)
     assert truncated.returncode == 2 and "expected a sample" in truncated.stderr
+
+
+def test_float_cast_matches_numpy_beyond_float_range(gcc: str, tmp_path: Path) -> None:
+    """The forest's float32 cast of the features, ``sv_to_float`` of the generated source,
+    against numpy at and around FLT_MAX and its rounding boundary (plain ``(float)x`` is
+    undefined behaviour in C99 there)."""
+    source = embedded.c_sources(_classifier([{"name": "mean"}]))["step_viability.c"]
+    start = source.index("static float sv_to_float")
+    function = source[start:source.index("double sv_forest", start)]
+    (tmp_path / "cast.c").write_text(
+        "#include <float.h>\n#include <math.h>\n#include <stdio.h>\n" + function
+        + 'int main(void) { double v; while (scanf("%lf", &v) == 1) '
+          'printf("%.17g\\n", (double)sv_to_float(v)); return 0; }\n')
+    subprocess.run([gcc, "-std=c99", "-O2", "-o", str(tmp_path / "cast"),
+                    str(tmp_path / "cast.c"), "-lm"], check=True, capture_output=True)
+    top = float(np.finfo(np.float32).max)
+    edge = top + 2.0**103  # half an ulp above FLT_MAX: ties round to even, i.e. to infinity
+    values = [top, float(np.nextafter(top, np.inf)), edge, float(np.nextafter(edge, 0)),
+              float(np.nextafter(edge, np.inf)), 1e39, 1.5, 1e-50, 3.4e38]
+    values += [-v for v in values]
+    out = subprocess.run([str(tmp_path / "cast")], input="\n".join(map(repr, values)),
+                         capture_output=True, text=True, check=True).stdout.split()
+    with np.errstate(over="ignore"):
+        expected = [float(np.float32(v)) for v in values]
+    assert [float(v) for v in out] == expected

@@ -40,8 +40,9 @@ from sklearn.metrics import (
 from conftest import VENV_BIN, make_workspace, stage_environment
 from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
 from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
+from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
-from step_viability.report.results import Layout, load_model, write_json
+from step_viability.report.results import Layout, write_json
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.tracking import RunRecord, tracking_uri
 
@@ -455,6 +456,9 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
     mine = ("train", "importance", "ablate", "tune", "report")
     pipeline["stages"] = {name: pipeline["stages"][name] for name in mine}
+    # the champion comes from the register stage (tests/test_serving.py); its section of
+    # the report then says it is not available
+    pipeline["stages"]["report"]["deps"].remove("reports/serving/champion.json")
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     layout = synthetic_workspace(root, MODELING_OVERRIDES)
     (layout.dataset_dir).mkdir(parents=True)

@@ -13,6 +13,8 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
+import textwrap
 import time
 import urllib.error
 import urllib.request
@@ -29,15 +31,18 @@ import pytest
 import yaml
 from mlflow import MlflowClient
 from sklearn.ensemble import RandomForestClassifier
+from sklearn.metrics import roc_auc_score
 
 from conftest import VENV_BIN, make_workspace, stage_environment
 from step_viability.config import ParamsError, parse_params
 from step_viability.features.synthetic import synthetic_step
-from step_viability.report.results import Layout, canonical_skops, load_model, save_model
-from step_viability.serving.champion import load_champion, raw_steps
+from step_viability.persistence import canonical_skops, load_model, save_model
+from step_viability.report.results import Layout
+from step_viability.serving.artifact import load_champion
+from step_viability.serving.champion import raw_steps
 from step_viability.serving.classifier import StepInputError, validated_steps
-from step_viability.serving.embedded import compile_harness, run_harness
 from step_viability.serving.forest import flatten_forest, predict_stable
+from step_viability.serving.harness import compile_harness, run_harness
 from step_viability.serving.selection import (
     ALL_FEATURES,
     Candidate,
@@ -55,7 +60,8 @@ OVERRIDES: dict[str, Any] = {
     "cv": {"n_splits": 3},
     "importance": {"permutation_repeats": 2, "shap_sample_size": 30, "top_k": 5},
     "ablation": {"k": 3},
-    "champion": {"latency_calls": 300, "latency_batch": 32, "min_samples": 100},
+    "champion": {"latency_calls": 300, "latency_batch": 32, "min_samples": 100,
+                 "max_samples": 1000},
 }
 MODELING_STAGES = {
     "train": [["--name", family] for family in ("statistical", "temporal", "advanced")],
@@ -134,6 +140,14 @@ def champion_record(layout: Layout) -> dict[str, Any]:
 def test_champion_is_the_best_top_k_candidate_with_the_fewest_sensors(workspace: Layout) -> None:
     record = champion_record(workspace)
     rows = record["candidates"]
+    # the scores, recomputed from the out-of-fold predictions the stages wrote
+    ablation = pd.read_csv(workspace.ablation_oof)
+    for row in rows:
+        oof = (pd.read_csv(workspace.oof(row["family"])) if row["method"] == ALL_FEATURES
+               else ablation[(ablation["family"] == row["family"])
+                             & (ablation["arm"] == row["method"])])
+        assert row["roc_auc"] == pytest.approx(roc_auc_score(oof["y_true"], oof["p_stable"]),
+                                               abs=1e-12)
     top_k = [r for r in rows if r["method"] != ALL_FEATURES]
     best = max(r["roc_auc"] for r in top_k)
     champion = next(r for r in rows if r["champion"])
@@ -208,7 +222,7 @@ def test_flat_forest_equals_sklearn_on_every_held_out_row(workspace: Layout,
                                                           held_out: Any) -> None:
     spec, forest = load_champion(workspace.root / "models" / "champion")
     classifier = spec.classifier(forest)
-    steps = validated_steps(held_out[0], classifier.series, classifier.min_samples)
+    steps = classifier.validated(held_out[0])
     X = np.stack([classifier.features(step) for step in steps])
     expected = forest.predict_proba(X)[:, 1]
     assert np.max(np.abs(classifier.predict_proba(steps) - expected)) <= 1e-9
@@ -274,7 +288,7 @@ def test_c_export_gives_the_labels_of_python_on_every_held_out_step(
     executable = compile_harness(tmp_path)
     spec, forest = load_champion(workspace.root / "models" / "champion")
     classifier = spec.classifier(forest)
-    steps = validated_steps(held_out[0], SERIES, classifier.min_samples)
+    steps = classifier.validated(held_out[0])
     expected = classifier.predict_proba(steps)
     p_c, labels = run_harness(executable, steps)
     assert np.array_equal(labels, (expected > spec.threshold).astype(int))
@@ -299,6 +313,8 @@ BAD_REQUESTS: dict[str, tuple[Any, str]] = {
     "infinite sample": ({**good_step(), "PSW_x": np.r_[good_step()["PSW_x"][:-1], np.inf]},
                         "sample 199 is inf"),
     "too short": (good_step(50), "50 samples; at least 100"),
+    "too long": (good_step(1200), "1200 samples; at most 1000"),
+    "beyond a double": ({**good_step(), "Q3": [10**400] * 200}, "beyond the range of a double"),
     "ragged": ({**good_step(), "PSW_y": good_step()["PSW_y"][:150]}, "different lengths"),
     "text": ({**good_step(), "Q3": "0.1, 0.2"}, "got str"),
     "text samples": ({**good_step(), "Q3": ["a"] * 200}, "expected numbers"),
@@ -313,15 +329,15 @@ BAD_REQUESTS: dict[str, tuple[Any, str]] = {
 def test_bad_steps_are_rejected_naming_the_problem(case: str) -> None:
     row, message = BAD_REQUESTS[case]
     with pytest.raises(StepInputError, match=None) as error:
-        validated_steps([row], SERIES, 100)
+        validated_steps([row], SERIES, 100, 1000)
     assert message in str(error.value)
 
 
 def test_empty_batch_and_valid_steps() -> None:
     with pytest.raises(StepInputError, match="empty batch"):
-        validated_steps([], SERIES, 100)
+        validated_steps([], SERIES, 100, 1000)
     step = {**good_step(), "PSW_x": list(range(200))}  # integers are numbers
-    (array,) = validated_steps([step], SERIES, 100)
+    (array,) = validated_steps([step], SERIES, 100, 1000)
     assert array.shape == (4, 200) and array.dtype == np.float64
     assert np.array_equal(array[2], np.arange(200.0))
 
@@ -331,10 +347,26 @@ def test_champion_params_are_validated_naming_the_parameter() -> None:
     for key, value, expected in (("rule", "fastest", "champion.rule"),
                                  ("target_specificity", 1.5, "champion.target_specificity"),
                                  ("alias", "latest", "champion.alias"),
-                                 ("colour", "red", "champion.colour")):
+                                 ("colour", "red", "champion.colour"),
+                                 ("min_samples", 151, "champion.min_samples"),
+                                 ("max_samples", 450, "champion.max_samples")):
         bad = {**params, "champion": {**params["champion"], key: value}}
         with pytest.raises(ParamsError, match=expected.replace(".", r"\.")):
             parse_params(bad)
+
+
+def test_register_stops_before_work_when_steps_are_shorter_than_min_samples(
+        tmp_path: Path) -> None:
+    root = tmp_path / "ws"
+    root.mkdir()
+    (root / "dvc.yaml").write_text("stages: {}\n")
+    write_params(root, {**OVERRIDES, "champion": {"min_samples": 130}})
+    steps, label = labelled_steps(20, seed=3)  # 120 to 320 samples
+    write_steps(Layout(root).steps, steps, label)
+    with pytest.raises(SystemExit) as stopped:
+        load_stage("register").main(["--root", str(root), "--params", str(root / "params.yaml")])
+    assert stopped.value.code == 2
+    assert not (root / "mlflow.db").exists() and not (root / "models").exists()
 
 
 # --- registry --------------------------------------------------------------------------------
@@ -356,11 +388,41 @@ def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: Layout
     served = model.predict(frame)
     spec, forest = load_champion(workspace.root / "models" / "champion")
     expected = spec.classifier(forest).predict_proba(
-        validated_steps(held_out[0][:40], SERIES, spec.min_samples))
+        spec.classifier(forest).validated(held_out[0][:40]))
     assert np.array_equal(served["p_stable"].to_numpy(), expected)
     assert np.array_equal(served["stable"].to_numpy(), expected > spec.threshold)
     with pytest.raises(mlflow.exceptions.MlflowException, match="unexpected series"):
         model.predict(frame.assign(extra=frame["Q3"]))
+
+
+def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: Layout,
+                                                                  tmp_path: Path) -> None:
+    """In a fresh process where casadi, dask, optuna and shap cannot be imported, the
+    registered model loads from the code it carries and predicts."""
+    script = tmp_path / "load.py"
+    script.write_text(textwrap.dedent(f"""
+        import sys
+        class Blocked:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in {{"casadi", "dask", "distributed", "optuna", "shap"}}:
+                    raise ImportError("blocked: " + name)
+        sys.meta_path.insert(0, Blocked())
+        import json, mlflow, pandas as pd
+        mlflow.set_tracking_uri("sqlite:///{workspace.root / 'mlflow.db'}")
+        model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+        import step_viability
+        body = json.load(open("{workspace.serving_dir / 'example_request.json'}"))
+        p = model.predict(pd.DataFrame(body["dataframe_records"]))["p_stable"][0]
+        print(json.dumps({{"p": float(p), "package": step_viability.__file__}}))
+    """))
+    result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                            env=stage_environment(), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    answer = json.loads(result.stdout.strip().splitlines()[-1])
+    assert "mlartifacts" in answer["package"] and "/code/step_viability/" in answer["package"]
+    body = json.loads((workspace.serving_dir / "example_request.json").read_text())
+    spec, forest = load_champion(workspace.champion_dir)
+    assert answer["p"] == spec.classifier(forest).predict_step(body["dataframe_records"][0])
 
 
 def test_rerunning_register_does_not_add_a_version(workspace: Layout) -> None:
@@ -437,7 +499,8 @@ def test_served_champion_answers_like_in_process(workspace: Layout, server: str,
                                                  held_out: Any) -> None:
     steps = held_out[0][:5]
     spec, forest = load_champion(workspace.root / "models" / "champion")
-    expected = spec.classifier(forest).predict_proba(validated_steps(steps, SERIES, 100))
+    classifier = spec.classifier(forest)
+    expected = classifier.predict_proba(classifier.validated(steps))
     records = as_json(steps)
     for body in ({"dataframe_records": records},
                  {"dataframe_split": {"columns": list(SERIES),
@@ -474,8 +537,9 @@ def malformed_requests() -> dict[str, tuple[bytes, str, str]]:
         "not JSON": (b"{steps: [", "application/json", "JSON"),
         "unknown envelope": (json.dumps({"steps": [step]}).encode(), "application/json",
                              "input fields"),
-        "bare list": (json.dumps([step]).encode(), "application/json", "input"),
-        "CSV": (b"Q3,CoM_y,PSW_x,PSW_y\n1,2,3,4\n", "text/csv", ""),
+        "bare list": (json.dumps([step]).encode(), "application/json", "Received a list"),
+        "CSV": (b"Q3,CoM_y,PSW_x,PSW_y\n1,2,3,4\n", "text/csv",
+                "series 'Q3': expected an array of numbers, got int"),
         "plain text": (b"hello", "text/plain", "content type"),
     }
     return requests
@@ -502,8 +566,9 @@ def test_malformed_requests_get_4xx_with_a_message(server: str) -> None:
 
 @pytest.mark.slow
 def test_dvc_repro_registers_once(tmp_path: Path) -> None:
-    """``dvc repro`` of featurize → … → register → export on synthetic steps: the alias loads, its
-    tags hold the latency profile, and a second repro registers nothing new."""
+    """``dvc repro`` of featurize → … → register → export on synthetic steps: the alias loads,
+    its tags hold the latency profile, and a second repro runs nothing, so registers nothing
+    (a rerun of the stage itself adding no version is checked in process above)."""
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     for section, values in OVERRIDES.items():
         params[section] = {**params.get(section, {}), **values}

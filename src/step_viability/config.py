@@ -17,6 +17,7 @@ Top-level sections (unknown keys are rejected at every level):
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Any, Literal
@@ -47,6 +48,7 @@ from step_viability.modeling.spec import (
     TuningParams,
 )
 from step_viability.psv.settings import PSVSettings
+from step_viability.psv.trajectory import SAMPLE_RATE_HZ
 from step_viability.serving.spec import ChampionParams
 
 POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
@@ -139,6 +141,20 @@ class Params(_Section):
                 f"dataset.grid.max_speed ({self.dataset.grid.max_speed}) must not exceed "
                 f"psv.max_angular_velocity ({self.psv.max_angular_velocity}): those "
                 "conditions would start outside the solver's speed bounds")
+        # a step of duration T has floor(T * 1 kHz) + 1 samples; IPOPT may end a hair below
+        # the bound, so the shortest step can have one sample less
+        shortest = math.floor(self.psv.step_duration[0] * SAMPLE_RATE_HZ)
+        if self.champion.min_samples > shortest:
+            raise ValueError(
+                f"champion.min_samples ({self.champion.min_samples}) must not exceed the "
+                f"{shortest} samples of the shortest planned step (psv.step_duration[0] = "
+                f"{self.psv.step_duration[0]} s at 1 kHz)")
+        longest = math.floor(self.psv.step_duration[1] * SAMPLE_RATE_HZ) + 1
+        if self.champion.max_samples < longest:
+            raise ValueError(
+                f"champion.max_samples ({self.champion.max_samples}) must be at least the "
+                f"{longest} samples of the longest planned step (psv.step_duration[1] = "
+                f"{self.psv.step_duration[1]} s at 1 kHz)")
         too_small = [name for name, p in self.profiles.items() if p.n_per_class < self.cv.n_splits]
         if too_small:
             raise ValueError(

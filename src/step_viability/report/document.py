@@ -68,6 +68,7 @@ class ReportInputs:
     ablation_roc: pd.DataFrame
     tuning: dict[str, Any]
     dataset: dict[str, Mapping[str, Any] | None]  # conditions, labels, balance, solver_time
+    champion: Mapping[str, Any] | None            # reports/serving/champion.json (register)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -95,6 +96,7 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
         tuning=read_json(layout.tuning),
         dataset={name: read_optional_json(layout.dataset_dir / f"{name}.json")
                  for name in DATASET_REPORTS},
+        champion=read_optional_json(layout.champion_record),
     )
 
 
@@ -341,6 +343,38 @@ def tuning_section(inputs: ReportInputs) -> str:
     ])
 
 
+def champion_section(champion: Mapping[str, Any] | None, n_shown: int = 8) -> str:
+    """The served model: the best candidates, the rule's choice, its operating point and how
+    many folds chose each of its features (docs/serving.md)."""
+    heading = "## Champion: the served classifier (not in the paper)"
+    if champion is None:
+        return f"{heading}\n\nNot available: the register stage has not run.\n"
+    point = champion["operating_point"]
+    ranked = sorted(champion["candidates"], key=lambda r: -r["roc_auc"])[:n_shown]
+    rows = [[("**" + r["candidate"] + "**") if r["champion"] else r["candidate"],
+             _num(r["roc_auc"]), r["n_features"], ", ".join(r["sensors"]),
+             "yes" if r["eligible"] else "no"] for r in ranked]
+    folds = champion["folds_using_each_feature"]
+    features = ", ".join(f"`{f}` ({n}/{champion['n_folds']})" for f, n in folds.items())
+    return "\n".join([
+        heading, "",
+        f"Rule `{champion['rule']}`: the highest out-of-fold ROC AUC among the eligible "
+        "candidates, ties to fewer sensors. The best candidates:", "",
+        _table(["candidate", "OOF ROC AUC", "features", "sensors", "eligible"], rows), "",
+        f"Champion **{champion['champion']}**; its features, with the number of outer folds "
+        f"whose nested selection chose each: {features}.", "",
+        f"Operating point: stable iff p_stable > {point['threshold']:.4g} (the lowest "
+        f"threshold with out-of-fold specificity ≥ {point['target_specificity']}): "
+        f"specificity {_num(point['specificity'])}, recall {_num(point['recall'])}, precision "
+        f"{_num(point['precision'])}, {point['n_false_stable']} unstable steps predicted "
+        "stable.", "",
+        "Served as `models:/step-viability@champion` (README, *Serve the champion*); its "
+        "latency profile is in [serving/latency.json](serving/latency.json) and the registry "
+        "tags, its ROC and latency histogram in [serving/champion.png](serving/champion.png), "
+        "the C export's check in [serving/embedded.json](serving/embedded.json).", "",
+    ])
+
+
 def steps_section(steps: Mapping[str, Mapping[str, Any]]) -> str:
     """The stick-figure picture of one stable and one unstable planned step."""
     lines = [f"- {title}: condition {info['condition_id']}, PSV margin "
@@ -459,7 +493,7 @@ def write_report(layout: Layout, families: Sequence[str], profile: str,
         "ids of every stage: `reports/runs/*.json`.", "",
         dataset_section(inputs), table2_section(inputs, result["families_vs_baseline"]),
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
-        tuning_section(inputs), steps_section(steps),
+        tuning_section(inputs), champion_section(inputs.champion), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
     ]
     layout.report.parent.mkdir(parents=True, exist_ok=True)

@@ -182,9 +182,10 @@ def tuning_figure(trials: pd.DataFrame, scoring: str) -> Figure:
 
 
 def champion_figure(roc: pd.DataFrame, operating_point: Mapping[str, float],
-                    times_ms: np.ndarray, reference_ms: np.ndarray | None, title: str) -> Figure:
-    """Left: the champion's out-of-fold ROC with its operating point. Right: histogram of the
-    single-step latency from raw series [ms], with the scikit-learn path if given."""
+                    classifier_ms: np.ndarray, pyfunc_ms: np.ndarray, title: str) -> Figure:
+    """Left: the champion's out-of-fold ROC with its operating point. Right: histograms of
+    the single-step latency from raw series [ms], of the classifier call and of the loaded
+    pyfunc on a one-row DataFrame."""
     figure = Figure(figsize=(10, 4))
     left, right = figure.subplots(1, 2)
     left.plot(roc["fpr"], roc["tpr"], label="out-of-fold ROC")
@@ -196,9 +197,8 @@ def champion_figure(roc: pd.DataFrame, operating_point: Mapping[str, float],
     left.set_ylabel("true-positive rate")
     left.legend(loc="lower right", fontsize=8)
     left.set_title(title)
-    series = {"compiled forest": times_ms}
-    if reference_ms is not None:
-        series["scikit-learn forest"] = reference_ms
+    series = {"classifier (features + compiled forest)": classifier_ms,
+              "MLflow pyfunc, one-row DataFrame": pyfunc_ms}
     edges = np.geomspace(min(t.min() for t in series.values()),
                          max(t.max() for t in series.values()), 60)
     for label, times in series.items():

@@ -1,47 +1,29 @@
-"""The champion as files: the candidates read from the modeling stages' results, the chosen
-forest refitted on every row, and the artifact directory the served model and the C export
-are built from.
-
-Artifact (``models/champion/``): ``champion.json`` (:class:`ChampionSpec`: the family's
-feature entries, the forest's input columns, the series, the threshold and the
-operating point) and ``forest.skops`` (the scikit-learn forest, byte-reproducible). The
-served classifier is rebuilt from them by :func:`load_classifier`.
-"""
+"""Building the champion from the modeling stages' results: the candidates, the chosen
+forest refitted on every row, its spec, the planned steps it is measured on, and the
+candidates' latencies for ``rule: latency_budget``. The artifact it produces is
+``serving.artifact``."""
 
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
+from pydantic import BaseModel
 from sklearn.ensemble import RandomForestClassifier
 
-import step_viability
-from step_viability.features.extract import plan_family
-from step_viability.features.spec import FeatureEntry, FeaturesConfig
+from step_viability.features.spec import FeaturesConfig
 from step_viability.modeling import make_forest
 from step_viability.modeling.spec import ModelingParams
-from step_viability.report.results import (
-    Layout,
-    load_design,
-    load_model,
-    read_json,
-    save_model,
-    write_json,
-)
-from step_viability.serving.classifier import StepClassifier
-from step_viability.serving.forest import flatten_forest
+from step_viability.report.results import Layout, load_design, read_json
+from step_viability.serving.artifact import ChampionSpec
 from step_viability.serving.latency import timings_ms
 from step_viability.serving.selection import ALL_FEATURES, Candidate
 from step_viability.serving.spec import ChampionParams
-
-SPEC_FILE = "champion.json"
-FOREST_FILE = "forest.skops"
 
 
 def load_candidates(layout: Layout, features: FeaturesConfig,
@@ -81,71 +63,14 @@ def fit_candidate(layout: Layout, candidate: Candidate, modeling: ModelingParams
     return forest.set_params(n_jobs=None)  # saved with the forest: keep the machine out
 
 
-@dataclass(frozen=True)
-class ChampionSpec:
-    """What the served model needs besides the forest (``champion.json``)."""
-
-    candidate: str
-    family: str
-    method: str
-    series: tuple[str, ...]
-    entries: tuple[dict[str, Any], ...]
-    columns: tuple[str, ...]
-    threshold: float
-    min_samples: int
-    operating_point: dict[str, float]
-
-    def classifier(self, forest: RandomForestClassifier) -> StepClassifier:
-        config = FeaturesConfig(series=list(self.series), families={
-            self.family: [FeatureEntry.model_validate(e) for e in self.entries]})
-        plan = plan_family(config, self.family).select(self.columns)
-        return StepClassifier(plan, flatten_forest(forest), self.threshold, self.min_samples)
-
-    def to_json(self) -> dict[str, Any]:
-        return {"candidate": self.candidate, "family": self.family, "method": self.method,
-                "series": list(self.series), "entries": list(self.entries),
-                "columns": list(self.columns), "threshold": self.threshold,
-                "min_samples": self.min_samples, "operating_point": self.operating_point}
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any]) -> ChampionSpec:
-        return cls(**{**data, "series": tuple(data["series"]),
-                      "entries": tuple(data["entries"]), "columns": tuple(data["columns"])})
-
-
 def champion_spec(candidate: Candidate, features: FeaturesConfig,
-                  operating_point: dict[str, float], min_samples: int) -> ChampionSpec:
+                  operating_point: dict[str, float], settings: ChampionParams) -> ChampionSpec:
+    """The spec of ``candidate``: its family's entries, the series, its operating point."""
     entries = tuple(e.model_dump(mode="json") for e in features.family(candidate.family))
     return ChampionSpec(candidate.name, candidate.family, candidate.method,
                         tuple(features.series), entries, candidate.features,
-                        operating_point["threshold"], min_samples, operating_point)
-
-
-def save_champion(spec: ChampionSpec, forest: RandomForestClassifier, directory: Path) -> None:
-    write_json(spec.to_json(), directory / SPEC_FILE)
-    save_model(forest, directory / FOREST_FILE)
-
-
-def load_champion(directory: Path) -> tuple[ChampionSpec, RandomForestClassifier]:
-    return ChampionSpec.from_json(read_json(directory / SPEC_FILE)), load_model(
-        directory / FOREST_FILE)
-
-
-def load_classifier(directory: Path) -> StepClassifier:
-    """The served classifier of an artifact directory written by :func:`save_champion`."""
-    spec, forest = load_champion(directory)
-    return spec.classifier(forest)
-
-
-def artifact_digest(directory: Path, names: Sequence[str] = (SPEC_FILE, FOREST_FILE)) -> str:
-    """SHA-256 over the artifact's files and the source of this package, which the served
-    model carries: the champion's identity in the registry."""
-    package = Path(step_viability.__file__).parent
-    digest = hashlib.sha256()
-    for path in [*(directory / name for name in names), *sorted(package.rglob("*.py"))]:
-        label = path.name if path.parent == directory else path.relative_to(package).as_posix()
-        digest.update(label.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()
+                        operating_point["threshold"], settings.min_samples,
+                        settings.max_samples, operating_point)
 
 
 def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndarray]]:
@@ -159,14 +84,49 @@ def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndar
 
 
 def candidate_p99(layout: Layout, candidates: Sequence[Candidate], features: FeaturesConfig,
-                  modeling: ModelingParams, register: ChampionParams,
+                  modeling: ModelingParams, settings: ChampionParams,
                   steps: Sequence[Mapping[str, np.ndarray]]) -> dict[str, float]:
     """Single-step p99 [ms] of every candidate's fast path (for ``rule: latency_budget``)."""
     p99 = {}
     for candidate in candidates:
         forest = fit_candidate(layout, candidate, modeling)
-        spec = champion_spec(candidate, features, {"threshold": 0.5}, register.min_samples)
+        spec = champion_spec(candidate, features, {"threshold": 0.5}, settings)
         times = timings_ms(spec.classifier(forest).predict_step, steps,
-                           register.latency_calls, register.latency_seed)
+                           settings.latency_calls, settings.latency_seed)
         p99[candidate.name] = float(np.percentile(times, 99))
     return p99
+
+
+def check_step_lengths(steps: Sequence[Mapping[str, np.ndarray]], settings: ChampionParams,
+                       where: Path) -> None:
+    """Raise ``ValueError`` naming ``champion.min_samples``/``max_samples`` when a step of
+    ``where`` is outside them (before anything is fitted)."""
+    lengths = [len(next(iter(step.values()))) for step in steps]
+    if not lengths:
+        raise ValueError(f"{where}: no decided step to build the champion from")
+    if min(lengths) < settings.min_samples or max(lengths) > settings.max_samples:
+        raise ValueError(
+            f"{where} has steps of {min(lengths)} to {max(lengths)} samples, outside "
+            f"champion.min_samples ({settings.min_samples}) .. champion.max_samples "
+            f"({settings.max_samples})")
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def provenance(layout: Layout, candidate: Candidate, point: Mapping[str, float],
+               hashed_params: Mapping[str, BaseModel], rule: str) -> dict[str, str]:
+    """The version tags that say where the champion comes from: rule, candidate, features,
+    hashes of the balanced steps, of the family's feature table and of ``hashed_params``
+    (sorted JSON), and the operating point."""
+    params_json = json.dumps({k: v.model_dump(mode="json") for k, v in hashed_params.items()},
+                             sort_keys=True)
+    return {"selection_rule": rule, "candidate": candidate.name,
+            "features": ",".join(candidate.features), "sensors": ",".join(candidate.sensors),
+            "dataset_sha256": file_sha256(layout.steps),
+            "features_sha256": file_sha256(layout.features(candidate.family)),
+            "params_sha256": hashlib.sha256(params_json.encode()).hexdigest(),
+            "threshold": f"{point['threshold']:.6g}",
+            "oof_specificity": f"{point['specificity']:.6g}",
+            "oof_recall": f"{point['recall']:.6g}", "oof_roc_auc": f"{point['roc_auc']:.6g}"}

@@ -51,6 +51,7 @@ class StepClassifier:
     forest: FlatForest
     threshold: float
     min_samples: int
+    max_samples: int
 
     def __post_init__(self) -> None:
         if len(self.plan.columns) != self.forest.n_features:
@@ -93,10 +94,13 @@ class StepClassifier:
                 raise StepInputError(f"step {i}: {error}") from None
         return predict_stable(self.forest, X)
 
+    def validated(self, rows: Sequence[Mapping[str, Any]]) -> list[FloatArray]:
+        """:func:`validated_steps` with this classifier's series and length bounds."""
+        return validated_steps(rows, self.series, self.min_samples, self.max_samples)
+
     def predict_step(self, series: Mapping[str, Any]) -> float:
         """``p_stable`` of one step given as ``{series name: samples}``: the robot's call."""
-        return float(self.predict_proba(validated_steps([series], self.series,
-                                                        self.min_samples))[0])
+        return float(self.predict_proba(self.validated([series]))[0])
 
 
 def _samples(value: Any, where: str) -> FloatArray:
@@ -104,7 +108,7 @@ def _samples(value: Any, where: str) -> FloatArray:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         raise StepInputError(f"{where}: no samples (null, or the series is missing from this "
                              "step)")
-    if isinstance(value, (str, bytes, Mapping)) or np.isscalar(value) or value is None:
+    if isinstance(value, (str, bytes, Mapping)) or np.isscalar(value):
         raise StepInputError(f"{where}: expected an array of numbers, got {type(value).__name__}")
     try:
         array = np.asarray(value)
@@ -114,6 +118,12 @@ def _samples(value: Any, where: str) -> FloatArray:
     if array.ndim != 1:
         raise StepInputError(f"{where}: expected a flat array of numbers, got shape "
                              f"{array.shape}")
+    if array.dtype.kind == "O" and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in array):
+        try:  # Python integers beyond int64 make an object array
+            array = np.array([float(v) for v in array])
+        except OverflowError:
+            raise StepInputError(f"{where}: a sample is beyond the range of a double") from None
     if array.dtype.kind not in "iuf":
         odd = next((v for v in array if isinstance(v, bool | np.bool_) or not isinstance(
             v, int | float | np.integer | np.floating)), array[0] if array.size else None)
@@ -128,11 +138,11 @@ def _samples(value: Any, where: str) -> FloatArray:
 
 
 def validated_steps(rows: Sequence[Mapping[str, Any]], series: Sequence[str],
-                    min_samples: int) -> list[FloatArray]:
+                    min_samples: int, max_samples: int) -> list[FloatArray]:
     """Each row ``{series name: samples}`` as a ``(len(series), N)`` array in ``series``
     order; raises :class:`StepInputError` for an empty batch, a missing or extra series, a
-    sample that is not a finite number, a series shorter than ``min_samples`` or series of
-    different lengths within a step."""
+    sample that is not a finite number, a series shorter than ``min_samples`` or longer than
+    ``max_samples``, or series of different lengths within a step."""
     if len(rows) == 0:
         raise StepInputError("empty batch: send at least one step")
     expected = list(series)
@@ -156,5 +166,7 @@ def validated_steps(rows: Sequence[Mapping[str, Any]], series: Sequence[str],
         if n < min_samples:
             raise StepInputError(f"step {i}: {n} samples; at least {min_samples} are needed "
                                  f"({min_samples} ms at 1 kHz)")
+        if n > max_samples:
+            raise StepInputError(f"step {i}: {n} samples; at most {max_samples} are accepted")
         steps.append(np.stack(arrays))
     return steps

@@ -19,8 +19,8 @@
 
 Harness input: whitespace-separated numbers, first the number of steps, then per step its length
 ``N`` followed by the ``n_series * N`` samples, series-major in ``classifier.series`` order.
-:func:`run_harness` writes the samples with ``repr`` (shortest round trip), so the C side reads
-exactly the doubles Python holds.
+``serving.harness`` compiles and runs it, writing the samples with ``repr`` (shortest round
+trip), so the C side reads exactly the doubles Python holds.
 
 Fidelity: the C code follows the numba/numpy implementations operation by operation (numpy's
 pairwise summation for ``mean``/``variance``/``std``, the same loop order elsewhere, the same
@@ -40,8 +40,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import shutil
-import subprocess
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -58,12 +56,10 @@ from step_viability.serving.classifier import StepClassifier
 from step_viability.serving.forest import FlatForest
 
 FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 
 DEFAULT_TABLE_SAMPLES = 1024
 HARNESS = "harness"
 INT_MAX = 2**31 - 1
-COMPILE_FLAGS = ("-std=c99", "-ffp-contract=off")
 """Flags every build needs: ISO C99, and no fused multiply-add (numba does not contract)."""
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -1117,6 +1113,7 @@ def _source(classifier: StepClassifier, name: str, table_samples: int) -> str:
 
     return (_banner(classifier, "/*") + _template(r"""#include "${name}.h"
 
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -1152,12 +1149,24 @@ ${usable}${calls}    for (int c = 0; c < SV_N_COLUMNS; c++) {
     return undefined;
 }
 
+/* float(x) as numpy casts it (IEEE round to nearest); C99 leaves (float)x undefined beyond
+ * FLT_MAX: there, values below FLT_MAX + half an ulp (2^103) give FLT_MAX, the rest inf. */
+static float sv_to_float(double x)
+{
+    const double overflow = (double)FLT_MAX + ldexp(1.0, 103);
+    if (x >= overflow) return INFINITY;
+    if (x <= -overflow) return -INFINITY;
+    if (x > FLT_MAX) return FLT_MAX;
+    if (x < -FLT_MAX) return -FLT_MAX;
+    return (float)x;
+}
+
 double sv_forest(const double *features)
 {
     float x[SV_N_COLUMNS];
     double total = 0.0;
     for (int c = 0; c < SV_N_COLUMNS; c++) {
-        x[c] = (float)features[c];
+        x[c] = sv_to_float(features[c]);
     }
     for (int t = 0; t < SV_N_TREES; t++) {
         int node = sv_tree_root[t];
@@ -1384,101 +1393,3 @@ def write_c_sources(classifier: StepClassifier, directory: Path | str,
         path.write_text(text)
         paths.append(path)
     return paths
-
-
-def compile_harness(directory: Path | str, cc: str = "gcc", name: str = "step_viability",
-                    flags: Sequence[str] = ("-O2", "-Wall", "-Wextra")) -> Path:
-    """Compile ``harness.c`` and ``<name>.c`` of ``directory`` with
-    ``cc -std=c99 -ffp-contract=off <flags> ... -lm``; returns the executable.
-
-    Raises ``FileNotFoundError`` when ``cc`` is not on the PATH and ``RuntimeError`` with the
-    compiler's output when compilation fails."""
-    directory = Path(directory)
-    compiler = shutil.which(cc)
-    if compiler is None:
-        raise FileNotFoundError(f"C compiler {cc!r} not found on the PATH")
-    executable = directory / HARNESS
-    command = [compiler, *COMPILE_FLAGS, *flags, "-o", str(executable),
-               str(directory / "harness.c"), str(directory / f"{name}.c"), "-lm"]
-    result = subprocess.run(command, capture_output=True, text=True)
-    if result.returncode != 0:
-        raise RuntimeError(f"{' '.join(command)} failed:\n{result.stderr}")
-    return executable
-
-
-def _steps_text(steps: Sequence[npt.ArrayLike]) -> str:
-    arrays = [np.asarray(step, dtype=np.float64) for step in steps]
-    if any(a.ndim != 2 for a in arrays):
-        raise ValueError("every step must be a (n_series, N) array")
-    if len({a.shape[0] for a in arrays}) > 1:
-        raise ValueError(f"steps with different numbers of series: "
-                         f"{sorted({a.shape[0] for a in arrays})}")
-    lines = [str(len(arrays))]
-    for a in arrays:
-        lines.append(f"{a.shape[1]} " + " ".join(map(repr, a.ravel().tolist())))
-    return "\n".join(lines) + "\n"
-
-
-def _run(executable: Path | str, steps: Sequence[npt.ArrayLike], *args: str,
-         n_series: int) -> subprocess.CompletedProcess[str]:
-    text = _steps_text(steps)
-    if len(steps) and np.asarray(steps[0]).shape[0] != n_series:
-        raise ValueError(f"expected {n_series} series per step, got "
-                         f"{np.asarray(steps[0]).shape[0]}")
-    result = subprocess.run([str(executable), *args], input=text, capture_output=True,
-                            text=True)
-    if result.returncode != 0:
-        raise RuntimeError(f"{executable} {' '.join(args)} failed ({result.returncode}): "
-                           f"{result.stderr.strip()}")
-    return result
-
-
-def harness_columns(executable: Path | str) -> list[str]:
-    """The column names compiled into the harness (``harness --columns``)."""
-    result = subprocess.run([str(executable), "--columns"], capture_output=True, text=True,
-                            check=True)
-    return result.stdout.split()
-
-
-def run_harness(executable: Path | str, steps: Sequence[npt.ArrayLike]
-                ) -> tuple[FloatArray, IntArray]:
-    """``p_stable`` and the label (1 stable, 0 unstable, -1 undefined) of every step, each a
-    ``(n_series, N)`` array in ``classifier.series`` order, computed by the C harness."""
-    n_series = _harness_series(executable)
-    result = _run(executable, steps, n_series=n_series)
-    rows = [line.split() for line in result.stdout.splitlines()]
-    if len(rows) != len(steps):
-        raise RuntimeError(f"expected {len(steps)} lines from the harness, got {len(rows)}")
-    p = np.array([float(row[0]) for row in rows], dtype=np.float64)
-    labels = np.array([int(row[1]) for row in rows], dtype=np.int64)
-    return p, labels
-
-
-def harness_features(executable: Path | str, steps: Sequence[npt.ArrayLike]) -> FloatArray:
-    """The forest inputs of every step as the C harness computes them: ``(n_steps, n_columns)``,
-    NaN where a feature is undefined."""
-    n_series = _harness_series(executable)
-    result = _run(executable, steps, "--features", n_series=n_series)
-    values = [[float(v) for v in line.split()] for line in result.stdout.splitlines()]
-    if len(values) != len(steps):
-        raise RuntimeError(f"expected {len(steps)} lines from the harness, got {len(values)}")
-    return np.array(values, dtype=np.float64).reshape(len(steps), -1)
-
-
-def time_harness(executable: Path | str, steps: Sequence[npt.ArrayLike],
-                 repeats: int = 100) -> float:
-    """Mean wall time of one ``sv_p_stable`` call [µs] over ``steps``, each called ``repeats``
-    times (``harness --time``)."""
-    n_series = _harness_series(executable)
-    result = _run(executable, steps, "--time", str(int(repeats)), n_series=n_series)
-    for line in result.stderr.splitlines():
-        if line.startswith("time_us_per_step"):
-            return float(line.split()[1])
-    raise RuntimeError(f"no timing in the harness output: {result.stderr.strip()}")
-
-
-def _harness_series(executable: Path | str) -> int:
-    """SV_N_SERIES of the harness (``harness --series``)."""
-    result = subprocess.run([str(executable), "--series"], capture_output=True, text=True,
-                            check=True)
-    return len(result.stdout.split())

@@ -4,7 +4,9 @@ Single step: the wall time of ``classifier.predict_step(series)`` (validation, t
 champion's features, the forest) for ``calls`` steps drawn with replacement from the given
 steps; p50/p95/p99/max in milliseconds (``time.perf_counter_ns``). Batch: steps per second
 of ``predict_proba`` on batches of ``batch`` validated steps. The scikit-learn reference path
-computes the same features and calls ``RandomForestClassifier.predict_proba`` instead.
+computes the same features and calls ``RandomForestClassifier.predict_proba`` instead; the
+pyfunc path calls the loaded MLflow model on a one-row DataFrame (MLflow's wrapper, the
+table conversion and the output table included).
 """
 
 from __future__ import annotations
@@ -14,14 +16,15 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import pandas as pd
 from sklearn.ensemble import RandomForestClassifier
 
-from step_viability.serving.classifier import StepClassifier, validated_steps
+from step_viability.serving.classifier import StepClassifier
 
 RawStep = Mapping[str, Any]
 
 
-def timings_ms(predict: Callable[[RawStep], float], steps: Sequence[RawStep], calls: int,
+def timings_ms(predict: Callable[[Any], object], steps: Sequence[Any], calls: int,
                seed: int, warm_up: int = 20) -> np.ndarray:
     """Wall time [ms] of ``predict`` on ``calls`` steps drawn (seeded) from ``steps``."""
     order = np.random.default_rng(seed).integers(0, len(steps), calls)
@@ -47,7 +50,7 @@ def sklearn_step_predictor(classifier: StepClassifier,
                            forest: RandomForestClassifier) -> Callable[[RawStep], float]:
     """The reference path: the classifier's validation and features, scikit-learn's forest."""
     def predict(series: RawStep) -> float:
-        step = validated_steps([series], classifier.series, classifier.min_samples)[0]
+        step = classifier.validated([series])[0]
         return float(forest.predict_proba(classifier.features(step)[np.newaxis])[0, 1])
 
     return predict
@@ -61,8 +64,7 @@ def batch_throughput(classifier: StepClassifier, steps: Sequence[RawStep], batch
     best = np.inf
     for _ in range(repeats):
         start = time.perf_counter()
-        classifier.predict_proba(validated_steps(rows, classifier.series,
-                                                 classifier.min_samples))
+        classifier.predict_proba(classifier.validated(rows))
         best = min(best, time.perf_counter() - start)
     return batch / best
 
@@ -74,3 +76,11 @@ def latency_profile(classifier: StepClassifier, steps: Sequence[RawStep], times_
     return {**quantiles_ms(times_ms), "calls": int(times_ms.size),
             "n_distinct_steps": len(steps), "batch_size": batch,
             "batch_steps_per_s": batch_throughput(classifier, steps, batch, seed)}
+
+
+def pyfunc_timings_ms(model: Any, steps: Sequence[RawStep], calls: int,
+                      seed: int) -> np.ndarray:
+    """Wall time [ms] of a loaded pyfunc's ``predict`` on one-row DataFrames of ``calls``
+    steps drawn (seeded) from ``steps``: what a caller of the served model in process pays."""
+    frames = [pd.DataFrame([dict(step)]) for step in steps]
+    return timings_ms(lambda i: model.predict(frames[i]), range(len(frames)), calls, seed)

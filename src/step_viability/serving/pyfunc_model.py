@@ -24,10 +24,8 @@ from mlflow.models import set_model
 from mlflow.protos.databricks_pb2 import INVALID_PARAMETER_VALUE
 from mlflow.pyfunc import PythonModel, PythonModelContext
 
-from step_viability.serving.champion import load_classifier
-from step_viability.serving.classifier import StepClassifier, StepInputError, validated_steps
-
-CHAMPION_ARTIFACT = "champion"
+from step_viability.serving.artifact import CHAMPION_ARTIFACT, load_classifier
+from step_viability.serving.classifier import StepClassifier, StepInputError
 
 
 def _is_batch_column(value: Any) -> bool:
@@ -39,10 +37,13 @@ def _rows(model_input: Any) -> list[Mapping[str, Any]]:
     """The steps of a request as ``{series: samples}`` mappings: a table (one row per step),
     a list of such mappings, one mapping, or a mapping of columns of steps (``inputs``)."""
     if isinstance(model_input, pd.DataFrame):
-        repeated = model_input.columns[model_input.columns.duplicated()].unique().tolist()
-        if repeated:
+        names = list(model_input.columns)
+        if len(set(names)) < len(names):
+            repeated = sorted({n for n in names if names.count(n) > 1}, key=str)
             raise StepInputError(f"series given more than once: {repeated}")
-        return model_input.to_dict(orient="records")
+        # plain zip over the cells: DataFrame.to_dict costs more than the features
+        return [dict(zip(names, row, strict=True))
+                for row in model_input.to_numpy(dtype=object)]
     if isinstance(model_input, Mapping):
         if model_input and all(_is_batch_column(v) for v in model_input.values()):
             counts = {k: len(v) for k, v in model_input.items()}
@@ -75,8 +76,7 @@ class StepViabilityModel(PythonModel):
     def predict(self, context, model_input, params=None):  # noqa: ANN001, ANN201
         classifier = self.classifier
         try:
-            steps = validated_steps(_rows(model_input), classifier.series,
-                                    classifier.min_samples)
+            steps = classifier.validated(_rows(model_input))
             p_stable = classifier.predict_proba(steps)
         except StepInputError as error:
             raise MlflowException(str(error), error_code=INVALID_PARAMETER_VALUE) from None

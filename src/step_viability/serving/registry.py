@@ -1,16 +1,19 @@
 """The champion in the MLflow registry: the pyfunc logged as models-from-code, one version
 per distinct artifact, the alias pointing at it, and its tags.
 
-A version is identified by ``artifact_digest`` (SHA-256 of ``champion.json`` and the
-byte-reproducible ``forest.skops``): registering an artifact that already has a version
-moves the alias to it and refreshes its latency tags instead of creating a new version, so
-rerunning the register stage on unchanged inputs leaves the registry as it was. Model-version
-metrics are empty with a SQLite store, so the latency profile lives in the version's tags
-(``latency.<key>``), its description and a JSON artifact of the run.
+A version is identified by ``artifact_digest`` (``serving.artifact.artifact_digest``: the
+artifact files and the source the model carries): registering an artifact that already has
+a version moves the alias to it and rewrites its tags (the latency profile is measured
+again) and description instead of creating a new version, so rerunning the register stage
+on unchanged inputs adds no version. Model-version metrics are empty with a SQLite store,
+so the latency profile lives in the version's tags (``latency.<key>``), its description and
+a JSON artifact of the run.
 """
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from collections.abc import Mapping, Sequence
 from importlib.metadata import version as installed_version
 from pathlib import Path
@@ -25,10 +28,12 @@ from mlflow.types import DataType
 from mlflow.types.schema import ColSpec, Schema
 
 import step_viability
-from step_viability.serving import pyfunc_model
+from step_viability.serving.artifact import CHAMPION_ARTIFACT, served_files
 
 DIGEST_TAG = "artifact_digest"
 LATENCY_TAG_PREFIX = "latency."
+# The models-from-code file; not imported here (it calls mlflow.models.set_model).
+PYFUNC_FILE = Path(__file__).with_name("pyfunc_model.py")
 SERVED_PACKAGES = ("mlflow", "numba", "numpy", "pandas", "pydantic", "scikit-learn", "skops")
 
 
@@ -43,16 +48,23 @@ def signature() -> ModelSignature:
 
 def log_served_model(artifact_dir: Path, series: Sequence[str],
                      input_example: pd.DataFrame) -> mlflow.models.model.ModelInfo:
-    """Log the pyfunc in the active run: this package's code, the artifact directory, the
-    signature, an input example (one step), the input series as metadata and pinned
-    requirements (no inference by re-import)."""
-    return mlflow.pyfunc.log_model(
-        name="model", python_model=pyfunc_model.__file__,
-        artifacts={pyfunc_model.CHAMPION_ARTIFACT: str(artifact_dir)},
-        code_paths=[str(Path(step_viability.__file__).parent)],
-        signature=signature(), input_example=input_example,
-        metadata={"input_series": list(series), "sample_rate_hz": 1000},
-        pip_requirements=[f"{p}=={installed_version(p)}" for p in SERVED_PACKAGES])
+    """Log the pyfunc in the active run: the package files of ``SERVED_SOURCES`` (nothing
+    else: the model does not need the solver or the modeling stack), the artifact
+    directory, the signature, an input example (one step), the input series as metadata
+    and pinned requirements (no inference by re-import)."""
+    package = Path(step_viability.__file__).parent
+    with tempfile.TemporaryDirectory() as staging:
+        code = Path(staging) / package.name
+        for path in served_files():
+            target = code / path.relative_to(package)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, target)
+        return mlflow.pyfunc.log_model(
+            name="model", python_model=str(PYFUNC_FILE),
+            artifacts={CHAMPION_ARTIFACT: str(artifact_dir)},
+            code_paths=[str(code)], signature=signature(), input_example=input_example,
+            metadata={"input_series": list(series), "sample_rate_hz": 1000},
+            pip_requirements=[f"{p}=={installed_version(p)}" for p in SERVED_PACKAGES])
 
 
 def version_with_digest(client: MlflowClient, name: str, digest: str) -> ModelVersion | None:
@@ -70,22 +82,18 @@ def latency_tags(profile: Mapping[str, Any]) -> dict[str, str]:
             for key, value in profile.items()}
 
 
-def register_version(client: MlflowClient, model_uri: str, name: str, alias: str,
-                     tags: Mapping[str, str], description: str) -> ModelVersion:
-    """A new version of ``name`` from ``model_uri`` with ``tags`` and ``description``, and
-    ``alias`` moved to it."""
+def register_version(client: MlflowClient, model_uri: str, name: str,
+                     tags: Mapping[str, str]) -> ModelVersion:
+    """A new version of ``name`` (created if needed) from ``model_uri`` with ``tags``."""
     if client.search_registered_models(filter_string=f"name = '{name}'") == []:
         client.create_registered_model(name, description="Predicted step viability from the "
                                        "planned step's series (step-viability project)")
-    version = mlflow.register_model(model_uri, name, tags=dict(tags))
-    client.update_model_version(name, version.version, description=description)
-    client.set_registered_model_alias(name, alias, version.version)
-    return client.get_model_version(name, version.version)
+    return mlflow.register_model(model_uri, name, tags=dict(tags))
 
 
 def refresh_version(client: MlflowClient, version: ModelVersion, alias: str,
                     tags: Mapping[str, str], description: str) -> ModelVersion:
-    """Point ``alias`` at an existing ``version`` and update its tags and description."""
+    """Point ``alias`` at ``version`` and set its tags and description."""
     for key, value in tags.items():
         client.set_model_version_tag(version.name, version.version, key, value)
     client.update_model_version(version.name, version.version, description=description)
@@ -103,9 +111,11 @@ def describe_version(candidate: str, provenance: Mapping[str, str],
         f"Operating point: stable iff p_stable > {point['threshold']:.4g}; out-of-fold "
         f"specificity {point['specificity']:.4f}, recall {point['recall']:.4f}, ROC AUC "
         f"{point['roc_auc']:.4f}.",
-        f"Latency (in process, raw series → P(stable)): p50 {profile['p50_ms']:.4f} ms, "
-        f"p95 {profile['p95_ms']:.4f} ms, p99 {profile['p99_ms']:.4f} ms; batch "
-        f"{profile['batch_steps_per_s']:.0f} steps/s; forest {profile['forest_skops_bytes']} "
-        "bytes (skops).",
+        f"Latency, one step from raw series to P(stable), in process: classifier "
+        f"(validation, features, compiled forest) p50 {profile['p50_ms']:.4f} ms, p95 "
+        f"{profile['p95_ms']:.4f} ms, p99 {profile['p99_ms']:.4f} ms; the loaded pyfunc on a "
+        f"one-row DataFrame p50 {profile['pyfunc_p50_ms']:.4f} ms, p99 "
+        f"{profile['pyfunc_p99_ms']:.4f} ms; batch {profile['batch_steps_per_s']:.0f} "
+        f"steps/s; forest {profile['forest_skops_bytes']} bytes (skops).",
         f"Dataset sha256 {provenance['dataset_sha256'][:16]}…, params sha256 "
         f"{provenance['params_sha256'][:16]}…, git {provenance['git_commit'][:12]}."])

@@ -35,6 +35,8 @@ class ChampionParams(BaseModel):
         description="the threshold is the lowest with out-of-fold specificity >= this")
     min_samples: int = Field(
         150, ge=2, description="shortest step the served model accepts [samples at 1 kHz]")
+    max_samples: int = Field(
+        10_000, ge=2, description="longest step accepted: bounds the cost of one request")
     model_name: str = Field("step-viability", min_length=1)
     alias: str = Field("champion", pattern=r"^[A-Za-z_][A-Za-z0-9_-]*$")
     latency_calls: int = Field(2000, ge=100, description="single-step calls of the profile")
@@ -42,7 +44,10 @@ class ChampionParams(BaseModel):
     latency_seed: int = 0
 
     @model_validator(mode="after")
-    def _alias_not_a_version(self) -> ChampionParams:
+    def _consistent(self) -> ChampionParams:
         if self.alias.lower() == "latest":
             raise ValueError("champion.alias: 'latest' is reserved by MLflow")
+        if self.max_samples < self.min_samples:
+            raise ValueError(f"champion.max_samples ({self.max_samples}) must be at least "
+                             f"champion.min_samples ({self.min_samples})")
         return self

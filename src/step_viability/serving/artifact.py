@@ -1,0 +1,118 @@
+"""The champion's artifact directory (``models/champion/``), which the served model and the
+C export are built from.
+
+``champion.json`` (:class:`ChampionSpec`: the family's feature entries, the forest's input
+columns, the series, the threshold, the shortest accepted step and the operating point) and
+``forest.skops`` (the scikit-learn forest, byte-reproducible). :func:`load_classifier`
+rebuilds the served classifier from them. A light module: the served model imports it, so
+it needs nothing beyond the features, the flat forest and skops (no solver, no Dask, no
+Optuna); :data:`SERVED_SOURCES` lists the package files the served model carries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sklearn.ensemble import RandomForestClassifier
+
+import step_viability
+from step_viability.features.extract import plan_family
+from step_viability.features.spec import FeatureEntry, FeaturesConfig
+from step_viability.persistence import load_model, save_model
+from step_viability.serving.classifier import StepClassifier
+from step_viability.serving.forest import flatten_forest
+
+SPEC_FILE = "champion.json"
+# The name of the artifact directory in the logged pyfunc.
+CHAMPION_ARTIFACT = "champion"
+FOREST_FILE = "forest.skops"
+# What the served model imports, relative to the package directory.
+SERVED_SOURCES = ("__init__.py", "persistence.py", "features", "serving/__init__.py",
+                  "serving/artifact.py", "serving/classifier.py", "serving/forest.py",
+                  "serving/pyfunc_model.py")
+
+
+@dataclass(frozen=True)
+class ChampionSpec:
+    """What the served model needs besides the forest (``champion.json``): the family's
+    feature entries and the forest's input ``columns``, the input ``series``, the decision
+    ``threshold``, the accepted step lengths and the out-of-fold ``operating_point``."""
+
+    candidate: str
+    family: str
+    method: str
+    series: tuple[str, ...]
+    entries: tuple[dict[str, Any], ...]
+    columns: tuple[str, ...]
+    threshold: float
+    min_samples: int
+    max_samples: int
+    operating_point: dict[str, float]
+
+    def classifier(self, forest: RandomForestClassifier) -> StepClassifier:
+        """The served classifier: the columns' plan and ``forest`` flattened."""
+        config = FeaturesConfig(series=list(self.series), families={
+            self.family: [FeatureEntry.model_validate(e) for e in self.entries]})
+        plan = plan_family(config, self.family).select(self.columns)
+        return StepClassifier(plan, flatten_forest(forest), self.threshold, self.min_samples,
+                              self.max_samples)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"candidate": self.candidate, "family": self.family, "method": self.method,
+                "series": list(self.series), "entries": list(self.entries),
+                "columns": list(self.columns), "threshold": self.threshold,
+                "min_samples": self.min_samples, "max_samples": self.max_samples,
+                "operating_point": self.operating_point}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> ChampionSpec:
+        return cls(**{**data, "series": tuple(data["series"]),
+                      "entries": tuple(data["entries"]), "columns": tuple(data["columns"])})
+
+
+def save_champion(spec: ChampionSpec, forest: RandomForestClassifier, directory: Path) -> None:
+    """Write ``champion.json`` (sorted keys) and ``forest.skops`` into ``directory``."""
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / SPEC_FILE).write_text(json.dumps(spec.to_json(), indent=2, sort_keys=True)
+                                       + "\n")
+    save_model(forest, directory / FOREST_FILE)
+
+
+def load_champion(directory: Path) -> tuple[ChampionSpec, RandomForestClassifier]:
+    """The spec and the scikit-learn forest of an artifact directory."""
+    spec = ChampionSpec.from_json(json.loads((directory / SPEC_FILE).read_text()))
+    return spec, load_model(directory / FOREST_FILE)
+
+
+def load_classifier(directory: Path) -> StepClassifier:
+    """The served classifier of an artifact directory written by :func:`save_champion`."""
+    spec, forest = load_champion(directory)
+    return spec.classifier(forest)
+
+
+def served_files() -> list[Path]:
+    """The ``.py`` files of :data:`SERVED_SOURCES`, sorted."""
+    package = Path(step_viability.__file__).parent
+    files: list[Path] = []
+    for entry in map(package.joinpath, SERVED_SOURCES):
+        files += sorted(entry.rglob("*.py")) if entry.is_dir() else [entry]
+    return sorted(files)
+
+
+def artifact_digest(directory: Path, names: Sequence[str] = (SPEC_FILE, FOREST_FILE)) -> str:
+    """SHA-256 over the artifact's files and :func:`served_files` (the code the served model
+    carries): the champion's identity in the registry."""
+    package = Path(step_viability.__file__).parent
+    digest = hashlib.sha256()
+    labelled = [*((name, directory / name) for name in names),
+                *((p.relative_to(package).as_posix(), p) for p in served_files())]
+    for label, path in labelled:
+        digest.update(label.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
