@@ -51,6 +51,12 @@ def trial_logger(family: str) -> TrialCallback:
     return log_trial
 
 
+def _records(table: pd.DataFrame) -> list[dict[str, Any]]:
+    """Rows as dicts with None where the table has NaN (``class_weight: None`` becomes NaN
+    in a table; JSON has null for it, not the non-standard NaN)."""
+    return table.astype(object).where(table.notna(), None).to_dict(orient="records")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__)
     args = parser.parse_args(argv)
@@ -83,10 +89,10 @@ def main(argv: Sequence[str] | None = None) -> None:
                 lambda fold: study_name(None if pd.isna(fold) else int(fold))))
             families[family] = {
                 "nested": evaluation_record(result.evaluation),
-                "outer_folds": result.outer_folds.to_dict(orient="records"),
+                "outer_folds": _records(result.outer_folds),
                 "best_params": result.best_params,
                 "best_inner_score": result.best_inner_score,
-                "trials": trials.drop(columns="outer_fold").to_dict(orient="records"),
+                "trials": _records(trials.drop(columns="outer_fold")),
             }
             print(f"tune {family}: nested {settings.scoring} "
                   f"{result.evaluation.metrics[settings.scoring]:.4f}, best {result.best_params}")

@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 import yaml
 from pydantic import ValidationError
+from sklearn.ensemble import RandomForestClassifier
 from sklearn.metrics import (
     average_precision_score,
     balanced_accuracy_score,
@@ -41,6 +42,7 @@ from step_viability.modeling import (
     top_k,
     tune,
 )
+from step_viability.modeling.cross_validation import stable_probability
 
 # shap's import trips a matplotlib PendingDeprecationWarning (shap 0.51's colour maps): not ours.
 pytestmark = pytest.mark.filterwarnings("ignore::PendingDeprecationWarning:shap.*")
@@ -454,3 +456,19 @@ def test_bad_parameters_are_rejected_by_name(sections, named):
 def test_documented_defaults_are_the_code_defaults():
     block = re.search(r"```yaml\n(.*?)```", DOCS.read_text(), re.DOTALL).group(1)
     assert ModelingParams.model_validate(yaml.safe_load(block)) == ModelingParams()
+
+
+def test_stable_probability_is_bitwise_reproducible_with_threads() -> None:
+    """A threaded forest's predict_proba sums trees in thread-finishing order (last-bit
+    noise on impure leaves); stable_probability must equal the single-threaded sum every
+    time, and leave the forest's n_jobs as it was."""
+    rng = np.random.default_rng(0)
+    X = pd.DataFrame(rng.normal(size=(600, 6)))
+    y = (X[0] + rng.normal(size=600) > 0).astype(int)
+    settings = {"n_estimators": 200, "min_samples_leaf": 5, "max_features": 0.5,
+                "random_state": 0}
+    threaded = RandomForestClassifier(**settings, n_jobs=2).fit(X, y)
+    single = RandomForestClassifier(**settings, n_jobs=1).fit(X, y).predict_proba(X)[:, 1]
+    for _ in range(10):
+        assert np.array_equal(stable_probability(threaded, X), single)
+    assert threaded.n_jobs == 2

@@ -207,7 +207,8 @@ def test_metrics_files_hold_the_8_metrics_for_every_model(workspace: Layout) -> 
         assert set(arms) == set(ARMS)
         assert all(set(m) == set(METRIC_NAMES) and all(math.isfinite(v) for v in m.values())
                    for m in arms.values())
-    tuning = json.loads(workspace.tuning.read_text())
+    tuning = json.loads(workspace.tuning.read_text(), parse_constant=lambda name: pytest.fail(
+        f"tuning.json holds the non-standard JSON constant {name}"))
     assert not tuning["skipped"]
     for result in tuning["families"].values():
         assert set(result["nested"]["metrics"]) == set(METRIC_NAMES)

@@ -9,11 +9,13 @@ scored on the same folds.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from joblib import Parallel, delayed
 from sklearn.base import ClassifierMixin, clone
 from sklearn.model_selection import StratifiedKFold
 
@@ -75,9 +77,27 @@ def assign_folds(y: pd.Series | np.ndarray, cv: CrossValidationParams) -> np.nda
 
 
 def stable_probability(estimator: ClassifierMixin, X: pd.DataFrame) -> np.ndarray:
-    """P(stable) from a fitted binary classifier, whatever the order of its ``classes_``."""
+    """P(stable) from a fitted binary classifier, whatever the order of its ``classes_``.
+
+    Reproducible to the bit: a forest with ``n_jobs > 1`` sums its trees' probabilities in
+    the order its threads finish, so an average over impure leaves changes in the last bit
+    from call to call (enough to break ROC AUC ties differently). Here each row's trees are
+    summed on one thread, in tree order, and the threads share out the rows instead.
+    """
     stable_column = list(estimator.classes_).index(1)
-    return estimator.predict_proba(X)[:, stable_column]
+    thread_params = {k: v for k, v in estimator.get_params().items()
+                     if k.endswith("n_jobs") and v not in (None, 1)}
+    if not thread_params or len(X) < 2:
+        return estimator.predict_proba(X)[:, stable_column]
+    n_threads = max(v if v > 0 else (os.cpu_count() or 1) for v in thread_params.values())
+    estimator.set_params(**dict.fromkeys(thread_params, 1))
+    try:
+        chunks = [c for c in np.array_split(np.arange(len(X)), n_threads) if c.size]
+        parts = Parallel(n_jobs=len(chunks), prefer="threads")(
+            delayed(estimator.predict_proba)(X.iloc[c]) for c in chunks)
+    finally:
+        estimator.set_params(**thread_params)
+    return np.concatenate(parts)[:, stable_column]
 
 
 def oof_table(
