@@ -86,6 +86,7 @@ stages:
       outs:
         - data/features/${key}.parquet
         - data/features/${key}.issues.json
+        - reports/runs/featurize@${key}.json
 
   # One branch per feature family plus the baseline on the 10 initial-state values (train@initial).
   # DVC cannot add a literal to ${features.families}: a new family needs its line here too.

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import yaml
+from mlflow import MlflowClient
 from pydantic import ValidationError
 
 from step_viability.features import (
@@ -28,6 +30,7 @@ from step_viability.features import (
 from step_viability.features.spec import FeatureEntry, feature_labels
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.features.table import METADATA_KEY
+from step_viability.tracking import RunRecord, tracking_uri
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_FAMILIES = ("statistical", "temporal", "advanced")
@@ -233,6 +236,17 @@ def test_undefined_features_are_nan_and_reported_with_their_step(feat_paper_conf
 # --- stage -------------------------------------------------------------------------------------
 
 
+@pytest.fixture
+def stage_workspace(tmp_path, monkeypatch):
+    """Run the stage from a throw-away workspace (a dvc.yaml stub), so its MLflow run goes
+    to that workspace's store, not to the repository's."""
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    monkeypatch.chdir(tmp_path)
+    for key in [k for k in os.environ if k.startswith(("MLFLOW_", "DVC_"))]:
+        monkeypatch.delenv(key)
+    return tmp_path
+
+
 def _stage():
     spec = importlib.util.spec_from_file_location("featurize", REPO / "stages" / "featurize.py")
     module = importlib.util.module_from_spec(spec)
@@ -258,7 +272,9 @@ def _write_step_table(path: Path, steps: dict[str, list[np.ndarray]], ids: list[
     pq.write_table(pa.table(columns), path)
 
 
-def test_stage_writes_a_sorted_table_and_its_report_identically_on_rerun(tmp_path, feat_steps):
+def test_stage_writes_a_sorted_table_and_its_report_identically_on_rerun(stage_workspace,
+                                                                        feat_steps):
+    tmp_path = stage_workspace
     ids = [17, 3, 12, 8, 5, 1, 30, 2, 40, 9]
     _write_step_table(tmp_path / "steps.parquet", feat_steps, ids)
     args = ["--family", "advanced", "--params", str(REPO / "params.yaml")]
@@ -295,23 +311,38 @@ def test_stage_writes_a_sorted_table_and_its_report_identically_on_rerun(tmp_pat
     assert issues["not_computed"]["PSW_y__c3_lag1"] == [8, 9, 17, 40]  # 17: its PSW_y is null
 
 
-def test_stage_fails_on_a_bad_config_before_reading_any_step(tmp_path):
+def test_stage_fails_on_a_bad_config_before_reading_any_step(stage_workspace, capsys):
+    tmp_path = stage_workspace
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["features"]["families"]["advanced"][0]["params"] = {"lag": -1}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     args = ["--params", str(tmp_path / "params.yaml"), "--steps", str(tmp_path / "missing.parquet")]
-    with pytest.raises(ValidationError, match="feature 'tra': parameter 'lag'"):
+    with pytest.raises(SystemExit) as stopped:
         _stage().main(["--family", "advanced", *args])
+    assert stopped.value.code == 2
+    assert "feature 'tra': parameter 'lag'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stopped:
+        _stage().main(["--family", "nonexistent", "--params", str(REPO / "params.yaml")])
+    assert stopped.value.code == 2 and "unknown family 'nonexistent'" in capsys.readouterr().err
+    assert not (tmp_path / "mlflow.db").exists()  # nothing was started
     with pytest.raises(FeatureConfigError, match="missing columns"):
         steps = tmp_path / "steps.parquet"
         pq.write_table(pa.table({"condition_id": [1], "label": pa.array([1], pa.int8())}), steps)
-        _stage().main(
-            [
-                "--family",
-                "statistical",
-                "--params",
-                str(REPO / "params.yaml"),
-                "--steps",
-                str(steps),
-            ]
-        )
+        _stage().main(["--family", "statistical", "--params", str(REPO / "params.yaml"),
+                       "--steps", str(steps)])
+
+
+def test_stage_is_an_mlflow_run_with_the_family_and_its_counts(stage_workspace, feat_steps):
+    tmp_path = stage_workspace
+    ids = list(range(1, 11))
+    _write_step_table(tmp_path / "steps.parquet", feat_steps, ids)
+    _stage().main(["--family", "statistical", "--params", str(REPO / "params.yaml"),
+                   "--steps", str(tmp_path / "steps.parquet"), "--out-dir", str(tmp_path)])
+    record = RunRecord.read(tmp_path / "reports" / "runs" / "featurize@statistical.json")
+    run = MlflowClient(tracking_uri(tmp_path)).get_run(record.run_id)
+    assert run.data.tags["stage"] == "featurize@statistical"
+    assert run.data.params["features.quantile.q"] == "0.1"
+    assert run.data.params["features.quantile.method"] == "higher"
+    assert run.data.metrics["n_steps"] == 10 and run.data.metrics["n_columns"] == 28
+    issues = json.loads((tmp_path / "statistical.issues.json").read_text())
+    assert run.data.metrics["n_undefined_values"] == sum(map(len, issues["not_computed"].values()))
