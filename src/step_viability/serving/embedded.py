@@ -345,7 +345,23 @@ static int sv_compare_first(const void *a, const void *b)
     return (x > y) - (x < y);
 }
 """),
-    "polynomial_basis": ((), r"""
+    "remove_projections": ((), r"""
+/* v -= (q_b . v) q_b for the rows q_0 .. q_{count-1} of basis (size doubles each), in turn. */
+static void sv_remove_projections(double *v, const double *basis, int count, int size)
+{
+    for (int b = 0; b < count; b++) {
+        const double *q = basis + (size_t)b * (size_t)size;
+        double dot = 0.0;
+        for (int k = 0; k < size; k++) {
+            dot += q[k] * v[k];
+        }
+        for (int k = 0; k < size; k++) {
+            v[k] -= dot * q[k];
+        }
+    }
+}
+"""),
+    "polynomial_basis": (("remove_projections",), r"""
 /* Orthonormal basis (one row per degree) of the polynomials of degree < terms on
  * np.linspace(-1, 1, size), for size > terms: q_0 = 1/sqrt(size), q_c = t q_{c-1}
  * orthogonalised twice against q_0..q_{c-1} and normalised (Stieltjes). It spans what
@@ -365,18 +381,8 @@ static void sv_polynomial_basis(int size, int terms, double *basis)
             const double t = k == size - 1 ? 1.0 : (double)k * step + -1.0;
             v[k] = t * previous[k];
         }
-        for (int pass = 0; pass < 2; pass++) {
-            for (int b = 0; b < c; b++) {
-                const double *q = basis + (size_t)b * (size_t)size;
-                double dot = 0.0;
-                for (int k = 0; k < size; k++) {
-                    dot += q[k] * v[k];
-                }
-                for (int k = 0; k < size; k++) {
-                    v[k] -= dot * q[k];
-                }
-            }
-        }
+        sv_remove_projections(v, basis, c, size);
+        sv_remove_projections(v, basis, c, size);
         for (int k = 0; k < size; k++) {
             norm += v[k] * v[k];
         }
@@ -914,16 +920,7 @@ def _dfa(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
             for (int k = 0; k < size; k++) {
                 residual[k] = walk[start + k] - offset;
             }
-            for (int t = 0; t < ${terms}; t++) {
-                const double *row = basis + (size_t)t * (size_t)size;
-                double coefficient = 0.0;
-                for (int k = 0; k < size; k++) {
-                    coefficient += row[k] * residual[k];
-                }
-                for (int k = 0; k < size; k++) {
-                    residual[k] -= coefficient * row[k];
-                }
-            }
+            sv_remove_projections(residual, basis, ${terms}, size);
             for (int k = 0; k < size; k++) {
                 squares += residual[k] * residual[k];
             }
@@ -944,8 +941,8 @@ def _dfa(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
         overlap=1 if overlap else 0)
     code = tables + f"static double {fn}(const double *x, int n, double *w)\n{{\n{body}}}\n"
     work = f"3 * (n + 1) + 2 * n + n * ({terms}u < n ? {terms}u : n)"
-    return _CFeature(code, {"window_sizes", "min_max", "fit_slope", "find", "polynomial_basis"},
-                     work)
+    return _CFeature(code, {"window_sizes", "min_max", "fit_slope", "find", "polynomial_basis",
+                            "remove_projections"}, work)
 
 
 _EMITTERS: dict[str, Callable[[str, Mapping[str, Any], int], _CFeature]] = {
