@@ -77,6 +77,20 @@ def stage_environment(**extra: str) -> dict[str, str]:
     return {**clean, "PATH": f"{VENV_BIN}{os.pathsep}{clean.get('PATH', '')}", **extra}
 
 
+def run_dvc(root: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """``dvc <args>`` in ``root`` (``dvc init`` first when it has no ``.dvc``) with the stage
+    environment and this repository's ``src`` importable; fails the test, with the output,
+    when the command fails."""
+    environment = stage_environment(PYTHONPATH=str(REPO_ROOT / "src"))
+    dvc = str(VENV_BIN / "dvc")
+    if not (root / ".dvc").is_dir():
+        subprocess.run([dvc, "init", "-q"], cwd=root, check=True, env=environment)
+    result = subprocess.run([dvc, *args], cwd=root, env=environment, capture_output=True,
+                            text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result
+
+
 @pytest.fixture(scope="session")
 def dask_address(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A scheduler and two single-threaded workers on 127.0.0.1 (``dask scheduler`` and

@@ -12,7 +12,6 @@ import json
 import math
 import os
 import re
-import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import replace
@@ -37,7 +36,7 @@ from sklearn.metrics import (
     roc_auc_score,
 )
 
-from conftest import VENV_BIN, make_workspace, stage_environment
+from conftest import make_workspace, run_dvc
 from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
 from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
 from step_viability.persistence import load_model
@@ -464,17 +463,7 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     layout = synthetic_workspace(root, MODELING_OVERRIDES)
     (layout.dataset_dir).mkdir(parents=True)
     write_json({"pool_size": 91_502}, layout.dataset_dir / "conditions.json")
-    environment = stage_environment(PYTHONPATH=str(REPO / "src"))
-    dvc = [str(VENV_BIN / "dvc")]
-    if not (root / ".dvc").is_dir():
-        subprocess.run([*dvc, "init", "-q"], cwd=root, check=True, env=environment)
-    first = subprocess.run([*dvc, "repro"], cwd=root, env=environment, capture_output=True,
-                           text=True)
-    assert first.returncode == 0, first.stdout + first.stderr
+    run_dvc(root, "repro")
     assert "| pool (conditions passing the filters) | 91,502 |" in layout.report.read_text()
-    second = subprocess.run([*dvc, "repro"], cwd=root, env=environment, capture_output=True,
-                            text=True, check=True)
-    assert "Running stage" not in second.stdout
-    metrics = subprocess.run([*dvc, "metrics", "show", "--json"], cwd=root, env=environment,
-                             capture_output=True, text=True, check=True)
-    assert "roc_auc" in metrics.stdout
+    assert "Running stage" not in run_dvc(root, "repro").stdout
+    assert "roc_auc" in run_dvc(root, "metrics", "show", "--json").stdout

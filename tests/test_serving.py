@@ -33,7 +33,7 @@ from mlflow import MlflowClient
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.metrics import roc_auc_score
 
-from conftest import VENV_BIN, make_workspace, stage_environment
+from conftest import VENV_BIN, make_workspace, merge, run_dvc, stage_environment
 from step_viability.config import ParamsError, parse_params
 from step_viability.features.synthetic import synthetic_step
 from step_viability.persistence import canonical_skops, load_model, save_model
@@ -50,7 +50,7 @@ from step_viability.serving.selection import (
     select_champion,
 )
 from step_viability.serving.spec import ChampionParams
-from test_pipeline_models import load_stage, run_stages
+from test_pipeline_models import load_stage, run_stages, write_params
 
 REPO = Path(__file__).resolve().parents[1]
 SERIES = ("Q3", "CoM_y", "PSW_x", "PSW_y")
@@ -89,13 +89,6 @@ def write_steps(path: Path, steps: list[dict[str, np.ndarray]], label: np.ndarra
                          for s in SERIES}})
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
-
-
-def write_params(root: Path, overrides: dict[str, Any]) -> None:
-    params = yaml.safe_load((REPO / "params.yaml").read_text())
-    for section, values in overrides.items():
-        params[section] = {**params.get(section, {}), **values}
-    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
 
 
 def featurize(root: Path) -> None:
@@ -569,10 +562,8 @@ def test_dvc_repro_registers_once(tmp_path: Path) -> None:
     """``dvc repro`` of featurize → … → register → export on synthetic steps: the alias loads,
     its tags hold the latency profile, and a second repro runs nothing, so registers nothing
     (a rerun of the stage itself adding no version is checked in process above)."""
-    params = yaml.safe_load((REPO / "params.yaml").read_text())
-    for section, values in OVERRIDES.items():
-        params[section] = {**params.get(section, {}), **values}
-    params["tuning"] = {**params["tuning"], "n_trials": 0}
+    params = merge(yaml.safe_load((REPO / "params.yaml").read_text()),
+                   {**OVERRIDES, "tuning": {"n_trials": 0}})
     root = make_workspace(tmp_path / "repo", params)
     pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
     pipeline["stages"]["train"]["foreach"].pop("initial")
@@ -581,16 +572,8 @@ def test_dvc_repro_registers_once(tmp_path: Path) -> None:
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     steps, label = labelled_steps(N_STEPS, seed=1)
     write_steps(root / "data" / "steps.parquet", steps, label)
-    environment = stage_environment(PYTHONPATH=str(REPO / "src"))
-    dvc = [str(VENV_BIN / "dvc")]
-    if not (root / ".dvc").is_dir():
-        subprocess.run([*dvc, "init", "-q"], cwd=root, check=True, env=environment)
-    first = subprocess.run([*dvc, "repro"], cwd=root, env=environment, capture_output=True,
-                           text=True)
-    assert first.returncode == 0, first.stdout + first.stderr
-    second = subprocess.run([*dvc, "repro"], cwd=root, env=environment, capture_output=True,
-                            text=True, check=True)
-    assert "Running stage" not in second.stdout
+    run_dvc(root, "repro")
+    assert "Running stage" not in run_dvc(root, "repro").stdout
     client = MlflowClient(tracking_uri=f"sqlite:///{root / 'mlflow.db'}")
     assert len(client.search_model_versions("name = 'step-viability'")) == 1
     version = client.get_model_version_by_alias("step-viability", "champion")
