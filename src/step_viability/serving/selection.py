@@ -23,15 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from step_viability.modeling.importance import series_of
 from step_viability.modeling.metrics import classification_metrics
 from step_viability.serving.spec import ChampionParams
 
 ALL_FEATURES = "all"
-
-
-def series_of(column: str) -> str:
-    """The series a feature column ``<series>__<label>`` is computed on."""
-    return column.split("__", 1)[0]
 
 
 @dataclass(frozen=True, eq=False)
