@@ -26,6 +26,7 @@ stages:
       - src/step_viability/psv
       - src/step_viability/robot
       - src/step_viability/compute
+      - src/step_viability/digest.py
       - data/conditions.parquet
     params:
       - psv
@@ -219,6 +220,7 @@ stages:
     deps:
       - stages/register.py
       - src/step_viability/__init__.py
+      - src/step_viability/digest.py
       - src/step_viability/persistence.py
       - src/step_viability/serving
       - src/step_viability/features
@@ -257,6 +259,7 @@ stages:
     cmd: python stages/export.py
     deps:
       - stages/export.py
+      - src/step_viability/digest.py
       - src/step_viability/persistence.py
       - src/step_viability/serving
       - src/step_viability/features

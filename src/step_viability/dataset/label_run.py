@@ -10,7 +10,6 @@ timing (``condition_id``, ``wall_time_s``), which is not.
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from step_viability.dataset.labelling import (
 from step_viability.dataset.pool import pool_states
 from step_viability.dataset.selection import border_bins
 from step_viability.dataset.storage import row_groups, write_batches, write_table
+from step_viability.digest import files_sha256
 from step_viability.psv.problem import resolve_backend
 from step_viability.psv.settings import PSVSettings
 
@@ -64,11 +64,7 @@ def solver_source_digest() -> str:
     package = Path(step_viability.__file__).parent
     files = sorted([*(package / "psv").glob("*.py"), *(package / "robot").glob("*.py"),
                     package / "dataset" / "labelling.py", package / "dataset" / "grid.py"])
-    digest = hashlib.sha256()
-    for path in files:
-        digest.update(path.relative_to(package).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
-    return digest.hexdigest()
+    return files_sha256((path.relative_to(package).as_posix(), path) for path in files)
 
 
 def label_fingerprint(psv: PSVSettings, grid: GridSpec, backend: str) -> str:

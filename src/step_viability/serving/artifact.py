@@ -11,7 +11,6 @@ Optuna); :data:`SERVED_SOURCES` lists the package files the served model carries
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from typing import Any
 from sklearn.ensemble import RandomForestClassifier
 
 import step_viability
+from step_viability.digest import files_sha256
 from step_viability.features.extract import plan_family
 from step_viability.features.spec import FeatureEntry, FeaturesConfig
 from step_viability.persistence import load_model, save_model
@@ -32,7 +32,7 @@ SPEC_FILE = "champion.json"
 CHAMPION_ARTIFACT = "champion"
 FOREST_FILE = "forest.skops"
 # What the served model imports, relative to the package directory.
-SERVED_SOURCES = ("__init__.py", "persistence.py", "features", "serving/__init__.py",
+SERVED_SOURCES = ("__init__.py", "digest.py", "persistence.py", "features", "serving/__init__.py",
                   "serving/artifact.py", "serving/classifier.py", "serving/forest.py",
                   "serving/pyfunc_model.py")
 
@@ -108,11 +108,7 @@ def artifact_digest(directory: Path, names: Sequence[str] = (SPEC_FILE, FOREST_F
     """SHA-256 over the artifact's files and :func:`served_files` (the code the served model
     carries): the champion's identity in the registry."""
     package = Path(step_viability.__file__).parent
-    digest = hashlib.sha256()
-    labelled = [*((name, directory / name) for name in names),
-                *((p.relative_to(package).as_posix(), p) for p in served_files())]
-    for label, path in labelled:
-        digest.update(label.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()
+    return files_sha256([*((name, directory / name) for name in names),
+                         *((p.relative_to(package).as_posix(), p) for p in served_files())])
 
 
