@@ -130,15 +130,19 @@ def _steps(lengths: list[int], seed: int) -> list[npt.NDArray[np.float64]]:
 def feature_steps() -> list[npt.NDArray[np.float64]]:
     """Varied lengths (150-450, one of 2000), short and empty steps where features are NaN, a step
     with constant series, one of small integers (samples equal to the mean: ties), one with an
-    offset, and one with an infinite sample in CoM_y."""
+    offset, one piecewise constant at levels that are not binary fractions (windows of equal
+    samples whose float mean misses their value: Hurst and DFA leave them out), and one with an
+    infinite sample in CoM_y."""
     rng = np.random.default_rng(5)
     steps = _steps([*rng.integers(150, 451, 15).tolist(), 1, 2, 3, 4, 5, 8, 12, 20, 40, 2000], 3)
     constant = steps[0].copy()
     constant[0], constant[3] = 0.25, 0.0
     integers = rng.integers(-2, 3, size=(len(SERIES), 300)).astype(np.float64)
+    piecewise = np.stack([0.53 + 0.001 * (np.arange(180) // run) for run in (4, 6, 15, 18)])
     infinite = steps[3].copy()
     infinite[1, 7] = np.inf
-    return [*steps, np.empty((len(SERIES), 0)), constant, integers, steps[2] + 100.0, infinite]
+    return [*steps, np.empty((len(SERIES), 0)), constant, integers, steps[2] + 100.0, piecewise,
+            infinite]
 
 
 def _assert_features_match(classifier: StepClassifier, c_values: npt.NDArray[np.float64],

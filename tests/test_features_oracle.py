@@ -6,8 +6,10 @@ checks our value against an exact recomputation and checks the precise relation 
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
+from fractions import Fraction
 
 import nolds
 import numpy as np
@@ -349,6 +351,116 @@ def test_corr_dim_is_eq18_without_self_pairs_which_nolds_counts(kind, emb_dim, l
     np.testing.assert_array_equal(np.rint((np.exp(log_c) * m * (m - 1) - m) / 2), pairs)
     if np.unique(pairs[kept]).size > 1:  # C(r) varies: the M self-pairs flatten nolds' slope
         assert slope < value
+
+
+PIECEWISE_SAMPLES = 180
+
+
+def _piecewise_constant(run: int) -> np.ndarray:
+    """180 samples in runs of ``run`` equal samples at the levels 0.53 + 0.001 k (k = 0, 1, ...):
+    quantised data, whose levels are not binary fractions, so the float mean of a window of equal
+    samples can miss their value."""
+    return 0.53 + 0.001 * (np.arange(PIECEWISE_SAMPLES) // run)
+
+
+def _exact_hurst_rs(x: np.ndarray, sizes: list[int], ddof: int) -> float:
+    """Eqs. 19-21 in exact rational arithmetic on the doubles of x: the window mean, the profile
+    Y, R and S² are Fractions, only R/S = R/√(S²) and the fit are rounded; windows with R = 0
+    (exactly the windows of equal samples) are left out."""
+    values = [Fraction(v) for v in x.tolist()]
+    log_n, log_rs = [], []
+    for n in sizes:
+        ratios = []
+        for start in range(0, len(values) // n * n, n):
+            window = values[start : start + n]
+            mean = sum(window) / n
+            profile = list(itertools.accumulate(v - mean for v in window))
+            r = max(profile) - min(profile)
+            if r != 0:
+                squares = sum((v - mean) ** 2 for v in window)
+                ratios.append(float(r) / math.sqrt(squares / (n - ddof)))
+        if ratios:
+            log_n.append(math.log(n))
+            log_rs.append(math.log(math.fsum(ratios) / len(ratios)))
+    return _slope(np.array(log_n), np.array(log_rs))
+
+
+@pytest.mark.parametrize("unbiased", [False, True])
+@pytest.mark.parametrize("run", [10, 12, 15, 18, 20, 30, 36, 45])
+def test_hurst_rs_leaves_out_windows_of_equal_samples_exactly(run, unbiased):
+    """A window of equal samples has R = 0 (left out); computed about a float mean that misses
+    their value, its profile grows linearly and R/S = n - 1 (ddof 0) instead.
+
+    The issue's series ("levels 0.53 + 0.001 k, N = 180": ours 0.9453, nolds 0.9404, exact
+    1.0369) is not reproduced by equal runs of any length 1-90 at the default windows
+    (8, 9, ..., 41). 18 levels x 10 samples is fine even before the fix (the float means of its
+    constant windows happen to hit the level); 12 x 15, for instance, gave 0.9378 (nolds 0.9199)
+    for the exact 0.9772, 10 x 18 gave 0.8964 (nolds 0.8777) for 0.9876. nolds takes np.mean of
+    each window and has the same flaw: the oracle is the exact computation."""
+    x = _piecewise_constant(run)
+    sizes = _nolds_windows(LogSpacedWindows(min=8, max_fraction=0.25, factor=1.2), x.size)
+    exact = _exact_hurst_rs(x, sizes, 1 if unbiased else 0)
+    np.testing.assert_allclose(ours("hurst_rs", x, unbiased=unbiased), exact, rtol=0.0, atol=1e-9)
+
+
+def _exact_detrended_squares(profile: list[Fraction], order: int) -> Fraction:
+    """``Σ_m (Y(m) - P(m))²`` for the least-squares polynomial P of degree ``order`` through the
+    points (m, Y(m)), m = 0..n-1: the normal equations solved by Gauss-Jordan elimination in
+    rationals (their Gram matrix is positive definite for n > order: no pivoting needed)."""
+    terms = order + 1
+    powers = [[Fraction(m) ** p for p in range(terms)] for m in range(len(profile))]
+    system = [
+        [sum(row[i] * row[j] for row in powers) for j in range(terms)]
+        + [sum(row[i] * y for row, y in zip(powers, profile, strict=True))]
+        for i in range(terms)
+    ]
+    for c in range(terms):
+        system[c] = [v / system[c][c] for v in system[c]]
+        for r in range(terms):
+            if r != c:
+                factor = system[r][c]
+                system[r] = [a - factor * b for a, b in zip(system[r], system[c], strict=True)]
+    coefficients = [system[i][terms] for i in range(terms)]
+    return sum(
+        (y - sum(c * p for c, p in zip(coefficients, row, strict=True))) ** 2
+        for row, y in zip(powers, profile, strict=True)
+    )
+
+
+def _exact_dfa(x: np.ndarray, sizes: list[int], order: int, overlap: bool) -> float:
+    """Eqs. 22-24 in exact rational arithmetic on the doubles of x (μ, the profile, the trends
+    and F(n)² are Fractions; only the logarithms and the fit are rounded), window sizes with
+    F(n) = 0 or n <= order + 1 left out, the windows placed as ``dfa`` documents."""
+    values = [Fraction(v) for v in x.tolist()]
+    mean = sum(values) / len(values)
+    walk = list(itertools.accumulate(v - mean for v in values))
+    log_n, log_f = [], []
+    for n in sizes:
+        if n <= order + 1:
+            continue
+        step, last = (n // 2, len(values) - n - 1) if overlap else (n, len(values) - n)
+        starts = range(0, last + 1, step)
+        squares = [_exact_detrended_squares(walk[s : s + n], order) / n for s in starts]
+        if squares and sum(squares) > 0:
+            log_n.append(math.log(n))
+            log_f.append(math.log(float(sum(squares) / len(squares))) / 2)
+    return _slope(np.array(log_n), np.array(log_f))
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+@pytest.mark.parametrize("order", [0, 1, 2])
+@pytest.mark.parametrize("run", [4, 5, 6, 10, 12, 20])
+def test_dfa_leaves_out_window_sizes_whose_profile_windows_are_all_linear(run, order, overlap):
+    """A profile window over equal samples x_{s+1..s+n-1} is a line: for order >= 1 the trend
+    fits it exactly, F(ν, n) = 0, and when every window of a size is such a line F(n) = 0 and n
+    is left out. Computed in floating point the profile is a line only up to rounding, and the
+    fit of log F(4) ≈ -37 made the slope 15.0 instead of 1.886 (run 4, order 1, no overlap;
+    nolds 13.25: its polyfit trends leave the same rounding)."""
+    x = _piecewise_constant(run)
+    sizes = _nolds_windows(LogSpacedWindows(min=4, max_fraction=0.1, factor=1.2), x.size)
+    exact = _exact_dfa(x, sizes, order, overlap)
+    value = ours("dfa", x, order=order, overlap=overlap)
+    np.testing.assert_allclose(value, exact, rtol=0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("kind", list(CONSTANT))

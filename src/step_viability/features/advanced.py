@@ -257,6 +257,17 @@ def corr_dim(
     return _correlation_dimension(x, emb_dim, lag, smallest_radius, radii.powers())
 
 
+@numba.njit(cache=True, fastmath=False)  # explicit: never inherit a caller's fastmath
+def _all_equal(values: FloatArray) -> bool:
+    """Whether every value equals the first: a window of equal samples, whose deviations from
+    a float mean need not be 0 (the mean of 8 x 0.531 can miss 0.531)."""
+    first = values[0]
+    for i in range(1, values.size):  # noqa: SIM110 (a loop that stops early, which numba compiles)
+        if values[i] != first:
+            return False
+    return True
+
+
 @numba.njit(cache=True, fastmath={"reassoc", "contract"})
 def _rescaled_range_exponent(
     x: Batch, sizes: IntArray, log_expected: FloatArray, ddof: int, corrected: bool
@@ -277,6 +288,8 @@ def _rescaled_range_exponent(
             ratios = 0
             for start in range(0, (n_samples // size) * size, size):
                 segment = series[start : start + size]
+                if _all_equal(segment):
+                    continue  # R = 0 exactly (left out), whatever the rounding of the mean
                 segment_mean = segment.sum() / size
                 profile = 0.0
                 highest = -np.inf
@@ -323,10 +336,14 @@ def hurst_rs(
     ``R = max_i Y_i - min_i Y_i`` with ``Y_i = Σ_{j<=i} (x_j - x̄)`` and
     ``S = √((1/(n - ddof)) Σ (x_j - x̄)²``, x̄ the window mean.
 
-    Windows with ``R = 0`` are left out. ``unbiased`` uses ``ddof = 1`` (nolds' default); the
-    paper's eq. 21 is ``ddof = 0``. ``corrected`` subtracts ``log E[R/S]_n`` of white noise
-    (``expected_rescaled_range``) before the fit and adds 0.5 to the slope (nolds' default).
-    Equals nolds ``hurst_rs(x, nvals=windows, fit="poly", corrected, unbiased)``.
+    Windows with ``R = 0``, i.e. whose samples are all equal, are left out. They are found by
+    comparing the samples: about a float mean that misses their value (0.531, say) the profile
+    of such a window grows linearly and ``R/S = n - 1`` (ddof 0). ``unbiased`` uses
+    ``ddof = 1`` (nolds' default); the paper's eq. 21 is ``ddof = 0``. ``corrected`` subtracts
+    ``log E[R/S]_n`` of white noise (``expected_rescaled_range``) before the fit and adds 0.5 to
+    the slope (nolds' default). Equals nolds ``hurst_rs(x, nvals=windows, fit="poly",
+    corrected, unbiased)`` except on windows of equal samples whose ``np.mean`` misses their
+    value, where nolds averages in that ``R/S = n - 1``.
     """
     sizes = windows.sizes(x.shape[1])
     if sizes.size < 2:
@@ -382,6 +399,9 @@ def _fluctuation_exponent(
             squares_sum = 0.0
             windows = 0
             for start in range(0, last_start + 1, step):
+                windows += 1
+                if terms > 1 and _all_equal(series[start + 1 : start + size]):
+                    continue  # the profile is a line, which the trend fits: F(ν, n) = 0 exactly
                 offset = walk[start]
                 for k in range(size):
                     residual[k] = walk[start + k] - offset
@@ -395,7 +415,6 @@ def _fluctuation_exponent(
                 for k in range(size):
                     squares += residual[k] * residual[k]
                 squares_sum += squares / size
-                windows += 1
             if windows > 0:
                 fluctuation = math.sqrt(squares_sum / windows)
                 if fluctuation > 0.0:
@@ -422,7 +441,11 @@ def dfa(
     with it they start every ``⌊n/2⌋`` samples at ``s < N - n``, as nolds does (which leaves out a
     window ending exactly at N). Window sizes ``n <= order + 1`` are left out (the polynomial
     fits them exactly). Equals nolds ``dfa(x, nvals=windows, overlap, order, fit_trend="poly",
-    fit_exp="poly")``.
+    fit_exp="poly")``, except where the profile is exactly a line over a window: over equal
+    samples ``x_{s+1} = ... = x_{s+n-1}`` the trend of ``order >= 1`` fits it and
+    ``F(ν, n) = 0`` (found by comparing the samples; in floating point the profile is a line
+    only up to rounding, and nolds fits ``log F(n)`` of that rounding when every window of a
+    size is one).
     """
     sizes = windows.sizes(x.shape[1])
     if sizes.size < 2:

@@ -179,6 +179,19 @@ static void sv_min_max(const double *x, int n, double *lowest, double *highest)
     *highest = hi;
 }
 """),
+    "all_equal": ((), r"""
+/* advanced._all_equal: whether x[1..n) all equal x[0] (a window of equal samples, whose
+ * deviations from a floating-point mean need not be 0). */
+static int sv_all_equal(const double *x, int n)
+{
+    for (int i = 1; i < n; i++) {
+        if (x[i] != x[0]) {
+            return 0;
+        }
+    }
+    return 1;
+}
+"""),
     "window_sizes": ((), r"""
 /* LogSpacedWindows.sizes(n): n_0 = min, then the distinct floor(min * factor^i) for
  * i = 0 .. floor(log(max_fraction n / min) / log(factor)); none when max_fraction n <= min.
@@ -801,7 +814,7 @@ def _windows(p: Mapping[str, Any]) -> dict[str, str]:
 def _hurst_rs(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
     windows = p["windows"]
     corrected = bool(p["corrected"])
-    helpers = {"window_sizes", "min_max", "fit_slope"}
+    helpers = {"window_sizes", "min_max", "fit_slope", "all_equal"}
     tables = ""
     expected = "0.0"
     if corrected:
@@ -833,6 +846,9 @@ def _hurst_rs(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
             const double *segment = x + start;
             double sum = 0.0, segment_mean, profile = 0.0, squares = 0.0, spread;
             double top = -INFINITY, bottom = INFINITY;
+            if (sv_all_equal(segment, size)) {
+                continue; /* R = 0 exactly (left out), whatever the rounding of the mean */
+            }
             for (int k = 0; k < size; k++) {
                 sum += segment[k];
             }
@@ -871,6 +887,11 @@ def _dfa(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
     blocks = [advanced._detrending_bases((s,), order)[0] for s in sizes]
     starts = np.cumsum([0] + [b.size for b in blocks])[:-1].tolist()
     values = np.concatenate(blocks).tolist() if blocks else []
+    # over equal samples x[s+1..s+n) the profile is a line, which a trend of order >= 1 fits
+    line_check = ("" if terms < 2 else
+                  "            if (sv_all_equal(x + start + 1, size - 1)) {\n"
+                  "                continue; /* F(nu, n) = 0 exactly */\n"
+                  "            }\n")
     tables = (_array("int", f"{fn}_sizes", sizes, str)
               + _array("int", f"{fn}_starts", [int(s) for s in starts], str)
               + _array("double", f"{fn}_bases", values, _double))
@@ -917,7 +938,8 @@ def _dfa(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
         for (int start = 0; start <= last_start; start += step) {
             const double offset = walk[start];
             double squares = 0.0;
-            for (int k = 0; k < size; k++) {
+            windows += 1;
+${line_check}            for (int k = 0; k < size; k++) {
                 residual[k] = walk[start + k] - offset;
             }
             sv_remove_projections(residual, basis, ${terms}, size);
@@ -925,7 +947,6 @@ def _dfa(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
                 squares += residual[k] * residual[k];
             }
             squares_sum += squares / (double)size;
-            windows += 1;
         }
         if (windows > 0) {
             const double fluctuation = sqrt(squares_sum / (double)windows);
@@ -938,11 +959,12 @@ def _dfa(fn: str, p: Mapping[str, Any], table_samples: int) -> _CFeature:
     }
     return sv_fit_slope(log_size, log_fluctuation, fitted);
 """, **_windows(p), order=order, terms=terms, fn=fn, n_table=len(sizes),
-        overlap=1 if overlap else 0)
+        overlap=1 if overlap else 0, line_check=line_check)
     code = tables + f"static double {fn}(const double *x, int n, double *w)\n{{\n{body}}}\n"
     work = f"3 * (n + 1) + 2 * n + n * ({terms}u < n ? {terms}u : n)"
-    return _CFeature(code, {"window_sizes", "min_max", "fit_slope", "find", "polynomial_basis",
-                            "remove_projections"}, work)
+    helpers = {"window_sizes", "min_max", "fit_slope", "find", "polynomial_basis",
+               "remove_projections"} | ({"all_equal"} if line_check else set())
+    return _CFeature(code, helpers, work)
 
 
 _EMITTERS: dict[str, Callable[[str, Mapping[str, Any], int], _CFeature]] = {
