@@ -10,6 +10,9 @@ stages:
     params:
       - dataset.grid
       - dataset.filters
+      - psv.step_duration       # the step limits the filters share with the PSV problem
+      - psv.max_step_length
+      - psv.min_com_height
     outs:
       - data/conditions.parquet
       - reports/runs/conditions.json
@@ -198,6 +201,7 @@ stages:
       - reports/ablation
       - reports/tuning.json
       - reports/dataset
+      - reports/benchmarks/label_audit.json   # committed by benchmarks/label_audit.py
       - reports/serving/champion.json
       - data/steps.parquet
     params:

@@ -3,11 +3,11 @@
 
 psv:
   intervals_per_step: 12        # Hermite-Simpson collocation intervals per step
-  step_duration: [0.15, 0.45]   # bounds on each step's free duration [s]
+  step_duration: [0.15, 0.45]   # bounds on each step's free duration [s]; the minimum is also dt_min of the capturability filter
   min_step_length: 0.02         # touchdown: swing foot at least this far ahead of the stance foot [m]
-  max_step_length: 0.38         # ... and at most this far: 2*sqrt(L^2 - min_com_height^2) [m]
+  max_step_length: 0.38         # ... and at most this far: 2*sqrt(L^2 - min_com_height^2); l_max of the filter [m]
   max_angular_velocity: 20.0    # bound on every link's angular velocity along both steps [rad/s]
-  min_com_height: 0.231         # CoM height floor along both steps [m]
+  min_com_height: 0.231         # CoM height floor along both steps and of the CoM filter: 0.74 x 1.04 x (l1 + l2) [m]
   swing_clearance: 0.0          # swing-foot height lower bound at interior nodes [m]
   trunk_range: [-1.5707963, 0.7853982]  # bounds on the trunk angle Q3 along both steps [rad]
   friction_coefficient: 1.0     # |Fx| <= mu * Fy at the stance foot and at impact; null disables
@@ -17,8 +17,9 @@ psv:
   margin_penalty: 100.0         # weight of the elastic slack on the margin constraint
   violation_penalty: 1000.0     # weight of the fall slack that relaxes posture and contact limits
   violation_tolerance: 1.0e-4   # largest fall slack a stable plan may have
-  initial_guess_durations: [0.3, 0.2, 0.4]  # one solver attempt per guess [s]
-  restart_when_unstable: false  # keep trying guesses after a converged unstable attempt
+  initial_guess_fractions: [0.5, 0.0, 1.0, 0.25]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
+  max_resimulation_error: 0.05  # a certificate's plan re-simulates open loop within this [rad]
+  refinement_intervals: [24, 36]  # finer meshes for plans the coarse mesh does not resolve (see docs/psv.md)
   max_iter: 400
   tol: 1.0e-3
   constraint_tolerance: 1.0e-4
@@ -88,12 +89,9 @@ dataset:
     speed_step: 3.0               # velocity lattice [rad/s] (paper)
     max_speed: 15.0               # unpublished: 15 gives a pool of 91,502 (12 gives 49,597; paper 74,618)
   filters:
-    com_height_ratio: 0.74        # CoM height > 74% of the human CoM height scaled to the robot
-    human_com_height_over_leg_length: 1.04   # Winter: CoM at 0.55 H, hip at 0.53 H
+    # CoM height > psv.min_com_height; d_N uses psv.max_step_length and psv.step_duration[0]
     min_com_vertical_velocity: -0.6          # [m/s]
     max_capture_steps: 3          # N-step capturability, N <= 3
-    max_step_length: 0.38         # l_max of d_N [m]
-    min_step_time: 0.15           # dt_min of d_N [s]
   label_sampling:                 # where a subset (the profile's n_label set) is drawn: docs/dataset.md
     variable: S1_dCoM_y           # CoM vertical velocity of S1 [m/s]: the border of the -0.6 filter
     value_range: [-0.6, -0.2]     # measured: 25-60% unstable here, 4-14% above

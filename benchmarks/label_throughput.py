@@ -69,8 +69,9 @@ def load_items(items_path: Path, params_path: Path, n: int, seed: int) -> list[d
     if items_path.is_file():
         pool = pq.read_table(items_path)
     else:
-        dataset = load_params(params_path).dataset
-        pool, _ = build_pool(dataset.grid, dataset.filters, build_model())
+        params = load_params(params_path)
+        pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv,
+                             build_model())
     if len(pool) < n:
         raise SystemExit(f"the pool has only {len(pool)} rows, --n asks for {n}")
     rows = np.sort(np.random.default_rng(seed).choice(len(pool), size=n, replace=False))

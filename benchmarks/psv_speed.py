@@ -1,9 +1,12 @@
-"""Time the PSV engine on conditions drawn from the section 2.3 grid (after the filters).
+"""Time the PSV engine on a uniform sample of the pool of ``params.yaml``.
 
     python benchmarks/psv_speed.py --n 50 --seed 0 --json PATH
 
-Labels ``n`` conditions sequentially in this process (one core), then re-simulates step 1
-of every stable plan with the planned torques and reports the worst joint-angle error.
+Labels ``n`` conditions drawn uniformly from the pool (grid, filters and step limits of
+``params.yaml``) sequentially in this process (one core) with the ``psv`` settings: the whole
+certificate search of each condition, re-simulation included. ``mean_iterations`` counts every
+IPOPT iteration of every attempt; ``worst_resim_error_rad`` is the largest re-simulation error
+of a stable outcome's certificate.
 """
 
 from __future__ import annotations
@@ -20,50 +23,48 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from step_viability.dataset.filters import FilterSpec, filter_masks  # noqa: E402
-from step_viability.dataset.grid import GridSpec, initial_conditions  # noqa: E402
-from step_viability.psv.problem import build_problem  # noqa: E402
-from step_viability.psv.settings import PSVSettings  # noqa: E402
-from step_viability.psv.solve import solve_psv  # noqa: E402
-from step_viability.psv.trajectory import resimulate_step  # noqa: E402
+from step_viability.config import load_params  # noqa: E402
+from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
+from step_viability.psv.backend import cached_problem  # noqa: E402
+from step_viability.psv.solve import label_state, refined_settings  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
-
-
-def filtered_pool(grid: GridSpec, filters: FilterSpec) -> np.ndarray:
-    """Grid states that pass all three filters."""
-    model = build_model()
-    states = initial_conditions(grid, model)
-    keep = np.logical_and.reduce(list(filter_masks(model, states, filters).values()))
-    return states[keep]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
-    pool = filtered_pool(GridSpec(), FilterSpec())
+    params = load_params(args.params)
+    pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
     rng = np.random.default_rng(args.seed)
-    conditions = pool[np.sort(rng.choice(len(pool), size=args.n, replace=False))]
+    conditions = pool_states(pool.take(np.sort(rng.choice(len(pool), size=args.n,
+                                                          replace=False))))
     build_start = time.perf_counter()
-    problem = build_problem(PSVSettings())
+    for settings in (params.psv, *refined_settings(params.psv)):
+        cached_problem(settings)
     build_s = time.perf_counter() - build_start
 
-    outcomes = [solve_psv(problem, s1) for s1 in tqdm(conditions, desc="PSV", unit="cond")]
-    resim = [resimulate_step(problem.model, o.solution)
-             for o in tqdm(outcomes, desc="re-simulation") if o.status == "stable"]
+    outcomes = [label_state(params.psv, s1) for s1 in tqdm(conditions, desc="PSV", unit="cond")]
+    resim = [o.resimulation_error for o in outcomes if o.status == "stable"]
     times = np.array([o.wall_time_s for o in outcomes])
     result = {
         "n": args.n,
         "seed": args.seed,
         "pool_size": int(len(pool)),
         "build_s": build_s,
+        "mean_s": float(times.mean()),
         "median_s": float(np.median(times)),
         "p95_s": float(np.percentile(times, 95)),
         "max_s": float(times.max()),
         "mean_iterations": float(np.mean([o.iterations for o in outcomes])),
+        "mean_attempts": float(np.mean([o.attempts for o in outcomes])),
+        "certificate_attempt_counts": dict(Counter(str(o.certificate_attempt)
+                                                   for o in outcomes if o.status == "stable")),
+        "psv": params.psv.model_dump(mode="json"),
         "status_counts": dict(Counter(o.solver_status for o in outcomes)),
         "label_counts": dict(Counter(o.status for o in outcomes)),
         "failed_fraction": sum(o.status == "failed" for o in outcomes) / args.n,
@@ -71,7 +72,7 @@ def main() -> None:
         "load_average_1min": os.getloadavg()[0],
     }
     print(f"{'conditions':>22}: {args.n} from a pool of {len(pool)}")
-    for key in ("median_s", "p95_s", "max_s", "worst_resim_error_rad"):
+    for key in ("mean_s", "median_s", "p95_s", "max_s", "worst_resim_error_rad"):
         print(f"{key:>22}: {result[key]:.4f}")
     print(f"{'labels':>22}: {result['label_counts']}")
     print(f"{'solver status':>22}: {result['status_counts']}")

@@ -29,9 +29,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params)
 
     dataset = params.dataset
+    limits = {name: getattr(params.psv, name)
+              for name in ("step_duration", "max_step_length", "min_com_height")}
     with stage_run("conditions", params={"dataset": {"grid": dataset.grid,
-                                                     "filters": dataset.filters}}):
-        table, report = build_pool(dataset.grid, dataset.filters, build_model())
+                                                     "filters": dataset.filters},
+                                         "psv": limits}):
+        table, report = build_pool(dataset.grid, dataset.filters, params.psv, build_model())
         write_table(table, args.out)
         write_json(report, args.report)
         log_metrics({key: report[key] for key in

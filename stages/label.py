@@ -46,8 +46,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     sampling = dataset.label_sampling
     pool = pq.read_table(args.conditions)
     coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
-    ids = label_subset(pool, profile.n_label, sampling.variable, sampling.value_range,
-                       sampling.bins, coverage, dataset.seed)
+    ids = label_subset(pool, profile.n_label, sampling.method, sampling.variable,
+                       sampling.value_range, sampling.bins, coverage, dataset.seed)
     tracked = {"profile": params.profile, "n_label": profile.n_label, "psv": params.psv,
                "dataset": {"label_sampling": sampling, "coverage_bins": dataset.coverage_bins,
                            "seed": dataset.seed},

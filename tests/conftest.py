@@ -20,11 +20,13 @@ from test_compute import dask_cluster, subprocess_environment
 REPO_ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 
-# The tests' parameters: a coarse transcription (6 intervals a step) and a small grid
-# (speeds down to −6 rad/s), so a solve takes about a second and the pool a few seconds.
+# The tests' parameters: a coarse transcription (6 intervals a step, refined once to 12) and
+# a small grid (speeds down to −6 rad/s), so a solve takes about a second and the pool a few
+# seconds; labels drawn from the border band of the CoM vertical velocity, where both classes
+# are found among a handful of conditions.
 TINY_OVERRIDES: dict[str, Any] = {
-    "psv": {"intervals_per_step": 6},
-    "dataset": {"grid": {"max_speed": 6.0}},
+    "psv": {"intervals_per_step": 6, "refinement_intervals": [12]},
+    "dataset": {"grid": {"max_speed": 6.0}, "label_sampling": {"method": "border"}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},
     "profiles": {"tiny": {"n_label": 6, "n_per_class": 2}},
     "cv": {"n_splits": 2},

@@ -19,6 +19,7 @@ from step_viability.dataset.pool import CAPTURE_RATIO_COLUMN, POOL_SCHEMA, build
 from step_viability.dataset.sampling import stratified_round_robin
 from step_viability.dataset.selection import CoverageGrid, balanced_selection, label_subset
 from step_viability.dataset.storage import write_batches, write_table
+from step_viability.psv.settings import PSVSettings
 from step_viability.robot.model import N_Q, build_model
 
 SMALL_GRID = GridSpec(max_speed=6.0)
@@ -26,7 +27,7 @@ SMALL_GRID = GridSpec(max_speed=6.0)
 
 @pytest.fixture(scope="module")
 def small_pool() -> tuple[pa.Table, dict]:
-    return build_pool(SMALL_GRID, FilterSpec(), build_model())
+    return build_pool(SMALL_GRID, FilterSpec(), PSVSettings(), build_model())
 
 
 def test_vectorised_com_matches_the_casadi_function() -> None:
@@ -43,7 +44,8 @@ def test_vectorised_com_matches_the_casadi_function() -> None:
 def test_pool_counts_follow_the_filters(small_pool: tuple[pa.Table, dict]) -> None:
     table, report = small_pool
     model = build_model()
-    masks = filter_masks(model, initial_conditions(SMALL_GRID, model), FilterSpec())
+    masks = filter_masks(model, initial_conditions(SMALL_GRID, model), FilterSpec(),
+                         PSVSettings())
     after = report["n_after_filter"]
     assert report["filter_order"] == ["com_height", "com_vertical_velocity", "capturability"]
     assert report["n_grid_states"] >= after["com_height"] >= after["com_vertical_velocity"]
@@ -82,14 +84,21 @@ def test_nested_strata_share_the_outer_level_first() -> None:
 def test_label_subset_stays_in_the_band_and_is_seeded(small_pool: tuple[pa.Table, dict]) -> None:
     table, _ = small_pool
     coverage = CoverageGrid.of_pool(table, bins=2)
-    ids = label_subset(table, 30, "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
+    ids = label_subset(table, 30, "border", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
     chosen = table.filter(pa.compute.is_in(table["condition_id"], pa.array(ids)))
     vy = chosen["S1_dCoM_y"].to_numpy()
     assert len(ids) == 30 and np.all((vy >= -0.6) & (vy <= -0.2))
     assert int((vy < -0.4).sum()) == 15  # equal shares over the two bins
-    assert np.array_equal(ids, label_subset(table, 30, "S1_dCoM_y", (-0.6, -0.2), 2,
+    assert np.array_equal(ids, label_subset(table, 30, "border", "S1_dCoM_y", (-0.6, -0.2), 2,
                                             coverage, seed=0))
-    everything = label_subset(table, None, "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
+    uniform = label_subset(table, 30, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
+    assert len(uniform) == 30 and np.all(np.diff(uniform) > 0)
+    assert np.isin(uniform, table["condition_id"].to_numpy()).all()
+    assert np.array_equal(uniform, label_subset(table, 30, "uniform", "S1_dCoM_y", (-0.6, -0.2),
+                                                2, coverage, seed=0))
+    assert not np.array_equal(uniform, label_subset(table, 30, "uniform", "S1_dCoM_y",
+                                                    (-0.6, -0.2), 2, coverage, seed=1))
+    everything = label_subset(table, None, "border", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
     assert np.array_equal(everything, table["condition_id"].to_numpy())
 
 

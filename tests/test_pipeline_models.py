@@ -429,18 +429,28 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
                 "S1_Q2": {"grid_values_covered": 1.0, "tv_distance": 0.3},
                 "S1_capture_ratio": {"grid_values_covered": None, "tv_distance": 0.2}}
     dataset = {
-        "conditions": {"pool_size": 91_502},
+        "conditions": {"pool_size": 91_502, "grid": {"max_speed": 18.0},
+                       "step_limits": {"min_step_time": 0.175}},
         "labels": {"n_labelled": 800, "counts": {"stable": 300, "unstable": 480, "failed": 20},
-                   "stable_fraction": 300 / 780},
+                   "stable_fraction": 300 / 780, "stable_fraction_ci95": [0.35, 0.42]},
         "balance": {"n_per_class": 250, "n_per_class_requested": 250, "n_steps": 500,
                     "short_of_requested": False, "coverage": coverage},
         "solver_time": {"n": 780, "mean_s": 0.8, "total_s": 624.0, "q00_s": 0.2,
                         "q10_s": 0.3, "q50_s": 0.7, "q90_s": 1.4, "q100_s": 5.0},
     }
-    text = document.dataset_section(replace(inputs, dataset=dataset))
+    audit = {"n": 200, "stable": 120, "unstable": 76, "false_unstable": 1,
+             "false_unstable_rate": 1 / 76, "false_unstable_rate_ci95": [0.0003, 0.071],
+             "false_stable": 0, "false_stable_rate": 0.0, "false_stable_rate_ci95": [0.0, 0.03]}
+    text = document.dataset_section(replace(inputs, dataset=dataset, audit=audit))
     assert "| pool (conditions passing the filters) | 91,502 | 74,618 | 1.23× the paper's |" \
         in text
-    assert "| stable fraction of the labelled | 38.5% | 44.4% |" in text
+    assert "| stable fraction of the labelled (95% interval) | 38.5% [35.0%, 42.0%] | 44.4% |" \
+        in text
+    assert "| minimum step time T_min (PSV bound and Δt_min of d_3) [s] | 0.175 |" in text
+    assert "| grid joint-speed range [rad/s] | 18.0 |" in text
+    assert ("| false-unstable rate of the labels (label audit, 95% interval) | 1.3% [0.0%, 7.1%]"
+            " | not reported | 1 of 76 unstable labels of 200 uniform pool conditions |") in text
+    assert "| false-stable rate of the labels (label audit, 95% interval) | 0.0%" in text
     assert "| balanced steps per class | 250 | 4,000 | 500 steps |" in text
     assert "| 75.0% |" in text and "0.300" in text and "Not available" not in text
     timing = document.solver_time_section(dataset["solver_time"], has_figure=True)
@@ -459,10 +469,12 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     # the champion comes from the register stage (tests/test_serving.py); its section of
     # the report then says it is not available
     pipeline["stages"]["report"]["deps"].remove("reports/serving/champion.json")
+    pipeline["stages"]["report"]["deps"].remove("reports/benchmarks/label_audit.json")
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     layout = synthetic_workspace(root, MODELING_OVERRIDES)
     (layout.dataset_dir).mkdir(parents=True)
-    write_json({"pool_size": 91_502}, layout.dataset_dir / "conditions.json")
+    write_json({"pool_size": 91_502, "grid": {"max_speed": 15.0},
+                "step_limits": {"min_step_time": 0.15}}, layout.dataset_dir / "conditions.json")
     run_dvc(root, "repro")
     assert "| pool (conditions passing the filters) | 91,502 |" in layout.report.read_text()
     assert "Running stage" not in run_dvc(root, "repro").stdout

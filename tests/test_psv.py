@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from step_viability.dataset.grid import closure_q5
-from step_viability.psv.problem import cached_problem
+from step_viability.psv.backend import cached_problem
 from step_viability.psv.settings import PSVSettings
 from step_viability.psv.solve import CONVERGED, post_impact_states, solve_psv
 from step_viability.psv.trajectory import CHANNELS, planned_channels, resimulate_step
@@ -59,6 +59,9 @@ def test_clearly_unviable_condition_is_unstable(problem):
     assert outcome.solver_status in CONVERGED
     # the robot cannot keep its posture and contact limits: the fall slack is active
     assert outcome.violation > problem.settings.violation_tolerance
+    # "unstable" comes only after the whole search: every start was tried
+    assert outcome.attempts == len(problem.settings.initial_guess_fractions)
+    assert outcome.certificate_attempt is None
 
 
 def test_plan_respects_torque_limits_and_touchdown(problem, viable_outcome):
@@ -116,7 +119,7 @@ def test_planned_channels_at_1khz(problem, viable_outcome):
 _SUBPROCESS = """
 import json, sys
 import numpy as np
-from step_viability.psv.problem import build_problem
+from step_viability.psv.backend import build_problem
 from step_viability.psv.settings import PSVSettings
 from step_viability.psv.solve import solve_psv
 state = np.array(json.loads(sys.argv[1]))
@@ -141,14 +144,15 @@ def test_failed_solve_is_an_outcome_not_a_label():
     outcome = solve_psv(cached_problem(settings), UNVIABLE)
     assert outcome.status == "failed"
     assert outcome.label is None
-    assert outcome.attempts == len(settings.initial_guess_durations)
+    assert outcome.attempts == len(settings.initial_guess_fractions)
     assert np.isnan(outcome.margin)
     assert outcome.iterations >= 10
 
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("step_duration", (0.5, 0.2)), ("initial_guess_durations", (0.3,)),
+    [("step_duration", (0.5, 0.2)), ("initial_guess_fractions", (1.3,)),
+     ("refinement_intervals", (24, 12)), ("refinement_intervals", (8,)),
      ("intervals_per_step", 2), ("min_step_length", 0.5), ("unknown_option", 1)],
 )
 def test_bad_settings_are_rejected_naming_the_parameter(field, value):

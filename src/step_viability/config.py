@@ -66,15 +66,17 @@ class LabelSamplingParams(_Section):
     """``dataset.label_sampling``: where in the pool a labelled subset (``n_label`` set) is
     drawn; with ``n_label: null`` the whole pool is labelled and this section is unused.
 
-    The subset is a stratified round-robin (``step_viability.dataset.sampling``): equal
-    shares over ``bins`` equal-width bins of the label-free pool column ``variable`` over
-    ``value_range`` (rows outside it are never drawn), and inside each bin equal shares
-    over the coverage cells of the ten initial-state variables. docs/dataset.md gives the
-    measurements behind the default: two bins of the initial CoM vertical velocity over
-    [−0.6, −0.2] m/s, next to the −0.6 m/s filter, where the labelled stable fraction is
-    25–60% (the capture ratio d_cp/d_3 separated the classes far less).
+    ``method: uniform`` (the default) draws the subset uniformly, so its stable fraction
+    estimates the pool's. ``method: border`` is a stratified round-robin
+    (``step_viability.dataset.sampling``): equal shares over ``bins`` equal-width bins of
+    the label-free pool column ``variable`` over ``value_range`` (rows outside it are never
+    drawn), and inside each bin equal shares over the coverage cells of the ten
+    initial-state variables, e.g. two bins of the initial CoM vertical velocity over
+    [−0.6, −0.2] m/s, next to the −0.6 m/s filter (docs/dataset.md). ``variable``,
+    ``value_range`` and ``bins`` are also the bins of the label report in both methods.
     """
 
+    method: Literal["uniform", "border"] = "uniform"
     variable: Literal[POOL_QUANTITIES] = "S1_dCoM_y"  # type: ignore[valid-type]
     value_range: tuple[float, float] = (-0.6, -0.2)
     bins: int = Field(2, ge=1)

@@ -1,12 +1,18 @@
 """The three filters of section 2.3 that keep the grid near the stable/unstable border.
 
-1. CoM height:  y_com(S1) > ratio · z_ref, with z_ref the average CoM height of healthy
-   human gait scaled to the robot by leg length: z_ref = k_h · (l1 + l2), where k_h is the
-   human CoM height over leg length (≈ 0.55 H / 0.53 H ≈ 1.04 from Winter's anthropometric
-   proportions: CoM at about 55% of stature, hip joint at 53%; see docs/dataset.md).
+1. CoM height:  y_com(S1) > z_min = ``psv.min_com_height``. The paper's threshold is 74% of
+   the average CoM height of healthy human gait scaled to the robot by leg length,
+   0.74 · k_h · (l1 + l2) with k_h ≈ 0.55 H / 0.53 H ≈ 1.04 the human CoM height over leg
+   length (Winter's anthropometric proportions: CoM at about 55% of stature, hip joint at
+   53%), i.e. 0.231 m; the PSV problem keeps the CoM above the same height.
 2. CoM vertical velocity:  ẏ_com(S1) > v_min (paper: −0.6 m/s).
 3. N-step capturability:  |x_cp(S1) − x_foot| ≤ d_N with N = max_capture_steps (paper: 3),
-   the point-foot bound of Koolen et al. (``psv.capture_point``).
+   the point-foot bound of Koolen et al. (``psv.capture_point``), with ℓ_max =
+   ``psv.max_step_length`` and Δt_min = ``psv.step_duration[0]``.
+
+The CoM height floor, the step length and the minimum step time are physical limits of the
+robot's step, so each has one home, the ``psv`` section (:class:`PSVSettings`), read by both
+the PSV problem and these filters.
 
 The CoM of a state is computed per posture: its position depends on q only and its velocity
 is linear in q̇ (v = J(q) q̇), so millions of grid states that share a few thousand postures
@@ -20,23 +26,20 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from step_viability.psv.capture_point import capturability_bound, capture_point_offset
+from step_viability.psv.settings import PSVSettings
 from step_viability.robot.model import N_Q, RobotModel
 
 FILTER_NAMES = ("com_height", "com_vertical_velocity", "capturability")
 
 
 class FilterSpec(BaseModel):
-    """Thresholds of the three filters: the ``dataset.filters`` section of params.yaml."""
+    """Thresholds of the filters that are not step limits: the ``dataset.filters`` section of
+    params.yaml (the CoM height floor, ℓ_max and Δt_min come from ``psv``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    com_height_ratio: float = Field(0.74, gt=0.0, le=1.0,
-                                    description="fraction of the scaled human CoM height")
-    human_com_height_over_leg_length: float = Field(1.04, gt=0.0)
     min_com_vertical_velocity: float = Field(-0.6, description="[m/s]")
     max_capture_steps: int = Field(3, ge=1, description="N of the N-step capturability filter")
-    max_step_length: float = Field(0.38, gt=0.0, description="ℓ_max of d_N [m]")
-    min_step_time: float = Field(0.15, gt=0.0, description="Δt_min of d_N [s]")
 
 
 def com_states(model: RobotModel, states: np.ndarray) -> np.ndarray:
@@ -65,27 +68,30 @@ def com_states(model: RobotModel, states: np.ndarray) -> np.ndarray:
     return np.hstack([position[posture_of_row], velocity])
 
 
-def capture_ratio(com: np.ndarray, spec: FilterSpec, g: float) -> np.ndarray:
+def capture_ratio(com: np.ndarray, spec: FilterSpec, limits: PSVSettings,
+                  g: float) -> np.ndarray:
     """|x_cp − x_foot| / d_N of CoM states (n, 4): ≤ 1 exactly when the state passes the
     capturability filter; near 1 means near the N-step capturability border."""
     height = np.maximum(com[:, 1], 1e-9)
     cp = np.abs(capture_point_offset(com[:, 0], height, com[:, 2], 0.0, g))
-    bound = capturability_bound(spec.max_capture_steps, height, spec.max_step_length,
-                                spec.min_step_time, g)
+    bound = capturability_bound(spec.max_capture_steps, height, limits.max_step_length,
+                                limits.step_duration[0], g)
     with np.errstate(divide="ignore"):  # a CoM at the ground: d_N = 0, ratio inf
         return cp / bound
 
 
-def masks_of_com(model: RobotModel, com: np.ndarray, spec: FilterSpec) -> dict[str, np.ndarray]:
-    """Boolean mask of each filter (``FILTER_NAMES`` order, each independent) from CoM states."""
-    z_ref = spec.human_com_height_over_leg_length * model.params.leg_length
+def masks_of_com(model: RobotModel, com: np.ndarray, spec: FilterSpec,
+                 limits: PSVSettings) -> dict[str, np.ndarray]:
+    """Boolean mask of each filter (``FILTER_NAMES`` order, each independent) from CoM states;
+    ``limits`` gives the step limits (CoM height floor, ℓ_max, Δt_min)."""
     return {
-        "com_height": com[:, 1] > spec.com_height_ratio * z_ref,
+        "com_height": com[:, 1] > limits.min_com_height,
         "com_vertical_velocity": com[:, 3] > spec.min_com_vertical_velocity,
-        "capturability": capture_ratio(com, spec, model.params.g) <= 1.0,
+        "capturability": capture_ratio(com, spec, limits, model.params.g) <= 1.0,
     }
 
 
-def filter_masks(model: RobotModel, states: np.ndarray, spec: FilterSpec) -> dict[str, np.ndarray]:
+def filter_masks(model: RobotModel, states: np.ndarray, spec: FilterSpec,
+                 limits: PSVSettings) -> dict[str, np.ndarray]:
     """Boolean mask of each filter, in the order they are applied (each independent)."""
-    return masks_of_com(model, com_states(model, states), spec)
+    return masks_of_com(model, com_states(model, states), spec, limits)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,12 +36,13 @@ from step_viability.dataset.pool import pool_states
 from step_viability.dataset.selection import border_bins
 from step_viability.dataset.storage import row_groups, write_batches, write_table
 from step_viability.digest import files_sha256
-from step_viability.psv.problem import resolve_backend
+from step_viability.psv.backend import resolve_backend
 from step_viability.psv.settings import PSVSettings
+from step_viability.stats import clopper_pearson
 
 PAPER_STABLE_FRACTION = 0.444
 # Bump when label_condition changes what a row means: old shards are then discarded.
-LABEL_TASK_VERSION = 1
+LABEL_TASK_VERSION = 2
 LABELS_SCHEMA = pa.schema([f for f in RESULT_SCHEMA if f.name not in NONDETERMINISTIC_COLUMNS])
 TIMING_SCHEMA = pa.schema([pa.field("condition_id", pa.int64(), nullable=False),
                            pa.field("status", pa.string(), nullable=False),
@@ -106,9 +108,10 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVSettings, grid
 def label_report(labels_path: Path, pool: pa.Table, variable: str,
                  value_range: tuple[float, float], bins: int) -> dict[str, Any]:
     """Deterministic figures of a labelled sample: counts per status, the stable fraction
-    of the converged rows against the paper's 44.4%, the stable fraction in each border
-    bin of ``variable``, and the failed rows with their errors."""
-    labels = pq.read_table(labels_path, columns=list(SUMMARY_COLUMNS))
+    of the decided rows with its exact 95% interval (an estimate of the pool's when the
+    sample is uniform) against the paper's 44.4%, the stable fraction in each border bin of
+    ``variable``, the reasons of the outcomes, and the failed rows with their errors."""
+    labels = pq.read_table(labels_path, columns=[*SUMMARY_COLUMNS, "reason"])
     status = np.array(labels["status"].to_pylist(), dtype=object)
     counts = {name: int((status == name).sum()) for name in ("stable", "unstable", "failed")}
     decided = counts["stable"] + counts["unstable"]
@@ -131,7 +134,10 @@ def label_report(labels_path: Path, pool: pa.Table, variable: str,
         "n_labelled": len(labels),
         "counts": counts,
         "stable_fraction": counts["stable"] / decided if decided else None,
+        "stable_fraction_ci95": clopper_pearson(counts["stable"], decided),
         "paper_stable_fraction": PAPER_STABLE_FRACTION,
+        "reasons": dict(sorted(Counter(r or "task error" for r in
+                                       labels["reason"].to_pylist()).items())),
         "stable_fraction_by_border_bin": {"variable": variable, "bins": per_bin},
         "failed": [{"condition_id": i, "error": e} for i, e in failed],
     }

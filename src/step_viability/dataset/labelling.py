@@ -1,8 +1,10 @@
 """The labelling task: one grid condition in, one step-table row out (runs on Dask workers).
 
 A row holds the condition id, the initial state S1 (``S1_Q1`` … ``S1_dQ5``), the PSV outcome
-(status, label, margin, capture-point distances, fall slack, cost, durations, IPOPT status,
-iterations, attempts, wall time) and, for converged plans, the 1 kHz channels of step 1 as
+(status, label, reason, and the certificate figures: margin, capture-point distances, fall
+slack, constraint violation without slacks, re-simulation error, cost, durations, IPOPT
+status, iterations of every attempt, attempts, the attempt that found the certificate, wall
+time) and, for converged plans, the 1 kHz channels of step 1 as
 list<double> columns named as in the paper (``Q3``, ``CoM_y``, ``PSW_x``, …). Everything is
 deterministic except ``wall_time_s``; see ``docs/dataset.md`` for the schema.
 
@@ -26,23 +28,27 @@ import pyarrow as pa
 
 from step_viability.compute.executor import condition_id_of
 from step_viability.dataset.grid import STATE_COLUMNS
-from step_viability.psv.problem import cached_problem
 from step_viability.psv.settings import PSVSettings
-from step_viability.psv.solve import solve_psv
+from step_viability.psv.solve import label_state
 from step_viability.psv.trajectory import CHANNELS, planned_channels
+from step_viability.robot.model import build_model
 
 INITIAL_STATE_COLUMNS = tuple(f"S1_{name}" for name in STATE_COLUMNS)
 OUTCOME_FIELDS = (
+    ("reason", pa.string()),
     ("margin", pa.float64()),
     ("d_cp_S2", pa.float64()),
     ("d_cp_S3", pa.float64()),
     ("violation", pa.float64()),
+    ("constraint_violation", pa.float64()),
+    ("resimulation_error", pa.float64()),
     ("cost", pa.float64()),
     ("T1", pa.float64()),
     ("T2", pa.float64()),
     ("solver_status", pa.string()),
     ("iterations", pa.int64()),
     ("attempts", pa.int64()),
+    ("certificate_attempt", pa.int64()),
     ("wall_time_s", pa.float64()),
 )
 NONDETERMINISTIC_COLUMNS = ("wall_time_s",)
@@ -64,9 +70,8 @@ RESULT_SCHEMA = pa.schema(
 
 
 @functools.lru_cache(maxsize=2)
-def _problem(settings_json: str, backend: str | None):
-    """The transcribed NLP, built once per worker process and settings."""
-    return cached_problem(PSVSettings.model_validate_json(settings_json), backend)
+def _settings(settings_json: str) -> PSVSettings:
+    return PSVSettings.model_validate_json(settings_json)
 
 
 def condition_item(condition_id: int, state: np.ndarray) -> dict[str, Any]:
@@ -131,16 +136,16 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
                     backend: str | None = None) -> dict[str, Any]:
     """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``)."""
     inject_fault(condition_id_of(item))
-    problem = _problem(settings_json or PSVSettings().model_dump_json(), backend)
+    settings = _settings(settings_json or PSVSettings().model_dump_json())
     s1 = np.array([item[name] for name in INITIAL_STATE_COLUMNS], dtype=float)
-    outcome = solve_psv(problem, s1)
+    outcome = label_state(settings, s1, backend)
     row = _base_row(item, outcome.status)
     row["label"] = outcome.label
     for name, _ in OUTCOME_FIELDS:
         value = getattr(outcome, name)
         row[name] = None if isinstance(value, float) and np.isnan(value) else value
     if outcome.solution is not None:
-        channels = planned_channels(problem.model, outcome.solution)
+        channels = planned_channels(build_model(), outcome.solution)
         row["n_samples"] = len(channels["Q1"])
         row.update({name: values.tolist() for name, values in channels.items()})
     return row

@@ -22,6 +22,7 @@ from step_viability.dataset.filters import (
 )
 from step_viability.dataset.grid import GridSpec, grid_postures, initial_conditions
 from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.psv.settings import PSVSettings
 from step_viability.robot.model import RobotModel
 
 PAPER_POOL_SIZE = 74_618
@@ -38,14 +39,15 @@ POOL_SCHEMA = pa.schema(
 )
 
 
-def build_pool(grid: GridSpec, filters: FilterSpec,
+def build_pool(grid: GridSpec, filters: FilterSpec, limits: PSVSettings,
                model: RobotModel) -> tuple[pa.Table, dict[str, Any]]:
-    """The filtered pool (``POOL_SCHEMA``, sorted by ``condition_id``) and its report: the
+    """The filtered pool (``POOL_SCHEMA``, sorted by ``condition_id``) of the grid under the
+    filters and the step limits of ``limits`` (``psv``), and its report: the
     number of states after the grid and after each filter in turn (``filter_order``), how
     many pass each filter alone, and the pool size against the paper's 74,618."""
     states = initial_conditions(grid, model)
     com = com_states(model, states)
-    masks = masks_of_com(model, com, filters)
+    masks = masks_of_com(model, com, filters, limits)
     keep = np.ones(len(states), dtype=bool)
     after_each: dict[str, int] = {}
     for name in FILTER_NAMES:
@@ -56,11 +58,14 @@ def build_pool(grid: GridSpec, filters: FilterSpec,
     columns = {"condition_id": ids.astype(np.int64)}
     columns |= {name: states[ids, j] for j, name in enumerate(INITIAL_STATE_COLUMNS)}
     columns |= {name: pool_com[:, j] for j, name in enumerate(COM_COLUMNS)}
-    columns[CAPTURE_RATIO_COLUMN] = capture_ratio(pool_com, filters, model.params.g)
+    columns[CAPTURE_RATIO_COLUMN] = capture_ratio(pool_com, filters, limits, model.params.g)
     table = pa.table(columns, schema=POOL_SCHEMA)
     report = {
         "grid": grid.model_dump(),
         "filters": filters.model_dump(),
+        "step_limits": {"min_com_height": limits.min_com_height,
+                        "max_step_length": limits.max_step_length,
+                        "min_step_time": limits.step_duration[0]},
         "n_postures": int(len(grid_postures(grid, model.params.l))),
         "n_grid_states": int(len(states)),
         "filter_order": list(FILTER_NAMES),

@@ -4,10 +4,11 @@ Both choices are :func:`~step_viability.dataset.sampling.stratified_round_robin`
 by ``dataset.seed``, over coverage cells of the ten initial-state variables, whose bins span
 the pool's range of each variable (so the cells are the same for every stage):
 
-* :func:`label_subset` — ``n_label`` conditions, equal shares over the border bins of
-  ``dataset.label_sampling`` (bins of a label-free quantity of S1, the initial CoM
-  vertical velocity by default), then equal shares over coverage cells. ``n_label: null`` labels the
-  whole pool.
+* :func:`label_subset` — ``n_label`` conditions drawn uniformly from the pool (the default:
+  the labelled sample's stable fraction then estimates the pool's), or, with
+  ``dataset.label_sampling.method: border``, equal shares over the border bins of a
+  label-free quantity of S1 (the initial CoM vertical velocity by default), then equal
+  shares over coverage cells. ``n_label: null`` labels the whole pool.
 * :func:`balanced_selection` — ``n_per_class`` stable and as many unstable labelled steps
   (fewer when a class is short: both take the minority count), equal shares over coverage
   cells within each class; failed rows never enter.
@@ -63,15 +64,23 @@ def border_bins(values: np.ndarray, value_range: tuple[float, float], bins: int)
     return np.where(inside, index, -1)
 
 
-def label_subset(pool: pa.Table, n_label: int | None, variable: str,
+def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str,
                  value_range: tuple[float, float], bins: int, coverage: CoverageGrid,
                  seed: int) -> np.ndarray:
-    """The sorted condition ids to label: the whole pool when ``n_label`` is None, else
-    ``n_label`` (at most the rows with ``variable`` inside ``value_range``) spread equally
-    over ``bins`` bins of ``variable`` and, inside each, over coverage cells."""
+    """The sorted condition ids to label: the whole pool when ``n_label`` is None; else, with
+    ``method`` ``"uniform"``, ``n_label`` rows drawn uniformly without replacement (seeded);
+    with ``"border"``, ``n_label`` (at most the rows with ``variable`` inside
+    ``value_range``) spread equally over ``bins`` bins of ``variable`` and, inside each,
+    over coverage cells."""
     ids = pool["condition_id"].to_numpy()
     if n_label is None:
         return np.sort(ids)
+    if method == "uniform":
+        rows = np.random.default_rng(seed).choice(len(ids), size=min(n_label, len(ids)),
+                                                  replace=False)
+        return np.sort(ids[rows])
+    if method != "border":
+        raise ValueError(f"unknown label sampling method {method!r}: use uniform or border")
     border = border_bins(pool[variable].to_numpy(), value_range, bins)
     inside = np.flatnonzero(border >= 0)
     picked = stratified_round_robin([border[inside], coverage.cells(pool.take(inside))],

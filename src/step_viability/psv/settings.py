@@ -34,8 +34,9 @@ class PSVSettings(BaseModel):
     margin_penalty: float = Field(100.0, gt=0.0)
     violation_penalty: float = Field(1000.0, gt=0.0)
     violation_tolerance: float = Field(1e-4, ge=0.0)
-    initial_guess_durations: tuple[float, ...] = Field((0.3, 0.2, 0.4), min_length=2)
-    restart_when_unstable: bool = False
+    initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0, 1.0, 0.25), min_length=1)
+    max_resimulation_error: float = Field(0.05, gt=0.0)
+    refinement_intervals: tuple[int, ...] = (24, 36)
     max_iter: int = Field(400, ge=10)
     tol: float = Field(1e-3, gt=0.0)
     constraint_tolerance: float = Field(1e-4, gt=0.0)
@@ -49,8 +50,13 @@ class PSVSettings(BaseModel):
                 f"psv.step_duration must satisfy 0 < min < max, got {self.step_duration}")
         if not self.min_step_length < self.max_step_length:
             raise ValueError("psv.min_step_length must be below psv.max_step_length")
-        if not all(lo <= d <= hi for d in self.initial_guess_durations):
-            raise ValueError("psv.initial_guess_durations must lie within psv.step_duration")
+        if not all(0.0 <= f <= 1.0 for f in self.initial_guess_fractions):
+            raise ValueError("psv.initial_guess_fractions must lie within [0, 1] (0: the "
+                             "shortest step of psv.step_duration, 1: the longest)")
+        meshes = (self.intervals_per_step, *self.refinement_intervals)
+        if any(b <= a for a, b in zip(meshes, meshes[1:], strict=False)) or meshes[-1] > 200:
+            raise ValueError("psv.refinement_intervals must increase from above "
+                             "psv.intervals_per_step up to at most 200 ([] for no refinement)")
         lo, hi = self.trunk_range
         if not lo < hi:
             raise ValueError(f"psv.trunk_range must satisfy min < max, got {self.trunk_range}")

@@ -1,57 +1,108 @@
-"""Solve the PSV problem for one initial state, with restarts, and turn it into a label.
+"""Search for a PSV certificate for one initial state and turn the search into a label.
 
 Labelling rule (also in ``docs/psv.md``):
 
-* **stable** — an attempt converges (IPOPT ``Solve_Succeeded`` or
-  ``Solved_To_Acceptable_Level``) with margin m = |d_cp(S3)| − |d_cp(S2)| < 0 and a fall
-  slack σ ≤ violation_tolerance: a dynamically feasible two-step plan exists that keeps every
-  posture, contact and touchdown limit (CoM above min_com_height, trunk range, unilateral
-  contact, ...) and brings the capture point closer to the stance foot. The
-  NLP asks for m ≤ −margin_tolerance when it can (elastic constraint), so stable plans are
-  not decided by round-off.
-* **unstable** — an attempt converges but its plan has m ≥ 0 or needs σ > 0 to break a
-  posture, contact or touchdown limit (the robot falls); or every attempt ended with IPOPT's
-  ``Infeasible_Problem_Detected`` (no admissible step at all; margin NaN). A converged
-  unstable attempt ends the search unless ``restart_when_unstable`` is set, in which case
-  the remaining guesses also look for a viable plan and the best attempt is kept.
-* **failed** — no attempt converged and infeasibility was not proven for all of them
-  (iteration limit, restoration failure, ...). A failure is an outcome, not a label.
+* **stable** — the search found a *certificate*: a plan of the two-step NLP that
 
-Attempts are tried in a fixed order of deterministic initial guesses (see
-``initial_guesses``, one per ``initial_guess_durations``) until one converges or all were
-used, so the same state gives the same outcome in any process (for a fixed backend).
+  1. meets every constraint and bound with both slacks set to zero, within
+     ``constraint_tolerance + violation_tolerance`` in the slack's units (m, rad, m·g for
+     forces, m·1 m/s for impulses; N·m for the dynamics residuals),
+  2. has the capture-point margin m = |d_cp(S3)| − |d_cp(S_ref)| < 0 (exact |·|), and
+  3. re-simulates: its planned torques drive the full dynamics from S1 (open loop, RK4) to
+     within ``max_resimulation_error`` rad of the planned angles over step 1.
+
+  Each check is recomputed from the stored plan by :func:`check_plan`, independently of
+  IPOPT's own report; the figures (margin, slacks, constraint violation, re-simulation
+  error, durations, cost, which attempt found it) are part of the outcome.
+* **unstable** — no certificate after the whole search: every start of
+  ``initial_guess_fractions`` was tried, and at least one converged (to a plan that needs a
+  slack, i.e. the robot falls or steps on without bringing the capture point closer) or all
+  of them ended with IPOPT's ``Infeasible_Problem_Detected``. "Unstable" is only as good as
+  this search: ``benchmarks/label_audit.py`` measures how often a much stronger one finds a
+  certificate anyway.
+* **failed** — no conclusion: no start converged and infeasibility was not proven for all
+  of them, or the only slack-free plans found fail the re-simulation check. A failure is an
+  outcome, not a label.
+
+The search stops at the first certificate. Starts are deterministic, so the same state gives
+the same outcome in any process and with either backend (the same NLP functions, compiled to
+C or not, computing the same floating-point operations with the default C flags: see
+``backend.py``).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from step_viability.psv.problem import PSVProblem, cp_offset
+from step_viability.psv.problem import PSVProblem
+from step_viability.psv.settings import PSVSettings
+from step_viability.psv.trajectory import interpolate_step, resimulate_step
+from step_viability.psv.transcription import cp_offset
 from step_viability.robot.impact import relabel
 from step_viability.robot.model import N_Q, N_U
 
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 INFEASIBLE = "Infeasible_Problem_Detected"
+SLACKS = ("violation", "margin_slack")
 
 
 @dataclass(frozen=True)
-class PSVOutcome:
-    """Everything recorded for one condition, whatever the result."""
+class PlanCheck:
+    """The certificate figures of one plan, recomputed from the plan itself.
 
-    status: str
+    ``constraint_violation`` is the largest violation of a constraint row or a variable
+    bound with both slacks at zero, each row divided by its fall-slack coefficient (so in
+    m, rad, m·g or m·1 m/s; plain units for rows the slack does not relax). The margin row
+    is left out: the exact margin is checked instead. ``resimulation_error`` is NaN when the
+    plan was not re-simulated (it failed an earlier check)."""
+
     margin: float
     d_cp_S2: float
     d_cp_S3: float
     violation: float
+    constraint_violation: float
+    resimulation_error: float
+    cost: float
+    T1: float
+    T2: float
+
+    def is_certificate(self, settings: PSVSettings) -> bool:
+        """All three checks of the labelling rule pass."""
+        return (self.slack_free(settings) and self.margin < 0
+                and self.resimulation_error <= settings.max_resimulation_error)
+
+    def slack_free(self, settings: PSVSettings) -> bool:
+        return self.constraint_violation <= (settings.constraint_tolerance
+                                             + settings.violation_tolerance)
+
+
+@dataclass(frozen=True)
+class PSVOutcome:
+    """Everything recorded for one condition, whatever the result.
+
+    For a stable outcome the figures are those of the certificate and ``certificate_attempt``
+    is the 1-based attempt that found it; otherwise they are those of the best converged
+    attempt (fewest slack, then smallest margin), or NaN when none converged."""
+
+    status: str
+    reason: str
+    margin: float
+    d_cp_S2: float
+    d_cp_S3: float
+    violation: float
+    constraint_violation: float
+    resimulation_error: float
     cost: float
     T1: float
     T2: float
     solver_status: str
     iterations: int
     attempts: int
+    certificate_attempt: int | None
     wall_time_s: float
     solution: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
@@ -77,27 +128,35 @@ def _hermite_path(q_start: np.ndarray, v_start: np.ndarray, q_end: np.ndarray, v
     return path, velocity
 
 
-def initial_guesses(problem: PSVProblem, s1: np.ndarray) -> list[np.ndarray]:
-    """Deterministic starting points, one per ``initial_guess_durations`` T: each step moves
-    the posture from S1's posture to its mirror image (legs swapped, a valid touchdown posture
-    with S1's step length) along a cubic Hermite path, leaving step 1 with S1's velocities and
-    arriving at the mean velocity (mirror − S1)/T; torques, accelerations, impulses and slacks
-    start at zero."""
+def start_durations(settings: PSVSettings) -> list[tuple[float, float]]:
+    """(T1, T2) of every start: T = T_min + f·(T_max − T_min) for each f of
+    ``initial_guess_fractions``, the same for both steps."""
+    lo, hi = settings.step_duration
+    return [(lo + f * (hi - lo),) * 2 for f in settings.initial_guess_fractions]
+
+
+def initial_guesses(problem: PSVProblem, s1: np.ndarray,
+                    durations: Sequence[tuple[float, float]] | None = None) -> list[np.ndarray]:
+    """Deterministic starting points, one per (T1, T2) of ``durations`` (default
+    :func:`start_durations`): each step moves the posture from S1's posture to its mirror
+    image (legs swapped, a valid touchdown posture with S1's step length) along a cubic
+    Hermite path, leaving step 1 with S1's velocities and arriving at the mean velocity
+    (mirror − S1)/T; torques, accelerations, impulses and slacks start at zero."""
     settings = problem.settings
     n = settings.intervals_per_step
     q_start = np.asarray(s1[:N_Q], dtype=float)
     q_end = relabel(q_start)
     v_limit = settings.max_angular_velocity
     guesses = []
-    for duration in settings.initial_guess_durations:
-        mean_velocity = (q_end - q_start) / duration
+    for t1, t2 in durations if durations is not None else start_durations(settings):
+        v1, v2 = (q_end - q_start) / t1, (q_end - q_start) / t2
         steps = {
-            1: _hermite_path(q_start, np.asarray(s1[N_Q:], dtype=float), q_end, mean_velocity,
-                             duration, n),
-            2: _hermite_path(q_start, mean_velocity, q_end, mean_velocity, duration, n),
+            1: (t1, *_hermite_path(q_start, np.asarray(s1[N_Q:], dtype=float), q_end, v1, t1, n),
+                v1),
+            2: (t2, *_hermite_path(q_start, v1, q_end, v2, t2, n), v2),
         }
-        values = {"margin_slack": np.array([0.0]), "violation": np.array([0.0])}
-        for k, (path, velocity) in steps.items():
+        values = {name: np.array([0.0]) for name in SLACKS}
+        for k, (duration, path, velocity, arrival) in steps.items():
             values |= {
                 f"T{k}": np.array([duration]),
                 f"q{k}": np.clip(path, -np.pi, np.pi),
@@ -106,11 +165,29 @@ def initial_guesses(problem: PSVProblem, s1: np.ndarray) -> list[np.ndarray]:
                 f"u{k}": np.zeros((N_U, n + 1)),
                 f"ddq_mid{k}": np.zeros((N_Q, n)),
                 f"u_mid{k}": np.zeros((N_U, n)),
-                f"dqe_plus{k}": np.concatenate([relabel(mean_velocity), [0.0, 0.0]]),
+                f"dqe_plus{k}": np.concatenate([relabel(arrival), [0.0, 0.0]]),
                 f"impulse{k}": np.zeros(2),
             }
         guesses.append(problem.pack(values))
     return guesses
+
+
+def resampled_guess(problem: PSVProblem, solution: dict[str, np.ndarray]) -> np.ndarray:
+    """A plan of any mesh (e.g. a certificate at 12 intervals) as a starting point on the mesh
+    of ``problem``: q, q̇, q̈ and u of each step at the new nodes and midpoints from the
+    Hermite–Simpson interpolation of ``interpolate_step``; durations, post-impact velocities,
+    impulses and slacks copied."""
+    n = problem.settings.intervals_per_step
+    values = {name: solution[name] for name in (*SLACKS, "T1", "T2", "dqe_plus1",
+                                                  "dqe_plus2", "impulse1", "impulse2")}
+    for k in (1, 2):
+        nodes = np.linspace(0.0, float(solution[f"T{k}"][0]), n + 1)
+        at_nodes = interpolate_step(solution, nodes, k)
+        at_mids = interpolate_step(solution, (nodes[:-1] + nodes[1:]) / 2, k)
+        values |= {f"q{k}": at_nodes["q"], f"dq{k}": at_nodes["dq"], f"ddq{k}": at_nodes["ddq"],
+                   f"u{k}": at_nodes["u"], f"ddq_mid{k}": at_mids["ddq"],
+                   f"u_mid{k}": at_mids["u"]}
+    return problem.pack(values)
 
 
 def _cp_distance(problem: PSVProblem, q: np.ndarray, dq: np.ndarray) -> float:
@@ -127,51 +204,166 @@ def post_impact_states(problem: PSVProblem,
     return states[0], states[1]
 
 
-def solve_psv(problem: PSVProblem, s1: np.ndarray) -> PSVOutcome:
-    """Label the post-impact state S1 = (q1..q5, q̇1..q̇5) with the PSV criterion."""
+def _without_slacks(problem: PSVProblem, w: np.ndarray, **slacks: float) -> np.ndarray:
+    values = problem.unpack(w) | {name: np.array([slacks.get(name, 0.0)]) for name in SLACKS}
+    return problem.pack(values)
+
+
+def constraint_violation(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> float:
+    """Largest violation of a constraint row or variable bound of the plan ``w`` with both
+    slacks at zero (see :class:`PlanCheck`), the margin row excluded."""
+    g_of = problem.solver.get_function("nlp_g")
+
+    def rows(w_: np.ndarray) -> np.ndarray:
+        return np.asarray(g_of(w_, s1)).ravel()
+
+    plain = rows(_without_slacks(problem, w))
+    per_fall = rows(_without_slacks(problem, w, violation=1.0)) - plain
+    margin_rows = rows(_without_slacks(problem, w, margin_slack=1.0)) != plain
+    excess = np.maximum(problem.lbg - plain, plain - problem.ubg)
+    scaled = np.where(margin_rows, 0.0, np.maximum(excess, 0.0) / np.maximum(per_fall, 1.0))
+    free = _without_slacks(problem, w)
+    bounds = np.maximum(np.maximum(problem.lbw - free, free - problem.ubw), 0.0)
+    return float(max(scaled.max(initial=0.0), bounds.max(initial=0.0)))
+
+
+def check_plan(problem: PSVProblem, s1: np.ndarray, w: np.ndarray,
+               objective: float | None = None) -> PlanCheck:
+    """The certificate figures of the plan ``w`` for S1, computed from the plan alone.
+
+    The re-simulation (the costly check) runs only when the plan is slack-free with a
+    negative margin. ``objective`` (IPOPT's f) gives the cost without the penalties."""
+    settings = problem.settings
+    sol = problem.unpack(w)
+    s2, s3 = post_impact_states(problem, sol)
+    reference = s2 if settings.margin_reference == "S2" else s1
+    d2 = _cp_distance(problem, reference[:N_Q], reference[N_Q:])
+    d3 = _cp_distance(problem, s3[:N_Q], s3[N_Q:])
+    violation = float(sol["violation"][0])
+    cost = float("nan") if objective is None else (
+        objective - settings.margin_penalty * float(sol["margin_slack"][0])
+        - settings.violation_penalty * violation)
+    check = PlanCheck(margin=d3 - d2, d_cp_S2=d2, d_cp_S3=d3, violation=violation,
+                      constraint_violation=constraint_violation(problem, s1, w),
+                      resimulation_error=float("nan"), cost=cost, T1=float(sol["T1"][0]),
+                      T2=float(sol["T2"][0]))
+    if check.slack_free(settings) and check.margin < 0:
+        check = PlanCheck(**{**check.__dict__,
+                             "resimulation_error": resimulate_step(problem.model, sol)})
+    return check
+
+
+def _rank(check: PlanCheck, settings: PSVSettings) -> tuple:
+    """Order of converged attempts: certificates first, then least slack, then margin."""
+    return (not check.is_certificate(settings), not check.slack_free(settings),
+            check.constraint_violation, check.margin)
+
+
+@dataclass(frozen=True)
+class _Attempt:
+    solver_status: str
+    iterations: int
+    check: PlanCheck | None = None
+    w: np.ndarray | None = None
+
+
+def _attempt(problem: PSVProblem, s1: np.ndarray, w0: np.ndarray) -> _Attempt:
+    result = problem.solver(x0=w0, p=s1, lbx=problem.lbw, ubx=problem.ubw, lbg=problem.lbg,
+                            ubg=problem.ubg)
+    stats = problem.solver.stats()
+    status, iterations = stats["return_status"], int(stats.get("iter_count", 0))
+    if status not in CONVERGED:
+        return _Attempt(status, iterations)
+    w = np.asarray(result["x"]).ravel()
+    return _Attempt(status, iterations, check_plan(problem, s1, w, float(result["f"])), w)
+
+
+def _unresolved(check: PlanCheck, settings: PSVSettings) -> bool:
+    """A slack-free plan with a negative margin that fails the re-simulation: the mesh does
+    not resolve it, so the next step of the search is a finer mesh, not another start."""
+    return (check.slack_free(settings) and check.margin < 0
+            and not check.is_certificate(settings))
+
+
+def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray] | None = None,
+              refined: Sequence[PSVProblem] = ()) -> PSVOutcome:
+    """Label the post-impact state S1 = (q1..q5, q̇1..q̇5) with the PSV criterion.
+
+    The starts ``guesses`` (default :func:`initial_guesses`) are tried in order until one
+    converges to a certificate, or to a slack-free plan with a negative margin that fails
+    the re-simulation (a plan the mesh does not resolve). That plan is resampled onto the
+    next finer mesh of ``refined`` and solved there, level by level, until a plan is a
+    certificate (stable) or needs the fall slack (unstable)."""
     s1 = np.asarray(s1, dtype=float)
+    settings = problem.settings
     start = time.perf_counter()
-    iterations = 0
-    statuses: list[str] = []
+    attempts: list[_Attempt] = []
     best: tuple | None = None
-    for w0 in initial_guesses(problem, s1):
-        result = problem.solver(x0=w0, p=s1, lbx=problem.lbw, ubx=problem.ubw,
-                                lbg=problem.lbg, ubg=problem.ubg)
-        stats = problem.solver.stats()
-        iterations += int(stats.get("iter_count", 0))
-        statuses.append(stats["return_status"])
-        if stats["return_status"] not in CONVERGED:
+    for w0 in guesses if guesses is not None else initial_guesses(problem, s1):
+        attempt = _attempt(problem, s1, w0)
+        attempts.append(attempt)
+        if attempt.check is None:
             continue
-        sol = problem.unpack(np.asarray(result["x"]).ravel())
-        s2, s3 = post_impact_states(problem, sol)
-        reference = s2 if problem.settings.margin_reference == "S2" else s1
-        d2 = _cp_distance(problem, reference[:N_Q], reference[N_Q:])
-        d3 = _cp_distance(problem, s3[:N_Q], s3[N_Q:])
-        margin = d3 - d2
-        settings = problem.settings
-        violation = float(sol["violation"][0])
-        cost = (float(result["f"]) - settings.margin_penalty * float(sol["margin_slack"][0])
-                - settings.violation_penalty * violation)
-        viable = margin < 0 and violation <= settings.violation_tolerance
-        rank = (not viable, violation, margin)
+        rank = _rank(attempt.check, settings)
         if best is None or rank < best[0]:
-            best = (rank, sol, margin, d2, d3, cost, stats["return_status"], violation)
-        if viable or not settings.restart_when_unstable:
+            best = (rank, attempt, problem, len(attempts))
+        if attempt.check.is_certificate(settings) or _unresolved(attempt.check, settings):
             break
+    for fine in refined:
+        _, attempt, solved_on, _ = best or (None, None, None, None)
+        if attempt is None or not _unresolved(attempt.check, solved_on.settings):
+            break
+        attempt = _attempt(fine, s1, resampled_guess(fine, solved_on.unpack(attempt.w)))
+        attempts.append(attempt)
+        if attempt.check is None:
+            break
+        best = (_rank(attempt.check, fine.settings), attempt, fine, len(attempts))
     elapsed = time.perf_counter() - start
-    if best is not None:
-        rank, sol, margin, d2, d3, cost, solver_status, violation = best
+    common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
+              "wall_time_s": elapsed}
+    if best is None:
+        statuses = [a.solver_status for a in attempts]
+        proven_infeasible = all(status == INFEASIBLE for status in statuses)
+        nan = float("nan")
         return PSVOutcome(
-            status="unstable" if rank[0] else "stable", margin=margin, d_cp_S2=d2, d_cp_S3=d3,
-            violation=violation,
-            cost=cost, T1=float(sol["T1"][0]), T2=float(sol["T2"][0]),
-            solver_status=solver_status, iterations=iterations, attempts=len(statuses),
-            wall_time_s=elapsed, solution=sol,
-        )
-    proven_infeasible = all(status == INFEASIBLE for status in statuses)
-    nan = float("nan")
+            status="unstable" if proven_infeasible else "failed",
+            reason="every start proven infeasible" if proven_infeasible
+            else "no start converged",
+            margin=nan, d_cp_S2=nan, d_cp_S3=nan, violation=nan, constraint_violation=nan,
+            resimulation_error=nan, cost=nan, T1=nan, T2=nan, solver_status=statuses[-1],
+            certificate_attempt=None, **common)
+    _, attempt, solved_on, number = best
+    check = attempt.check
+    mesh = "" if solved_on is problem else (
+        f" on the refined mesh of {solved_on.settings.intervals_per_step} intervals")
+    if check.is_certificate(solved_on.settings):
+        status, reason = "stable", "certificate" + mesh
+    elif check.slack_free(settings) and check.margin < 0:
+        status, reason = "failed", "slack-free plan fails the re-simulation check" + mesh
+    elif check.slack_free(settings):
+        status, reason = "unstable", "no certificate: best plan has margin >= 0" + mesh
+    else:
+        status, reason = "unstable", "no certificate: best plan needs the fall slack" + mesh
     return PSVOutcome(
-        status="unstable" if proven_infeasible else "failed", margin=nan, d_cp_S2=nan,
-        d_cp_S3=nan, violation=nan, cost=nan, T1=nan, T2=nan, solver_status=statuses[-1],
-        iterations=iterations, attempts=len(statuses), wall_time_s=elapsed,
-    )
+        status=status, reason=reason, margin=check.margin, d_cp_S2=check.d_cp_S2,
+        d_cp_S3=check.d_cp_S3, violation=check.violation,
+        constraint_violation=check.constraint_violation,
+        resimulation_error=check.resimulation_error, cost=check.cost, T1=check.T1, T2=check.T2,
+        solver_status=attempt.solver_status,
+        certificate_attempt=number if status == "stable" else None,
+        solution=solved_on.unpack(attempt.w), **common)
+
+
+def refined_settings(settings: PSVSettings) -> list[PSVSettings]:
+    """The settings of each refinement mesh (``refinement_intervals``), coarse to fine."""
+    return [settings.model_copy(update={"intervals_per_step": n, "refinement_intervals": ()})
+            for n in settings.refinement_intervals]
+
+
+def label_state(settings: PSVSettings, s1: np.ndarray, backend: str | None = None) -> PSVOutcome:
+    """:func:`solve_psv` on the process's cached problems of ``settings`` (and of its
+    refinement mesh): how the pipeline, the command line and the benchmarks label a state."""
+    from step_viability.psv.backend import cached_problem
+
+    return solve_psv(cached_problem(settings, backend), s1,
+                     refined=[cached_problem(fine, backend) for fine in refined_settings(settings)])

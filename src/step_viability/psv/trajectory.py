@@ -16,11 +16,14 @@ paper): Q1..Q5, dQ1..dQ5, U1..U4, CoM_x, CoM_y, dCoM_x, dCoM_y, PSW_x, PSW_y, CP
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import casadi as ca
 import numpy as np
 
 from step_viability.psv.capture_point import capture_point
-from step_viability.robot.model import N_Q, N_U, RobotModel, forward_dynamics
+from step_viability.robot.model import N_Q, N_U, RobotModel, build_model
+from step_viability.robot.parameters import RobotParameters
 
 SAMPLE_RATE_HZ = 1000.0
 CHANNELS = (
@@ -51,14 +54,14 @@ def _hermite_simpson(x: np.ndarray, f: np.ndarray, f_mid: np.ndarray, times: np.
 
 def interpolate_step(solution: dict[str, np.ndarray], times: np.ndarray,
                      k: int = 1) -> dict[str, np.ndarray]:
-    """q, q̇, u of step k at ``times``, consistent with the Hermite–Simpson transcription."""
+    """q, q̇, q̈, u of step k at ``times``, consistent with the Hermite–Simpson transcription."""
     q, dq, ddq = solution[f"q{k}"], solution[f"dq{k}"], solution[f"ddq{k}"]
     duration = float(solution[f"T{k}"][0])
     h = duration / (q.shape[1] - 1)
     dq_mid = (dq[:, :-1] + dq[:, 1:]) / 2 + h / 8 * (ddq[:, :-1] - ddq[:, 1:])
     q_t, _ = _hermite_simpson(q, dq, dq_mid, times, h)
-    dq_t, _ = _hermite_simpson(dq, ddq, solution[f"ddq_mid{k}"], times, h)
-    return {"q": q_t, "dq": dq_t, "u": torque_profile(solution, times, k)}
+    dq_t, ddq_t = _hermite_simpson(dq, ddq, solution[f"ddq_mid{k}"], times, h)
+    return {"q": q_t, "dq": dq_t, "ddq": ddq_t, "u": torque_profile(solution, times, k)}
 
 
 def torque_profile(solution: dict[str, np.ndarray], times: np.ndarray, k: int = 1) -> np.ndarray:
@@ -90,30 +93,53 @@ def planned_channels(model: RobotModel, solution: dict[str, np.ndarray],
     return {name: np.ascontiguousarray(channels[name], dtype=np.float64) for name in CHANNELS}
 
 
+@lru_cache(maxsize=4)
+def _rk4_rollout(params: RobotParameters, substeps: int) -> ca.Function:
+    """One sample period of open-loop simulation: ``substeps`` classical RK4 steps of
+    ẋ = (q̇, M(q)⁻¹(B u − h(q, q̇))), mapped with ``mapaccum`` over the samples.
+
+    Inputs (x0 (10), dt, U (4 × 3·substeps·n)): U holds, for every RK4 step, the torque at its
+    start, midpoint and end; the output is the state at every sample (10 × n)."""
+    model = build_model(params)
+    x, dt = ca.SX.sym("x", 2 * N_Q), ca.SX.sym("dt")
+    torques = ca.SX.sym("u", N_U, 3 * substeps)
+
+    def f(state: ca.SX, u: ca.SX) -> ca.SX:
+        q, dq = state[:N_Q], state[N_Q:]
+        rhs = ca.mtimes(model.B, u) - model.bias(q, dq)
+        return ca.vertcat(dq, ca.solve(model.mass_matrix(q), rhs))
+
+    state = x
+    for i in range(substeps):
+        u0, um, u1 = (torques[:, 3 * i + j] for j in range(3))
+        k1 = f(state, u0)
+        k2 = f(state + dt / 2 * k1, um)
+        k3 = f(state + dt / 2 * k2, um)
+        k4 = f(state + dt * k3, u1)
+        state = state + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    period = ca.Function("rk4_period", [x, dt, torques], [state])
+    return period
+
+
 def resimulate_step(model: RobotModel, solution: dict[str, np.ndarray], dt: float = 1e-4,
                     rate_hz: float = SAMPLE_RATE_HZ) -> float:
     """Worst |q_sim − q_plan| [rad] over step 1 when the planned torques (``torque_profile``)
     drive the full dynamics from S1 with RK4 at step ``dt`` (open loop), compared at
-    the 1 kHz samples."""
+    the 1 kHz samples.
+
+    The torque is evaluated at each RK4 stage time (t, t + dt/2, t + dt); the rollout is one
+    CasADi ``mapaccum`` call (``_rk4_rollout``), so a 0.45 s step costs milliseconds."""
     duration = float(solution["T1"][0])
-
-    def f(t: float, x: np.ndarray) -> np.ndarray:
-        u = torque_profile(solution, np.array([t]))[:, 0]
-        return np.concatenate([x[N_Q:], forward_dynamics(model, x[:N_Q], x[N_Q:], u)])
-
     times = sample_times(duration, rate_hz)
     plan = interpolate_step(solution, times)["q"]
-    x = np.concatenate([solution["q1"][:, 0], solution["dq1"][:, 0]])
     substeps = int(round(1.0 / (rate_hz * dt)))
-    worst = 0.0
-    t = 0.0
-    for i in range(1, len(times)):
-        for _ in range(substeps):
-            k1 = f(t, x)
-            k2 = f(t + dt / 2, x + dt / 2 * k1)
-            k3 = f(t + dt / 2, x + dt / 2 * k2)
-            k4 = f(t + dt, x + dt * k3)
-            x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            t += dt
-        worst = max(worst, float(np.max(np.abs(x[:N_Q] - plan[:, i]))))
-    return worst
+    n = len(times) - 1
+    if n == 0:
+        return 0.0
+    starts = np.arange(n * substeps) * dt
+    stage_times = (starts[:, None] + np.array([0.0, dt / 2, dt])[None, :]).ravel()
+    torques = torque_profile(solution, stage_times)
+    rollout = _rk4_rollout(model.params, substeps).mapaccum(n)
+    x0 = np.concatenate([solution["q1"][:, 0], solution["dq1"][:, 0]])
+    states = np.asarray(rollout(x0, dt, torques))
+    return float(np.max(np.abs(states[:N_Q] - plan[:, 1:])))

@@ -69,6 +69,7 @@ class ReportInputs:
     tuning: dict[str, Any]
     dataset: dict[str, Mapping[str, Any] | None]  # conditions, labels, balance, solver_time
     champion: Mapping[str, Any] | None            # reports/serving/champion.json (register)
+    audit: Mapping[str, Any] | None = None        # reports/benchmarks/label_audit.json
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -97,6 +98,7 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
         dataset={name: read_optional_json(layout.dataset_dir / f"{name}.json")
                  for name in DATASET_REPORTS},
         champion=read_optional_json(layout.champion_record),
+        audit=read_optional_json(layout.label_audit),
     )
 
 
@@ -150,6 +152,12 @@ def dataset_section(inputs: ReportInputs) -> str:
                                                                "balance"))
     rows = []
     if conditions:
+        limits, grid = conditions["step_limits"], conditions["grid"]
+        rows.append(["minimum step time T_min (PSV bound and Δt_min of d_3) [s]",
+                     _num(limits["min_step_time"], 3), "not published",
+                     "calibrated (docs/calibration.md)"])
+        rows.append(["grid joint-speed range [rad/s]", _num(grid["max_speed"], 1),
+                     "not published", "calibrated (docs/calibration.md)"])
         rows.append(["pool (conditions passing the filters)", f"{conditions['pool_size']:,}",
                      f"{paper.PAPER_POOL_SIZE:,}",
                      f"{conditions['pool_size'] / paper.PAPER_POOL_SIZE:.2f}× the paper's"])
@@ -158,8 +166,20 @@ def dataset_section(inputs: ReportInputs) -> str:
         rows.append(["conditions labelled by PSV", f"{labels['n_labelled']:,}",
                      f"{paper.PAPER_POOL_SIZE:,} (the whole pool)",
                      ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))])
-        rows.append(["stable fraction of the labelled", _percent(labels["stable_fraction"]),
+        low, high = labels.get("stable_fraction_ci95") or (None, None)
+        interval = f" [{_percent(low)}, {_percent(high)}]" if low is not None else ""
+        rows.append(["stable fraction of the labelled (95% interval)",
+                     _percent(labels["stable_fraction"]) + interval,
                      _percent(paper.PAPER_STABLE_FRACTION), "failed solves excluded"])
+    audit = inputs.audit
+    if audit:
+        for kind, base in (("unstable", "unstable"), ("stable", "stable")):
+            rate, (low, high) = audit[f"false_{kind}_rate"], audit[f"false_{kind}_rate_ci95"]
+            rows.append([f"false-{kind} rate of the labels (label audit, 95% interval)",
+                         f"{_percent(rate)} [{_percent(low)}, {_percent(high)}]",
+                         "not reported",
+                         f"{audit[f'false_{kind}']} of {audit[base]} {base} labels of "
+                         f"{audit['n']} uniform pool conditions"])
     if balance:
         short = " (short of the requested " \
                 f"{balance['n_per_class_requested']})" if balance["short_of_requested"] else ""

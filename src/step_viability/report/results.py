@@ -140,6 +140,11 @@ class Layout:
         return self.root / "reports" / "dataset"
 
     @property
+    def label_audit(self) -> Path:
+        """The label audit (``benchmarks/label_audit.py --json``), committed with the labels."""
+        return self.root / "reports" / "benchmarks" / "label_audit.json"
+
+    @property
     def report(self) -> Path:
         return self.root / "reports" / "report.md"
 

@@ -1,0 +1,67 @@
+"""Label one initial state with the PSV criterion and print the outcome and its certificate.
+
+    python -m step_viability.psv Q1 Q2 Q3 Q4 Q5 dQ1 dQ2 dQ3 dQ4 dQ5 [--json] [--params PATH]
+
+The state is S1 right after a heel strike, in this project's sign convention (docs/robot.md:
+absolute link angles from the upward vertical, counter-clockwise positive, rad and rad/s).
+The solver settings are the ``psv`` section of ``params.yaml`` (``--params``); the exit
+status is 0 for every outcome (stable, unstable or failed) and 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from step_viability.config import load_stage_params
+from step_viability.dataset.grid import STATE_COLUMNS
+
+OUTCOME_KEYS = ("status", "reason", "margin", "d_cp_S2", "d_cp_S3", "violation",
+                "constraint_violation", "resimulation_error", "cost", "T1", "T2",
+                "solver_status", "iterations", "attempts", "certificate_attempt", "wall_time_s")
+
+
+def _state(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m step_viability.psv",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("state", nargs=len(STATE_COLUMNS), type=_state, metavar="S1",
+                        help=" ".join(STATE_COLUMNS))
+    parser.add_argument("--json", action="store_true", help="print the outcome as JSON")
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    args = parser.parse_args(argv)
+    settings = load_stage_params(args.params).psv
+
+    from step_viability.psv.backend import resolve_backend
+    from step_viability.psv.solve import label_state
+
+    outcome = label_state(settings, np.array(args.state))
+    record = {"S1": dict(zip(STATE_COLUMNS, args.state, strict=True)),
+              "backend": resolve_backend(), "label": outcome.label,
+              **{key: getattr(outcome, key) for key in OUTCOME_KEYS}}
+    record = {key: None if isinstance(value, float) and math.isnan(value) else value
+              for key, value in record.items()}
+    if args.json:
+        print(json.dumps(record, indent=2))
+    else:
+        width = max(map(len, record))
+        for key, value in record.items():
+            shown = f"{value:.6g}" if isinstance(value, float) else value
+            print(f"{key:>{width}}: {shown}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""Labels as certificates: a stable label carries a plan that any reader can re-check."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from step_viability.dataset.filters import FilterSpec, capture_ratio
+from step_viability.dataset.grid import closure_q5
+from step_viability.psv.backend import cached_problem
+from step_viability.psv.settings import PSVSettings
+from step_viability.psv.solve import (
+    check_plan,
+    constraint_violation,
+    initial_guesses,
+    label_state,
+    resampled_guess,
+    solve_psv,
+    start_durations,
+)
+from step_viability.psv.trajectory import resimulate_step
+from step_viability.robot import RABBIT, build_model
+from step_viability.robot.model import N_Q, forward_dynamics
+
+# Two conditions the first-converged-attempt labeller called unstable although viable plans
+# exist under the bounds of the time, step durations in [0.15, 0.45] s (issue "Trustworthy
+# PSV labels"). The issue also reports 2331927 viable with both steps in [0.25, 0.45] s: that
+# plan exists at 12 intervals but re-simulates 0.9-1.2 rad off, and at 24 and 36 intervals
+# every start needs the fall slack, so it is no certificate (docs/psv.md).
+REGRESSION = {
+    2331927: ([-0.628, 1.256, -0.314, -0.942, -1.011, -6, -9, -3, -9, -9], (0.15, 0.45)),
+    3022646: ([-0.314, 0.314, 0, 0, -0.446, -3, -3, -6, -15, -6], (0.15, 0.45)),
+}
+# the settings in force when they were found
+ISSUE_SETTINGS = PSVSettings(friction_coefficient=1.0, trunk_range=(-np.pi / 2, np.pi / 4),
+                             max_angular_velocity=20.0, min_com_height=0.231,
+                             max_step_length=0.38)
+
+
+def _state(q1: float, q2: float, q3: float, q4: float, speeds: list[float]) -> np.ndarray:
+    return np.array([q1, q2, q3, q4, closure_q5(q1, q2, q4, RABBIT.l), *speeds])
+
+
+VIABLE = _state(0.0, 0.314, 0.0, 0.0, [-1.0] * 5)
+GRID_STATES = [np.array(s, dtype=float) for s, _ in REGRESSION.values()] + [
+    VIABLE, _state(-0.314, 0.628, -0.314, -0.314, [-3.0, -6.0, -3.0, -6.0, -3.0]),
+    _state(-0.628, 0.0, -0.942, -0.314, [-6.0, -9.0, -6.0, -12.0, -9.0])]
+
+
+@pytest.mark.parametrize("condition_id", sorted(REGRESSION))
+def test_regression_conditions_are_stable_where_viable_plans_exist(condition_id):
+    state, durations = REGRESSION[condition_id]
+    settings = ISSUE_SETTINGS.model_copy(update={"step_duration": durations})
+    outcome = label_state(settings, np.array(state, dtype=float))
+    assert outcome.status == "stable", outcome.reason
+    assert durations[0] - 1e-6 <= outcome.T1 <= durations[1] + 1e-6
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return cached_problem(PSVSettings())
+
+
+@pytest.fixture(scope="module")
+def outcomes(problem):
+    return [solve_psv(problem, s1) for s1 in GRID_STATES]
+
+
+def test_every_stable_outcome_is_a_recheckable_certificate(problem, outcomes):
+    settings = problem.settings
+    stable = [(s1, o) for s1, o in zip(GRID_STATES, outcomes, strict=True)
+              if o.status == "stable"]
+    assert stable, "the fixed states include clearly viable ones"
+    for s1, outcome in stable:
+        assert outcome.reason == "certificate"
+        assert 1 <= outcome.certificate_attempt <= outcome.attempts
+        assert outcome.margin < 0
+        assert outcome.violation <= settings.violation_tolerance
+        assert outcome.constraint_violation <= (settings.constraint_tolerance
+                                                + settings.violation_tolerance)
+        assert outcome.resimulation_error <= settings.max_resimulation_error
+        # a reader re-checks the stored plan without the solver
+        w = problem.pack(outcome.solution)
+        recheck = check_plan(problem, s1, w)
+        assert recheck.is_certificate(settings)
+        assert recheck.margin == pytest.approx(outcome.margin, abs=1e-12)
+        assert resimulate_step(problem.model, outcome.solution) == pytest.approx(
+            outcome.resimulation_error, abs=1e-12)
+
+
+def test_a_tampered_plan_is_no_certificate(problem, outcomes):
+    outcome = next(o for o in outcomes if o.status == "stable")
+    s1 = GRID_STATES[outcomes.index(outcome)]
+    tampered = {name: value.copy() for name, value in outcome.solution.items()}
+    tampered["q1"][1, 4] += 0.05  # one knee angle off its dynamics by 0.05 rad
+    w = problem.pack(tampered)
+    assert constraint_violation(problem, s1, w) > 1e-3
+    assert not check_plan(problem, s1, w).is_certificate(problem.settings)
+    # a fall slack is not hidden by zeroing it: the relaxed rows are violated by σ·scale
+    slack = {name: value.copy() for name, value in outcome.solution.items()}
+    slack["violation"][0] = 0.01
+    slack["q1"][2, 1:] = problem.settings.trunk_range[1] + 0.01   # trunk beyond its range
+    assert constraint_violation(problem, s1, problem.pack(slack)) >= 0.01 - 1e-9
+
+
+def test_the_resimulation_check_decides(outcomes):
+    """With an impossible re-simulation bound no certificate survives: the condition that
+    was stable becomes 'failed' (a slack-free plan that does not re-simulate, even on the
+    finer meshes), never stable."""
+    strict = PSVSettings(max_resimulation_error=1e-9)
+    outcome = label_state(strict, VIABLE)
+    assert outcome.status == "failed"
+    assert "re-simulation" in outcome.reason
+    # the first start's plan is unresolved: no more starts, one solve per finer mesh
+    assert outcome.attempts == 1 + len(strict.refinement_intervals)
+    assert outcome.reason.endswith(f"{strict.refinement_intervals[-1]} intervals")
+
+
+def test_an_infeasible_condition_is_never_stable():
+    # joint speeds of 25 rad/s, above the 20 rad/s bound of every node including the first
+    state = _state(-0.314, 0.314, 0.0, 0.0, [-25.0] * 5)
+    outcome = solve_psv(cached_problem(PSVSettings()), state)
+    assert outcome.status in ("unstable", "failed")
+    assert outcome.label != 1
+
+
+def test_starts_span_the_duration_bounds():
+    settings = PSVSettings(step_duration=(0.2, 0.4), initial_guess_fractions=(0.5, 0.0, 1.0))
+    np.testing.assert_allclose(start_durations(settings), [(0.3, 0.3), (0.2, 0.2), (0.4, 0.4)])
+    with pytest.raises(ValueError, match="initial_guess_fractions"):
+        PSVSettings(initial_guess_fractions=(1.5,))
+
+
+def test_a_certificate_resampled_onto_a_finer_mesh_certifies_there(problem, outcomes):
+    outcome = next(o for o in outcomes if o.status == "stable")
+    s1 = GRID_STATES[outcomes.index(outcome)]
+    # resampled onto its own mesh, the plan is itself (up to the Simpson defects IPOPT left,
+    # which the last node of each interval carries)
+    same = resampled_guess(problem, outcome.solution)
+    np.testing.assert_allclose(same, problem.pack(outcome.solution),
+                               atol=problem.settings.constraint_tolerance)
+    fine = cached_problem(problem.settings.model_copy(
+        update={"intervals_per_step": 24, "refinement_intervals": ()}))
+    refined = solve_psv(fine, s1, [resampled_guess(fine, outcome.solution)])
+    cold = solve_psv(fine, s1, initial_guesses(fine, s1)[:1])
+    assert refined.status == "stable"
+    assert refined.iterations < cold.iterations  # a warm start, not a fresh one
+    assert abs(refined.T1 - outcome.T1) < 0.02
+
+
+def test_one_parameter_drives_the_duration_bound_and_the_filter():
+    """psv.step_duration[0] is both the NLP's lower bound on T1, T2 and Δt_min of d_N."""
+    assert "min_step_time" not in FilterSpec.model_fields
+    assert "max_step_length" not in FilterSpec.model_fields
+    com = np.array([[0.05, 0.26, 0.9, 0.0]])
+    ratios = {}
+    for t_min in (0.15, 0.25):
+        settings = PSVSettings(step_duration=(t_min, 0.45), initial_guess_fractions=(0.5,))
+        ratios[t_min] = capture_ratio(com, FilterSpec(), settings, RABBIT.g)[0]
+        problem = cached_problem(settings)
+        lower = problem.unpack(problem.lbw)
+        assert lower["T1"][0] == lower["T2"][0] == t_min
+    # a longer minimum step time shrinks d_N: the same state is less capturable
+    assert ratios[0.25] > ratios[0.15]
+
+
+def test_fast_resimulation_matches_a_plain_rk4(problem, outcomes):
+    outcome = next(o for o in outcomes if o.status == "stable")
+    sol = outcome.solution
+    model = build_model()
+    short = {**sol, "T1": np.array([0.02]), "q1": sol["q1"], "dq1": sol["dq1"]}
+    dt = 1e-4
+    from step_viability.psv.trajectory import interpolate_step, sample_times, torque_profile
+
+    times = sample_times(0.02)
+    x = np.concatenate([sol["q1"][:, 0], sol["dq1"][:, 0]])
+    plan = interpolate_step(short, times)["q"]
+    worst, t = 0.0, 0.0
+
+    def f(time_, state):
+        u = torque_profile(short, np.array([time_]))[:, 0]
+        return np.concatenate([state[N_Q:], forward_dynamics(model, state[:N_Q], state[N_Q:], u)])
+
+    for i in range(1, len(times)):
+        for _ in range(10):
+            k1 = f(t, x)
+            k2 = f(t + dt / 2, x + dt / 2 * k1)
+            k3 = f(t + dt / 2, x + dt / 2 * k2)
+            k4 = f(t + dt, x + dt * k3)
+            x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            t += dt
+        worst = max(worst, float(np.max(np.abs(x[:N_Q] - plan[:, i]))))
+    assert resimulate_step(model, short) == pytest.approx(worst, rel=1e-9, abs=1e-12)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "step_viability.psv", *args],
+                          capture_output=True, text=True)
+
+
+def test_command_line_labels_one_state_with_its_certificate(tmp_path):
+    params = tmp_path / "params.yaml"
+    params.write_text(Path("params.yaml").read_text())
+    out = _cli(*map(str, VIABLE), "--json", "--params", str(params))
+    assert out.returncode == 0, out.stderr
+    record = json.loads(out.stdout)
+    assert record["status"] == "stable" and record["label"] == 1
+    assert record["margin"] < 0 and record["resimulation_error"] <= 0.05
+    assert record["certificate_attempt"] >= 1
+    assert record["S1"]["dQ5"] == -1.0
+    text = _cli(*map(str, VIABLE), "--params", str(params))
+    assert "certificate_attempt" in text.stdout and "stable" in text.stdout
+
+
+@pytest.mark.parametrize("args", [("0.1",) * 9, ("0.1",) * 9 + ("nan",), ("0.1",) * 9 + ("x",)])
+def test_command_line_rejects_bad_states(args):
+    out = _cli(*args)
+    assert out.returncode == 2
+    assert "error" in out.stderr
