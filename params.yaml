@@ -9,15 +9,15 @@ psv:
   max_angular_velocity: 20.0    # bound on every link's angular velocity along both steps [rad/s]
   min_com_height: 0.231         # CoM height floor along both steps and of the CoM filter: 0.74 x 1.04 x (l1 + l2) [m]
   swing_clearance: 0.0          # swing-foot height lower bound at interior nodes [m]
-  trunk_range: [-1.5707963, 0.7853982]  # bounds on the trunk angle Q3 along both steps [rad]
+  trunk_range: [-0.7853982, 0.7853982]  # trunk angle Q3 within 45 deg of upright along both steps [rad] (docs/calibration.md)
   friction_coefficient: 1.0     # |Fx| <= mu * Fy at the stance foot and at impact; null disables
   acceleration_weight: 0.1      # weight of the acceleration regulariser in the cost (see docs/psv.md)
   margin_reference: S2          # margin = |d_cp(S3)| - |d_cp(<this>)|
   margin_tolerance: 0.001       # the NLP asks for margin <= -margin_tolerance [m]
   margin_penalty: 100.0         # weight of the elastic slack on the margin constraint
   violation_penalty: 1000.0     # weight of the fall slack that relaxes posture and contact limits
-  violation_tolerance: 1.0e-4   # largest fall slack a stable plan may have
-  initial_guess_fractions: [0.5, 0.0, 1.0, 0.25]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
+  violation_tolerance: 1.0e-4   # a certificate meets every row with the slacks at zero within constraint_tolerance + this (slack units)
+  initial_guess_fractions: [0.5, 0.0]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
   max_resimulation_error: 0.05  # a certificate's plan re-simulates open loop within this [rad]
   refinement_intervals: [24, 36]  # finer meshes for plans the coarse mesh does not resolve (see docs/psv.md)
   max_iter: 400
@@ -93,8 +93,9 @@ dataset:
     min_com_vertical_velocity: -0.6          # [m/s]
     max_capture_steps: 3          # N-step capturability, N <= 3
   label_sampling:                 # where a subset (the profile's n_label set) is drawn: docs/dataset.md
+    method: uniform               # uniform: the sample's stable fraction estimates the pool's; border: the band below
     variable: S1_dCoM_y           # CoM vertical velocity of S1 [m/s]: the border of the -0.6 filter
-    value_range: [-0.6, -0.2]     # measured: 25-60% unstable here, 4-14% above
+    value_range: [-0.6, -0.2]     # border method only (and the report's bins)
     bins: 2                       # equal shares over [-0.6, -0.4] and [-0.4, -0.2]
   coverage_bins: 2                # equal-width bins per state variable: 2^10 coverage cells
   seed: 0
@@ -103,10 +104,10 @@ dataset:
 # n_label: pool conditions to label (null = the whole pool); n_per_class: balanced steps per class.
 profiles:
   tiny:                           # a smoke run of the whole pipeline (5-fold CV needs >= 5 per class)
-    n_label: 30
+    n_label: 60
     n_per_class: 10
   quick:                          # the default: the whole dvc repro in minutes on 2 cores
-    n_label: 700
+    n_label: 1300                 # uniform: about 23% unstable (docs/calibration.md)
     n_per_class: 250
   paper:                          # section 2.3: the whole pool, 4000 + 4000
     n_label: null

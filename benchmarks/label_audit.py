@@ -5,14 +5,16 @@
 Draws ``n`` conditions uniformly from the pool of ``params.yaml`` (grid, filters and step
 limits), labels each with the default settings (``psv``), then audits every label:
 
-* **unstable** (and failed) — re-solved with the strong search: ``--strong-fractions``
-  symmetric starts and ``--strong-pairs`` asymmetric (T1, T2) starts, first on the default
-  mesh, then on a mesh ``--refine`` times finer with the same starts plus the default
-  search's best plan resampled. Any certificate found makes the label a *false unstable*.
-* **stable** — the certificate is resampled onto the finer mesh and re-solved from there
-  (then from the default starts on that mesh); it is confirmed when the finer problem gives a
-  certificate too and the original plan also re-simulates within the bound with a 5× finer
-  integrator step. Otherwise it is a *false stable*.
+* **unstable** (and failed) — re-solved with the strong search: ``STRONG_FRACTIONS``
+  symmetric starts and ``STRONG_PAIRS`` asymmetric (T1, T2) starts (17), first on the
+  default mesh with the label search's refinement meshes, then on a mesh of
+  ``--strong-intervals`` (36) with the same starts, both searches' best plans resampled
+  first. Any certificate found makes the label a *false unstable*.
+* **stable** — the certificate is resampled onto a mesh ``--refine`` (2) times finer than
+  its own and re-solved from there (then from the default starts on that mesh); it is
+  confirmed when the finer problem gives a certificate too and the original plan also
+  re-simulates within the bound with a 5× finer integrator step. Otherwise it is a *false
+  stable*.
 
 Rates come with exact (Clopper–Pearson) 95% intervals. Each condition's record is appended to
 ``--records`` (JSON lines) as it finishes, so an interrupted audit resumes where it stopped.
@@ -59,42 +61,53 @@ def _summary(outcome) -> dict[str, Any]:
     return {key: getattr(outcome, key) for key in keys}
 
 
-def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str,
-                    refine: int) -> dict[str, Any]:
+def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refine: int,
+                    strong_intervals: int) -> dict[str, Any]:
     """Default label of S1 and its audit (see the module docstring)."""
     from step_viability.psv.backend import cached_problem
-    from step_viability.psv.solve import initial_guesses, resampled_guess, solve_psv
+    from step_viability.psv.solve import (
+        initial_guesses,
+        label_state,
+        refined_settings,
+        resampled_guess,
+        solve_psv,
+    )
     from step_viability.psv.trajectory import resimulate_step
 
     settings = PSVSettings.model_validate_json(settings_json)
-    fine_settings = settings.model_copy(
-        update={"intervals_per_step": refine * settings.intervals_per_step})
+
+    def on_mesh(intervals: int):
+        return cached_problem(settings.model_copy(
+            update={"intervals_per_step": intervals, "refinement_intervals": ()}))
+
     default = cached_problem(settings)
-    fine = cached_problem(fine_settings)
+    refined = [cached_problem(fine) for fine in refined_settings(settings)]
     start = time.perf_counter()
-    outcome = solve_psv(default, s1)
+    outcome = label_state(settings, s1)
     record: dict[str, Any] = {"condition_id": condition_id, "default": _summary(outcome)}
     if outcome.status == "stable":
+        mesh = outcome.solution["q1"].shape[1] - 1
+        fine = on_mesh(refine * mesh)
         fine_check = solve_psv(fine, s1, [resampled_guess(fine, outcome.solution),
                                           *initial_guesses(fine, s1)])
         finer_resim = resimulate_step(default.model, outcome.solution,
                                       dt=1e-4 / FINER_INTEGRATOR)
-        record["audit"] = {"fine": _summary(fine_check), "finer_integrator_resim": finer_resim}
+        record["audit"] = {"certificate_intervals": mesh, "fine_intervals": refine * mesh,
+                           "fine": _summary(fine_check), "finer_integrator_resim": finer_resim}
         record["confirmed"] = bool(fine_check.status == "stable"
                                    and finer_resim <= settings.max_resimulation_error)
     else:
         durations = _durations(settings, STRONG_FRACTIONS, STRONG_PAIRS)
-        strong = solve_psv(default, s1, initial_guesses(default, s1, durations))
+        strong = solve_psv(default, s1, initial_guesses(default, s1, durations), refined)
         record["audit"] = {"strong": _summary(strong)}
-        if strong.status != "stable":
-            guesses = initial_guesses(fine, s1, durations)
-            if outcome.solution is not None:
-                guesses.insert(0, resampled_guess(fine, outcome.solution))
-            strong_fine = solve_psv(fine, s1, guesses)
+        found = strong.status == "stable"
+        if not found:
+            fine = on_mesh(strong_intervals)
+            plans = [o.solution for o in (strong, outcome) if o.solution is not None]
+            guesses = [resampled_guess(fine, plan) for plan in plans]
+            strong_fine = solve_psv(fine, s1, [*guesses, *initial_guesses(fine, s1, durations)])
             record["audit"]["strong_fine"] = _summary(strong_fine)
             found = strong_fine.status == "stable"
-        else:
-            found = True
         record["certified_by_audit"] = bool(found)
     record["audit_wall_time_s"] = time.perf_counter() - start - outcome.wall_time_s
     return record
@@ -111,8 +124,8 @@ def _read_records(path: Path | None) -> dict[int, dict[str, Any]]:
     return records
 
 
-def report(records: list[dict[str, Any]], settings: PSVSettings, refine: int, pool_size: int,
-           seed: int) -> dict[str, Any]:
+def report(records: list[dict[str, Any]], settings: PSVSettings, refine: int,
+           strong_intervals: int, pool_size: int, seed: int) -> dict[str, Any]:
     """The audit's figures (module docstring) from per-condition records."""
     status = Counter(r["default"]["status"] for r in records)
     unstable = [r for r in records if r["default"]["status"] == "unstable"]
@@ -151,12 +164,14 @@ def report(records: list[dict[str, Any]], settings: PSVSettings, refine: int, po
             "strong_pairs": [list(p) for p in STRONG_PAIRS],
             "starts_per_mesh": len(STRONG_FRACTIONS) + len(STRONG_PAIRS),
             "default_intervals_per_step": settings.intervals_per_step,
-            "fine_intervals_per_step": refine * settings.intervals_per_step,
-            "stable_check": "certificate resampled onto the fine mesh and re-solved (then the "
-                            "default starts there); re-simulation with a "
-                            f"{FINER_INTEGRATOR}x finer RK4 step",
-            "unstable_check": "strong starts on the default mesh, then on the fine mesh with "
-                              "the default search's best plan resampled first",
+            "default_refinement_intervals": list(settings.refinement_intervals),
+            "stable_check": f"certificate resampled onto a mesh {refine}x the certificate's "
+                            "and re-solved there (then the default starts on that mesh); "
+                            f"re-simulation with a {FINER_INTEGRATOR}x finer RK4 step",
+            "unstable_check": "the strong starts on the default mesh with the label search's "
+                              "refinement meshes, then on a mesh of "
+                              f"{strong_intervals} intervals with both searches' best plans "
+                              "resampled first",
         },
         "load_average_1min": os.getloadavg()[0],
     }
@@ -167,7 +182,10 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--refine", type=int, default=2, help="fine mesh = refine x default")
+    parser.add_argument("--refine", type=int, default=2,
+                        help="stable check: fine mesh = refine x the certificate's mesh")
+    parser.add_argument("--strong-intervals", type=int, default=36,
+                        help="mesh of the strong search's second pass")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--records", type=Path, default=None,
                         help="JSON lines of finished conditions (resume)")
@@ -184,7 +202,8 @@ def main() -> None:
     todo = [(int(i), s) for i, s in zip(ids, states, strict=True) if int(i) not in done]
     settings_json = params.psv.model_dump_json()
     with ProcessPoolExecutor(args.workers) as executor:
-        futures = [executor.submit(audit_condition, i, s, settings_json, args.refine)
+        futures = [executor.submit(audit_condition, i, s, settings_json, args.refine,
+                                   args.strong_intervals)
                    for i, s in todo]
         for future in tqdm(as_completed(futures), total=len(futures), desc="audit",
                            unit="cond"):
@@ -194,7 +213,8 @@ def main() -> None:
                 with args.records.open("a") as handle:
                     handle.write(json.dumps(record) + "\n")
     records = [done[int(i)] for i in ids]
-    result = report(records, params.psv, args.refine, len(pool), args.seed)
+    result = report(records, params.psv, args.refine, args.strong_intervals, len(pool),
+                    args.seed)
     for key in ("n", "stable", "unstable", "failed", "stable_fraction", "false_unstable_rate",
                 "false_unstable_rate_ci95", "false_stable_rate", "false_stable_rate_ci95",
                 "default_mean_iterations", "default_mean_s"):

@@ -47,6 +47,8 @@ def _state(q1: float, q2: float, q3: float, q4: float, speeds: list[float]) -> n
 
 
 VIABLE = _state(0.0, 0.314, 0.0, 0.0, [-1.0] * 5)
+# falling forward fast: stance tibia pitched 54° forward, trunk 36°, CoM low and ahead
+UNVIABLE = _state(-0.942, 0.314, -0.628, 0.0, [-6.0] * 5)
 GRID_STATES = [np.array(s, dtype=float) for s, _ in REGRESSION.values()] + [
     VIABLE, _state(-0.314, 0.628, -0.314, -0.314, [-3.0, -6.0, -3.0, -6.0, -3.0]),
     _state(-0.628, 0.0, -0.942, -0.314, [-6.0, -9.0, -6.0, -12.0, -9.0])]
@@ -58,6 +60,7 @@ def test_regression_conditions_are_stable_where_viable_plans_exist(condition_id)
     settings = ISSUE_SETTINGS.model_copy(update={"step_duration": durations})
     outcome = label_state(settings, np.array(state, dtype=float))
     assert outcome.status == "stable", outcome.reason
+    assert (outcome.reason, outcome.certificate_attempt) == ("certificate", 1)
     assert durations[0] - 1e-6 <= outcome.T1 <= durations[1] + 1e-6
 
 
@@ -91,6 +94,41 @@ def test_every_stable_outcome_is_a_recheckable_certificate(problem, outcomes):
         assert recheck.margin == pytest.approx(outcome.margin, abs=1e-12)
         assert resimulate_step(problem.model, outcome.solution) == pytest.approx(
             outcome.resimulation_error, abs=1e-12)
+        # the slacks do not enter the check: it sets them to zero itself
+        padded = {**outcome.solution, "violation": np.array([0.5]),
+                  "margin_slack": np.array([0.5])}
+        assert constraint_violation(problem, s1, problem.pack(padded)) == pytest.approx(
+            outcome.constraint_violation, abs=1e-12)
+        _physically_plausible(problem, outcome)
+
+
+def _physically_plausible(problem, outcome) -> None:
+    """Independent checks of a certificate's plan with the model alone (no NLP rows)."""
+    settings, model, sol = problem.settings, problem.model, outcome.solution
+    tolerance = settings.constraint_tolerance + settings.violation_tolerance
+    for k in (1, 2):
+        duration = float(sol[f"T{k}"][0])
+        assert settings.step_duration[0] - 1e-9 <= duration <= settings.step_duration[1] + 1e-9
+        assert np.abs(sol[f"u{k}"]).max() <= RABBIT.u_max + 1e-9
+        assert np.abs(sol[f"dq{k}"]).max() <= settings.max_angular_velocity + 1e-9
+        com_heights = [float(model.com(q, dq)[1]) for q, dq in zip(
+            sol[f"q{k}"].T[1:], sol[f"dq{k}"].T[1:], strict=True)]
+        assert min(com_heights) >= settings.min_com_height - tolerance
+        trunk = sol[f"q{k}"][2, 1:]
+        assert trunk.min() >= settings.trunk_range[0] - tolerance
+        assert trunk.max() <= settings.trunk_range[1] + tolerance
+        foot = np.asarray(model.swing_foot(sol[f"q{k}"][:, -1], sol[f"dq{k}"][:, -1])).ravel()
+        assert abs(foot[1]) <= tolerance
+        assert settings.min_step_length - tolerance <= foot[0] <= (settings.max_step_length
+                                                                   + tolerance)
+
+
+def test_the_check_scales_the_fall_slack_back_to_its_units(problem):
+    """A plan that needs the fall slack violates the relaxed rows by σ in σ's own units: an
+    active contact row (relaxed by σ·m·g) or a posture row (σ·1 m) both read as σ."""
+    outcome = solve_psv(problem, UNVIABLE)
+    assert outcome.status == "unstable" and outcome.violation > 1e-3
+    assert outcome.constraint_violation == pytest.approx(outcome.violation, rel=1e-3)
 
 
 def test_a_tampered_plan_is_no_certificate(problem, outcomes):
@@ -101,32 +139,36 @@ def test_a_tampered_plan_is_no_certificate(problem, outcomes):
     w = problem.pack(tampered)
     assert constraint_violation(problem, s1, w) > 1e-3
     assert not check_plan(problem, s1, w).is_certificate(problem.settings)
-    # a fall slack is not hidden by zeroing it: the relaxed rows are violated by σ·scale
-    slack = {name: value.copy() for name, value in outcome.solution.items()}
-    slack["violation"][0] = 0.01
-    slack["q1"][2, 1:] = problem.settings.trunk_range[1] + 0.01   # trunk beyond its range
-    assert constraint_violation(problem, s1, problem.pack(slack)) >= 0.01 - 1e-9
+    # a NaN anywhere is a violation, not a row to skip
+    broken = {name: value.copy() for name, value in outcome.solution.items()}
+    broken["u1"][0, 3] = np.nan
+    assert constraint_violation(problem, s1, problem.pack(broken)) == np.inf
 
 
 def test_the_resimulation_check_decides(outcomes):
     """With an impossible re-simulation bound no certificate survives: the condition that
     was stable becomes 'failed' (a slack-free plan that does not re-simulate, even on the
     finer meshes), never stable."""
-    strict = PSVSettings(max_resimulation_error=1e-9)
+    strict = PSVSettings(max_resimulation_error=1e-9, initial_guess_fractions=(0.5,))
     outcome = label_state(strict, VIABLE)
     assert outcome.status == "failed"
     assert "re-simulation" in outcome.reason
-    # the first start's plan is unresolved: no more starts, one solve per finer mesh
+    # the start's plan is unresolved and is followed through each finer mesh
     assert outcome.attempts == 1 + len(strict.refinement_intervals)
     assert outcome.reason.endswith(f"{strict.refinement_intervals[-1]} intervals")
+    assert outcome.solution["q1"].shape[1] == strict.refinement_intervals[-1] + 1
 
 
 def test_an_infeasible_condition_is_never_stable():
     # joint speeds of 25 rad/s, above the 20 rad/s bound of every node including the first
     state = _state(-0.314, 0.314, 0.0, 0.0, [-25.0] * 5)
-    outcome = solve_psv(cached_problem(PSVSettings()), state)
-    assert outcome.status in ("unstable", "failed")
+    settings = PSVSettings()
+    outcome = solve_psv(cached_problem(settings), state)
     assert outcome.label != 1
+    assert outcome.attempts == len(settings.initial_guess_fractions)
+    assert (outcome.status, outcome.reason) in {
+        ("unstable", "every start proven infeasible"), ("failed", "no start converged"),
+        ("unstable", "no certificate: best plan needs the fall slack")}
 
 
 def test_starts_span_the_duration_bounds():
@@ -222,3 +264,102 @@ def test_command_line_rejects_bad_states(args):
     out = _cli(*args)
     assert out.returncode == 2
     assert "error" in out.stderr
+
+
+# --- the search's control flow, with the solver replaced by a script of attempts -------------
+
+def _scripted(monkeypatch, script: list[tuple[str, dict | None]]):
+    """Replace ``_attempt``: the k-th call returns the k-th (problem name, check) of
+    ``script``; returns the list of problem names the search solved on."""
+    from step_viability.psv import solve
+
+    calls: list[str] = []
+    iterator = iter(script)
+
+    def fake(problem, s1, w0):
+        calls.append(problem.name)
+        _, figures = next(iterator)
+        if figures is None:
+            return solve._Attempt("Maximum_Iterations_Exceeded", 100)
+        check = solve.PlanCheck(**({"margin": -0.01, "d_cp_S2": 0.1, "d_cp_S3": 0.09,
+                                    "violation": 0.0, "constraint_violation": 0.0,
+                                    "resimulation_error": 0.01, "cost": 1.0, "T1": 0.3,
+                                    "T2": 0.3} | figures))
+        return solve._Attempt("Solve_Succeeded", 10, check, np.zeros(3))
+
+    monkeypatch.setattr(solve, "_attempt", fake)
+    monkeypatch.setattr(solve, "resampled_guess", lambda problem, solution: np.zeros(3))
+    return calls
+
+
+class _Problem:
+    def __init__(self, name: str, intervals: int):
+        self.name = name
+        self.settings = PSVSettings(intervals_per_step=intervals, refinement_intervals=())
+
+    def unpack(self, w):
+        return {"q1": np.zeros((5, self.settings.intervals_per_step + 1))}
+
+
+COARSE, FINE = _Problem("coarse", 12), _Problem("fine", 24)
+UNRESOLVED = {"resimulation_error": 0.5}
+FALLS = {"constraint_violation": 0.05, "violation": 0.05, "resimulation_error": float("nan")}
+NO_GAIN = {"margin": 0.02, "resimulation_error": float("nan")}
+
+
+def test_an_unresolved_plan_is_refined_even_after_a_better_ranked_failure(monkeypatch):
+    calls = _scripted(monkeypatch, [("coarse", NO_GAIN), ("coarse", UNRESOLVED),
+                                    ("fine", {})])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)] * 3, [FINE])
+    assert calls == ["coarse", "coarse", "fine"]
+    assert outcome.status == "stable" and outcome.certificate_attempt == 3
+    assert outcome.reason == "certificate on the refined mesh of 24 intervals"
+    assert outcome.iterations == 30 and outcome.attempts == 3
+
+
+def test_a_plan_resolved_as_a_fall_on_the_finer_mesh_lets_the_search_go_on(monkeypatch):
+    calls = _scripted(monkeypatch, [("coarse", UNRESOLVED), ("fine", FALLS),
+                                    ("coarse", {})])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)] * 2, [FINE])
+    assert calls == ["coarse", "fine", "coarse"]
+    assert outcome.status == "stable" and outcome.certificate_attempt == 3
+
+
+def test_unresolved_everywhere_is_failed_and_falls_everywhere_unstable(monkeypatch):
+    _scripted(monkeypatch, [("coarse", UNRESOLVED), ("fine", UNRESOLVED)])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)], [FINE])
+    assert outcome.status == "failed" and "24 intervals" in outcome.reason
+    _scripted(monkeypatch, [("coarse", FALLS), ("coarse", NO_GAIN)])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)] * 2, [FINE])
+    assert outcome.status == "unstable"
+    assert outcome.reason == "no certificate: best plan has margin >= 0"   # the better plan
+    assert outcome.attempts == 2 and outcome.certificate_attempt is None
+
+
+def test_a_refinement_that_does_not_converge_keeps_the_coarse_plan(monkeypatch):
+    _scripted(monkeypatch, [("coarse", UNRESOLVED), ("fine", None)])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)], [FINE])
+    assert outcome.status == "failed" and outcome.attempts == 2 and outcome.iterations == 110
+    assert outcome.reason == "slack-free plan fails the re-simulation check"
+
+
+def test_no_start_is_an_error():
+    with pytest.raises(ValueError, match="at least one start"):
+        solve_psv(COARSE, S1_ANY, [])
+
+
+S1_ANY = np.zeros(10)
+
+
+def test_the_conditions_stage_tracks_the_step_limits_the_filters_read():
+    import inspect
+
+    import yaml
+
+    from step_viability.dataset import filters
+
+    stage = yaml.safe_load(Path("dvc.yaml").read_text())["stages"]["conditions"]
+    source = inspect.getsource(filters)
+    read = {name for name in PSVSettings.model_fields if f"limits.{name}" in source}
+    assert read == {"min_com_height", "max_step_length", "step_duration"}
+    assert {f"psv.{name}" for name in read} <= set(stage["params"])

@@ -178,7 +178,7 @@ class Params(_Section):
 
 
 def _describe(error: dict[str, Any]) -> str:
-    """``dataset.filters.com_height_ratio: must be <= 1 (got 1.2)`` for one pydantic error."""
+    """``dataset.filters.max_capture_steps: must be >= 1 (got 0)`` for one pydantic error."""
     location = ".".join(str(part) for part in error["loc"])
     context = error.get("ctx") or {}
     bounds = {"greater_than": "gt", "greater_than_equal": "ge", "less_than": "lt",

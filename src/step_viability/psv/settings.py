@@ -26,7 +26,7 @@ class PSVSettings(BaseModel):
     max_angular_velocity: float = Field(20.0, gt=0.0)
     min_com_height: float = Field(0.231, ge=0.0)
     swing_clearance: float = Field(0.0, ge=0.0)
-    trunk_range: tuple[float, float] = (-math.pi / 2, math.pi / 4)
+    trunk_range: tuple[float, float] = (-math.pi / 4, math.pi / 4)
     friction_coefficient: float | None = Field(1.0, gt=0.0)
     acceleration_weight: float = Field(0.1, ge=0.0)
     margin_reference: Literal["S2", "S1"] = "S2"
@@ -34,7 +34,7 @@ class PSVSettings(BaseModel):
     margin_penalty: float = Field(100.0, gt=0.0)
     violation_penalty: float = Field(1000.0, gt=0.0)
     violation_tolerance: float = Field(1e-4, ge=0.0)
-    initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0, 1.0, 0.25), min_length=1)
+    initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0), min_length=1)
     max_resimulation_error: float = Field(0.05, gt=0.0)
     refinement_intervals: tuple[int, ...] = (24, 36)
     max_iter: int = Field(400, ge=10)

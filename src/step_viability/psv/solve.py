@@ -15,14 +15,16 @@ Labelling rule (also in ``docs/psv.md``):
   IPOPT's own report; the figures (margin, slacks, constraint violation, re-simulation
   error, durations, cost, which attempt found it) are part of the outcome.
 * **unstable** — no certificate after the whole search: every start of
-  ``initial_guess_fractions`` was tried, and at least one converged (to a plan that needs a
-  slack, i.e. the robot falls or steps on without bringing the capture point closer) or all
-  of them ended with IPOPT's ``Infeasible_Problem_Detected``. "Unstable" is only as good as
-  this search: ``benchmarks/label_audit.py`` measures how often a much stronger one finds a
-  certificate anyway.
+  ``initial_guess_fractions`` was tried (an unresolved plan followed through the finer
+  meshes of ``refinement_intervals`` first), no plan is unresolved, and at least one
+  converged to a plan that needs the fall slack or has margin ≥ 0 (the robot falls, or
+  steps on without bringing the capture point closer), or all of them ended with IPOPT's
+  ``Infeasible_Problem_Detected``. "Unstable" is only as good as this search:
+  ``benchmarks/label_audit.py`` measures how often a much stronger one finds a certificate
+  anyway.
 * **failed** — no conclusion: no start converged and infeasibility was not proven for all
-  of them, or the only slack-free plans found fail the re-simulation check. A failure is an
-  outcome, not a label.
+  of them, or the best plan is slack-free with a negative margin but fails the
+  re-simulation check on every mesh it was solved on. A failure is an outcome, not a label.
 
 The search stops at the first certificate. Starts are deterministic, so the same state gives
 the same outcome in any process and with either backend (the same NLP functions, compiled to
@@ -217,14 +219,15 @@ def constraint_violation(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> 
     def rows(w_: np.ndarray) -> np.ndarray:
         return np.asarray(g_of(w_, s1)).ravel()
 
-    plain = rows(_without_slacks(problem, w))
-    per_fall = rows(_without_slacks(problem, w, violation=1.0)) - plain
-    margin_rows = rows(_without_slacks(problem, w, margin_slack=1.0)) != plain
-    excess = np.maximum(problem.lbg - plain, plain - problem.ubg)
-    scaled = np.where(margin_rows, 0.0, np.maximum(excess, 0.0) / np.maximum(per_fall, 1.0))
     free = _without_slacks(problem, w)
-    bounds = np.maximum(np.maximum(problem.lbw - free, free - problem.ubw), 0.0)
-    return float(max(scaled.max(initial=0.0), bounds.max(initial=0.0)))
+    plain = rows(free)
+    per_fall = rows(_without_slacks(problem, w, violation=1.0)) - plain
+    # the margin row is g = m + tol − s_m: the only row that moves by −1 with s_m
+    margin_row = np.abs(rows(_without_slacks(problem, w, margin_slack=1.0)) - plain + 1) < 1e-9
+    excess = np.maximum(problem.lbg - plain, plain - problem.ubg) / np.maximum(per_fall, 1.0)
+    bounds = np.maximum(problem.lbw - free, free - problem.ubw)
+    everything = np.concatenate([np.where(margin_row, 0.0, excess), bounds, [0.0]])
+    return float(np.max(np.nan_to_num(everything, nan=np.inf)))  # a NaN row is violated
 
 
 def check_plan(problem: PSVProblem, s1: np.ndarray, w: np.ndarray,
@@ -254,9 +257,11 @@ def check_plan(problem: PSVProblem, s1: np.ndarray, w: np.ndarray,
 
 
 def _rank(check: PlanCheck, settings: PSVSettings) -> tuple:
-    """Order of converged attempts: certificates first, then least slack, then margin."""
-    return (not check.is_certificate(settings), not check.slack_free(settings),
-            check.constraint_violation, check.margin)
+    """Order of converged attempts: certificates, then unresolved plans (slack-free with a
+    negative margin), then slack-free plans by margin, then the rest by slack."""
+    slack_free = check.slack_free(settings)
+    return (not check.is_certificate(settings), not _unresolved(check, settings),
+            not slack_free, check.margin if slack_free else check.constraint_violation)
 
 
 @dataclass(frozen=True)
@@ -285,39 +290,52 @@ def _unresolved(check: PlanCheck, settings: PSVSettings) -> bool:
             and not check.is_certificate(settings))
 
 
+def _refine(attempt: _Attempt, solved_on: PSVProblem, s1: np.ndarray,
+            refined: Sequence[PSVProblem],
+            attempts: list[_Attempt]) -> tuple[_Attempt, PSVProblem]:
+    """Follow an unresolved plan through the finer meshes: resample it onto the next mesh and
+    solve there, until its plan is a certificate, is no longer unresolved (it needs the
+    slack or has margin ≥ 0: resolved the other way), or the finest mesh is reached. Returns
+    the last converged attempt and its problem (the input when no refinement converged)."""
+    for fine in refined:
+        if not _unresolved(attempt.check, solved_on.settings):
+            break
+        next_attempt = _attempt(fine, s1, resampled_guess(fine, solved_on.unpack(attempt.w)))
+        attempts.append(next_attempt)
+        if next_attempt.check is None:
+            break
+        attempt, solved_on = next_attempt, fine
+    return attempt, solved_on
+
+
 def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray] | None = None,
               refined: Sequence[PSVProblem] = ()) -> PSVOutcome:
     """Label the post-impact state S1 = (q1..q5, q̇1..q̇5) with the PSV criterion.
 
     The starts ``guesses`` (default :func:`initial_guesses`) are tried in order until one
-    converges to a certificate, or to a slack-free plan with a negative margin that fails
-    the re-simulation (a plan the mesh does not resolve). That plan is resampled onto the
-    next finer mesh of ``refined`` and solved there, level by level, until a plan is a
-    certificate (stable) or needs the fall slack (unstable)."""
+    gives a certificate. A start whose plan is slack-free with a negative margin but fails
+    the re-simulation (a plan the mesh does not resolve) is followed through the finer
+    meshes of ``refined`` (:func:`_refine`) before the next start; the refined plan then
+    stands for it. The outcome is that of the best plan of all attempts (``_rank``)."""
     s1 = np.asarray(s1, dtype=float)
+    starts = list(guesses) if guesses is not None else initial_guesses(problem, s1)
+    if not starts:
+        raise ValueError("solve_psv needs at least one start")
     settings = problem.settings
     start = time.perf_counter()
     attempts: list[_Attempt] = []
     best: tuple | None = None
-    for w0 in guesses if guesses is not None else initial_guesses(problem, s1):
+    for w0 in starts:
         attempt = _attempt(problem, s1, w0)
         attempts.append(attempt)
         if attempt.check is None:
             continue
-        rank = _rank(attempt.check, settings)
+        attempt, solved_on = _refine(attempt, problem, s1, refined, attempts)
+        rank = _rank(attempt.check, solved_on.settings)
         if best is None or rank < best[0]:
-            best = (rank, attempt, problem, len(attempts))
-        if attempt.check.is_certificate(settings) or _unresolved(attempt.check, settings):
+            best = (rank, attempt, solved_on, len(attempts))
+        if attempt.check.is_certificate(solved_on.settings):
             break
-    for fine in refined:
-        _, attempt, solved_on, _ = best or (None, None, None, None)
-        if attempt is None or not _unresolved(attempt.check, solved_on.settings):
-            break
-        attempt = _attempt(fine, s1, resampled_guess(fine, solved_on.unpack(attempt.w)))
-        attempts.append(attempt)
-        if attempt.check is None:
-            break
-        best = (_rank(attempt.check, fine.settings), attempt, fine, len(attempts))
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
               "wall_time_s": elapsed}
@@ -338,7 +356,7 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         f" on the refined mesh of {solved_on.settings.intervals_per_step} intervals")
     if check.is_certificate(solved_on.settings):
         status, reason = "stable", "certificate" + mesh
-    elif check.slack_free(settings) and check.margin < 0:
+    elif _unresolved(check, solved_on.settings):
         status, reason = "failed", "slack-free plan fails the re-simulation check" + mesh
     elif check.slack_free(settings):
         status, reason = "unstable", "no certificate: best plan has margin >= 0" + mesh

@@ -125,14 +125,16 @@ def resimulate_step(model: RobotModel, solution: dict[str, np.ndarray], dt: floa
                     rate_hz: float = SAMPLE_RATE_HZ) -> float:
     """Worst |q_sim − q_plan| [rad] over step 1 when the planned torques (``torque_profile``)
     drive the full dynamics from S1 with RK4 at step ``dt`` (open loop), compared at
-    the 1 kHz samples.
+    the 1 kHz samples (``dt`` is rounded so that a sample period holds a whole number of
+    steps, at least one).
 
     The torque is evaluated at each RK4 stage time (t, t + dt/2, t + dt); the rollout is one
     CasADi ``mapaccum`` call (``_rk4_rollout``), so a 0.45 s step costs milliseconds."""
     duration = float(solution["T1"][0])
     times = sample_times(duration, rate_hz)
     plan = interpolate_step(solution, times)["q"]
-    substeps = int(round(1.0 / (rate_hz * dt)))
+    substeps = max(1, int(round(1.0 / (rate_hz * dt))))
+    dt = 1.0 / (rate_hz * substeps)  # a whole number of RK4 steps per sample period
     n = len(times) - 1
     if n == 0:
         return 0.0
