@@ -202,6 +202,7 @@ stages:
       - reports/tuning.json
       - reports/dataset
       - reports/benchmarks/label_audit.json   # committed by benchmarks/label_audit.py
+      - reports/baseline                      # committed snapshot of an earlier run
       - reports/serving/champion.json
       - data/steps.parquet
     params:

@@ -58,7 +58,8 @@ def _summary(outcome) -> dict[str, Any]:
     keys = ("status", "reason", "margin", "violation", "constraint_violation",
             "resimulation_error", "T1", "T2", "iterations", "attempts", "certificate_attempt",
             "wall_time_s")
-    return {key: getattr(outcome, key) for key in keys}
+    record = outcome.record()
+    return {key: record[key] for key in keys}
 
 
 def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refine: int,

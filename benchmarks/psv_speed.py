@@ -49,7 +49,7 @@ def main() -> None:
     build_s = time.perf_counter() - build_start
 
     outcomes = [label_state(params.psv, s1) for s1 in tqdm(conditions, desc="PSV", unit="cond")]
-    resim = [o.resimulation_error for o in outcomes if o.status == "stable"]
+    resim = [o.plan.resimulation_error for o in outcomes if o.status == "stable"]
     times = np.array([o.wall_time_s for o in outcomes])
     result = {
         "n": args.n,

@@ -453,6 +453,19 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
     assert "| false-stable rate of the labels (label audit, 95% interval) | 0.0%" in text
     assert "| balanced steps per class | 250 | 4,000 | 500 steps |" in text
     assert "| 75.0% |" in text and "0.300" in text and "Not available" not in text
+    baseline = {"about": {"commit": "abc1234", "labels": "old labels", "sampling": "a band"},
+                "labels": {"stable_fraction": 0.406},
+                "findings": {"dominant_series": {"overall": [{"series": "CoM_y"},
+                                                             {"series": "PSW_y"}]}},
+                "metrics": {name: {"metrics": {"roc_auc": 0.9}} for name in inputs.names}}
+    dominant = {"overall": [{"series": "Q3"}, {"series": "PSW_x"}]}
+    changes = document.changes_section(replace(inputs, dataset=dataset, baseline=baseline),
+                                       dominant)
+    assert "| stable fraction of the labelled | 40.6% | 38.5% |  |" in changes
+    auc = inputs.metrics(FAMILIES[0])["roc_auc"]
+    assert f"| ROC AUC, {FAMILIES[0]} | 0.9000 | {auc:.4f} | {auc - 0.9:+.4f} |" in changes
+    assert "| CoM_y, then PSW_y | Q3, then PSW_x |" in changes and "`abc1234`" in changes
+    assert document.changes_section(inputs, dominant) == ""
     timing = document.solver_time_section(dataset["solver_time"], has_figure=True)
     assert "| q50 | 0.700 |" in timing and "figures/solver_time.png" in timing
 
@@ -470,6 +483,7 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     # the report then says it is not available
     pipeline["stages"]["report"]["deps"].remove("reports/serving/champion.json")
     pipeline["stages"]["report"]["deps"].remove("reports/benchmarks/label_audit.json")
+    pipeline["stages"]["report"]["deps"].remove("reports/baseline")
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     layout = synthetic_workspace(root, MODELING_OVERRIDES)
     (layout.dataset_dir).mkdir(parents=True)

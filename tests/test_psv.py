@@ -48,8 +48,8 @@ def test_clearly_viable_condition_is_stable(viable_outcome):
     assert viable_outcome.status == "stable"
     assert viable_outcome.label == 1
     assert viable_outcome.solver_status in CONVERGED
-    assert viable_outcome.margin < 0
-    assert viable_outcome.d_cp_S3 < viable_outcome.d_cp_S2
+    assert viable_outcome.plan.margin < 0
+    assert viable_outcome.plan.d_cp_S3 < viable_outcome.plan.d_cp_S2
 
 
 def test_clearly_unviable_condition_is_unstable(problem):
@@ -58,7 +58,7 @@ def test_clearly_unviable_condition_is_unstable(problem):
     assert outcome.label == 0
     assert outcome.solver_status in CONVERGED
     # the robot cannot keep its posture and contact limits: the fall slack is active
-    assert outcome.violation > problem.settings.violation_tolerance
+    assert outcome.plan.violation > problem.settings.violation_tolerance
     # "unstable" comes only after the whole search: every start was tried
     assert outcome.attempts == len(problem.settings.initial_guess_fractions)
     assert outcome.certificate_attempt is None
@@ -74,7 +74,7 @@ def test_plan_respects_torque_limits_and_touchdown(problem, viable_outcome):
     assert settings.min_step_length - 1e-4 <= foot[0] <= settings.max_step_length + 1e-4
     assert foot[3] <= 1e-4
     lo, hi = problem.settings.step_duration
-    assert lo - 1e-9 <= viable_outcome.T1 <= hi + 1e-9
+    assert lo - 1e-9 <= viable_outcome.plan.T1 <= hi + 1e-9
 
 
 def test_post_impact_states_follow_the_impact_map(problem, viable_outcome):
@@ -97,7 +97,7 @@ def test_planned_step_is_dynamically_consistent(problem, viable_outcome):
 def test_planned_channels_at_1khz(problem, viable_outcome):
     channels = planned_channels(problem.model, viable_outcome.solution)
     assert tuple(channels) == CHANNELS
-    n = int(np.floor(viable_outcome.T1 * 1000 + 1e-9)) + 1
+    n = int(np.floor(viable_outcome.plan.T1 * 1000 + 1e-9)) + 1
     assert all(len(v) == n for v in channels.values())
     np.testing.assert_allclose([channels[f"Q{i}"][0] for i in range(1, 6)], VIABLE[:5], atol=1e-9)
     assert channels["PSW_y"][0] == pytest.approx(0.0, abs=1e-9)
@@ -105,7 +105,7 @@ def test_planned_channels_at_1khz(problem, viable_outcome):
     assert channels["PSW_y"][1:-1].min() >= -1e-3
     # the 1 kHz samples interpolate the collocation nodes
     sol = viable_outcome.solution
-    h = viable_outcome.T1 / (sol["q1"].shape[1] - 1)
+    h = viable_outcome.plan.T1 / (sol["q1"].shape[1] - 1)
     node = 3
     t_node = node * h
     i = int(round(t_node * 1000))
@@ -124,7 +124,7 @@ from step_viability.psv.settings import PSVSettings
 from step_viability.psv.solve import solve_psv
 state = np.array(json.loads(sys.argv[1]))
 outcome = solve_psv(build_problem(PSVSettings()), state)
-print(json.dumps({"status": outcome.status, "margin": outcome.margin}))
+print(json.dumps({"status": outcome.status, "margin": outcome.plan.margin}))
 """
 
 
@@ -136,7 +136,7 @@ def test_same_condition_same_label_in_two_processes(viable_outcome):
         results.append(json.loads(out.stdout.strip().splitlines()[-1]))
     assert results[0]["status"] == results[1]["status"] == viable_outcome.status
     assert results[0]["margin"] == pytest.approx(results[1]["margin"], abs=1e-6)
-    assert results[0]["margin"] == pytest.approx(viable_outcome.margin, abs=1e-6)
+    assert results[0]["margin"] == pytest.approx(viable_outcome.plan.margin, abs=1e-6)
 
 
 def test_failed_solve_is_an_outcome_not_a_label():
@@ -145,7 +145,7 @@ def test_failed_solve_is_an_outcome_not_a_label():
     assert outcome.status == "failed"
     assert outcome.label is None
     assert outcome.attempts == len(settings.initial_guess_fractions)
-    assert np.isnan(outcome.margin)
+    assert np.isnan(outcome.plan.margin)
     assert outcome.iterations >= 10
 
 

@@ -61,7 +61,7 @@ def test_regression_conditions_are_stable_where_viable_plans_exist(condition_id)
     outcome = label_state(settings, np.array(state, dtype=float))
     assert outcome.status == "stable", outcome.reason
     assert (outcome.reason, outcome.certificate_attempt) == ("certificate", 1)
-    assert durations[0] - 1e-6 <= outcome.T1 <= durations[1] + 1e-6
+    assert durations[0] - 1e-6 <= outcome.plan.T1 <= durations[1] + 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -82,23 +82,23 @@ def test_every_stable_outcome_is_a_recheckable_certificate(problem, outcomes):
     for s1, outcome in stable:
         assert outcome.reason == "certificate"
         assert 1 <= outcome.certificate_attempt <= outcome.attempts
-        assert outcome.margin < 0
-        assert outcome.violation <= settings.violation_tolerance
-        assert outcome.constraint_violation <= (settings.constraint_tolerance
+        assert outcome.plan.margin < 0
+        assert outcome.plan.violation <= settings.violation_tolerance
+        assert outcome.plan.constraint_violation <= (settings.constraint_tolerance
                                                 + settings.violation_tolerance)
-        assert outcome.resimulation_error <= settings.max_resimulation_error
+        assert outcome.plan.resimulation_error <= settings.max_resimulation_error
         # a reader re-checks the stored plan without the solver
         w = problem.pack(outcome.solution)
         recheck = check_plan(problem, s1, w)
         assert recheck.is_certificate(settings)
-        assert recheck.margin == pytest.approx(outcome.margin, abs=1e-12)
+        assert recheck.margin == pytest.approx(outcome.plan.margin, abs=1e-12)
         assert resimulate_step(problem.model, outcome.solution) == pytest.approx(
-            outcome.resimulation_error, abs=1e-12)
+            outcome.plan.resimulation_error, abs=1e-12)
         # the slacks do not enter the check: it sets them to zero itself
         padded = {**outcome.solution, "violation": np.array([0.5]),
                   "margin_slack": np.array([0.5])}
         assert constraint_violation(problem, s1, problem.pack(padded)) == pytest.approx(
-            outcome.constraint_violation, abs=1e-12)
+            outcome.plan.constraint_violation, abs=1e-12)
         _physically_plausible(problem, outcome)
 
 
@@ -127,8 +127,8 @@ def test_the_check_scales_the_fall_slack_back_to_its_units(problem):
     """A plan that needs the fall slack violates the relaxed rows by σ in σ's own units: an
     active contact row (relaxed by σ·m·g) or a posture row (σ·1 m) both read as σ."""
     outcome = solve_psv(problem, UNVIABLE)
-    assert outcome.status == "unstable" and outcome.violation > 1e-3
-    assert outcome.constraint_violation == pytest.approx(outcome.violation, rel=1e-3)
+    assert outcome.status == "unstable" and outcome.plan.violation > 1e-3
+    assert outcome.plan.constraint_violation == pytest.approx(outcome.plan.violation, rel=1e-3)
 
 
 def test_a_tampered_plan_is_no_certificate(problem, outcomes):
@@ -192,7 +192,7 @@ def test_a_certificate_resampled_onto_a_finer_mesh_certifies_there(problem, outc
     cold = solve_psv(fine, s1, initial_guesses(fine, s1)[:1])
     assert refined.status == "stable"
     assert refined.iterations < cold.iterations  # a warm start, not a fresh one
-    assert abs(refined.T1 - outcome.T1) < 0.02
+    assert abs(refined.plan.T1 - outcome.plan.T1) < 0.02
 
 
 def test_one_parameter_drives_the_duration_bound_and_the_filter():

@@ -148,7 +148,7 @@ def test_both_backends_give_the_same_label(small_problems, state):
     assert (sx.status, sx.reason, sx.solver_status) == (c.status, c.reason, c.solver_status)
     assert (sx.iterations, sx.attempts, sx.certificate_attempt) == (
         c.iterations, c.attempts, c.certificate_attempt)
-    assert sx.margin == c.margin and sx.violation == c.violation and sx.cost == c.cost
+    assert sx.plan == c.plan  # every figure of the plan, bit for bit (NaN only when none)
 
 
 def _psv_imports(path: Path) -> set[str]:

@@ -141,8 +141,9 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
     outcome = label_state(settings, s1, backend)
     row = _base_row(item, outcome.status)
     row["label"] = outcome.label
+    record = outcome.record()
     for name, _ in OUTCOME_FIELDS:
-        value = getattr(outcome, name)
+        value = record[name]
         row[name] = None if isinstance(value, float) and np.isnan(value) else value
     if outcome.solution is not None:
         channels = planned_channels(build_model(), outcome.solution)

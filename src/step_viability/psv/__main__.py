@@ -22,10 +22,6 @@ import numpy as np
 from step_viability.config import load_stage_params
 from step_viability.dataset.grid import STATE_COLUMNS
 
-OUTCOME_KEYS = ("status", "reason", "margin", "d_cp_S2", "d_cp_S3", "violation",
-                "constraint_violation", "resimulation_error", "cost", "T1", "T2",
-                "solver_status", "iterations", "attempts", "certificate_attempt", "wall_time_s")
-
 
 def _state(text: str) -> float:
     value = float(text)
@@ -50,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     outcome = label_state(settings, np.array(args.state))
     record = {"S1": dict(zip(STATE_COLUMNS, args.state, strict=True)),
               "backend": resolve_backend(), "label": outcome.label,
-              **{key: getattr(outcome, key) for key in OUTCOME_KEYS}}
+              **outcome.record()}
     record = {key: None if isinstance(value, float) and math.isnan(value) else value
               for key, value in record.items()}
     if args.json:

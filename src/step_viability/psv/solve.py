@@ -36,7 +36,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -82,25 +83,20 @@ class PlanCheck:
                                              + settings.violation_tolerance)
 
 
+NO_PLAN = PlanCheck(*(float("nan"),) * len(fields(PlanCheck)))
+
+
 @dataclass(frozen=True)
 class PSVOutcome:
     """Everything recorded for one condition, whatever the result.
 
-    For a stable outcome the figures are those of the certificate and ``certificate_attempt``
-    is the 1-based attempt that found it; otherwise they are those of the best converged
-    attempt (fewest slack, then smallest margin), or NaN when none converged."""
+    ``plan`` holds the figures of the certificate for a stable outcome (``certificate_attempt``
+    is the 1-based attempt that found it), otherwise those of the best converged attempt
+    (``_rank``), or ``NO_PLAN`` (NaN) when none converged."""
 
     status: str
     reason: str
-    margin: float
-    d_cp_S2: float
-    d_cp_S3: float
-    violation: float
-    constraint_violation: float
-    resimulation_error: float
-    cost: float
-    T1: float
-    T2: float
+    plan: PlanCheck
     solver_status: str
     iterations: int
     attempts: int
@@ -112,6 +108,14 @@ class PSVOutcome:
     def label(self) -> int | None:
         """1 = stable (positive class), 0 = unstable, None when failed."""
         return {"stable": 1, "unstable": 0}.get(self.status)
+
+    def record(self) -> dict[str, Any]:
+        """The outcome as one flat mapping (the plan's figures beside the search's), as the
+        label rows, the command line and the benchmarks store it."""
+        return {"status": self.status, "reason": self.reason, **asdict(self.plan),
+                "solver_status": self.solver_status, "iterations": self.iterations,
+                "attempts": self.attempts, "certificate_attempt": self.certificate_attempt,
+                "wall_time_s": self.wall_time_s}
 
 
 def _hermite_path(q_start: np.ndarray, v_start: np.ndarray, q_end: np.ndarray, v_end: np.ndarray,
@@ -251,8 +255,7 @@ def check_plan(problem: PSVProblem, s1: np.ndarray, w: np.ndarray,
                       resimulation_error=float("nan"), cost=cost, T1=float(sol["T1"][0]),
                       T2=float(sol["T2"][0]))
     if check.slack_free(settings) and check.margin < 0:
-        check = PlanCheck(**{**check.__dict__,
-                             "resimulation_error": resimulate_step(problem.model, sol)})
+        check = replace(check, resimulation_error=resimulate_step(problem.model, sol))
     return check
 
 
@@ -342,14 +345,11 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     if best is None:
         statuses = [a.solver_status for a in attempts]
         proven_infeasible = all(status == INFEASIBLE for status in statuses)
-        nan = float("nan")
         return PSVOutcome(
             status="unstable" if proven_infeasible else "failed",
             reason="every start proven infeasible" if proven_infeasible
             else "no start converged",
-            margin=nan, d_cp_S2=nan, d_cp_S3=nan, violation=nan, constraint_violation=nan,
-            resimulation_error=nan, cost=nan, T1=nan, T2=nan, solver_status=statuses[-1],
-            certificate_attempt=None, **common)
+            plan=NO_PLAN, solver_status=statuses[-1], certificate_attempt=None, **common)
     _, attempt, solved_on, number = best
     check = attempt.check
     mesh = "" if solved_on is problem else (
@@ -363,11 +363,7 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     else:
         status, reason = "unstable", "no certificate: best plan needs the fall slack" + mesh
     return PSVOutcome(
-        status=status, reason=reason, margin=check.margin, d_cp_S2=check.d_cp_S2,
-        d_cp_S3=check.d_cp_S3, violation=check.violation,
-        constraint_violation=check.constraint_violation,
-        resimulation_error=check.resimulation_error, cost=check.cost, T1=check.T1, T2=check.T2,
-        solver_status=attempt.solver_status,
+        status=status, reason=reason, plan=check, solver_status=attempt.solver_status,
         certificate_attempt=number if status == "stable" else None,
         solution=solved_on.unpack(attempt.w), **common)
 

@@ -70,6 +70,7 @@ class ReportInputs:
     dataset: dict[str, Mapping[str, Any] | None]  # conditions, labels, balance, solver_time
     champion: Mapping[str, Any] | None            # reports/serving/champion.json (register)
     audit: Mapping[str, Any] | None = None        # reports/benchmarks/label_audit.json
+    baseline: Mapping[str, Any] | None = None     # reports/baseline/ (an earlier run)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -99,7 +100,51 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
                  for name in DATASET_REPORTS},
         champion=read_optional_json(layout.champion_record),
         audit=read_optional_json(layout.label_audit),
+        baseline=_baseline(layout, names),
     )
+
+
+def _baseline(layout: Layout, names: Sequence[str]) -> dict[str, Any] | None:
+    """The snapshot of ``layout.baseline_dir``, or None when there is none."""
+    about = read_optional_json(layout.baseline_dir / "about.json")
+    if about is None:
+        return None
+    return {"about": about,
+            "labels": read_optional_json(layout.baseline_dir / "labels.json"),
+            "findings": read_optional_json(layout.baseline_dir / "findings.json"),
+            "metrics": {name: read_optional_json(layout.baseline_dir / "metrics" / f"{name}.json")
+                        for name in names}}
+
+
+def changes_section(inputs: ReportInputs, dominant: Mapping[str, Any]) -> str:
+    """This run beside the committed earlier run of ``reports/baseline/``: the labelled
+    stable fraction, the ROC AUC of every family and of the baseline, the dominant series."""
+    baseline = inputs.baseline
+    if baseline is None:
+        return ""
+    about, labels = baseline["about"], inputs.dataset["labels"]
+    rows = []
+    if labels and baseline["labels"]:
+        rows.append(["stable fraction of the labelled", _percent(baseline["labels"]
+                                                                 ["stable_fraction"]),
+                     _percent(labels["stable_fraction"]), ""])
+    for name in inputs.names:
+        before = baseline["metrics"].get(name)
+        if before is None:
+            continue
+        old, new = before["metrics"]["roc_auc"], inputs.metrics(name)["roc_auc"]
+        rows.append([f"ROC AUC, {name}", _num(old), _num(new), _signed(new - old)])
+    old_series = [s["series"] for s in (baseline["findings"] or {}).get(
+        "dominant_series", {}).get("overall", [])[:2]]
+    new_series = [s["series"] for s in dominant["overall"][:2]]
+    rows.append(["most informative series (mean over families and methods)",
+                 ", then ".join(old_series), ", then ".join(new_series), ""])
+    return "\n".join([
+        "## What changed since the earlier labels", "",
+        f"The earlier run (commit `{about['commit']}`): labels from {about['labels']}; "
+        f"sampling: {about['sampling']}. This run: certificate labels (docs/psv.md) on the "
+        "calibrated pool (docs/calibration.md), sampled as `params.yaml` says.", "",
+        _table(["quantity", "earlier", "this run", "change"], rows), ""])
 
 
 # --- formatting ----------------------------------------------------------------------------
@@ -511,7 +556,8 @@ def write_report(layout: Layout, families: Sequence[str], profile: str,
         "result files under `reports/`; paper: Igual et al., *Time Series Classification "
         "for Predicting Biped Robot Step Viability*, Sensors 2024, 24(22), 7107. MLflow run "
         "ids of every stage: `reports/runs/*.json`.", "",
-        dataset_section(inputs), table2_section(inputs, result["families_vs_baseline"]),
+        dataset_section(inputs), changes_section(inputs, dominant),
+        table2_section(inputs, result["families_vs_baseline"]),
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
         tuning_section(inputs), champion_section(inputs.champion), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),

@@ -140,6 +140,12 @@ class Layout:
         return self.root / "reports" / "dataset"
 
     @property
+    def baseline_dir(self) -> Path:
+        """A committed snapshot of an earlier run's results (labels.json, findings.json,
+        metrics/<name>.json, about.json) that the report compares this run with."""
+        return self.root / "reports" / "baseline"
+
+    @property
     def label_audit(self) -> Path:
         """The label audit (``benchmarks/label_audit.py --json``), committed with the labels."""
         return self.root / "reports" / "benchmarks" / "label_audit.json"
