@@ -107,7 +107,7 @@ profiles:
     n_label: 60
     n_per_class: 10
   quick:                          # the default: the whole dvc repro in minutes on 2 cores
-    n_label: 1300                 # uniform: about 23% unstable (docs/calibration.md)
+    n_label: 1600                 # uniform: about 17-23% unstable (docs/calibration.md)
     n_per_class: 250
   paper:                          # section 2.3: the whole pool, 4000 + 4000
     n_label: null

@@ -15,7 +15,8 @@ Two sweeps (docs/calibration.md):
   and mean solve time and the mean IPOPT iterations.
 
 Per-condition rows are appended to ``<records>/<candidate>.jsonl`` as they finish, so an
-interrupted sweep resumes where it stopped.
+interrupted sweep resumes where it stopped (delete a candidate's file when its definition or
+the search changes: the rows are keyed by condition id only).
 """
 
 from __future__ import annotations
@@ -45,6 +46,10 @@ from step_viability.stats import clopper_pearson  # noqa: E402
 POOL_STEP_TIMES = (0.15, 0.175, 0.2, 0.225, 0.25)
 POOL_MAX_SPEEDS = (12.0, 15.0, 18.0, 21.0)
 TRUNK_45 = (-0.7853982, 0.7853982)
+# what every candidate shares unless it says otherwise: the issue's trunk range and the four
+# starts the sweep ran with (the other psv settings are params.yaml's)
+SWEEP_BASE: dict[str, Any] = {"trunk_range": (-1.5707963, 0.7853982),
+                              "initial_guess_fractions": (0.5, 0.0, 1.0, 0.25)}
 CANDIDATES: dict[str, dict[str, Any]] = {
     "issue-0.15s-15rad": {"psv": {"step_duration": (0.15, 0.45)}, "max_speed": 15.0},
     "0.175s-18rad": {"psv": {"step_duration": (0.175, 0.45)}, "max_speed": 18.0},
@@ -92,7 +97,7 @@ def label_candidate(name: str, overrides: dict[str, Any], n: int, seed: int, wor
                     records: Path) -> dict[str, Any]:
     """The label sweep of one candidate (module docstring)."""
     params = load_params()
-    settings = params.psv.model_copy(update=overrides["psv"])
+    settings = params.psv.model_copy(update=SWEEP_BASE | overrides["psv"])
     grid = params.dataset.grid.model_copy(update={"max_speed": overrides["max_speed"]})
     pool, _ = build_pool(grid, params.dataset.filters, settings, build_model())
     rows = np.sort(np.random.default_rng(seed).choice(len(pool), size=n, replace=False))
@@ -116,7 +121,7 @@ def label_candidate(name: str, overrides: dict[str, Any], n: int, seed: int, wor
     times = np.array([r["wall_time_s"] for r in results])
     return {
         "name": name,
-        "psv_overrides": overrides["psv"],
+        "psv_overrides": SWEEP_BASE | overrides["psv"],
         "max_speed": overrides["max_speed"],
         "pool_size": int(len(pool)),
         "pool_over_paper": len(pool) / PAPER_POOL_SIZE,

@@ -71,8 +71,9 @@ def held_out_table(n: int, params_path: Path, seed: int) -> pd.DataFrame:
     pool = pq.read_table(ROOT / "data" / "conditions.parquet")
     sampling = params.dataset.label_sampling
     coverage = CoverageGrid.of_pool(pool, params.dataset.coverage_bins)
-    candidates = label_subset(pool, len(labels) + 2 * needed, sampling.variable,
-                              sampling.value_range, sampling.bins, coverage, seed)
+    candidates = label_subset(pool, len(labels) + 2 * needed, sampling.method,
+                              sampling.variable, sampling.value_range, sampling.bins, coverage,
+                              seed)
     fresh = np.setdiff1d(candidates, labels["condition_id"].to_numpy())
     # 15% spare for the conditions the solver fails on
     ids = np.sort(np.random.default_rng(seed).choice(

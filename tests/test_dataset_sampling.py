@@ -98,6 +98,8 @@ def test_label_subset_stays_in_the_band_and_is_seeded(small_pool: tuple[pa.Table
                                                 2, coverage, seed=0))
     assert not np.array_equal(uniform, label_subset(table, 30, "uniform", "S1_dCoM_y",
                                                     (-0.6, -0.2), 2, coverage, seed=1))
+    more = label_subset(table, 45, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
+    assert len(more) == 45 and np.isin(uniform, more).all()  # nested: shards are reused
     everything = label_subset(table, None, "border", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
     assert np.array_equal(everything, table["condition_id"].to_numpy())
 

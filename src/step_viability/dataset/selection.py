@@ -68,7 +68,8 @@ def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str
                  value_range: tuple[float, float], bins: int, coverage: CoverageGrid,
                  seed: int) -> np.ndarray:
     """The sorted condition ids to label: the whole pool when ``n_label`` is None; else, with
-    ``method`` ``"uniform"``, ``n_label`` rows drawn uniformly without replacement (seeded);
+    ``method`` ``"uniform"``, the first ``n_label`` rows of a seeded permutation (a uniform
+    draw without replacement, nested: a larger ``n_label`` contains a smaller one's);
     with ``"border"``, ``n_label`` (at most the rows with ``variable`` inside
     ``value_range``) spread equally over ``bins`` bins of ``variable`` and, inside each,
     over coverage cells."""
@@ -76,8 +77,9 @@ def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str
     if n_label is None:
         return np.sort(ids)
     if method == "uniform":
-        rows = np.random.default_rng(seed).choice(len(ids), size=min(n_label, len(ids)),
-                                                  replace=False)
+        # the first n_label of one seeded permutation: a larger n_label keeps every
+        # condition of a smaller one (and its labelled shards)
+        rows = np.random.default_rng(seed).permutation(len(ids))[:n_label]
         return np.sort(ids[rows])
     if method != "border":
         raise ValueError(f"unknown label sampling method {method!r}: use uniform or border")
