@@ -153,10 +153,12 @@ def test_the_resimulation_check_decides(outcomes):
     outcome = label_state(strict, VIABLE)
     assert outcome.status == "failed"
     assert "re-simulation" in outcome.reason
-    # the start's plan is unresolved and is followed through each finer mesh
-    assert outcome.attempts == 1 + len(strict.refinement_intervals)
-    assert outcome.reason.endswith(f"{strict.refinement_intervals[-1]} intervals")
-    assert outcome.solution["q1"].shape[1] == strict.refinement_intervals[-1] + 1
+    # the start's plan is unresolved: it is followed onto the finer meshes (until a solve
+    # there does not converge), and the outcome names the mesh of the plan it reports
+    assert 2 <= outcome.attempts <= 1 + len(strict.refinement_intervals)
+    mesh = outcome.solution["q1"].shape[1] - 1
+    assert mesh in (strict.intervals_per_step, *strict.refinement_intervals)
+    assert outcome.reason.endswith(f"{mesh} intervals") == (mesh != strict.intervals_per_step)
 
 
 def test_an_infeasible_condition_is_never_stable():

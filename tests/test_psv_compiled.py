@@ -5,6 +5,7 @@ other without a cycle."""
 from __future__ import annotations
 
 import ast
+import dataclasses
 import subprocess
 import sys
 from graphlib import TopologicalSorter
@@ -148,7 +149,8 @@ def test_both_backends_give_the_same_label(small_problems, state):
     assert (sx.status, sx.reason, sx.solver_status) == (c.status, c.reason, c.solver_status)
     assert (sx.iterations, sx.attempts, sx.certificate_attempt) == (
         c.iterations, c.attempts, c.certificate_attempt)
-    assert sx.plan == c.plan  # every figure of the plan, bit for bit (NaN only when none)
+    # every figure of the plan bit for bit (NaN equal to NaN: a plan that was not re-simulated)
+    np.testing.assert_equal(dataclasses.astuple(sx.plan), dataclasses.astuple(c.plan))
 
 
 def _psv_imports(path: Path) -> set[str]:
