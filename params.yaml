@@ -106,7 +106,7 @@ profiles:
   tiny:                           # a smoke run of the whole pipeline (5-fold CV needs >= 5 per class)
     n_label: 60
     n_per_class: 10
-  quick:                          # the default: the whole dvc repro in minutes on 2 cores
+  quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # uniform: about 17-23% unstable (docs/calibration.md)
     n_per_class: 250
   paper:                          # section 2.3: the whole pool, 4000 + 4000
