@@ -17,7 +17,8 @@ psv:
   margin_penalty: 100.0         # weight of the elastic slack on the margin constraint
   violation_penalty: 1000.0     # weight of the fall slack that relaxes posture and contact limits
   violation_tolerance: 1.0e-4   # a certificate meets every row with the slacks at zero within constraint_tolerance + this (slack units)
-  initial_guess_fractions: [0.5, 0.0]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
+  initial_guess_fractions: [0.5, 0.0, 0.3]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
+  elastic_restart: true         # when no start converged: the first start again, slacks raised to make it elastic-feasible
   max_resimulation_error: 0.05  # a certificate's plan re-simulates open loop within this [rad]
   refinement_intervals: [24, 36]  # finer meshes for plans the coarse mesh does not resolve (see docs/psv.md)
   max_iter: 400

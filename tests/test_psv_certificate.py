@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from step_viability.config import load_params
 from step_viability.dataset.filters import FilterSpec, capture_ratio
 from step_viability.dataset.grid import closure_q5
 from step_viability.psv.backend import cached_problem
@@ -17,6 +18,7 @@ from step_viability.psv.settings import PSVSettings
 from step_viability.psv.solve import (
     check_plan,
     constraint_violation,
+    elastic_guess,
     initial_guesses,
     label_state,
     resampled_guess,
@@ -49,6 +51,9 @@ def _state(q1: float, q2: float, q3: float, q4: float, speeds: list[float]) -> n
 VIABLE = _state(0.0, 0.314, 0.0, 0.0, [-1.0] * 5)
 # falling forward fast: stance tibia pitched 54° forward, trunk 36°, CoM low and ahead
 UNVIABLE = _state(-0.942, 0.314, -0.628, 0.0, [-6.0] * 5)
+# leaning 72° forward and still pitching forward, 0.47 rad outside trunk_range: condition
+# 4222106 of the calibrated pool, on which no start of params.yaml's search converges
+UNVIABLE_TRUNK = _state(0.0, 0.942, -1.256, 0.314, [-3.0, -6.0, -9.0, -6.0, -6.0])
 GRID_STATES = [np.array(s, dtype=float) for s, _ in REGRESSION.values()] + [
     VIABLE, _state(-0.314, 0.628, -0.314, -0.314, [-3.0, -6.0, -3.0, -6.0, -3.0]),
     _state(-0.628, 0.0, -0.942, -0.314, [-6.0, -9.0, -6.0, -12.0, -9.0])]
@@ -167,7 +172,9 @@ def test_an_infeasible_condition_is_never_stable():
     settings = PSVSettings()
     outcome = solve_psv(cached_problem(settings), state)
     assert outcome.label != 1
-    assert outcome.attempts == len(settings.initial_guess_fractions)
+    # every start, then the elastic restart unless every start proved infeasibility
+    starts = len(settings.initial_guess_fractions)
+    assert outcome.attempts == starts + (outcome.reason != "every start proven infeasible")
     assert (outcome.status, outcome.reason) in {
         ("unstable", "every start proven infeasible"), ("failed", "no start converged"),
         ("unstable", "no certificate: best plan needs the fall slack")}
@@ -343,6 +350,72 @@ def test_a_refinement_that_does_not_converge_keeps_the_coarse_plan(monkeypatch):
     outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)], [FINE])
     assert outcome.status == "failed" and outcome.attempts == 2 and outcome.iterations == 110
     assert outcome.reason == "slack-free plan fails the re-simulation check"
+
+
+def test_the_elastic_restart_concludes_where_no_start_converges():
+    """The deep-lean state ends every default start at the iteration limit (it used to be
+    'failed'); restarted inside the elastic inequalities, IPOPT converges to a plan that
+    needs the fall slack: unstable, a conclusion."""
+    settings = load_params("params.yaml").psv
+    outcome = label_state(settings, UNVIABLE_TRUNK)
+    starts = len(settings.initial_guess_fractions)
+    assert outcome.attempts == starts + 1
+    assert outcome.iterations >= starts * settings.max_iter  # every start hit the limit
+    assert outcome.status == "unstable"
+    assert outcome.reason == "no certificate: best plan needs the fall slack"
+    assert outcome.plan.violation > 0.1
+    off = label_state(settings.model_copy(update={"elastic_restart": False}), UNVIABLE_TRUNK)
+    assert (off.status, off.reason, off.attempts) == ("failed", "no start converged", starts)
+
+
+def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):
+    from step_viability.psv import solve
+
+    restarted = []
+    monkeypatch.setattr(solve, "elastic_guess",
+                        lambda problem, s1, w: restarted.append(w) or np.ones(3))
+    # no start converged: the restart from the first start is tried and decides
+    calls = _scripted(monkeypatch, [("coarse", None), ("coarse", None), ("coarse", FALLS)])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3), np.full(3, 2.0)], [FINE])
+    assert calls == ["coarse"] * 3 and len(restarted) == 1
+    np.testing.assert_array_equal(restarted[0], np.zeros(3))
+    assert outcome.status == "unstable" and outcome.attempts == 3
+    # one start converged (to a fall): no restart, the fall decides
+    restarted.clear()
+    _scripted(monkeypatch, [("coarse", None), ("coarse", FALLS)])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)] * 2, [FINE])
+    assert not restarted and outcome.status == "unstable" and outcome.attempts == 2
+    # switched off: no conclusion
+    _scripted(monkeypatch, [("coarse", None)])
+    off = _Problem("coarse", 12)
+    off.settings = off.settings.model_copy(update={"elastic_restart": False})
+    outcome = solve_psv(off, S1_ANY, [np.zeros(3)], [FINE])
+    assert not restarted and outcome.status == "failed" and outcome.attempts == 1
+
+
+def test_the_elastic_guess_is_the_least_slack_that_satisfies_the_relaxed_rows(problem):
+    """σ and s_m of :func:`elastic_guess` make every row they relax hold, and no smaller
+    σ does: the start lies on the boundary of the elastic problem's inequalities."""
+    from step_viability.psv import solve
+
+    s1 = UNVIABLE_TRUNK
+    w0 = initial_guesses(problem, s1)[0]
+    w = elastic_guess(problem, s1, w0)
+    sigma = float(problem.unpack(w)["violation"][0])
+    assert sigma > 0.1  # the trunk starts 0.47 rad outside trunk_range
+    g_of = problem.solver.get_function("nlp_g")
+    plain = np.asarray(g_of(solve._without_slacks(problem, w), s1)).ravel()
+    with_slack = np.asarray(g_of(w, s1)).ravel()
+    relaxed = np.abs(with_slack - plain) > 1e-12
+    assert relaxed.sum() > 100
+    excess = np.maximum(problem.lbg - with_slack, with_slack - problem.ubg)
+    assert excess[relaxed].max() <= 1e-9
+    # other fields are the start's
+    np.testing.assert_array_equal(solve._without_slacks(problem, w),
+                                  solve._without_slacks(problem, w0))
+    less = problem.pack(problem.unpack(w) | {"violation": np.array([0.99 * sigma])})
+    less_rows = np.asarray(g_of(less, s1)).ravel()
+    assert np.maximum(problem.lbg - less_rows, less_rows - problem.ubg)[relaxed].max() > 1e-6
 
 
 def test_no_start_is_an_error():

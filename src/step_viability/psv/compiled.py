@@ -58,6 +58,7 @@ def _source_hash(settings: PSVSettings, flags: list[str]) -> str:
         "constraint_tolerance",
         "mu_strategy",
         "initial_guess_fractions",
+        "elastic_restart",
         "max_resimulation_error",
         "violation_tolerance",
         "refinement_intervals",

@@ -34,7 +34,8 @@ class PSVSettings(BaseModel):
     margin_penalty: float = Field(100.0, gt=0.0)
     violation_penalty: float = Field(1000.0, gt=0.0)
     violation_tolerance: float = Field(1e-4, ge=0.0)
-    initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0), min_length=1)
+    initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0, 0.3), min_length=1)
+    elastic_restart: bool = True
     max_resimulation_error: float = Field(0.05, gt=0.0)
     refinement_intervals: tuple[int, ...] = (24, 36)
     max_iter: int = Field(400, ge=10)

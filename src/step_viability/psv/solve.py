@@ -22,11 +22,15 @@ Labelling rule (also in ``docs/psv.md``):
   ``Infeasible_Problem_Detected``. "Unstable" is only as good as this search:
   ``benchmarks/label_audit.py`` measures how often a much stronger one finds a certificate
   anyway.
-* **failed** — no conclusion: no start converged and infeasibility was not proven for all
-  of them, or the best plan is slack-free with a negative margin but fails the
-  re-simulation check on every mesh it was solved on. A failure is an outcome, not a label.
+* **failed** — no conclusion: no start converged (the elastic restart included, see
+  below) and infeasibility was not proven for all of them, or the best plan is slack-free
+  with a negative margin but fails the re-simulation check on every mesh it was solved on. A
+  failure is an outcome, not a label.
 
-The search stops at the first certificate. Starts are deterministic, so the same state gives
+When no start converged and not all of them proved infeasibility, the search tries one more
+start if ``elastic_restart``: the first start with its slacks raised to the least values that
+satisfy every row they relax (:func:`elastic_guess`), so IPOPT starts inside the elastic
+problem's inequalities. The search stops at the first certificate. Starts are deterministic, so the same state gives
 the same outcome in any process and with either backend (the same NLP functions, compiled to
 C or not, computing the same floating-point operations with the default C flags: see
 ``backend.py``).
@@ -215,23 +219,54 @@ def _without_slacks(problem: PSVProblem, w: np.ndarray, **slacks: float) -> np.n
     return problem.pack(values)
 
 
-def constraint_violation(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> float:
-    """Largest violation of a constraint row or variable bound of the plan ``w`` with both
-    slacks at zero (see :class:`PlanCheck`), the margin row excluded."""
+@dataclass(frozen=True)
+class _SlackRows:
+    """The constraint rows g of a plan with both slacks at zero (``plain``), how much each
+    row moves per unit of fall slack (``per_fall``), and which row is the margin row."""
+
+    plain: np.ndarray
+    per_fall: np.ndarray
+    margin_row: np.ndarray
+
+
+def _slack_rows(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> _SlackRows:
     g_of = problem.solver.get_function("nlp_g")
 
     def rows(w_: np.ndarray) -> np.ndarray:
         return np.asarray(g_of(w_, s1)).ravel()
 
-    free = _without_slacks(problem, w)
-    plain = rows(free)
+    plain = rows(_without_slacks(problem, w))
     per_fall = rows(_without_slacks(problem, w, violation=1.0)) - plain
     # the margin row is g = m + tol − s_m: the only row that moves by −1 with s_m
     margin_row = np.abs(rows(_without_slacks(problem, w, margin_slack=1.0)) - plain + 1) < 1e-9
-    excess = np.maximum(problem.lbg - plain, plain - problem.ubg) / np.maximum(per_fall, 1.0)
+    return _SlackRows(plain, per_fall, margin_row)
+
+
+def constraint_violation(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> float:
+    """Largest violation of a constraint row or variable bound of the plan ``w`` with both
+    slacks at zero (see :class:`PlanCheck`), the margin row excluded."""
+    r = _slack_rows(problem, s1, w)
+    excess = np.maximum(problem.lbg - r.plain, r.plain - problem.ubg) / np.maximum(r.per_fall, 1.0)
+    free = _without_slacks(problem, w)
     bounds = np.maximum(problem.lbw - free, free - problem.ubw)
-    everything = np.concatenate([np.where(margin_row, 0.0, excess), bounds, [0.0]])
+    everything = np.concatenate([np.where(r.margin_row, 0.0, excess), bounds, [0.0]])
     return float(np.max(np.nan_to_num(everything, nan=np.inf)))  # a NaN row is violated
+
+
+def elastic_guess(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The start ``w`` with its slacks raised to the smallest values that satisfy every row
+    they relax: σ = max over the relaxed rows of (excess / slack coefficient), s_m = the
+    margin row's excess (both ≥ 0). IPOPT then starts inside the elastic problem's
+    inequalities instead of far outside them (the restart of a search in which no start
+    converged, e.g. a state whose trunk is far outside ``trunk_range``)."""
+    r = _slack_rows(problem, s1, w)
+    excess = np.maximum(problem.lbg - r.plain, r.plain - problem.ubg)
+    relaxed = (r.per_fall > 0) & ~r.margin_row
+    sigma = np.max(excess[relaxed] / r.per_fall[relaxed], initial=0.0)
+    margin_slack = np.max(excess[r.margin_row], initial=0.0)
+    values = problem.unpack(w) | {"violation": np.array([sigma]),
+                                  "margin_slack": np.array([margin_slack])}
+    return problem.pack(values)
 
 
 def check_plan(problem: PSVProblem, s1: np.ndarray, w: np.ndarray,
@@ -316,7 +351,8 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     """Label the post-impact state S1 = (q1..q5, q̇1..q̇5) with the PSV criterion.
 
     The starts ``guesses`` (default :func:`initial_guesses`) are tried in order until one
-    gives a certificate. A start whose plan is slack-free with a negative margin but fails
+    gives a certificate; if none converged (and not all proved infeasibility), the elastic
+    restart from the first start follows (``elastic_restart``). A start whose plan is slack-free with a negative margin but fails
     the re-simulation (a plan the mesh does not resolve) is followed through the finer
     meshes of ``refined`` (:func:`_refine`) before the next start; the refined plan then
     stands for it. The outcome is that of the best plan of all attempts (``_rank``)."""
@@ -328,17 +364,23 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     start = time.perf_counter()
     attempts: list[_Attempt] = []
     best: tuple | None = None
-    for w0 in starts:
+
+    def run(w0: np.ndarray) -> bool:
+        """One start (and its refinement); True when it gave a certificate."""
+        nonlocal best
         attempt = _attempt(problem, s1, w0)
         attempts.append(attempt)
         if attempt.check is None:
-            continue
+            return False
         attempt, solved_on = _refine(attempt, problem, s1, refined, attempts)
         rank = _rank(attempt.check, solved_on.settings)
         if best is None or rank < best[0]:
             best = (rank, attempt, solved_on, len(attempts))
-        if attempt.check.is_certificate(solved_on.settings):
-            break
+        return attempt.check.is_certificate(solved_on.settings)
+
+    if not any(run(w0) for w0 in starts) and settings.elastic_restart and best is None \
+            and not all(a.solver_status == INFEASIBLE for a in attempts):
+        run(elastic_guess(problem, s1, starts[0]))
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
               "wall_time_s": elapsed}
