@@ -144,7 +144,8 @@ def test_failed_solve_is_an_outcome_not_a_label():
     outcome = solve_psv(cached_problem(settings), UNVIABLE)
     assert outcome.status == "failed"
     assert outcome.label is None
-    assert outcome.attempts == len(settings.initial_guess_fractions)
+    # every start, then the elastic restart (no start converged): none within 10 iterations
+    assert outcome.attempts == len(settings.initial_guess_fractions) + 1
     assert np.isnan(outcome.plan.margin)
     assert outcome.iterations >= 10
 

@@ -16,6 +16,7 @@ from step_viability.dataset.grid import closure_q5
 from step_viability.psv.backend import cached_problem
 from step_viability.psv.settings import PSVSettings
 from step_viability.psv.solve import (
+    bound_violated_by_s1,
     check_plan,
     constraint_violation,
     elastic_guess,
@@ -166,18 +167,18 @@ def test_the_resimulation_check_decides(outcomes):
     assert outcome.reason.endswith(f"{mesh} intervals") == (mesh != strict.intervals_per_step)
 
 
-def test_an_infeasible_condition_is_never_stable():
-    # joint speeds of 25 rad/s, above the 20 rad/s bound of every node including the first
+def test_a_state_outside_the_variable_bounds_is_unstable_without_a_search():
+    # joint speeds of 25 rad/s, above the 20 rad/s bound of every node including the first,
+    # which is S1: no plan exists with any slack (the slacks relax no variable bound)
     state = _state(-0.314, 0.314, 0.0, 0.0, [-25.0] * 5)
     settings = PSVSettings()
     outcome = solve_psv(cached_problem(settings), state)
-    assert outcome.label != 1
-    # every start, then the elastic restart unless every start proved infeasibility
-    starts = len(settings.initial_guess_fractions)
-    assert outcome.attempts == starts + (outcome.reason != "every start proven infeasible")
-    assert (outcome.status, outcome.reason) in {
-        ("unstable", "every start proven infeasible"), ("failed", "no start converged"),
-        ("unstable", "no certificate: best plan needs the fall slack")}
+    assert outcome.label == 0
+    assert outcome.reason == "S1 violates the joint speed bound of 20 rad/s"
+    assert outcome.attempts == 0 and outcome.iterations == 0
+    assert bound_violated_by_s1(settings, _state(0.0, 0.314, 0.0, 0.0, [-20.0] * 5)) is None
+    assert "speed" in bound_violated_by_s1(settings, _state(0.0, 0.314, 0, 0, [0, 0, 20.01, 0, 0]))
+    assert "angle" in bound_violated_by_s1(settings, np.r_[0.0, 3.2, 0, 0, 0, [0.0] * 5])
 
 
 def test_starts_span_the_duration_bounds():
@@ -290,6 +291,8 @@ def _scripted(monkeypatch, script: list[tuple[str, dict | None]]):
         _, figures = next(iterator)
         if figures is None:
             return solve._Attempt("Maximum_Iterations_Exceeded", 100)
+        if figures == "infeasible":
+            return solve._Attempt(solve.INFEASIBLE, 50)
         check = solve.PlanCheck(**({"margin": -0.01, "d_cp_S2": 0.1, "d_cp_S3": 0.09,
                                     "violation": 0.0, "constraint_violation": 0.0,
                                     "resimulation_error": 0.01, "cost": 1.0, "T1": 0.3,
@@ -380,6 +383,23 @@ def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):
     assert calls == ["coarse"] * 3 and len(restarted) == 1
     np.testing.assert_array_equal(restarted[0], np.zeros(3))
     assert outcome.status == "unstable" and outcome.attempts == 3
+    assert outcome.iterations == 210
+    # a restart that certifies: stable, found by the restart
+    restarted.clear()
+    _scripted(monkeypatch, [("coarse", None), ("coarse", {})])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)], [FINE])
+    assert outcome.status == "stable" and outcome.certificate_attempt == 2
+    # every start proved infeasibility: a conclusion, no restart; one did not: restart
+    restarted.clear()
+    _scripted(monkeypatch, [("coarse", "infeasible"), ("coarse", "infeasible")])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)] * 2, [FINE])
+    assert not restarted
+    assert (outcome.status, outcome.reason) == ("unstable", "every start proven infeasible")
+    _scripted(monkeypatch, [("coarse", "infeasible"), ("coarse", None), ("coarse", "infeasible")])
+    outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)] * 2, [FINE])
+    assert len(restarted) == 1 and outcome.attempts == 3
+    assert (outcome.status, outcome.reason) == ("failed", "no start converged")
+    restarted.clear()
     # one start converged (to a fall): no restart, the fall decides
     restarted.clear()
     _scripted(monkeypatch, [("coarse", None), ("coarse", FALLS)])
@@ -393,29 +413,46 @@ def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):
     assert not restarted and outcome.status == "failed" and outcome.attempts == 1
 
 
-def test_the_elastic_guess_is_the_least_slack_that_satisfies_the_relaxed_rows(problem):
-    """σ and s_m of :func:`elastic_guess` make every row they relax hold, and no smaller
-    σ does: the start lies on the boundary of the elastic problem's inequalities."""
+# leaning 57° back: the trunk row that the fall slack relaxes as q3 − σ ≤ 45° is violated
+LEANING_BACK = _state(-0.314, 0.314, 1.0, 0.0, [-1.0] * 5)
+
+
+@pytest.mark.parametrize("s1", [UNVIABLE_TRUNK, LEANING_BACK], ids=["forward", "back"])
+def test_the_elastic_guess_is_the_least_slack_that_satisfies_the_relaxed_rows(problem, s1):
+    """σ and s_m of :func:`elastic_guess` make every row they relax hold (rows relaxed as
+    + σ and as − σ), and no smaller σ does: the start lies on the boundary of the elastic
+    problem's inequalities."""
     from step_viability.psv import solve
 
-    s1 = UNVIABLE_TRUNK
     w0 = initial_guesses(problem, s1)[0]
     w = elastic_guess(problem, s1, w0)
     sigma = float(problem.unpack(w)["violation"][0])
-    assert sigma > 0.1  # the trunk starts 0.47 rad outside trunk_range
+    assert sigma > 0.2  # the trunk starts 0.21 rad (back) or 0.47 rad (forward) outside
     g_of = problem.solver.get_function("nlp_g")
-    plain = np.asarray(g_of(solve._without_slacks(problem, w), s1)).ravel()
-    with_slack = np.asarray(g_of(w, s1)).ravel()
-    relaxed = np.abs(with_slack - plain) > 1e-12
-    assert relaxed.sum() > 100
-    excess = np.maximum(problem.lbg - with_slack, with_slack - problem.ubg)
-    assert excess[relaxed].max() <= 1e-9
+
+    def excess(w_):
+        rows = np.asarray(g_of(w_, s1)).ravel()
+        return rows, np.maximum(problem.lbg - rows, rows - problem.ubg)
+
+    values = problem.unpack(w)
+    sigma_moves = excess(problem.pack(values | {"violation": np.array([sigma + 1.0])}))[0] \
+        - excess(w)[0]
+    fall_rows = np.abs(sigma_moves) > 1e-12  # relaxed by + σ or by − σ
+    assert fall_rows.sum() > 100 and sigma_moves.min() < 0 < sigma_moves.max()
+    over = excess(w)[1]
+    assert over[fall_rows].max() <= 1e-9
+    margin_slack = float(values["margin_slack"][0])
     # other fields are the start's
     np.testing.assert_array_equal(solve._without_slacks(problem, w),
                                   solve._without_slacks(problem, w0))
     less = problem.pack(problem.unpack(w) | {"violation": np.array([0.99 * sigma])})
-    less_rows = np.asarray(g_of(less, s1)).ravel()
-    assert np.maximum(problem.lbg - less_rows, less_rows - problem.ubg)[relaxed].max() > 1e-6
+    assert excess(less)[1][fall_rows].max() > 1e-6
+    # the margin row (g = m + tol − s_m) holds, tightly when s_m > 0
+    margin_row = np.abs(excess(problem.pack(values | {"margin_slack": np.array([
+        margin_slack + 1.0])}))[0] - excess(w)[0] + 1.0) < 1e-9
+    assert margin_row.sum() == 1 and over[margin_row].max() <= 1e-9
+    less = problem.pack(values | {"margin_slack": np.array([0.99 * margin_slack])})
+    assert (excess(less)[1][margin_row].max() > 0) == (margin_slack > 0)
 
 
 def test_no_start_is_an_error():

@@ -18,10 +18,10 @@ Labelling rule (also in ``docs/psv.md``):
   ``initial_guess_fractions`` was tried (an unresolved plan followed through the finer
   meshes of ``refinement_intervals`` first), no plan is unresolved, and at least one
   converged to a plan that needs the fall slack or has margin ≥ 0 (the robot falls, or
-  steps on without bringing the capture point closer), or all of them ended with IPOPT's
-  ``Infeasible_Problem_Detected``. "Unstable" is only as good as this search:
-  ``benchmarks/label_audit.py`` measures how often a much stronger one finds a certificate
-  anyway.
+  steps on without bringing the capture point closer; the plan may be the elastic
+  restart's), or all of them ended with IPOPT's ``Infeasible_Problem_Detected``.
+  "Unstable" is only as good as this search: ``benchmarks/label_audit.py`` measures how
+  often a much stronger one finds a certificate anyway.
 * **failed** — no conclusion: no start converged (the elastic restart included, see
   below) and infeasibility was not proven for all of them, or the best plan is slack-free
   with a negative margin but fails the re-simulation check on every mesh it was solved on. A
@@ -30,10 +30,13 @@ Labelling rule (also in ``docs/psv.md``):
 When no start converged and not all of them proved infeasibility, the search tries one more
 start if ``elastic_restart``: the first start with its slacks raised to the least values that
 satisfy every row they relax (:func:`elastic_guess`), so IPOPT starts inside the elastic
-problem's inequalities. The search stops at the first certificate. Starts are deterministic, so the same state gives
-the same outcome in any process and with either backend (the same NLP functions, compiled to
-C or not, computing the same floating-point operations with the default C flags: see
-``backend.py``).
+problem's inequalities. The search stops at the first certificate. A state S1 that itself
+violates a bound no slack relaxes (a joint speed above ``max_angular_velocity``) is unstable
+without a search: the NLP has no feasible point.
+
+Starts are deterministic, so the same state gives the same outcome in any process and with
+either backend (the same NLP functions, compiled to C or not, computing the same
+floating-point operations with the default C flags: see ``backend.py``).
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ import numpy as np
 from step_viability.psv.problem import PSVProblem
 from step_viability.psv.settings import PSVSettings
 from step_viability.psv.trajectory import interpolate_step, resimulate_step
-from step_viability.psv.transcription import cp_offset
+from step_viability.psv.transcription import ANGLE_BOUND, cp_offset
 from step_viability.robot.impact import relabel
 from step_viability.robot.model import N_Q, N_U
 
@@ -254,19 +257,36 @@ def constraint_violation(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> 
 
 
 def elastic_guess(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """The start ``w`` with its slacks raised to the smallest values that satisfy every row
-    they relax: σ = max over the relaxed rows of (excess / slack coefficient), s_m = the
-    margin row's excess (both ≥ 0). IPOPT then starts inside the elastic problem's
-    inequalities instead of far outside them (the restart of a search in which no start
-    converged, e.g. a state whose trunk is far outside ``trunk_range``)."""
+    """The start ``w`` with its slacks raised to the least values that satisfy every row they
+    relax. Each relaxed row is affine in the fall slack, g(σ) = g₀ + c·σ (c = ±1, m or m·g,
+    :class:`PlanCheck`), so row by row σ ≥ (lbg − g₀)/c for c > 0 and σ ≥ (ubg − g₀)/c for
+    c < 0; σ is the largest of these and 0, s_m the margin row's excess (g = m + tol − s_m ≤
+    0) and 0. IPOPT then starts inside the elastic problem's inequalities instead of far
+    outside them (the restart of a search in which no start converged, e.g. a state whose
+    trunk is far outside ``trunk_range``)."""
     r = _slack_rows(problem, s1, w)
-    excess = np.maximum(problem.lbg - r.plain, r.plain - problem.ubg)
-    relaxed = (r.per_fall > 0) & ~r.margin_row
-    sigma = np.max(excess[relaxed] / r.per_fall[relaxed], initial=0.0)
-    margin_slack = np.max(excess[r.margin_row], initial=0.0)
+    c = r.per_fall
+    relaxed = (c != 0) & ~r.margin_row & np.isfinite(r.plain)
+    bound = np.where(c > 0, problem.lbg, problem.ubg)
+    with np.errstate(invalid="ignore"):
+        needed = (bound - r.plain)[relaxed] / c[relaxed]
+    sigma = np.max(needed[np.isfinite(needed)], initial=0.0)
+    margin_excess = (r.plain - problem.ubg)[r.margin_row]
     values = problem.unpack(w) | {"violation": np.array([sigma]),
-                                  "margin_slack": np.array([margin_slack])}
+                                  "margin_slack": np.array([np.max(margin_excess, initial=0.0)])}
     return problem.pack(values)
+
+
+def bound_violated_by_s1(settings: PSVSettings, s1: np.ndarray) -> str | None:
+    """Which variable bound S1 itself violates, if any: the first node is S1, and no slack
+    relaxes the bounds |q| ≤ π, |q̇| ≤ ``max_angular_velocity``, so the NLP then has no
+    feasible point at all (a proof, not a search result)."""
+    q, dq = np.abs(s1[:N_Q]), np.abs(s1[N_Q:])
+    if not np.all(q <= ANGLE_BOUND):
+        return f"S1 violates the joint angle bound of {ANGLE_BOUND:.4g} rad"
+    if not np.all(dq <= settings.max_angular_velocity):
+        return f"S1 violates the joint speed bound of {settings.max_angular_velocity:g} rad/s"
+    return None
 
 
 def check_plan(problem: PSVProblem, s1: np.ndarray, w: np.ndarray,
@@ -352,16 +372,23 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
 
     The starts ``guesses`` (default :func:`initial_guesses`) are tried in order until one
     gives a certificate; if none converged (and not all proved infeasibility), the elastic
-    restart from the first start follows (``elastic_restart``). A start whose plan is slack-free with a negative margin but fails
-    the re-simulation (a plan the mesh does not resolve) is followed through the finer
-    meshes of ``refined`` (:func:`_refine`) before the next start; the refined plan then
-    stands for it. The outcome is that of the best plan of all attempts (``_rank``)."""
+    restart from the first start follows (``elastic_restart``). A start whose plan is
+    slack-free with a negative margin but fails the re-simulation (a plan the mesh does not
+    resolve) is followed through the finer meshes of ``refined`` (:func:`_refine`) before
+    the next start; the refined plan then stands for it. The outcome is that of the best
+    plan of all attempts (``_rank``); a state outside the variable bounds is unstable
+    without a search (:func:`bound_violated_by_s1`)."""
     s1 = np.asarray(s1, dtype=float)
     starts = list(guesses) if guesses is not None else initial_guesses(problem, s1)
     if not starts:
         raise ValueError("solve_psv needs at least one start")
     settings = problem.settings
     start = time.perf_counter()
+    outside = bound_violated_by_s1(settings, s1)
+    if outside is not None:
+        return PSVOutcome(status="unstable", reason=outside, plan=NO_PLAN, solver_status="",
+                          iterations=0, attempts=0, certificate_attempt=None,
+                          wall_time_s=time.perf_counter() - start)
     attempts: list[_Attempt] = []
     best: tuple | None = None
 
