@@ -179,8 +179,11 @@ def declared_outputs() -> dict[str, list[str]]:
 
 
 def test_dvc_yaml_trains_every_family_and_the_baseline() -> None:
-    assert set(yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["train"]["foreach"]) \
-        == set(NAMES)
+    """The train stages are params.yaml's feature families and the baseline, not a list of
+    their own: a family added to params.yaml without a train stage fails here."""
+    families = yaml.safe_load((REPO / "params.yaml").read_text())["features"]["families"]
+    trained = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["train"]["foreach"]
+    assert set(trained) == {*families, "initial"}
 
 
 def test_every_declared_output_exists(workspace: Layout) -> None:
