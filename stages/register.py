@@ -12,11 +12,15 @@ reports/serving/registry.json (name, version, alias, model URI) and
 reports/serving/champion.png. MLflow: run ``register`` with
 the operating point and latency as metrics, the pyfunc (models-from-code) logged when its
 artifact is new, registered as a version of ``champion.model_name`` with the alias
-``champion.alias``, the profile in the version's tags and description.
+``champion.alias``, the profile in the version's tags and description. In a DVC experiment
+(``DVC_EXP_NAME`` set) the alias does not move: a new artifact becomes a version tagged
+``dvc_exp_name`` and ``params_changed``, an existing version is left as it is
+(docs/serving.md; ``python -m step_viability.serving.promote`` promotes explicitly).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import mlflow
@@ -54,7 +58,12 @@ from step_viability.serving.registry import (
 )
 from step_viability.serving.selection import operating_point, select_champion
 from step_viability.tracking import log_metrics, stage_run
-from step_viability.tracking.runs import git_commit
+from step_viability.tracking.runs import (
+    DVC_EXP_NAME_ENV,
+    EXPERIMENT_NAME_TAG,
+    git_commit,
+    params_changed_since_commit,
+)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -96,6 +105,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         digest = artifact_digest(champion_dir)
         client = MlflowClient()
+        experiment = os.environ.get(DVC_EXP_NAME_ENV)
         version = existing = version_with_digest(client, settings.model_name, digest)
         if existing is None:
             info = log_served_model(champion_dir, spec.series, pd.DataFrame(example))
@@ -115,16 +125,24 @@ def main(argv: Sequence[str] | None = None) -> None:
                    "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes}
         tags = {**origin, "git_commit": git_commit(layout.root) or "unknown",
                 **latency_tags(profile), DIGEST_TAG: digest}
-        version = refresh_version(client, version, settings.alias, tags,
-                                  describe_version(spec.candidate, tags, point, profile))
+        if experiment is None:
+            version = refresh_version(client, version, settings.alias, tags,
+                                      describe_version(spec.candidate, tags, point, profile))
+        elif existing is None:  # an experiment's own version; the alias stays where it is
+            tags |= {EXPERIMENT_NAME_TAG: experiment,
+                     "params_changed": ",".join(params_changed_since_commit(layout.root))}
+            version = refresh_version(client, version, None, tags,
+                                      describe_version(spec.candidate, tags, point, profile))
         write_json(profile, serving_dir / "latency.json")
         save_png(champion_figure(roc_points(champion.oof["y_true"].to_numpy(),
                                             champion.oof["p_stable"].to_numpy()),
                                  point, times, pyfunc_times, champion.name),
                  serving_dir / "champion.png")
+        alias = settings.alias if experiment is None else None
         registry = {"name": version.name, "version": int(version.version),
-                    "alias": settings.alias, "new_version": existing is None,
-                    "model_uri": f"models:/{version.name}@{settings.alias}",
+                    "alias": alias, "new_version": existing is None,
+                    "model_uri": f"models:/{version.name}@{alias}" if alias
+                    else f"models:/{version.name}/{version.version}",
                     "source": version.source, "artifact_digest": digest}
         write_json(registry, serving_dir / "registry.json")
         mlflow.log_params({"candidate": champion.name, "artifact_digest": digest})

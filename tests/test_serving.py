@@ -432,6 +432,68 @@ def test_rerunning_register_does_not_add_a_version(workspace: Layout) -> None:
     assert registry["new_version"] is False and registry["version"] == 1
 
 
+def test_an_experiment_registers_a_version_but_leaves_the_alias(workspace: Layout) -> None:
+    """An experiment (``DVC_EXP_NAME`` set) with another forest size registers the new
+    artifact as a version tagged with the experiment, and ``@champion`` stays; only the
+    explicit promotion moves it. The committed params then restore the champion."""
+    from step_viability.serving import promote
+
+    client = MlflowClient()
+    champion = client.get_model_version_by_alias("step-viability", "champion")
+    champion_tags = dict(champion.tags)
+    params = workspace.root / "params.yaml"
+    committed = params.read_text()
+    artifact = workspace.root / "models" / "champion"
+    before = {p.name: p.read_bytes() for p in artifact.iterdir()}
+    trees = parse_params(yaml.safe_load(committed)).modeling.model.n_estimators
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(workspace.root)
+        patch.setenv("DVC_EXP_NAME", "bigger-forest")
+        write_params(workspace.root, merge(OVERRIDES, {"model": {"n_estimators": trees + 5}}))
+        try:
+            run_stages(workspace, {"register": [[]]})
+        finally:
+            params.write_text(committed)
+    new = max(client.search_model_versions("name = 'step-viability'"),
+              key=lambda v: int(v.version))
+    assert int(new.version) > int(champion.version)
+    assert new.tags["dvc_exp_name"] == "bigger-forest"
+    assert "model.n_estimators" in new.tags["params_changed"].split(",")
+    still = client.get_model_version_by_alias("step-viability", "champion")
+    assert still.version == champion.version and dict(still.tags) == champion_tags
+    registry = json.loads((workspace.serving_dir / "registry.json").read_text())
+    assert registry["alias"] is None
+    assert registry["model_uri"] == f"models:/step-viability/{new.version}"
+    # the explicit promotion moves the alias; a bad version is an error naming it
+    promote.main([str(new.version), "--params", str(params), "--root", str(workspace.root)])
+    assert client.get_model_version_by_alias("step-viability", "champion").version == new.version
+    with pytest.raises(SystemExit) as stopped:
+        promote.main(["999", "--params", str(params), "--root", str(workspace.root)])
+    assert stopped.value.code == 2
+    # the workspace pipeline on the committed params moves it back to its artifact
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(workspace.root)
+        run_stages(workspace, {"register": [[]]})
+    assert client.get_model_version_by_alias("step-viability", "champion").version \
+        == champion.version
+    assert {p.name: p.read_bytes() for p in artifact.iterdir()} == before
+
+
+def test_params_changed_since_commit_names_the_edited_keys(tmp_path: Path) -> None:
+    from step_viability.tracking.runs import params_changed_since_commit
+
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(tmp_path)]
+    (tmp_path / "params.yaml").write_text("model:\n  n_estimators: 10\n  max_depth: 4\n"
+                                          "cv: {n_splits: 5}\n")
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+    subprocess.run([*git, "add", "params.yaml"], check=True)
+    subprocess.run([*git, "commit", "-qm", "params"], check=True)
+    assert params_changed_since_commit(tmp_path) == []
+    (tmp_path / "params.yaml").write_text("model:\n  n_estimators: 12\n  max_depth: 4\n"
+                                          "cv: {n_splits: 5}\ntuning: {n_trials: 3}\n")
+    assert params_changed_since_commit(tmp_path) == ["model.n_estimators", "tuning.n_trials"]
+
+
 # --- HTTP ------------------------------------------------------------------------------------
 
 

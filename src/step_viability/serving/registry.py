@@ -5,7 +5,10 @@ A version is identified by ``artifact_digest`` (``serving.artifact.artifact_dige
 artifact files and the source the model carries): registering an artifact that already has
 a version moves the alias to it and rewrites its tags (the latency profile is measured
 again) and description instead of creating a new version, so rerunning the register stage
-on unchanged inputs adds no version. Model-version metrics are empty with a SQLite store,
+on unchanged inputs adds no version. A DVC experiment (``DVC_EXP_NAME`` set) registers a new
+artifact as a version tagged with the experiment and the params it changed, and neither
+moves the alias nor touches an existing version; ``python -m step_viability.serving.promote``
+moves the alias explicitly. Model-version metrics are empty with a SQLite store,
 so the latency profile lives in the version's tags (``latency.<key>``), its description and
 a JSON artifact of the run.
 """
@@ -91,13 +94,15 @@ def register_version(client: MlflowClient, model_uri: str, name: str,
     return mlflow.register_model(model_uri, name, tags=dict(tags))
 
 
-def refresh_version(client: MlflowClient, version: ModelVersion, alias: str,
+def refresh_version(client: MlflowClient, version: ModelVersion, alias: str | None,
                     tags: Mapping[str, str], description: str) -> ModelVersion:
-    """Point ``alias`` at ``version`` and set its tags and description."""
+    """Set the tags and description of ``version`` and point ``alias`` at it (no alias: an
+    experiment's version, which leaves the alias where it is)."""
     for key, value in tags.items():
         client.set_model_version_tag(version.name, version.version, key, value)
     client.update_model_version(version.name, version.version, description=description)
-    client.set_registered_model_alias(version.name, alias, version.version)
+    if alias is not None:
+        client.set_registered_model_alias(version.name, alias, version.version)
     return client.get_model_version(version.name, version.version)
 
 
