@@ -102,6 +102,9 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
     assert sorted(stages) == ["balance", "label"]
     client = MlflowClient(tracking_uri(workspace))
     assert [a.path for a in client.list_artifacts(parent.info.run_id)] == ["params.yaml"]
+    # mlflow ui opens the experiment on its training runs, not on the GenAI view
+    experiment = client.get_experiment(parent.info.experiment_id)
+    assert experiment.tags["mlflow.experimentKind"] == "custom_model_development"
 
     for name, run in stages.items():
         assert run.data.tags["mlflow.parentRunId"] == parent.info.run_id
@@ -192,3 +195,13 @@ def test_logging_helpers_refuse_misuse() -> None:
         pass
     with pytest.raises(TypeError, match="'counts.stable' is not a number"):
         log_metrics({"counts": {"stable": "three"}})
+
+
+def test_a_store_made_before_gets_the_experiment_kind(tmp_path: Path) -> None:
+    from step_viability.tracking.store import EXPERIMENT_NAME, ensure_experiment
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    old = client.create_experiment(EXPERIMENT_NAME)
+    assert "mlflow.experimentKind" not in client.get_experiment(old).tags
+    assert ensure_experiment(client, tmp_path) == old
+    assert client.get_experiment(old).tags["mlflow.experimentKind"] == "custom_model_development"

@@ -18,6 +18,9 @@ from pathlib import Path
 from mlflow import MlflowClient
 
 EXPERIMENT_NAME = "step-viability"
+# mlflow ui opens an experiment of this kind on its training runs, not the GenAI view
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
 STORE_FILE_NAME = "mlflow.db"
 ARTIFACT_DIR_NAME = "mlartifacts"
 LOCK_FILE_NAME = ".store.lock"
@@ -74,9 +77,14 @@ def store_lock(root: Path) -> Iterator[None]:
 
 def ensure_experiment(client: MlflowClient, root: Path) -> str:
     """The id of the project's experiment, created (with its artifacts under
-    ``<root>/mlartifacts``) if needed. Call it, and create ``client`` (its constructor
+    ``<root>/mlartifacts``) if needed, and tagged ``mlflow.experimentKind:
+    custom_model_development`` so that ``mlflow ui`` opens it on its training runs, not on
+    the GenAI view's "Send your first trace". Call it, and create ``client`` (its constructor
     creates a missing store), under :func:`store_lock`."""
     experiment = client.get_experiment_by_name(EXPERIMENT_NAME)
-    if experiment is not None:
-        return experiment.experiment_id
-    return client.create_experiment(EXPERIMENT_NAME, artifact_location=artifact_location(root))
+    if experiment is None:
+        return client.create_experiment(EXPERIMENT_NAME, artifact_location=artifact_location(root),
+                                        tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
+    if experiment.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:  # a store made before
+        client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
+    return experiment.experiment_id
