@@ -18,7 +18,7 @@ from pathlib import Path
 from mlflow import MlflowClient
 
 EXPERIMENT_NAME = "step-viability"
-# mlflow ui opens an experiment of this kind on its training runs, not the GenAI view
+# the experiment kind of the MLflow UI (docs/tracking.md)
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_KIND = "custom_model_development"
 STORE_FILE_NAME = "mlflow.db"
@@ -78,8 +78,9 @@ def store_lock(root: Path) -> Iterator[None]:
 def ensure_experiment(client: MlflowClient, root: Path) -> str:
     """The id of the project's experiment, created (with its artifacts under
     ``<root>/mlartifacts``) if needed, and tagged ``mlflow.experimentKind:
-    custom_model_development`` so that ``mlflow ui`` opens it on its training runs, not on
-    the GenAI view's "Send your first trace". Call it, and create ``client`` (its constructor
+    custom_model_development`` (the UI's experiment kind when its GenAI / Model training
+    toggle is off; with the toggle, the URL parameter ``workflowType=machine_learning``
+    decides: docs/tracking.md). Call it, and create ``client`` (its constructor
     creates a missing store), under :func:`store_lock`."""
     experiment = client.get_experiment_by_name(EXPERIMENT_NAME)
     if experiment is None:
