@@ -405,8 +405,12 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
             best = (rank, attempt, solved_on, len(attempts))
         return attempt.check.is_certificate(solved_on.settings)
 
-    if not any(run(w0) for w0 in starts) and settings.elastic_restart and best is None \
-            and not all(a.solver_status == INFEASIBLE for a in attempts):
+    for w0 in starts:
+        if run(w0):
+            break
+    # no start converged (so none gave a certificate), and not all proved infeasibility
+    if best is None and settings.elastic_restart and not all(
+            a.solver_status == INFEASIBLE for a in attempts):
         run(elastic_guess(problem, s1, starts[0]))
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),

@@ -87,24 +87,17 @@ def git_commit(directory: Path) -> str | None:
     return result.stdout.strip() if result.returncode == 0 else None
 
 
-def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(value, dict):
-        return {k: v for key, item in value.items()
-                for k, v in _flatten(item, f"{prefix}{key}.").items()}
-    return {prefix[:-1]: value}
-
-
 def params_changed_since_commit(workspace: Path) -> list[str]:
     """Dotted keys of ``params.yaml`` whose values differ from the committed file (``git show
     HEAD:params.yaml``): what a ``dvc exp run -S …`` changed. Every key when git has no
     committed params."""
-    current = _flatten(yaml.safe_load((workspace / PARAMS_FILE_NAME).read_text()) or {})
+    current = flatten(yaml.safe_load((workspace / PARAMS_FILE_NAME).read_text()) or {})
     try:
         result = subprocess.run(["git", "show", f"HEAD:{PARAMS_FILE_NAME}"], cwd=workspace,
                                 capture_output=True, text=True, check=False)
     except OSError:
         return sorted(current)
-    committed = _flatten(yaml.safe_load(result.stdout) or {}) if result.returncode == 0 else {}
+    committed = flatten(yaml.safe_load(result.stdout) or {}) if result.returncode == 0 else {}
     return sorted(k for k in current.keys() | committed.keys()
                   if current.get(k) != committed.get(k))
 
