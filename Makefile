@@ -6,7 +6,12 @@ VENV := .venv
 BIN := $(CURDIR)/$(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: repro test lint
+.PHONY: repro test lint compare
+
+# What people compare across experiments (README "Results and runs"): dvc exp show keeps the
+# profile, the forest's size, every model's ROC AUC and balanced accuracy, the top-k arms'
+# ROC AUC, the champion and its operating point, the pool and the stable fraction.
+COMPARE_COLUMNS := Experiment|Created|profile$$|model\.(n_estimators|max_depth)$$|.*:metrics\.(roc_auc|balanced_accuracy)$$|.*metrics\.json:arms\.[a-z_]+\.roc_auc$$|champion$$|operating_point\.(roc_auc|threshold)$$|stable_fraction$$|pool_size$$
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,3 +27,6 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src stages tests benchmarks
+
+compare: $(STAMP)
+	$(BIN)/dvc exp show --drop '.*' --keep '$(COMPARE_COLUMNS)' $(ARGS)

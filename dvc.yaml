@@ -92,22 +92,42 @@ stages:
         - data/features/${key}.issues.json
         - reports/runs/featurize@${key}.json
 
-  # One branch per feature family plus the baseline on the 10 initial-state values (train@initial).
-  # DVC cannot add a literal to ${features.families}: a new family needs its line here too.
+  # The baseline: a forest on the 10 initial-state values of data/steps.parquet (its results
+  # are named `initial`, which is why no feature family may be called so).
+  baseline:
+    cmd: python stages/train.py --family initial --n-jobs 2
+    deps:
+      - data/steps.parquet
+      - stages/train.py
+      - src/step_viability/modeling
+      - src/step_viability/persistence.py
+      - src/step_viability/report/results.py
+    params:
+      - model
+      - cv
+      - metrics
+    outs:
+      - reports/oof/initial.csv
+      - models/initial.skops
+      - reports/runs/train@initial.json
+    metrics:
+      - reports/metrics/initial.json:
+          cache: false
+    plots:
+      - reports/plots/roc_initial.csv:
+          cache: false
+          x: fpr
+          y: tpr
+
+  # The per-family modeling stages: one branch per key of params.yaml features.families
+  # (train@statistical, importance@statistical, ...). A family's branches depend on its own
+  # feature table only, so adding or editing a family reruns that family's branches.
   train:
-    foreach:
-      initial:
-        input: data/steps.parquet
-      statistical:
-        input: data/features/statistical.parquet
-      temporal:
-        input: data/features/temporal.parquet
-      advanced:
-        input: data/features/advanced.parquet
+    foreach: ${features.families}
     do:
-      cmd: python stages/train.py --name ${key} --n-jobs 2
+      cmd: python stages/train.py --family ${key} --n-jobs 2
       deps:
-        - ${item.input}
+        - data/features/${key}.parquet
         - stages/train.py
         - src/step_viability/modeling
         - src/step_viability/persistence.py
@@ -129,66 +149,73 @@ stages:
             x: fpr
             y: tpr
 
-  # The stages below read every family of features.families from data/features (a directory
-  # dependency: a new family's table reruns them).
   importance:
-    cmd: python stages/importance.py --n-jobs 2
-    deps:
-      - data/features
-      - stages/importance.py
-      - src/step_viability/modeling
-      - src/step_viability/report/results.py
-      - src/step_viability/report/figures.py
-    params:
-      - features.families
-      - model
-      - cv
-      - metrics
-      - importance
-    outs:
-      - reports/importance:
-          cache: false
-      - reports/runs/importance.json
+    foreach: ${features.families}
+    do:
+      cmd: python stages/importance.py --family ${key} --n-jobs 2
+      deps:
+        - data/features/${key}.parquet
+        - stages/importance.py
+        - src/step_viability/modeling
+        - src/step_viability/report/results.py
+        - src/step_viability/report/figures.py
+      params:
+        - model
+        - cv
+        - metrics
+        - importance
+      outs:
+        - reports/importance/${key}:
+            cache: false
+        - reports/runs/importance@${key}.json
 
   ablate:
-    cmd: python stages/ablate.py --n-jobs 2
-    deps:
-      - data/features
-      - stages/ablate.py
-      - src/step_viability/modeling
-      - src/step_viability/report/results.py
-    params:
-      - features.families
-      - model
-      - cv
-      - metrics
-      - importance
-      - ablation
-    outs:
-      - reports/ablation:
-          cache: false
-      - reports/runs/ablate.json
-    metrics:
-      - reports/metrics/ablation.json:
-          cache: false
+    foreach: ${features.families}
+    do:
+      cmd: python stages/ablate.py --family ${key} --n-jobs 2
+      deps:
+        - data/features/${key}.parquet
+        - stages/ablate.py
+        - src/step_viability/modeling
+        - src/step_viability/report/results.py
+      params:
+        - model
+        - cv
+        - metrics
+        - importance
+        - ablation
+      outs:
+        - reports/ablation/${key}/details.json:
+            cache: false
+        - reports/ablation/${key}/oof.csv:
+            cache: false
+        - reports/ablation/${key}/roc.csv:
+            cache: false
+        - reports/runs/ablate@${key}.json
+      metrics:
+        - reports/ablation/${key}/metrics.json:
+            cache: false
 
   tune:
-    cmd: python stages/tune.py --n-jobs 2
-    deps:
-      - data/features
-      - stages/tune.py
-      - src/step_viability/modeling
-      - src/step_viability/report/results.py
-    params:
-      - features.families
-      - model
-      - cv
-      - metrics
-      - tuning
-    outs:
-      - reports/tuning.json:
-          cache: false
-      - reports/runs/tune.json
+    foreach: ${features.families}
+    do:
+      cmd: python stages/tune.py --family ${key} --n-jobs 2
+      deps:
+        - data/features/${key}.parquet
+        - stages/tune.py
+        - src/step_viability/modeling
+        - src/step_viability/report/results.py
+      params:
+        # the model keys tuning does not search (tuning.search_space sets all the others)
+        - model.criterion
+        - model.random_state
+        - cv
+        - metrics
+        - tuning
+      outs:
+        - reports/tuning/${key}.json:
+            cache: false
+        - reports/runs/tune@${key}.json
 
   report:
     cmd: python stages/report.py
@@ -199,7 +226,7 @@ stages:
       - reports/plots
       - reports/importance
       - reports/ablation
-      - reports/tuning.json
+      - reports/tuning
       - reports/dataset
       - reports/benchmarks/label_audit.json   # committed by benchmarks/label_audit.py
       - reports/baseline                      # committed snapshot of an earlier run
@@ -230,13 +257,14 @@ stages:
       - src/step_viability/serving
       - src/step_viability/features
       - src/step_viability/modeling
+      - src/step_viability/robot/parameters.py   # the domain's physical bounds
       - src/step_viability/report/results.py
       - src/step_viability/report/figures.py
       - data/steps.parquet
       - data/features
       - reports/oof
       - reports/ablation
-      - reports/importance/importance.json
+      - reports/importance
     params:
       - features
       - model

@@ -29,7 +29,8 @@ psv:
 # Features of each step's series (docs/features.md). Every feature of a family is computed on
 # every series: 7 features x 4 series = 28 columns per paper family, named <series>__<label>.
 # A family is a list of {name, params}; params left out take the defaults of docs/features.md.
-# A new family is a new key under `families`: dvc.yaml's featurize stage runs one branch per key.
+# A new family is a new key under `families`: every per-family stage of dvc.yaml (featurize,
+# train, importance, ablate, tune) runs one branch per key; `initial` is the baseline's name.
 features:
   series:
     - Q3
@@ -165,6 +166,7 @@ champion:
   roc_auc_tie: 0.0              # candidates this close to the best ROC AUC are tied
   target_specificity: 0.95      # threshold: the lowest with out-of-fold specificity >= this
   min_samples: 150              # shortest planned step accepted (psv.step_duration min at 1 kHz)
+  envelope_margin: 0.05         # in the domain: every feature within its training [min, max] widened by this fraction of max - min at each end (docs/serving.md)
   model_name: step-viability
   alias: champion
   latency_calls: 2000           # single-step calls of the latency profile

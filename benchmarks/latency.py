@@ -12,15 +12,25 @@ kept in data/benchmark/ so a rerun reuses them). Reported on them:
 - in process, one step per call, the same steps in the same order for both paths:
   ``predict_step`` (validation, the champion's features, the flat compiled forest) →
   ``p50_ms``/``p99_ms``; the same validation and features with scikit-learn's
-  ``predict_proba`` → ``sklearn_p50_ms``/``sklearn_p99_ms``; ``speedup_p99``; the pyfunc's
-  ``predict`` on a one-row DataFrame → ``pyfunc_p50_ms``/``pyfunc_p99_ms``;
+  ``predict_proba`` → ``sklearn_p50_ms``/``sklearn_p99_ms``; ``speedup_p99``; the
+  registered pyfunc's ``predict`` on a one-row DataFrame, with the code the model carries
+  (``serve.forget_package_modules``) → ``pyfunc_p50_ms``/``pyfunc_p99_ms``;
 - agreement: the flat forest against scikit-learn on every held-out step (``max_abs_diff``);
-- HTTP: ``mlflow models serve`` of ``models:/<name>@<alias>`` on 127.0.0.1, one step per
-  request → ``http_p50_ms``/``http_p99_ms``;
-- C: the export compiled with gcc -O2, labels and probabilities against Python on every
-  held-out step, and its time per step (``c_us_per_step``);
-- the champion's held-out metrics at its operating point (honest: PSV labels of steps that
-  took no part in training, selection or threshold).
+  HTTP and C against the classifier's answer (``StepClassifier.answer``: 0 and not stable
+  outside the domain), ``n_out_of_domain`` held-out steps outside it;
+- HTTP: ``models:/<name>@<alias>`` served on 127.0.0.1 by the documented launcher
+  (``python -m step_viability.serving.serve --workers W``; ``--server mlflow`` for
+  ``mlflow models serve``), one step per request on a new connection: sequentially
+  (``--http-steps``, after 20 untimed requests) → ``http_p50_ms``/``http_p99_ms``; then
+  ``--clients`` concurrent clients of ``--requests`` requests each →
+  ``http_concurrent_rps``, ``http_concurrent_p50_ms``/``http_concurrent_p99_ms``; the
+  clients run in this process, on the same cores as the server;
+- C: the export compiled with gcc -O2, labels, probabilities and in-domain flags against
+  Python on every held-out step, and its time per step (``c_us_per_step``);
+- the champion's held-out metrics at its operating point, of the served answer (honest: PSV
+  labels of steps that took no part in training, selection or threshold);
+- the load average (``os.getloadavg()``) at the start and the end, printed with the rest:
+  the machine is shared, and a figure means little without it.
 """
 
 from __future__ import annotations
@@ -35,6 +45,9 @@ import sys
 import tempfile
 import time
 import urllib.request
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +63,7 @@ from step_viability.modeling import classification_metrics
 from step_viability.serving import embedded, harness
 from step_viability.serving.artifact import load_champion
 from step_viability.serving.latency import quantiles_ms, sklearn_step_predictor, timings_ms
+from step_viability.serving.serve import forget_package_modules
 from step_viability.tracking import tracking_uri
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,18 +106,26 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def http_timings(model_uri: str, rows: list[dict[str, list[float]]],
-                 expected: np.ndarray) -> tuple[np.ndarray, float]:
-    """Per-request wall time [ms] of ``rows`` posted one by one to a fresh server, and the
-    largest difference to the in-process probabilities."""
+def serve_command(server: str, model_uri: str, port: int, workers: int) -> list[str]:
+    """The documented launcher (``launcher``: ``python -m step_viability.serving.serve``,
+    MLflow's app behind the request guard) or ``mlflow models serve`` (``mlflow``)."""
+    common = ["-m", model_uri, "-h", "127.0.0.1", "-p", str(port), "--workers", str(workers)]
+    if server == "launcher":
+        return [sys.executable, "-m", "step_viability.serving.serve", *common]
+    return ["mlflow", "models", "serve", *common, "--env-manager", "local"]
+
+
+@contextmanager
+def served(server: str, model_uri: str, workers: int) -> Iterator[str]:
+    """The base URL of a fresh server of ``model_uri`` (:func:`serve_command`) on a free
+    loopback port, stopped on exit."""
     port = free_port()
     environment = {**os.environ, "MLFLOW_TRACKING_URI": tracking_uri(ROOT),
                    "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     with tempfile.TemporaryFile() as log:
-        server = subprocess.Popen(
-            ["mlflow", "models", "serve", "-m", model_uri, "--env-manager", "local",
-             "-h", "127.0.0.1", "-p", str(port)], env=environment, stdout=log,
-            stderr=subprocess.STDOUT, start_new_session=True)
+        process = subprocess.Popen(serve_command(server, model_uri, port, workers),
+                                   env=environment, stdout=log, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
         url = f"http://127.0.0.1:{port}"
         try:
             for _ in range(360):
@@ -115,20 +137,49 @@ def http_timings(model_uri: str, rows: list[dict[str, list[float]]],
             else:
                 log.seek(0)
                 raise RuntimeError(f"server did not start: {log.read().decode()[-2000:]}")
-            times, answers = [], []
-            for row in rows:
-                body = json.dumps({"dataframe_records": [row]}).encode()
-                request = urllib.request.Request(f"{url}/invocations", body,
-                                                 {"Content-Type": "application/json"})
-                start = time.perf_counter_ns()
-                with urllib.request.urlopen(request, timeout=30) as response:
-                    text = response.read()
-                times.append((time.perf_counter_ns() - start) / 1e6)
-                answers.append(json.loads(text)["predictions"][0]["p_stable"])
+            yield url
         finally:
-            os.killpg(server.pid, 15)
-            server.wait(timeout=30)
-    return np.array(times), float(np.max(np.abs(np.array(answers) - expected)))
+            os.killpg(process.pid, 15)
+            process.wait(timeout=30)
+
+
+def post_step(url: str, body: bytes) -> tuple[float, float]:
+    """Wall time [ms] of one request (a new connection, as curl makes) and its p_stable."""
+    request = urllib.request.Request(f"{url}/invocations", body,
+                                     {"Content-Type": "application/json"})
+    start = time.perf_counter_ns()
+    with urllib.request.urlopen(request, timeout=60) as response:
+        text = response.read()
+    elapsed = (time.perf_counter_ns() - start) / 1e6
+    return elapsed, json.loads(text)["predictions"][0]["p_stable"]
+
+
+def sequential_timings(url: str, bodies: list[bytes], expected: np.ndarray,
+                       warm_up: int = 20) -> tuple[np.ndarray, float]:
+    """Per-request wall time [ms] of ``bodies`` (one step each) posted one by one, after
+    ``warm_up`` untimed ones (each worker's first requests pay for lazy imports), and the
+    largest difference to the in-process probabilities ``expected``."""
+    for body in bodies[:warm_up]:
+        post_step(url, body)
+    answers = [post_step(url, body) for body in bodies]
+    return (np.array([t for t, _ in answers]),
+            float(np.max(np.abs(np.array([p for _, p in answers]) - expected))))
+
+
+def concurrent_timings(url: str, bodies: list[bytes], clients: int,
+                       requests: int) -> tuple[np.ndarray, float]:
+    """``clients`` threads, each posting ``requests`` steps one after the other (client k
+    starts at step k·requests, cycling): every request's wall time [ms] and the requests
+    per second over the whole run. A bounded load: at most ``clients`` requests in flight."""
+    def client(k: int) -> list[float]:
+        return [post_step(url, bodies[(k * requests + j) % len(bodies)])[0]
+                for j in range(requests)]
+
+    with ThreadPoolExecutor(clients) as pool:
+        start = time.perf_counter()
+        times = list(pool.map(client, range(clients)))
+        wall = time.perf_counter() - start
+    return np.concatenate(times), clients * requests / wall
 
 
 def main() -> None:
@@ -136,11 +187,21 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=1000, help="held-out steps")
     parser.add_argument("--rounds", type=int, default=3,
                         help="passes over the steps per in-process path (interleaved)")
-    parser.add_argument("--http-steps", type=int, default=300)
+    parser.add_argument("--http-steps", type=int, default=300,
+                        help="requests of the sequential HTTP run (one step each)")
+    parser.add_argument("--server", choices=("launcher", "mlflow"), default="launcher",
+                        help="python -m step_viability.serving.serve (documented) or "
+                        "mlflow models serve")
+    parser.add_argument("--http-workers", type=int, default=2, help="server processes")
+    parser.add_argument("--clients", type=int, default=4,
+                        help="concurrent clients of the concurrent HTTP run")
+    parser.add_argument("--requests", type=int, default=150,
+                        help="requests per client of the concurrent HTTP run")
     parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
+    load_start = os.getloadavg()
 
     params = load_params(args.params)
     spec, forest = load_champion(ROOT / "models" / "champion")
@@ -151,12 +212,15 @@ def main() -> None:
     y_true = table["label"].to_numpy().astype(int)
 
     validated = classifier.validated(steps)
-    p_fast = classifier.predict_proba(validated)
+    p_fast = classifier.predict_proba(validated)  # the forest, unchecked: against scikit-learn
+    answers = classifier.answer(validated)        # what every served path must answer
+    p_answer = np.array([a.p_stable for a in answers])
     X = np.stack([classifier.features(step) for step in validated])
     p_sklearn = forest.predict_proba(X)[:, 1]
 
     mlflow.set_tracking_uri(tracking_uri(ROOT))
     model_uri = f"models:/{params.champion.model_name}@{params.champion.alias}"
+    forget_package_modules()  # the registered model runs the code it carries
     pyfunc = mlflow.pyfunc.load_model(model_uri)
     frames = [pd.DataFrame([{s: step[s] for s in spec.series}]) for step in steps]
     sklearn_predict = sklearn_step_predictor(classifier, forest)
@@ -170,16 +234,21 @@ def main() -> None:
                                            len(steps), round_))
     stats = {k: quantiles_ms(np.concatenate(v), k) for k, v in times.items()}
 
-    http_rows = [{s: step[s].tolist() for s in spec.series} for step in steps[:args.http_steps]]
-    http_times, http_diff = http_timings(model_uri, http_rows, p_fast[:args.http_steps])
+    bodies = [json.dumps({"dataframe_records": [{s: step[s].tolist() for s in spec.series}]})
+              .encode() for step in steps]
+    with served(args.server, model_uri, args.http_workers) as url:
+        http_times, http_diff = sequential_timings(url, bodies[:args.http_steps],
+                                                   p_answer[:args.http_steps])
+        concurrent_times, concurrent_rps = concurrent_timings(url, bodies, args.clients,
+                                                              args.requests)
 
     with tempfile.TemporaryDirectory() as directory:
         embedded.write_c_sources(classifier, directory)
         executable = harness.compile_harness(directory)
-        p_c, labels_c = harness.run_harness(executable, validated)
+        c_answers = harness.harness_answers(executable, validated)
         c_us = harness.time_harness(executable, validated)
 
-    point = classification_metrics(y_true, p_fast, spec.threshold)
+    point = classification_metrics(y_true, p_answer, spec.threshold)
     result: dict[str, Any] = {
         "champion": spec.candidate, "columns": list(spec.columns), "threshold": spec.threshold,
         "n_held_out": len(steps),
@@ -194,19 +263,22 @@ def main() -> None:
         "speedup_p50": stats["sklearn_"]["sklearn_p50_ms"] / stats[""]["p50_ms"],
         "calls_per_path": len(steps) * args.rounds,
         "max_abs_diff_flat_vs_sklearn": float(np.max(np.abs(p_fast - p_sklearn))),
+        "http_server": args.server, "http_workers": args.http_workers,
         **quantiles_ms(http_times, "http_"), "http_requests": len(http_times),
         "http_max_abs_diff": http_diff,
+        **quantiles_ms(concurrent_times, "http_concurrent_"),
+        "http_concurrent_rps": concurrent_rps, "http_concurrent_clients": args.clients,
+        "http_concurrent_requests": int(concurrent_times.size),
         "c_us_per_step": c_us,
-        "c_max_abs_diff": float(np.max(np.abs(p_c - p_fast))),
-        "c_labels_equal": bool(np.array_equal(labels_c, p_fast > spec.threshold)),
+        **{f"c_{key}": value for key, value in harness.agreement(c_answers, answers).items()},
         "held_out_metrics": point,
         "held_out_stable_fraction": float(y_true.mean()),
         "targets": {"p99_ms": 0.5, "speedup_p99": 10.0},
         "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
-                    "load_average": os.getloadavg()},
+                    "load_average_start": load_start, "load_average": os.getloadavg()},
     }
     result["meets_targets"] = bool(result["p99_ms"] <= 0.5 and result["speedup_p99"] >= 10)
-    print(json.dumps({k: v for k, v in result.items() if k != "machine"}, indent=2))
+    print(json.dumps(result, indent=2))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")

@@ -1,13 +1,13 @@
-"""Stage ablate: per family, forests on the top-k features of each importance method and the
+"""Stage ablate@<family>: forests on the top-k features of each importance method and the
 PCA-k reference (paper Table 3), on the folds of train@<family>.
 
-    python stages/ablate.py
+    python stages/ablate.py --family statistical
 
-Writes reports/metrics/ablation.json (DVC metrics: ``families.<family>.<arm>`` → the 8
-metrics, plus ``k`` and ``selection``), reports/ablation/details.json (per arm and fold the
-selected features and metrics, PCA's kept variance), reports/ablation/oof.csv (family, arm,
-row_id, fold, y_true, p_stable) and reports/ablation/roc.csv (family, arm, fpr, tpr,
-threshold; Figure 6). MLflow: one child per (family, arm) with the same 8 metric names.
+Writes, in reports/ablation/<family>/: metrics.json (DVC metrics: ``arms.<arm>`` → the 8
+metrics, plus ``family``, ``k`` and ``selection``), details.json (per arm and fold the selected
+features and metrics, PCA's kept variance), oof.csv (family, arm, row_id, fold, y_true,
+p_stable) and roc.csv (family, arm, fpr, tpr, threshold; Figure 6). MLflow: run
+``ablate@<family>``, one child ``ablate@<family>/<arm>`` per arm with the same 8 metric names.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from step_viability.config import load_stage_params
 from step_viability.modeling import ablate
 from step_viability.report.results import (
     Layout,
+    checked_family,
     evaluation_record,
     load_design,
     stage_parser,
@@ -31,47 +32,49 @@ from step_viability.tracking import child_run, log_metrics, stage_run
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = stage_parser(__doc__, n_jobs_help="worker processes / threads")
+    parser = stage_parser(__doc__, n_jobs_help="worker processes / threads",
+                          family_help="a key of features.families")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
+    family = checked_family(parser, args.family, list(params.features.families))
     layout, modeling = Layout(args.root), params.modeling
     settings = modeling.ablation
 
-    tracked = {"model": modeling.model, "cv": modeling.cv, "metrics": modeling.metrics,
-               "importance": modeling.importance, "ablation": settings}
-    metrics, details, oof, roc = {}, {}, [], []
-    with stage_run("ablate", params=tracked, record_path=layout.run_record("ablate")):
-        for family in params.features.families:
-            design = load_design(layout, family)
-            result = ablate(design.X, design.y, modeling, args.n_jobs)
-            metrics[family] = {arm: value.evaluation.metrics
-                               for arm, value in result.arms.items()}
-            details[family] = {
-                "pca_explained_variance": list(result.pca_explained_variance),
-                "arms": {arm: {**evaluation_record(value.evaluation),
-                               "features": [list(f) for f in value.features]}
-                         for arm, value in result.arms.items()},
-                "data": design.summary(),
-            }
-            for arm, value in result.arms.items():
-                oof.append(value.cv.oof.assign(family=family, arm=arm))
-                roc.append(value.evaluation.roc.assign(family=family, arm=arm))
-                with child_run(f"{family}/{arm}", params={"family": family, "arm": arm,
-                                                          "k": settings.k,
-                                                          "selection": settings.selection}):
-                    log_metrics(metrics[family][arm])
-
-        write_json({"k": settings.k, "selection": settings.selection, "families": metrics},
-                   layout.ablation_metrics)
-        write_json(details, layout.ablation_details)
+    design = load_design(layout, family)
+    stage = f"ablate@{family}"
+    tracked = {"family": family, "model": modeling.model, "cv": modeling.cv,
+               "metrics": modeling.metrics, "importance": modeling.importance,
+               "ablation": settings}
+    with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
+        result = ablate(design.X, design.y, modeling, args.n_jobs)
+        metrics = {arm: value.evaluation.metrics for arm, value in result.arms.items()}
+        details = {
+            "pca_explained_variance": list(result.pca_explained_variance),
+            "arms": {arm: {**evaluation_record(value.evaluation),
+                           "features": [list(f) for f in value.features]}
+                     for arm, value in result.arms.items()},
+            "data": design.summary(),
+        }
+        write_json({"family": family, "k": settings.k, "selection": settings.selection,
+                    "arms": metrics}, layout.ablation_metrics(family))
+        write_json(details, layout.ablation_details(family))
         lead = ["family", "arm"]
-        for frames, path in ((oof, layout.ablation_oof), (roc, layout.ablation_roc)):
-            table = pd.concat(frames, ignore_index=True)
+        oof = pd.concat([value.cv.oof.assign(family=family, arm=arm)
+                         for arm, value in result.arms.items()], ignore_index=True)
+        roc = pd.concat([value.evaluation.roc.assign(family=family, arm=arm)
+                         for arm, value in result.arms.items()], ignore_index=True)
+        for table, path in ((oof, layout.ablation_oof(family)), (roc, layout.ablation_roc(family))):
             write_csv(table[lead + [c for c in table.columns if c not in lead]], path)
-        for path in (layout.ablation_metrics, layout.ablation_details):
+
+        mlflow.log_params({"n_rows": len(design.X), "n_features": design.X.shape[1]})
+        for arm in result.arms:
+            with child_run(f"{stage}/{arm}", params={"family": family, "arm": arm,
+                                                     "ablation.k": settings.k,
+                                                     "ablation.selection": settings.selection}):
+                log_metrics(metrics[arm])
+        for path in (layout.ablation_metrics(family), layout.ablation_details(family)):
             mlflow.log_artifact(str(path))
-    print(pd.DataFrame({(f, a): m for f, arms in metrics.items() for a, m in arms.items()})
-          .T[["roc_auc", "balanced_accuracy"]].to_string())
+    print(pd.DataFrame(metrics).T[["roc_auc", "balanced_accuracy"]].to_string())
 
 
 if __name__ == "__main__":

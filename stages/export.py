@@ -6,8 +6,9 @@ Reads models/champion; writes models/embedded/ (step_viability.h, step_viability
 harness.c, Makefile: the champion's features and forest, docs/serving.md) and
 reports/serving/embedded.json (the check and the timing; measured, so not cached). The
 check compiles the sources with gcc in a temporary directory and runs the harness on every
-balanced step of data/steps.parquet: the labels must equal the served classifier's and the
-probabilities agree to 1e-6, or the stage fails. MLflow: run ``export`` with the agreement
+balanced step of data/steps.parquet: the labels, the domain decisions (in the domain or not,
+and the first bound broken) must equal the served classifier's answers and the probabilities
+agree to 1e-6, or the stage fails. MLflow: run ``export`` with the agreement
 and the time per step as metrics and the sources as artifacts.
 """
 
@@ -19,14 +20,18 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import mlflow
-import numpy as np
 
 from step_viability.config import load_stage_params
 from step_viability.report.results import Layout, stage_parser, write_json
 from step_viability.serving.artifact import load_classifier
 from step_viability.serving.champion import raw_steps
 from step_viability.serving.embedded import write_c_sources
-from step_viability.serving.harness import compile_harness, run_harness, time_harness
+from step_viability.serving.harness import (
+    agreement,
+    compile_harness,
+    harness_answers,
+    time_harness,
+)
 from step_viability.tracking import log_metrics, stage_run
 
 TOLERANCE = 1e-6
@@ -47,29 +52,33 @@ def main(argv: Sequence[str] | None = None) -> None:
             shutil.rmtree(out_dir)
         sources = write_c_sources(classifier, out_dir)
         steps = classifier.validated(raw_steps(layout.steps, params.features.series))
-        expected = classifier.predict_proba(steps)
+        expected = classifier.answer(steps)
         with tempfile.TemporaryDirectory() as build:
             for path in sources:
                 shutil.copy(path, build)
             executable = compile_harness(Path(build), args.cc)
-            p_c, labels_c = run_harness(executable, steps)
+            c = harness_answers(executable, steps)
             us_per_step = time_harness(executable, steps)
-        largest = float(np.max(np.abs(p_c - expected)))
-        same_labels = bool(np.array_equal(labels_c, (expected > classifier.threshold)))
+        compared = agreement(c, expected)
+        same_labels, same_domain = compared["labels_equal"], compared["domain_equal"]
+        largest, n_outside = compared["max_abs_diff"], compared["n_out_of_domain"]
         check = {"n_steps": len(steps), "labels_equal": same_labels,
+                 "domain_equal": same_domain, "n_out_of_domain": n_outside,
                  "max_abs_diff": largest, "tolerance": TOLERANCE,
                  "c_us_per_step": us_per_step, "compiler": args.cc,
                  "files": sorted(p.name for p in sources)}
         write_json(check, layout.serving_dir / "embedded.json")
         log_metrics({"max_abs_diff": largest, "labels_equal": float(same_labels),
+                     "domain_equal": float(same_domain), "n_out_of_domain": n_outside,
                      "c_us_per_step": us_per_step})
         mlflow.log_artifacts(str(out_dir), "embedded")
-        if not same_labels or largest > TOLERANCE:
+        if not same_labels or not same_domain or largest > TOLERANCE:
             raise SystemExit(f"error: the C export disagrees with Python: labels equal "
-                             f"{same_labels}, max |Δp| {largest:.3g} (tolerance {TOLERANCE})")
+                             f"{same_labels}, domain decisions equal {same_domain}, max |Δp| "
+                             f"{largest:.3g} (tolerance {TOLERANCE})")
     print(f"exported {len(classifier.columns)} features and {classifier.forest.n_trees} trees "
-          f"to {out_dir}: {len(steps)} steps, labels equal, max |Δp| {largest:.3g}, "
-          f"{us_per_step:.2f} µs per step")
+          f"to {out_dir}: {len(steps)} steps ({n_outside} out of the domain), labels and "
+          f"domain decisions equal, max |Δp| {largest:.3g}, {us_per_step:.2f} µs per step")
 
 
 if __name__ == "__main__":

@@ -1,16 +1,17 @@
-"""Stage importance: MDI, Extra Trees MDI, held-out permutation and SHAP per feature family.
+"""Stage importance@<family>: MDI, Extra Trees MDI, held-out permutation and SHAP of one
+feature family.
 
-    python stages/importance.py
+    python stages/importance.py --family statistical
 
-For every family of ``features.families`` the forest is cross-validated exactly as in
-train@<family> (same folds, same seeds, hence the same fold forests) and its features are
-ranked by the four methods (docs/modeling.md). Writes reports/importance/importance.json
-(tidy lists with a ``family`` column: ``features`` (every feature and method: raw score,
-percent, rank), ``by_series`` (paper Figure 4), ``top`` (the ``importance.top_k`` best,
-Figure 5); and per family the CV metrics of the explained forests),
-reports/importance/shap_<family>.csv (row_id, feature, shap, value of the explained steps) and
-by_series.png, top_features.png, shap_summary.png. MLflow: one child per family with the
-8 metrics, and below it one child per method with ``percent.<series>``.
+The forest is cross-validated exactly as in train@<family> (same folds, same seeds, hence the
+same fold forests) and its features are ranked by the four methods (docs/modeling.md).
+Writes reports/importance/<family>/importance.json (tidy lists with a ``family`` column:
+``features`` (every feature and method: raw score, percent, rank), ``by_series`` (paper
+Figure 4), ``top`` (the ``importance.top_k`` best, Figure 5); the CV metrics of the explained
+forests) and reports/importance/<family>/shap.csv (row_id, feature, shap, value of the
+explained steps). The report draws the figures of every family. MLflow: run
+``importance@<family>`` with the 8 metrics and ``percent.<method>.<series>``, the per-series
+and top-k figures as artifacts.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import mlflow
-import pandas as pd
 
 from step_viability.config import load_stage_params
 from step_viability.modeling import (
@@ -30,74 +30,55 @@ from step_viability.modeling import (
     make_forest,
     top_k,
 )
-from step_viability.report.figures import (
-    save_png,
-    series_importance_figure,
-    shap_summary_figure,
-    top_features_figure,
-)
+from step_viability.report.figures import series_importance_figure, top_features_figure
 from step_viability.report.results import (
     Layout,
+    checked_family,
     load_design,
     shap_table,
     stage_parser,
     write_csv,
     write_json,
 )
-from step_viability.tracking import child_run, log_figure_artifact, log_metrics, stage_run
+from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = stage_parser(__doc__)
+    parser = stage_parser(__doc__, family_help="a key of features.families")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
+    family = checked_family(parser, args.family, list(params.features.families))
     layout, modeling = Layout(args.root), params.modeling
 
-    tracked = {"model": modeling.model, "cv": modeling.cv, "metrics": modeling.metrics,
-               "importance": modeling.importance}
-    tables: dict[str, list[pd.DataFrame]] = {"features": [], "by_series": [], "top": []}
-    shap_tables, cv_metrics = [], {}
-    with stage_run("importance", params=tracked, record_path=layout.run_record("importance")):
-        for family in params.features.families:
-            design = load_design(layout, family)
-            folds = assign_folds(design.y, modeling.cv)
-            forest = make_forest(modeling.model, args.n_jobs)
-            cv_result = cross_validate(design.X, design.y, forest, folds)
-            result = compute_importances(design.X, design.y, cv_result, modeling, args.n_jobs)
-            cv_metrics[family] = evaluate(cv_result.oof, modeling.metrics.threshold).metrics
-            per_series = by_series(result.table)
-            tables["features"].append(result.table.assign(family=family))
-            tables["by_series"].append(per_series.assign(family=family))
-            tables["top"].append(top_k(result.table, modeling.importance.top_k)
-                                 .assign(family=family))
-            shap_long = shap_table(result.shap_values, design.X)
-            write_csv(shap_long, layout.shap(family))
-            shap_tables.append(shap_long.assign(family=family))
-
-            with child_run(family, params={"family": family, **design.summary()}):
-                log_metrics(cv_metrics[family])
-                for method, rows in per_series.groupby("method", sort=False):
-                    with child_run(f"{family}/{method}", params={"family": family,
-                                                                 "method": method}):
-                        log_metrics({"percent": dict(zip(rows["series"], rows["percent"],
-                                                         strict=True))})
-
-        combined = {key: pd.concat(frames, ignore_index=True) for key, frames in tables.items()}
-        write_json({"methods": list(combined["features"]["method"].unique()),
+    design = load_design(layout, family)
+    stage = f"importance@{family}"
+    tracked = {"family": family, "model": modeling.model, "cv": modeling.cv,
+               "metrics": modeling.metrics, "importance": modeling.importance}
+    with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
+        folds = assign_folds(design.y, modeling.cv)
+        cv_result = cross_validate(design.X, design.y, make_forest(modeling.model, args.n_jobs),
+                                   folds)
+        result = compute_importances(design.X, design.y, cv_result, modeling, args.n_jobs)
+        cv_metrics = evaluate(cv_result.oof, modeling.metrics.threshold).metrics
+        per_series = by_series(result.table).assign(family=family)
+        top = top_k(result.table, modeling.importance.top_k).assign(family=family)
+        write_csv(shap_table(result.shap_values, design.X), layout.shap(family))
+        write_json({"family": family, "methods": list(result.table["method"].unique()),
                     "top_k": modeling.importance.top_k, "cv_metrics": cv_metrics,
-                    **{key: table.to_dict(orient="records") for key, table in combined.items()}},
-                   layout.importance)
-        mlflow.log_artifact(str(layout.importance))
-        figures = {
-            "by_series.png": series_importance_figure(combined["by_series"]),
-            "top_features.png": top_features_figure(combined["top"]),
-            "shap_summary.png": shap_summary_figure(pd.concat(shap_tables, ignore_index=True)),
-        }
-        for file_name, figure in figures.items():
-            save_png(figure, layout.importance_dir / file_name)
-            log_figure_artifact(figure, file_name)
-    leaders = combined["by_series"].groupby(["family", "method"], sort=False).first()
-    print(leaders[["series", "percent"]].to_string())
+                    "features": result.table.assign(family=family).to_dict(orient="records"),
+                    "by_series": per_series.to_dict(orient="records"),
+                    "top": top.to_dict(orient="records")},
+                   layout.importance(family))
+
+        mlflow.log_params({"n_rows": len(design.X), "n_features": design.X.shape[1]})
+        log_metrics({**cv_metrics, "percent": {
+            method: dict(zip(rows["series"], rows["percent"], strict=True))
+            for method, rows in per_series.groupby("method", sort=False)}})
+        mlflow.log_artifact(str(layout.importance(family)))
+        log_figure_artifact(series_importance_figure(per_series), "by_series.png")
+        log_figure_artifact(top_features_figure(top), "top_features.png")
+    leaders = per_series.groupby("method", sort=False).first()
+    print(f"{stage}:\n{leaders[['series', 'percent']].to_string()}")
 
 
 if __name__ == "__main__":

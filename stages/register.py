@@ -3,7 +3,9 @@
     python stages/register.py
 
 Candidates and rule: ``champion:`` of params.yaml (docs/serving.md). Writes the artifact
-models/champion/{champion.json,forest.skops}, reports/serving/champion.json (DVC metrics:
+models/champion/{champion.json,forest.skops} (champion.json holds the domain the served model
+checks: the robot's physical bounds and the envelope of the balanced steps' features, widened
+by ``champion.envelope_margin``), reports/serving/champion.json (DVC metrics:
 every candidate's out-of-fold ROC AUC, the champion, its operating point),
 reports/serving/example_request.json (a request body for the scoring server: the first
 balanced step), reports/serving/latency.json (the latency profile; measured, so not cached,
@@ -88,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         point = operating_point(champion.oof["y_true"], champion.oof["p_stable"],
                                 settings.target_specificity)
         forest = fit_candidate(layout, champion, modeling, args.n_jobs)
-        spec = champion_spec(champion, params.features, point, settings)
+        spec = champion_spec(champion, params.features, point, settings, steps)
         save_champion(spec, forest, champion_dir)
         classifier = spec.classifier(forest)
         origin = provenance(layout, champion, point, {
@@ -145,8 +147,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                     else f"models:/{version.name}/{version.version}",
                     "source": version.source, "artifact_digest": digest}
         write_json(registry, serving_dir / "registry.json")
-        mlflow.log_params({"candidate": champion.name, "artifact_digest": digest})
-        log_metrics({"operating_point": point, "latency": profile})
+        mlflow.log_params({"family": champion.family, "candidate": champion.name,
+                           "artifact_digest": digest})
+        log_metrics({**point, "latency": profile})  # roc_auc etc. as in the train runs
         for path in (layout.champion_record, serving_dir / "latency.json",
                      champion_dir / SPEC_FILE):
             mlflow.log_artifact(str(path))

@@ -1,15 +1,15 @@
-"""Stage train@<name>: a random forest on one feature family, or on the initial state.
+"""Stage train@<family>: a random forest on one feature family, or on the initial state.
 
-    python stages/train.py --name statistical     # data/features/statistical.parquet
-    python stages/train.py --name initial         # the 10 S1_* values of data/steps.parquet
+    python stages/train.py --family statistical     # data/features/statistical.parquet
+    python stages/train.py --family initial         # the 10 S1_* values of data/steps.parquet
 
 Stratified K-fold CV (``cv``) of ``make_forest(model)``; writes the out-of-fold
-predictions reports/oof/<name>.csv, the 8 metrics pooled and per fold
-reports/metrics/<name>.json (plus the data summary and the columns dropped for non-finite
-values), the ROC points reports/plots/roc_<name>.csv and the forest refitted on every row,
-models/<name>.skops. MLflow: run ``train@<name>`` with the 8 metrics, one child per fold with
-the same names, the files as artifacts and the forest as an MLflow model (skops, with its
-signature and an input example).
+predictions reports/oof/<family>.csv, the 8 metrics pooled and per fold
+reports/metrics/<family>.json (plus the data summary and the columns dropped for non-finite
+values), the ROC points reports/plots/roc_<family>.csv and the forest refitted on every row,
+models/<family>.skops. MLflow: run ``train@<family>`` with the 8 metrics, the folds' as
+``fold.<metric>`` at step = fold, the files as artifacts and the forest as an MLflow model
+(skops, with its signature and an input example).
 """
 
 from __future__ import annotations
@@ -25,28 +25,27 @@ from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
 from step_viability.report.results import (
     Layout,
+    checked_family,
     evaluation_record,
     load_design,
     stage_parser,
     write_csv,
     write_json,
 )
-from step_viability.tracking import child_run, log_figure_artifact, log_metrics, stage_run
+from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = stage_parser(__doc__)
-    parser.add_argument("--name", required=True, help="'initial' or a key of features.families")
+    parser = stage_parser(__doc__, family_help="'initial' or a key of features.families")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout, name = Layout(args.root), args.name
-    if name != "initial" and name not in params.features.families:
-        parser.error(f"--name {name!r}: not 'initial' nor one of {list(params.features.families)}")
+    layout = Layout(args.root)
+    name = checked_family(parser, args.family, list(params.features.families), baseline=True)
 
     modeling = params.modeling
     design = load_design(layout, name)
     stage = f"train@{name}"
-    tracked = {"name": name, "model": modeling.model, "cv": modeling.cv,
+    tracked = {"family": name, "model": modeling.model, "cv": modeling.cv,
                "metrics": modeling.metrics}
     with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
         folds = assign_folds(design.y, modeling.cv)
@@ -64,8 +63,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         mlflow.log_params({"n_rows": len(design.X), "n_features": design.X.shape[1]})
         log_metrics(evaluation.metrics)
         for fold, fold_metrics in record["folds"].items():
-            with child_run(f"{name}/{fold}", params={"name": name, "fold": fold}):
-                log_metrics(fold_metrics)
+            log_metrics({"fold": fold_metrics}, step=int(fold.removeprefix("fold_")))
         for path in (layout.metrics(name), layout.oof(name)):
             mlflow.log_artifact(str(path))
         mlflow.sklearn.log_model(

@@ -1,9 +1,11 @@
 """The embedded C export (serving/embedded.py), compiled with the real gcc: every feature of the
 registry (defaults, non-default parameters, every family of params.yaml) against the Python
-implementation, and a whole classifier's labels and probabilities on held-out steps."""
+implementation, and a whole classifier's answers (labels, probabilities and the domain decision:
+the first bound broken and its value) on held-out and out-of-domain steps."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import subprocess
 from pathlib import Path
@@ -26,9 +28,17 @@ from step_viability.features.extract import (
 from step_viability.features.registry import FEATURES, BoundFeature, bind_feature
 from step_viability.features.spec import FeaturesConfig
 from step_viability.features.synthetic import SERIES, synthetic_steps
+from step_viability.robot.parameters import RABBIT
 from step_viability.serving import embedded
 from step_viability.serving import harness as c_harness
 from step_viability.serving.classifier import StepClassifier, StepInputError
+from step_viability.serving.domain import (
+    Envelope,
+    StepDomain,
+    leg_reach,
+    max_com_height,
+    physical_bounds,
+)
 from step_viability.serving.forest import FlatForest, flatten_forest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -106,14 +116,23 @@ def _one_leaf_forest(n_features: int) -> FlatForest:
                       np.zeros(1, dtype=np.int32), n_features)
 
 
+def _open_domain(plan: ExtractionPlan) -> StepDomain:
+    """No physical bound and an envelope no feature leaves: for classifiers whose features are
+    tested, not their domain."""
+    k = len(plan.columns)
+    return StepDomain(plan.series, (), (), Envelope(plan.columns, (-1e300,) * k, (1e300,) * k,
+                                                    0.0))
+
+
 def _classifier(entries: list[dict[str, Any]], columns: list[str] | None = None,
-                forest: FlatForest | None = None, threshold: float = 0.5) -> StepClassifier:
+                forest: FlatForest | None = None, threshold: float = 0.5,
+                domain: StepDomain | None = None) -> StepClassifier:
     config = FeaturesConfig.model_validate({"series": list(SERIES), "families": {"f": entries}})
     plan = plan_family(config, "f")
     if columns is not None:
         plan = plan.select(columns)
     return StepClassifier(plan, forest or _one_leaf_forest(len(plan.columns)), threshold,
-                          150, 10_000)
+                          150, 10_000, domain or _open_domain(plan))
 
 
 def _build(classifier: StepClassifier, directory: Path, gcc: str, **options: Any) -> Path:
@@ -213,30 +232,147 @@ MIXED_COLUMNS = ["Q3__quantile", "CoM_y__autocorr_mean", "PSW_x__corr_dim", "PSW
 def trained(gcc: str, tmp_path_factory: pytest.TempPathFactory
             ) -> tuple[StepClassifier, Path, list[npt.NDArray[np.float64]]]:
     """A 30-tree forest on 5 columns of three families and four series, fitted on 300
-    synthetic steps, its harness, and 120 held-out steps."""
+    synthetic steps (their CoM lowered by 0.2 m to this robot's heights), its domain (RABBIT's
+    physical bounds, the training envelope with a 5% margin), its harness, and 120 held-out
+    steps."""
     rng = np.random.default_rng(0)
     steps = _steps(rng.integers(150, 451, 420).tolist(), 7)
+    for step in steps:
+        step[1] -= 0.2  # the synthetic CoM is at 0.5 m, above the robot's reach
     plan = _classifier(MIXED, MIXED_COLUMNS).plan
     X = _features_of(plan, steps[:300])
     z = (X - X.mean(axis=0)) / X.std(axis=0)
     y = (z @ np.array([1.0, -0.7, 0.5, 0.8, -0.6]) + rng.normal(0.0, 0.5, len(z)) > 0)
     forest = RandomForestClassifier(n_estimators=30, random_state=0).fit(X, y.astype(int))
-    classifier = _classifier(MIXED, MIXED_COLUMNS, flatten_forest(forest), threshold=0.4)
+    domain = StepDomain(plan.series, *physical_bounds(RABBIT, plan.series),
+                        Envelope.of(plan.columns, X, 0.05))
+    classifier = _classifier(MIXED, MIXED_COLUMNS, flatten_forest(forest), threshold=0.4,
+                             domain=domain)
     harness = _build(classifier, tmp_path_factory.mktemp("trained"), gcc)
     return classifier, harness, steps[300:]
 
 
+def _assert_answers_match(classifier: StepClassifier, harness: Path,
+                          steps: list[npt.NDArray[np.float64]]) -> c_harness.HarnessAnswers:
+    """The C answers are Python's: probabilities to 1e-12, the labels, and the domain decision:
+    in the domain or not, the first bound broken and the value that broke it (to 1e-9)."""
+    python = classifier.answer(steps)
+    c = c_harness.harness_answers(harness, steps)
+    np.testing.assert_allclose(c.p_stable, [a.p_stable for a in python], rtol=0.0, atol=1e-12)
+    np.testing.assert_array_equal(c.label, [int(a.stable) for a in python])
+    np.testing.assert_array_equal(c.in_domain, [int(a.in_domain) for a in python])
+    np.testing.assert_array_equal(c.bound, [a.first_bound for a in python])
+    # the value: bit for bit for a sample, to rounding for some features (see the features)
+    np.testing.assert_allclose(c.value, [a.violations[0].value if a.violations else np.nan
+                                         for a in python], rtol=1e-9, atol=0.0)
+    return c
+
+
 def test_classifier_labels_and_probabilities(
         trained: tuple[StepClassifier, Path, list[npt.NDArray[np.float64]]]) -> None:
-    """On 120 held-out steps the C classifier gives Python's labels and probabilities (to
-    1e-12; in practice bit for bit)."""
+    """On 120 held-out steps the C classifier gives Python's answers: labels, domain decisions
+    and probabilities (to 1e-12; in practice bit for bit)."""
     classifier, harness, held_out = trained
-    p_python = classifier.predict_proba(held_out)
-    p_c, labels = c_harness.run_harness(harness, held_out)
-    np.testing.assert_array_equal(labels, (p_python > classifier.threshold).astype(int))
-    np.testing.assert_allclose(p_c, p_python, rtol=0.0, atol=1e-12)
-    assert 0 < labels.sum() < len(labels)  # both classes: the threshold is exercised
+    c = _assert_answers_match(classifier, harness, held_out)
+    assert 0 < c.label.sum() < len(c.label)  # both classes: the threshold is exercised
+    inside = c.in_domain == 1
+    assert inside.mean() > 0.9
+    np.testing.assert_allclose(c.p_stable[inside],
+                               classifier.predict_proba([s for s, i in zip(held_out, inside,
+                                                                           strict=True) if i]),
+                               rtol=0.0, atol=1e-12)
     _assert_features_match(classifier, c_harness.harness_features(harness, held_out), held_out)
+
+
+def _beyond(value: float) -> float:
+    """The next double beyond ``value``, away from zero (just outside a bound at ``value``)."""
+    return float(np.nextafter(value, np.copysign(np.inf, value)))
+
+
+def test_out_of_domain_steps_are_answered_alike_in_c(
+        trained: tuple[StepClassifier, Path, list[npt.NDArray[np.float64]]], gcc: str,
+        tmp_path: Path) -> None:
+    """Steps no robot plans (every series constant at 1.0, a CoM 5 m high) and steps one double
+    beyond each physical bound get in_domain 0, label 0, p_stable 0 and the bound Python names,
+    with the same value; a step exactly on every physical bound breaks none. A feature outside the
+    training envelope names its column, in C as in Python."""
+    classifier, harness, held_out = trained
+    base = held_out[0]
+    n = base.shape[1]
+
+    def edited(row: int, values: Any) -> npt.NDArray[np.float64]:
+        step = base.copy()
+        step[row] = values
+        return step
+
+    h_max, reach = max_com_height(RABBIT), leg_reach(RABBIT)
+    names = classifier.domain.bound_names()
+    cases = {
+        "constant 1.0": (np.ones_like(base), "CoM_y <= "),
+        "CoM 5 m high": (edited(1, np.full(n, 5.0)), "CoM_y <= "),
+        "CoM just above its reach": (edited(1, np.r_[base[1, :-1], _beyond(h_max)]), "CoM_y <= "),
+        "CoM just below the ground": (edited(1, np.r_[base[1, :-1], -5e-324]), "CoM_y >= "),
+        "trunk past -pi": (edited(0, np.r_[_beyond(-np.pi), base[0, 1:]]), "Q3 >= "),
+        "swing foot beyond the legs": (edited(2, np.r_[base[2, :-1], reach * (1 + 1e-15)]),
+                                       "PSW_x^2"),
+    }
+    cases["swing foot beyond the legs"][0][3, -1] = 0.0
+    steps = [step for step, _ in cases.values()]
+    c = _assert_answers_match(classifier, harness, steps)
+    for (name, (_, bound)), k in zip(cases.items(), c.bound, strict=True):
+        assert names[k].startswith(bound), (name, names[k])
+    assert (c.in_domain == 0).all() and (c.label == 0).all() and (c.p_stable == 0).all()
+    answers = classifier.answer(steps)
+    assert answers[1].domain == "CoM_y max 5 m above the robot's reach (0.3899 m)"
+    assert "CoM_y max 1 m above the robot's reach" in answers[0].domain
+    assert "(PSW_x, PSW_y) 1.414 m from the stance foot, beyond the legs' reach" in \
+        answers[0].domain
+
+    on_bounds = base.copy()
+    on_bounds[1, :2] = (0.0, h_max)
+    on_bounds[0, 0] = -np.pi
+    on_bounds[2:, -1] = (reach, 0.0)
+    assert classifier.domain.series_violations(on_bounds) == []
+    on = _assert_answers_match(classifier, harness, [on_bounds])  # its features may not be
+    assert on.bound[0] == -1 or on.bound[0] >= classifier.domain.first_envelope_bound
+
+    # the envelope: column 2 (PSW_x__corr_dim) of a held-out step above a narrowed maximum
+    features = classifier.features(base)
+    envelope = classifier.domain.envelope
+    minimum = [min(lo, float(f)) for lo, f in zip(envelope.minimum, features, strict=True)]
+    maximum = [max(hi, float(f)) for hi, f in zip(envelope.maximum, features, strict=True)]
+    maximum[2] = float(features[2]) - 1e-9
+    minimum[2] = min(minimum[2], maximum[2])
+    narrow = dataclasses.replace(classifier, domain=dataclasses.replace(
+        classifier.domain, envelope=Envelope(envelope.columns, tuple(minimum), tuple(maximum),
+                                             0.0)))
+    narrow_harness = _build(narrow, tmp_path, gcc)
+    c = _assert_answers_match(narrow, narrow_harness, [base])
+    assert narrow.domain.bound_names()[c.bound[0]].startswith("PSW_x__corr_dim <= ")
+    assert narrow.answer([base])[0].domain.startswith("PSW_x__corr_dim ")
+    assert "above the training envelope" in narrow.answer([base])[0].domain
+
+
+def test_the_domain_constants_are_in_the_source(
+        trained: tuple[StepClassifier, Path, list[npt.NDArray[np.float64]]]) -> None:
+    """The bounds are emitted as constants computed from the robot's parameters and the
+    training envelope, named as Python names them; a NaN in a series only the domain reads
+    (PSW_x is no column's) makes the step undefined, as Python refuses it."""
+    classifier, harness, held_out = trained
+    sources = embedded.c_sources(classifier)
+    source, header = sources["step_viability.c"], sources["step_viability.h"]
+    names = classifier.domain.bound_names()
+    assert f"#define SV_N_BOUNDS {len(names)}" in header and "sv_answer_work" in header
+    assert all(f'"{name}"' in source for name in names)
+    for constant in (max_com_height(RABBIT), leg_reach(RABBIT) ** 2, np.pi,
+                     *classifier.domain.envelope.low, *classifier.domain.envelope.high):
+        assert repr(float(constant)) in source, constant
+    lost = held_out[0].copy()
+    lost[2, 5] = np.nan
+    with pytest.raises(StepInputError, match="sample 5 is nan"):
+        classifier.validated([dict(zip(SERIES, lost, strict=True))])
+    c = c_harness.harness_answers(harness, [lost])
+    assert (c.in_domain[0], c.label[0], np.isnan(c.p_stable[0])) == (-1, -1, True)
 
 
 def test_undefined_steps_and_timing(
@@ -248,10 +384,10 @@ def test_undefined_steps_and_timing(
     constant[3] = 0.02
     short = held_out[1][:, :100]
     with pytest.raises(StepInputError):
-        classifier.predict_proba([constant])
+        classifier.answer([constant])
     p, labels = c_harness.run_harness(harness, [constant, short, held_out[2]])
     assert np.isnan(p[:2]).all() and labels[:2].tolist() == [-1, -1]
-    assert p[2] == classifier.predict_proba([held_out[2]])[0]
+    assert p[2] == classifier.answer([held_out[2]])[0].p_stable
     assert c_harness.time_harness(harness, held_out[:5], repeats=3) > 0.0
 
 
@@ -282,7 +418,8 @@ def test_generated_files(gcc: str, tmp_path: Path,
 def _with_feature(feature: BoundFeature) -> StepClassifier:
     plan = ExtractionPlan(tuple(SERIES), (FeatureTask("f", feature),),
                           tuple(f"{s}__f" for s in SERIES))
-    return StepClassifier(plan, _one_leaf_forest(len(SERIES)), 0.5, 150, 10_000)
+    return StepClassifier(plan, _one_leaf_forest(len(SERIES)), 0.5, 150, 10_000,
+                          _open_domain(plan))
 
 
 def test_rejects_bad_input(tmp_path: Path) -> None:

@@ -120,6 +120,8 @@ def test_a_bad_parameter_fails_naming_the_feature_and_the_parameter(entry, probl
             "twice",
         ),
         ({"series": ["Q3"], "families": {"a/b": [{"name": "mean"}]}}, "a/b"),
+        ({"series": ["Q3"], "families": {"initial": [{"name": "mean"}]}},
+         "family name 'initial' is the initial-state baseline's"),
     ],
 )
 def test_a_malformed_section_fails(section, problem):

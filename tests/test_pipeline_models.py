@@ -1,4 +1,5 @@
-"""The modeling stages end to end — train@<name>, importance, ablate, tune, report — on a
+"""The modeling stages end to end — baseline, train@, importance@, ablate@, tune@<family>,
+report — on a
 tiny synthetic workspace: step table and feature tables shaped like the real ones, small
 forests, MLflow in a SQLite store of the workspace. Checks the declared DVC outputs, the 8
 metrics everywhere, the metrics against scikit-learn on the stored out-of-fold predictions,
@@ -12,6 +13,7 @@ import json
 import math
 import os
 import re
+import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import replace
@@ -36,9 +38,10 @@ from sklearn.metrics import (
     roc_auc_score,
 )
 
-from conftest import make_workspace, run_dvc
+from conftest import VENV_BIN, make_workspace, run_dvc
 from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
 from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
+from step_viability.modeling.spec import ForestParams, SearchSpace
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
 from step_viability.report.results import Layout, write_json
@@ -141,8 +144,10 @@ def run_stages(layout: Layout, stages: dict[str, list[list[str]]]) -> None:
                          "--params", str(layout.root / "params.yaml")])
 
 
-ALL_STAGES = {"train": [["--name", name] for name in NAMES], "importance": [[]], "ablate": [[]],
-              "tune": [[]], "report": [[]]}
+PER_FAMILY_STAGES = ("importance", "ablate", "tune")
+ALL_STAGES = {"train": [["--family", name] for name in NAMES],
+              **{stage: [["--family", f] for f in FAMILIES] for stage in PER_FAMILY_STAGES},
+              "report": [[]]}
 
 
 @pytest.fixture(scope="module")
@@ -163,8 +168,8 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
 
 
 def declared_outputs() -> dict[str, list[str]]:
-    """Per stage of this issue, the paths dvc.yaml declares as outs, metrics and plots
-    (``train`` expanded over its foreach keys)."""
+    """Per stage of this issue (MLflow run name → the paths dvc.yaml declares as outs,
+    metrics and plots), the per-family stages expanded over this workspace's families."""
     stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
 
     def paths(body: dict[str, Any], key: str = "") -> list[str]:
@@ -172,18 +177,39 @@ def declared_outputs() -> dict[str, list[str]]:
         names = [next(iter(e)) if isinstance(e, dict) else e for e in entries]
         return [name.replace("${key}", key) for name in names]
 
-    declared = {f"train@{key}": paths(stages["train"]["do"], key)
-                for key in stages["train"]["foreach"]}
-    declared |= {name: paths(stages[name]) for name in ("importance", "ablate", "tune", "report")}
+    declared = {f"{stage}@{key}": paths(stages[stage]["do"], key)
+                for stage in ("train", *PER_FAMILY_STAGES) for key in FAMILIES}
+    declared |= {"train@initial": paths(stages["baseline"]), "report": paths(stages["report"])}
     return declared
 
 
-def test_dvc_yaml_trains_every_family_and_the_baseline() -> None:
-    """The train stages are params.yaml's feature families and the baseline, not a list of
-    their own: a family added to params.yaml without a train stage fails here."""
-    families = yaml.safe_load((REPO / "params.yaml").read_text())["features"]["families"]
-    trained = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["train"]["foreach"]
-    assert set(trained) == {*families, "initial"}
+def test_dvc_yaml_runs_every_family_of_params_yaml() -> None:
+    """Every per-family stage iterates over params.yaml's ``features.families`` itself (so a
+    family added there gets them all), and the baseline is its own stage."""
+    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    for stage in ("featurize", "train", *PER_FAMILY_STAGES):
+        assert stages[stage]["foreach"] == "${features.families}", stage
+        assert "--family ${key}" in stages[stage]["do"]["cmd"] or stage == "featurize"
+    assert "--family initial" in stages["baseline"]["cmd"]
+    # tune reads only the model keys its search space does not set: a model.n_estimators
+    # edit must not rerun it, a model.criterion edit must
+    tuned = {f"model.{key}" for key in ForestParams.model_fields} - {
+        f"model.{key}" for key in SearchSpace.model_fields}
+    tune_params = stages["tune"]["do"]["params"]
+    assert {p for p in tune_params if p.startswith("model")} == tuned and tuned
+
+
+def test_a_family_named_like_the_baseline_stops_dvc_before_work(tmp_path: Path) -> None:
+    """``initial`` as a family: DVC refuses the pipeline before any stage runs (train@initial
+    and baseline would write the same files); the params check says why when a stage is run
+    by hand (tests/test_features_pipeline.py)."""
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params["features"]["families"]["initial"] = [{"name": "mean"}]
+    root = make_workspace(tmp_path / "repo", params)  # holds .dvc/config
+    result = subprocess.run([str(VENV_BIN / "dvc"), "repro", "--dry"], cwd=root,
+                            capture_output=True, text=True)
+    assert result.returncode != 0
+    assert "reports/oof/initial.csv" in result.stderr and "baseline" in result.stderr
 
 
 def test_every_declared_output_exists(workspace: Layout) -> None:
@@ -203,18 +229,17 @@ def test_metrics_files_hold_the_8_metrics_for_every_model(workspace: Layout) -> 
         assert all(math.isfinite(v) for v in record["metrics"].values())
         assert set(record["folds"]) == {f"fold_{k}" for k in range(N_SPLITS)}
         assert all(set(fold) == set(METRIC_NAMES) for fold in record["folds"].values())
-    ablation = json.loads(workspace.ablation_metrics.read_text())
-    assert set(ablation["families"]) == set(FAMILIES)
-    for arms in ablation["families"].values():
-        assert set(arms) == set(ARMS)
+    for family in FAMILIES:
+        ablation = json.loads(workspace.ablation_metrics(family).read_text())
+        assert ablation["family"] == family and set(ablation["arms"]) == set(ARMS)
         assert all(set(m) == set(METRIC_NAMES) and all(math.isfinite(v) for v in m.values())
-                   for m in arms.values())
-    tuning = json.loads(workspace.tuning.read_text(), parse_constant=lambda name: pytest.fail(
-        f"tuning.json holds the non-standard JSON constant {name}"))
-    assert not tuning["skipped"]
-    for result in tuning["families"].values():
-        assert set(result["nested"]["metrics"]) == set(METRIC_NAMES)
-        assert len(result["trials"]) == (N_SPLITS + 1) * N_TRIALS
+                   for m in ablation["arms"].values())
+        tuning = json.loads(workspace.tuning(family).read_text(),
+                            parse_constant=lambda name: pytest.fail(
+                                f"the tuning file holds the non-standard JSON constant {name}"))
+        assert tuning["family"] == family and not tuning["skipped"]
+        assert set(tuning["result"]["nested"]["metrics"]) == set(METRIC_NAMES)
+        assert len(tuning["result"]["trials"]) == (N_SPLITS + 1) * N_TRIALS
 
 
 def sklearn_metrics(y_true: np.ndarray, p_stable: np.ndarray) -> dict[str, float]:
@@ -249,9 +274,12 @@ def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: 
             assert_metrics_match(record["folds"][f"fold_{fold}"], rows)
         roc = pd.read_csv(workspace.roc(name))
         assert np.trapezoid(roc["tpr"], roc["fpr"]) == pytest.approx(record["metrics"]["roc_auc"])
-    ablation = json.loads(workspace.ablation_metrics.read_text())["families"]
-    for (family, arm), rows in pd.read_csv(workspace.ablation_oof).groupby(["family", "arm"]):
-        assert_metrics_match(ablation[family][arm], rows)
+    for family in FAMILIES:
+        arms = json.loads(workspace.ablation_metrics(family).read_text())["arms"]
+        oof = pd.read_csv(workspace.ablation_oof(family))
+        assert set(oof["family"]) == {family}
+        for arm, rows in oof.groupby("arm"):
+            assert_metrics_match(arms[arm], rows)
 
 
 def test_non_finite_column_is_dropped_and_no_row_is(workspace: Layout) -> None:
@@ -297,22 +325,34 @@ def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
     def with_8_metrics(run) -> bool:
         return set(METRIC_NAMES) <= set(run.data.metrics)
 
-    model_runs = [stages[f"train@{name}"] for name in NAMES]
-    model_runs += [c for name in NAMES for c in children[stages[f"train@{name}"].info.run_id]]
-    model_runs += children[stages["ablate"].info.run_id]
-    model_runs += children[stages["importance"].info.run_id]
-    tune_children = children[stages["tune"].info.run_id]
-    model_runs += tune_children
-    assert len(children[stages["ablate"].info.run_id]) == len(FAMILIES) * len(ARMS)
+    # children only where a run is a model of its own: the ablation arms
+    assert set(children) == {stages[f"ablate@{f}"].info.run_id for f in FAMILIES}
+    ablation_arms = [c for f in FAMILIES for c in children[stages[f"ablate@{f}"].info.run_id]]
+    assert sorted(c.info.run_name for c in ablation_arms) == sorted(
+        f"ablate@{f}/{arm}" for f in FAMILIES for arm in ARMS)
+    model_runs = [run for name, run in stages.items()
+                  if name.startswith(("train@", "importance@", "tune@"))] + ablation_arms
+    assert len(model_runs) == len(NAMES) + 2 * len(FAMILIES) + len(ablation_arms)
     assert all(with_8_metrics(run) for run in model_runs)
+    assert all(run.data.params["family"] in NAMES for run in model_runs)
+    assert len(set(run.info.run_name for run in runs)) == len(runs)  # names do not repeat
     train_stage = stages["train@statistical"]
     assert {train_stage.data.metrics[m] for m in METRIC_NAMES} == set(
         json.loads(workspace.metrics("statistical").read_text())["metrics"].values())
-    for family_run in tune_children:
-        trials = children[family_run.info.run_id]
-        assert len(trials) == (N_SPLITS + 1) * N_TRIALS
-        assert all("inner_score" in t.data.metrics and "n_estimators" in t.data.params
-                   for t in trials)
+    folds = json.loads(workspace.metrics("statistical").read_text())["folds"]
+    history = client.get_metric_history(train_stage.info.run_id, "fold.roc_auc")
+    assert sorted((m.step, m.value) for m in history) == [
+        (k, folds[f"fold_{k}"]["roc_auc"]) for k in range(N_SPLITS)]
+    for family in FAMILIES:
+        tune_run = stages[f"tune@{family}"]
+        best = json.loads(workspace.tuning(family).read_text())["result"]["best_params"]
+        assert tune_run.data.params["model.n_estimators"] == str(best["n_estimators"])
+        assert train_stage.data.params["model.n_estimators"] == "12"
+        studies = [f"outer_{k}" for k in range(N_SPLITS)] + ["all_rows"]
+        for study in studies:
+            steps = client.get_metric_history(tune_run.info.run_id, f"inner_score.{study}")
+            assert sorted(m.step for m in steps) == list(range(N_TRIALS)), study
+        assert "percent.mdi.Q3" in stages[f"importance@{family}"].data.metrics
     artifacts = {a.path for a in client.list_artifacts(stages["report"].info.run_id, "figures")}
     assert "figures/roc_families.png" in artifacts
 
@@ -330,9 +370,6 @@ def test_report_and_every_figure_exist(workspace: Layout) -> None:
     assert linked == EXPECTED_FIGURES
     for name in linked:
         assert (workspace.figures_dir / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    for name in ("importance/by_series.png", "importance/top_features.png",
-                 "importance/shap_summary.png"):
-        assert (workspace.root / "reports" / name).is_file()
     assert "transcription error" in text
     assert "Not available" in text  # no dataset reports in this workspace
     for heading in ("## Dataset", "## Classifiers (paper Table 2", "## Feature importance",
@@ -350,12 +387,14 @@ def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layo
         verb = "beats" if beats else "does **not** beat"
         assert (f"**{family}** {verb} the initial-condition baseline: ROC AUC "
                 f"{ours['roc_auc']:.4f} vs {baseline['roc_auc']:.4f}") in text
-    ablation = json.loads(workspace.ablation_metrics.read_text())["families"]
+    ablation = {f: json.loads(workspace.ablation_metrics(f).read_text())["arms"]
+                for f in FAMILIES}
     n_beat = sum(all(arms[a][m] > arms["pca"][m] for m in ("roc_auc", "balanced_accuracy"))
                  for arms in ablation.values() for a in arms if a != "pca")
     assert f"{n_beat} of {len(FAMILIES) * len(IMPORTANCE_METHODS)} (family, method)" in text
     found = json.loads(workspace.findings.read_text())
-    importance = pd.DataFrame(json.loads(workspace.importance.read_text())["by_series"])
+    importance = pd.DataFrame([row for f in FAMILIES for row in json.loads(
+        workspace.importance(f).read_text())["by_series"]])
     mean = importance.groupby("series")["percent"].sum() / importance.groupby(
         ["family", "method"]).ngroups
     assert found["dominant_series"]["overall"][0]["series"] == mean.idxmax()
@@ -372,7 +411,7 @@ def test_rerun_gives_identical_bytes(workspace: Layout) -> None:
     before = digest(outputs)
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(workspace.root)
-        run_stages(workspace, {"train": [["--name", "initial"]], "report": [[]]})
+        run_stages(workspace, {"train": [["--family", "initial"]], "report": [[]]})
     assert digest(outputs) == before
 
 
@@ -381,8 +420,8 @@ def test_tune_with_zero_trials_writes_a_skip_record(tmp_path: Path) -> None:
                                                   "tuning": {"n_trials": 0}})
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(layout.root)
-        run_stages(layout, {"tune": [[]]})
-    record = json.loads(layout.tuning.read_text())
+        run_stages(layout, {"tune": [["--family", FAMILIES[0]]]})
+    record = json.loads(layout.tuning(FAMILIES[0]).read_text())
     assert record["skipped"] is True and record["n_trials"] == 0
 
 
@@ -480,7 +519,7 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     nothing to do."""
     root = make_workspace(tmp_path / "repo", yaml.safe_load((REPO / "params.yaml").read_text()))
     pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
-    mine = ("train", "importance", "ablate", "tune", "report")
+    mine = ("baseline", "train", *PER_FAMILY_STAGES, "report")
     pipeline["stages"] = {name: pipeline["stages"][name] for name in mine}
     # the champion comes from the register stage (tests/test_serving.py); its section of
     # the report then says it is not available

@@ -8,16 +8,18 @@ register, in process; held-out steps are drawn the same way and never seen by th
 
 from __future__ import annotations
 
+import dataclasses
+import http.client
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
 import sys
 import textwrap
 import time
-import urllib.error
-import urllib.request
+import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -35,14 +37,19 @@ from sklearn.metrics import roc_auc_score
 
 from conftest import VENV_BIN, make_workspace, merge, run_dvc, stage_environment
 from step_viability.config import ParamsError, parse_params
+from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
 from step_viability.features.synthetic import synthetic_step
+from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
 from step_viability.persistence import canonical_skops, load_model, save_model
-from step_viability.report.results import Layout
-from step_viability.serving.artifact import load_champion
+from step_viability.report.results import Layout, load_ablation
+from step_viability.report.stick import PLANNED_STEP_CHANNELS
+from step_viability.robot.parameters import RABBIT
+from step_viability.serving.artifact import load_champion, load_classifier
 from step_viability.serving.champion import raw_steps
-from step_viability.serving.classifier import StepInputError, validated_steps
+from step_viability.serving.classifier import StepClassifier, StepInputError, validated_steps
+from step_viability.serving.domain import Envelope, max_com_height
 from step_viability.serving.forest import flatten_forest, predict_stable
-from step_viability.serving.harness import compile_harness, run_harness
+from step_viability.serving.harness import agreement, compile_harness, harness_answers
 from step_viability.serving.selection import (
     ALL_FEATURES,
     Candidate,
@@ -61,19 +68,25 @@ OVERRIDES: dict[str, Any] = {
     "importance": {"permutation_repeats": 2, "shap_sample_size": 30, "top_k": 5},
     "ablation": {"k": 3},
     "champion": {"latency_calls": 300, "latency_batch": 32, "min_samples": 100,
-                 "max_samples": 1000},
+                 "max_samples": 1000, "envelope_margin": 0.05},
 }
+FAMILIES = ("statistical", "temporal", "advanced")
 MODELING_STAGES = {
-    "train": [["--name", family] for family in ("statistical", "temporal", "advanced")],
-    "importance": [[]], "ablate": [[]], "register": [[]], "export": [[]],
+    **{stage: [["--family", family] for family in FAMILIES]
+       for stage in ("train", "importance", "ablate")},
+    "register": [[]], "export": [[]],
 }
 
 
 def labelled_steps(n: int, seed: int) -> tuple[list[dict[str, np.ndarray]], np.ndarray]:
-    """Synthetic steps and a label read off their series: stable when the swing foot lifts
-    little for its forward travel and the CoM stays high (with 10% of the labels flipped)."""
+    """Synthetic steps (their CoM lowered by 0.2 m: the synthetic 0.5 m is above this robot's
+    reach, serving.domain) and a label read off their series: stable when the swing foot
+    lifts little for its forward travel and the CoM stays high (with 10% of the labels
+    flipped)."""
     rng = np.random.default_rng(seed)
     steps = [synthetic_step(int(rng.integers(120, 320)), rng) for _ in range(n)]
+    for step in steps:
+        step["CoM_y"] -= 0.2
     score = np.array([s["PSW_y"].max() / (np.ptp(s["PSW_x"]) + 0.05) - 2.0 * s["CoM_y"].min()
                       for s in steps])
     label = (score < np.median(score)).astype(np.int8)
@@ -81,12 +94,22 @@ def labelled_steps(n: int, seed: int) -> tuple[list[dict[str, np.ndarray]], np.n
     return steps, np.where(flip, 1 - label, label).astype(np.int8)
 
 
-def write_steps(path: Path, steps: list[dict[str, np.ndarray]], label: np.ndarray) -> None:
+def write_steps(path: Path, steps: list[dict[str, np.ndarray]], label: np.ndarray,
+                planned: bool = False) -> None:
+    """The balanced-step table of ``steps``; with ``planned``, also the initial state and the
+    other planned-step channels the baseline and the report read (seeded noise and ramps)."""
+    columns: dict[str, Any] = {s: [step[s] for step in steps] for s in SERIES}
+    extra: dict[str, Any] = {}
+    if planned:
+        rng = np.random.default_rng(5)
+        extra = {c: rng.normal(0.0, 0.3, len(steps)) for c in INITIAL_STATE_COLUMNS}
+        extra["margin"] = np.where(label == 1, -1.0, 1.0) * rng.uniform(0.001, 0.05, len(steps))
+        columns |= {c: [np.linspace(-0.2, 0.2, step["Q3"].size) for step in steps]
+                    for c in PLANNED_STEP_CHANNELS if c not in SERIES}
     table = pa.table({"condition_id": np.arange(len(steps), dtype=np.int64) * 7 + 3,
                       "status": np.where(label == 1, "stable", "unstable"),
-                      "label": label,
-                      **{s: pa.array([step[s] for step in steps], pa.list_(pa.float64()))
-                         for s in SERIES}})
+                      "label": label, **extra,
+                      **{c: pa.array(v, pa.list_(pa.float64())) for c, v in columns.items()}})
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
 
@@ -134,7 +157,7 @@ def test_champion_is_the_best_top_k_candidate_with_the_fewest_sensors(workspace:
     record = champion_record(workspace)
     rows = record["candidates"]
     # the scores, recomputed from the out-of-fold predictions the stages wrote
-    ablation = pd.read_csv(workspace.ablation_oof)
+    ablation = load_ablation(workspace, FAMILIES).oof
     for row in rows:
         oof = (pd.read_csv(workspace.oof(row["family"])) if row["method"] == ALL_FEATURES
                else ablation[(ablation["family"] == row["family"])
@@ -157,8 +180,8 @@ def test_threshold_is_the_lowest_meeting_the_target_specificity(workspace: Layou
     point = champion_record(workspace)["operating_point"]
     spec, _ = load_champion(workspace.root / "models" / "champion")
     family, method = spec.family, spec.method
-    oof = pd.read_csv(workspace.ablation_oof)
-    oof = oof[(oof["family"] == family) & (oof["arm"] == method)]
+    oof = pd.read_csv(workspace.ablation_oof(family))
+    oof = oof[oof["arm"] == method]
     unstable = oof.loc[oof["y_true"] == 0, "p_stable"].to_numpy()
     assert np.mean(unstable <= point["threshold"]) >= 0.95 == point["target_specificity"]
     lower = [t for t in np.unique(np.r_[0.0, oof["p_stable"]]) if t < point["threshold"]]
@@ -274,21 +297,156 @@ def test_skops_files_are_byte_reproducible(tmp_path: Path) -> None:
 
 def test_c_export_gives_the_labels_of_python_on_every_held_out_step(
         workspace: Layout, held_out: Any, tmp_path: Path) -> None:
-    """The sources the export stage wrote, compiled again with gcc here."""
-    sources = workspace.root / "models" / "embedded"
-    for path in sources.iterdir():
-        shutil.copy(path, tmp_path)
-    executable = compile_harness(tmp_path)
+    """The sources the export stage wrote, compiled again with gcc here: the labels,
+    probabilities and domain decisions of Python on every held-out step and on the issue's
+    physically impossible steps."""
+    executable = exported_harness(workspace, tmp_path)
     spec, forest = load_champion(workspace.root / "models" / "champion")
     classifier = spec.classifier(forest)
-    steps = classifier.validated(held_out[0])
-    expected = classifier.predict_proba(steps)
-    p_c, labels = run_harness(executable, steps)
-    assert np.array_equal(labels, (expected > spec.threshold).astype(int))
-    assert np.max(np.abs(p_c - expected)) <= 1e-6
+    steps = classifier.validated(held_out[0] + list(impossible_steps(held_out).values()))
+    expected = classifier.answer(steps)
+    c = harness_answers(executable, steps)
+    assert np.array_equal(c.label, [a.stable for a in expected])
+    assert np.max(np.abs(c.p_stable - [a.p_stable for a in expected])) <= 1e-6
+    assert np.array_equal(c.in_domain, [a.in_domain for a in expected])
+    assert np.array_equal(c.bound, [a.first_bound for a in expected])
+    compared = agreement(c, expected)
+    assert compared["labels_equal"] and compared["domain_equal"]
+    assert compared["n_out_of_domain"] == sum(not a.in_domain for a in expected) > 0
+    assert c.in_domain[-len(IMPOSSIBLE):].tolist() == [0] * len(IMPOSSIBLE)
     check = json.loads((workspace.root / "reports" / "serving" / "embedded.json").read_text())
     assert check["labels_equal"] and check["n_steps"] == N_STEPS and check["c_us_per_step"] > 0
-    assert "generated" in (sources / "step_viability.c").read_text()[:400].lower()
+    assert check["domain_equal"] and check["n_out_of_domain"] == 0
+    assert "generated" in (tmp_path / "step_viability.c").read_text()[:400].lower()
+
+
+def exported_harness(workspace: Layout, directory: Path) -> Path:
+    """The sources of the export stage compiled in ``directory``."""
+    for path in (workspace.root / "models" / "embedded").iterdir():
+        shutil.copy(path, directory)
+    return compile_harness(directory)
+
+
+# --- the domain ------------------------------------------------------------------------------
+
+# The issue's reproductions (HTTP 200 "stable" before the domain) and a CoM one double above
+# the robot's reach: name → the reason the answer must give.
+IMPOSSIBLE = {
+    "all four series constant at 1.0": "CoM_y max 1 m above the robot's reach (0.3899 m)",
+    "CoM_y 5 m": "CoM_y max 5 m above the robot's reach (0.3899 m)",
+    "CoM_y just above the reach": "CoM_y max 0.3899 m above the robot's reach (0.3899 m)",
+}
+
+
+def impossible_steps(held_out: Any) -> dict[str, dict[str, np.ndarray]]:
+    """The steps of :data:`IMPOSSIBLE`, made from the first held-out step."""
+    step = held_out[0][0]
+    n = step["Q3"].size
+    top = step["CoM_y"].copy()
+    top[n // 2] = np.nextafter(max_com_height(RABBIT), 1.0)
+    return dict(zip(IMPOSSIBLE, [{s: np.ones(n) for s in SERIES},
+                                 {**step, "CoM_y": np.full(n, 5.0)},
+                                 {**step, "CoM_y": top}], strict=True))
+
+
+def test_training_and_held_out_steps_are_in_the_domain(workspace: Layout,
+                                                       held_out: Any) -> None:
+    """The register stage wrote the envelope of the balanced steps' features (as the served
+    classifier computes them) and the robot's bounds: every training step is in the domain,
+    and so is every held-out step (which the comparisons of this module rely on)."""
+    classifier = load_classifier(workspace.champion_dir)
+    training = classifier.validated(raw_steps(workspace.steps, SERIES))
+    X = np.array([classifier.features(step) for step in training])
+    envelope = classifier.domain.envelope
+    assert envelope.minimum == tuple(X.min(axis=0)) and envelope.maximum == tuple(X.max(axis=0))
+    assert envelope.margin == OVERRIDES["champion"]["envelope_margin"]
+    assert [b.series for b in classifier.domain.bounds] == ["Q3", "CoM_y"]
+    assert classifier.domain.bounds[1].high == max_com_height(RABBIT)
+    assert all(a.in_domain for a in classifier.answer(training))
+    assert all(a.in_domain for a in classifier.answer(classifier.validated(held_out[0])))
+
+
+def test_impossible_steps_are_answered_out_of_the_domain_in_process(
+        workspace: Layout, held_out: Any) -> None:
+    """Through the classifier and the registered pyfunc: in_domain false, stable false,
+    p_stable 0 and the reason; a genuine step beside them is answered as before."""
+    classifier = load_classifier(workspace.champion_dir)
+    steps = impossible_steps(held_out)
+    for name, step in steps.items():
+        answer = classifier.answer_step(step)
+        assert (answer.in_domain, answer.stable, answer.p_stable) == (False, False, 0.0), name
+        assert IMPOSSIBLE[name] in answer.domain, (name, answer.domain)
+    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+    genuine = held_out[0][1]
+    served = model.predict(pd.DataFrame([*steps.values(), genuine]))
+    assert list(served.columns) == ["p_stable", "stable", "in_domain", "domain"]
+    assert served["in_domain"].tolist() == [False] * len(IMPOSSIBLE) + [True]
+    assert not served["stable"][:-1].any() and (served["p_stable"][:-1] == 0).all()
+    for reason, domain in zip(IMPOSSIBLE.values(), served["domain"], strict=False):
+        assert reason in domain
+    expected = classifier.answer_step(genuine)
+    assert served.iloc[-1].tolist() == [expected.p_stable, expected.stable, True, ""]
+    assert served["p_stable"].dtype == np.float64 and served["stable"].dtype == np.bool_
+
+
+def narrowed(classifier: StepClassifier, step: np.ndarray, column: int) -> StepClassifier:
+    """``classifier`` with an envelope that holds every feature of ``step`` but ``column``,
+    just above its maximum."""
+    features = [float(v) for v in classifier.features(step)]
+    maximum = features.copy()
+    maximum[column] = features[column] - 1e-9 * (1 + abs(features[column]))
+    minimum = [min(f, m) for f, m in zip(features, maximum, strict=True)]
+    envelope = Envelope(classifier.columns, tuple(minimum), tuple(maximum), 0.0)
+    return dataclasses.replace(classifier, domain=dataclasses.replace(classifier.domain,
+                                                                      envelope=envelope))
+
+
+def test_a_feature_outside_the_training_envelope_names_its_column(workspace: Layout,
+                                                                  held_out: Any) -> None:
+    """A genuine step whose last feature lies just above the envelope: not in the domain,
+    the column named, through the classifier and through the pyfunc's output table."""
+    classifier = load_classifier(workspace.champion_dir)
+    step = classifier.validated(held_out[0][:1])[0]
+    column = len(classifier.columns) - 1
+    tight = narrowed(classifier, step, column)
+    (answer,) = tight.answer([step])
+    assert not answer.in_domain and not answer.stable and answer.p_stable == 0.0
+    assert answer.domain.startswith(f"{classifier.columns[column]} ")
+    assert "above the training envelope" in answer.domain
+    assert tight.domain.bound_names()[answer.violations[0].bound].startswith(
+        f"{classifier.columns[column]} <= ")
+    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+    model.unwrap_python_model().classifier = tight
+    served = model.predict(pd.DataFrame(held_out[0][:1]))
+    assert served.iloc[0].tolist() == [0.0, False, False, answer.domain]
+
+
+@pytest.mark.parametrize("kind", ["guarded", "plain"])
+def test_impossible_steps_are_answered_out_of_the_domain_over_http(
+        servers: dict[str, str], kind: str, held_out: Any) -> None:
+    """Through ``mlflow models serve`` (and the guarded launcher): HTTP 200, in_domain and
+    stable false, p_stable 0, the reason; the genuine step beside them in the domain."""
+    steps = impossible_steps(held_out)
+    body = {"dataframe_records": as_json([*steps.values(), held_out[0][1]])}
+    status, text = request(f"{servers[kind]}/invocations", json.dumps(body).encode())
+    assert status == 200, text
+    predictions = json.loads(text)["predictions"]
+    for reason, answer in zip(IMPOSSIBLE.values(), predictions, strict=False):
+        assert answer["in_domain"] is False and answer["stable"] is False, answer
+        assert answer["p_stable"] == 0.0 and reason in answer["domain"], answer
+    assert predictions[-1]["in_domain"] is True and predictions[-1]["domain"] == ""
+
+
+def test_impossible_steps_are_answered_out_of_the_domain_in_c(
+        workspace: Layout, held_out: Any, tmp_path: Path) -> None:
+    """Through the exported C: in_domain 0, label 0, p_stable 0 and the bound Python names."""
+    classifier = load_classifier(workspace.champion_dir)
+    steps = classifier.validated(list(impossible_steps(held_out).values()))
+    c = harness_answers(exported_harness(workspace, tmp_path), steps)
+    assert c.in_domain.tolist() == c.label.tolist() == c.p_stable.tolist() == [0] * len(steps)
+    names = classifier.domain.bound_names()
+    assert [names[b] for b in c.bound] == [f"CoM_y <= {max_com_height(RABBIT)!r}"] * len(steps)
+    assert c.value.tolist() == [1.0, 5.0, float(np.nextafter(max_com_height(RABBIT), 1.0))]
 
 
 # --- input validation ------------------------------------------------------------------------
@@ -386,6 +544,11 @@ def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: Layout
     assert np.array_equal(served["stable"].to_numpy(), expected > spec.threshold)
     with pytest.raises(mlflow.exceptions.MlflowException, match="unexpected series"):
         model.predict(frame.assign(extra=frame["Q3"]))
+    # the threshold param (signature) replaces the operating point, validated
+    assert np.array_equal(model.predict(frame, params={"threshold": 0.0})["stable"], expected > 0)
+    for bad in (float("nan"), -0.1, 2):
+        with pytest.raises(mlflow.exceptions.MlflowException, match="threshold"):
+            model.predict(frame, params={"threshold": bad})
 
 
 def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: Layout,
@@ -504,45 +667,69 @@ def free_port() -> int:
 
 
 def request(url: str, body: bytes | None = None,
-            content_type: str = "application/json") -> tuple[int, str]:
-    headers = {"Content-Type": content_type} if body is not None else {}
+            content_type: str | None = "application/json") -> tuple[int, str]:
+    """POST ``body`` (GET without one) with exactly this Content-Type (None: no header)."""
+    parts = urllib.parse.urlsplit(url)
+    connection = http.client.HTTPConnection(parts.hostname, parts.port, timeout=60)
     try:
-        with urllib.request.urlopen(urllib.request.Request(url, body, headers),
-                                    timeout=30) as response:
-            return response.status, response.read().decode()
-    except urllib.error.HTTPError as error:
-        return error.code, error.read().decode()
+        headers = {"Content-Type": content_type} if body is not None and content_type else {}
+        connection.request("GET" if body is None else "POST", parts.path, body, headers)
+        response = connection.getresponse()
+        return response.status, response.read().decode()
+    finally:
+        connection.close()
+
+
+# The guarded server's limits, lowered so that the tests send a few MB, not 30.
+MAX_BODY_BYTES, MAX_ERROR_BYTES = 4_000_000, 2000
 
 
 @pytest.fixture(scope="module")
-def server(workspace: Layout) -> Iterator[str]:
-    """``mlflow models serve`` of the champion alias on a free loopback port."""
-    port = free_port()
+def servers(workspace: Layout) -> Iterator[dict[str, str]]:
+    """The champion alias served on free loopback ports, both started at once: ``guarded``
+    by the documented launcher (``serving.serve``, body limit and error cap lowered) and
+    ``plain`` by ``mlflow models serve``."""
+    uri = "models:/step-viability@champion"
+    commands = {
+        "guarded": [str(VENV_BIN / "python"), "-m", "step_viability.serving.serve", "-m", uri,
+                    "-h", "127.0.0.1", "--max-body-bytes", str(MAX_BODY_BYTES),
+                    "--max-error-bytes", str(MAX_ERROR_BYTES)],
+        "plain": [str(VENV_BIN / "mlflow"), "models", "serve", "-m", uri, "--env-manager",
+                  "local", "-h", "127.0.0.1"],
+    }
     environment = stage_environment(MLFLOW_TRACKING_URI=f"sqlite:///{workspace.root}/mlflow.db")
-    with open(workspace.root / "serve.log", "w") as log:
-        process = subprocess.Popen(
-            [str(VENV_BIN / "mlflow"), "models", "serve", "-m",
-             "models:/step-viability@champion", "--env-manager", "local", "-h", "127.0.0.1",
-             "-p", str(port)],
-            cwd=workspace.root, env=environment, stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True)
-    base = f"http://127.0.0.1:{port}"
+    started: dict[str, tuple[subprocess.Popen[bytes], str, Path]] = {}
     try:
+        for kind, command in commands.items():
+            port, log_path = free_port(), workspace.root / f"serve-{kind}.log"
+            with open(log_path, "w") as log:
+                process = subprocess.Popen(
+                    [*command, "-p", str(port)], cwd=workspace.root, env=environment,
+                    stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            started[kind] = (process, f"http://127.0.0.1:{port}", log_path)
         deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            assert process.poll() is None, (workspace.root / "serve.log").read_text()
-            try:
-                if request(f"{base}/health")[0] == 200:
-                    break
-            except OSError:
-                pass
-            time.sleep(0.5)
-        else:
-            pytest.fail("the server did not answer /health within 180 s")
-        yield base
+        for process, base, log_path in started.values():
+            while time.monotonic() < deadline:
+                assert process.poll() is None, log_path.read_text()
+                try:
+                    if request(f"{base}/health")[0] == 200:
+                        break
+                except OSError:
+                    pass
+                time.sleep(0.5)
+            else:
+                pytest.fail(f"{base} did not answer /health within 180 s")
+        yield {kind: base for kind, (_, base, _) in started.items()}
     finally:
-        os.killpg(process.pid, 15)
-        process.wait(timeout=30)
+        for process, _, _ in started.values():
+            os.killpg(process.pid, 15)
+            process.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def server(servers: dict[str, str]) -> str:
+    """The documented way to serve: the guarded launcher."""
+    return servers["guarded"]
 
 
 def as_json(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -550,8 +737,9 @@ def as_json(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             for r in rows]
 
 
-def test_served_champion_answers_like_in_process(workspace: Layout, server: str,
-                                                 held_out: Any) -> None:
+@pytest.mark.parametrize("kind", ["guarded", "plain"])
+def test_served_champion_answers_like_in_process(workspace: Layout, servers: dict[str, str],
+                                                 kind: str, held_out: Any) -> None:
     steps = held_out[0][:5]
     spec, forest = load_champion(workspace.root / "models" / "champion")
     classifier = spec.classifier(forest)
@@ -561,11 +749,32 @@ def test_served_champion_answers_like_in_process(workspace: Layout, server: str,
                  {"dataframe_split": {"columns": list(SERIES),
                                       "data": [[r[s] for s in SERIES] for r in records]}},
                  {"inputs": records}):
-        status, text = request(f"{server}/invocations", json.dumps(body).encode())
+        status, text = request(f"{servers[kind]}/invocations", json.dumps(body).encode())
         assert status == 200, text
         predictions = json.loads(text)["predictions"]
         assert [p["p_stable"] for p in predictions] == pytest.approx(expected, abs=1e-12)
         assert [p["stable"] for p in predictions] == list(expected > spec.threshold)
+
+
+@pytest.mark.parametrize("kind", ["guarded", "plain"])
+def test_the_threshold_param_is_honoured_or_rejected(servers: dict[str, str], kind: str,
+                                                     held_out: Any) -> None:
+    """``params.threshold`` replaces the operating point for one request (a finite number in
+    [0, 1]); anything else is a 400 naming the param, through either server."""
+    records = json.dumps({"dataframe_records": as_json(held_out[0][:5])})
+    url = f"{servers[kind]}/invocations"
+    answers = {}
+    for threshold in ("0.0", "1", "null"):
+        status, text = request(url, f'{records[:-1]}, "params": {{"threshold": {threshold}}}}}'
+                               .encode())
+        assert status == 200, (threshold, text)
+        answers[threshold] = json.loads(text)["predictions"]
+    assert [p["stable"] for p in answers["0.0"]] == [p["p_stable"] > 0 for p in answers["0.0"]]
+    assert not any(p["stable"] for p in answers["1"])
+    for threshold in ("-1", "1e400", "1.5", '"0.5"', "true", "[0.5]"):
+        status, text = request(url, f'{records[:-1]}, "params": {{"threshold": {threshold}}}}}'
+                               .encode())
+        assert status == 400 and "threshold" in text, (threshold, status, text)
 
 
 def malformed_requests() -> dict[str, tuple[bytes, str, str]]:
@@ -600,7 +809,9 @@ def malformed_requests() -> dict[str, tuple[bytes, str, str]]:
     return requests
 
 
-def test_malformed_requests_get_4xx_with_a_message(server: str) -> None:
+@pytest.mark.parametrize("kind", ["guarded", "plain"])
+def test_malformed_requests_get_4xx_with_a_message(servers: dict[str, str], kind: str) -> None:
+    server = servers[kind]
     cases = malformed_requests()
     assert len(cases) >= 20
     answers = {name: request(f"{server}/invocations", body, content_type)
@@ -616,26 +827,136 @@ def test_malformed_requests_get_4xx_with_a_message(server: str) -> None:
     assert status == 200, text
 
 
+def test_the_guard_answers_what_mlflow_would_answer_with_500_or_an_echo(
+        server: str, workspace: Layout) -> None:
+    """Through the documented launcher: no Content-Type is JSON; deep nesting is a 400; an
+    oversized body a 413; a big body that is not JSON, or a step quoting a long text, a 400
+    no longer than the cap that still holds the model's message; undeclared params a 400."""
+    url = f"{server}/invocations"
+    good = (workspace.serving_dir / "example_request.json").read_bytes()
+    status, text = request(url, good, content_type=None)
+    assert status == 200 and "p_stable" in text, text
+    assert request(url, b"Q3 = [1, 2]", content_type=None)[0] == 400
+    for depth in (40, 5000):  # MLflow's parser gives up (500) at about 1000
+        status, text = request(url, b'{"dataframe_records": ' + b"[" * depth + b"]" * depth
+                               + b"}")
+        assert status == 400 and "nested" in text, (depth, status, text[:300])
+    status, text = request(url, b"x" * (MAX_BODY_BYTES + 1))
+    assert status == 413 and len(text) < 200 and str(MAX_BODY_BYTES) in text, text
+    status, text = request(url, b"x" * (MAX_BODY_BYTES - 100))  # MLflow quotes it all
+    assert status == 400 and len(text.encode()) <= MAX_ERROR_BYTES, (status, len(text))
+    assert "characters" in json.loads(text)["message"] and "JSON" in text
+    step = as_json([{**good_step(), "Q3": ["a" * 1_000_000]}])[0]
+    status, text = request(url, json.dumps({"dataframe_records": [step]}).encode())
+    assert status == 400 and len(text.encode()) <= MAX_ERROR_BYTES, (status, len(text))
+    assert "step 0, series 'Q3': expected numbers" in text
+    status, text = request(url, good.rstrip()[:-1] + b', "params": {"thresold": 0.3}}')
+    assert status == 400 and "unknown params ['thresold']" in text, text
+    assert request(f"{server}/health")[0] == 200
+    # the model ran the code it carries, not this work tree's
+    loaded = re.search(r"package step_viability from (\S+)",
+                       (workspace.root / "serve-guarded.log").read_text())
+    assert loaded and "step-viability-serve-" in loaded[1] and "/code/" in loaded[1], loaded
+
+
+def run_guard(guard: Any, chunks: list[bytes],
+              headers: list[tuple[bytes, bytes]]) -> tuple[int, bytes, dict[bytes, bytes]]:
+    """One POST of ``chunks`` through an ASGI ``guard`` in process: the answer's status,
+    body and headers."""
+    import asyncio
+
+    messages = [{"type": "http.request", "body": c, "more_body": i < len(chunks) - 1}
+                for i, c in enumerate(chunks)]
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    scope = {"type": "http", "method": "POST", "path": "/invocations", "headers": headers}
+    asyncio.run(guard(scope, receive, send))
+    body = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+    start = next(m for m in sent if m["type"] == "http.response.start")
+    assert dict(start["headers"])[b"content-length"] == str(len(body)).encode()
+    return start["status"], body, dict(start["headers"])
+
+
+def test_request_guard_in_process() -> None:
+    """The guard's rules on an app that answers with what it was given: a chunked body over
+    the limit (no Content-Length to check) is a 413; the Content-Type default; the error cap
+    keeps the end of a message; brackets inside strings do not nest."""
+    from step_viability.serving.messages import shorten
+    from step_viability.serving.serve import GuardLimits, RequestGuard, nesting_depth
+
+    async def echo(scope: Any, receive: Any, send: Any) -> None:
+        message = await receive()
+        status = 400 if message["body"].startswith(b"bad") else 200
+        body = json.dumps({"error_code": "BAD_REQUEST", "message": "quoted " + "x" * 5000
+                           + " the end"}).encode() if status == 400 else message["body"]
+        await send({"type": "http.response.start", "status": status, "headers": [
+            (b"content-length", str(len(body)).encode()), *dict(scope["headers"]).items()]})
+        await send({"type": "http.response.body", "body": body})
+
+    guard = RequestGuard(echo, GuardLimits(max_body_bytes=1000, max_error_bytes=300),
+                         frozenset({"threshold"}))
+    status, body, _ = run_guard(guard, [b"[" + b"1," * 300, b"1" * 500, b"]"], [])
+    assert status == 413 and b"1000 bytes" in body
+    status, body, headers = run_guard(guard, [b'{"inputs": [1],', b' "params": {"threshold": 1}}'],
+                                      [])
+    assert (status, body) == (200, b'{"inputs": [1], "params": {"threshold": 1}}')
+    assert headers[b"content-type"] == b"application/json"  # the app saw the default
+    status, body, _ = run_guard(guard, [b'{"inputs": [1], "params": {"t\\u0068": 1}}'], [])
+    assert status == 400 and b"unknown params ['th']" in body
+    status, body, _ = run_guard(guard, [b"bad"], [(b"content-type", b"text/csv")])
+    assert status == 400 and len(body) <= 300 and json.loads(body)["message"].endswith("the end")
+    assert nesting_depth(b'{"a": "[[[[{{", "b": [[1], {"c": "]]\\"[["}]}') == 3
+    assert nesting_depth(b"") == 0 and nesting_depth(b"[" * 50) == 50
+    # an unclosed string full of escaped quotes: linear, not a retry at every quote (that
+    # took minutes for 200 kB on the event loop)
+    assert nesting_depth(b'["' + b'\\"' * 100_000) == 1
+    # UTF-16 would hide the params and the nesting from the byte checks
+    for text in ('{"inputs": [1], "params": {"thresold": 0.3}}', "[" * 400 + '"\u0122"'):
+        status, body, _ = run_guard(guard, [text.encode("utf-16-le")], [])
+        assert status == 400 and b"utf-16" in body
+    for limit in (10, 60, 200):
+        assert len(shorten("y" * 1000 + "z", limit)) <= limit
+    assert shorten("short", 10) == "short" and shorten("a" * 100 + "END", 60).endswith("END")
+
+
 # --- the pipeline under DVC ------------------------------------------------------------------
 
 
+def ran_stages(result: subprocess.CompletedProcess[str]) -> set[str]:
+    """The stages ``dvc repro`` ran (not the ones it restored or skipped)."""
+    return set(re.findall(r"Running stage '([^']+)'", result.stdout))
+
+
 @pytest.mark.slow
-def test_dvc_repro_registers_once(tmp_path: Path) -> None:
-    """``dvc repro`` of featurize → … → register → export on synthetic steps: the alias loads,
-    its tags hold the latency profile, and a second repro runs nothing, so registers nothing
-    (a rerun of the stage itself adding no version is checked in process above)."""
-    params = merge(yaml.safe_load((REPO / "params.yaml").read_text()),
-                   {**OVERRIDES, "tuning": {"n_trials": 0}})
+def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Path) -> None:
+    """``dvc repro`` of featurize → baseline, train, importance, ablate, tune → report →
+    register → export on synthetic steps, one feature family: the alias loads, its tags hold
+    the latency profile, a second repro runs nothing, so registers nothing. Then a family
+    added to params.yaml the way the README says: its own branch of every per-family stage
+    runs, and only its branch; it is in the metrics, the report's tables and the champion's
+    candidates; removing it again removes it from all of them and leaves nothing to do."""
+    params = merge(yaml.safe_load((REPO / "params.yaml").read_text()), {
+        **OVERRIDES, "tuning": {"n_trials": 1, "inner_splits": 2,
+                                "search_space": {"n_estimators": [5, 15], "max_depth": [2, 8]}}})
+    params["features"]["families"] = {"statistical": params["features"]["families"]["statistical"]}
     root = make_workspace(tmp_path / "repo", params)
     pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
-    pipeline["stages"]["train"]["foreach"].pop("initial")
-    keep = ("featurize", "train", "importance", "ablate", "register", "export")
+    keep = ("featurize", "baseline", "train", "importance", "ablate", "tune", "report",
+            "register", "export")
     pipeline["stages"] = {name: pipeline["stages"][name] for name in keep}
+    for absent in ("reports/benchmarks/label_audit.json", "reports/baseline", "reports/dataset"):
+        pipeline["stages"]["report"]["deps"].remove(absent)
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     steps, label = labelled_steps(N_STEPS, seed=1)
-    write_steps(root / "data" / "steps.parquet", steps, label)
+    write_steps(root / "data" / "steps.parquet", steps, label, planned=True)
     run_dvc(root, "repro")
-    assert "Running stage" not in run_dvc(root, "repro").stdout
+    assert not ran_stages(run_dvc(root, "repro"))
     client = MlflowClient(tracking_uri=f"sqlite:///{root / 'mlflow.db'}")
     assert len(client.search_model_versions("name = 'step-viability'")) == 1
     version = client.get_model_version_by_alias("step-viability", "champion")
@@ -646,3 +967,37 @@ def test_dvc_repro_registers_once(tmp_path: Path) -> None:
     frame = pd.DataFrame([{s: step[s].tolist() for s in SERIES} for step in held])
     assert model.predict(frame)["p_stable"].between(0, 1).all()
     assert raw_steps(root / "data" / "steps.parquet", SERIES)[0]["Q3"].size == steps[0]["Q3"].size
+
+    layout, per_family = Layout(root), ("featurize", "train", "importance", "ablate", "tune")
+    with_mine = merge(params, {"features": {"families": {
+        "mine": [{"name": "mean"}, {"name": "maximum"}]}}})
+    (root / "params.yaml").write_text(yaml.safe_dump(with_mine, sort_keys=False))
+    ran = ran_stages(run_dvc(root, "repro"))
+    assert {f"{stage}@mine" for stage in per_family} | {"report", "register"} <= ran
+    assert not any(name.endswith("@statistical") or name == "baseline" for name in ran)
+    assert set(json.loads(layout.metrics("mine").read_text())["metrics"]) == set(METRIC_NAMES)
+    assert len(pd.read_csv(layout.oof("mine"))) == N_STEPS
+    assert layout.importance("mine").is_file() and layout.shap("mine").is_file()
+    assert set(json.loads(layout.ablation_metrics("mine").read_text())["arms"]) == {
+        *IMPORTANCE_METHODS, "pca"}
+    assert not json.loads(layout.tuning("mine").read_text())["skipped"]
+    table2 = layout.report.read_text().split("## Classifiers (paper Table 2")[1].split("\n## ")[0]
+    assert "mine" in table2 and "statistical" in table2
+    candidates = champion_record(layout)["candidates"]
+    assert sum(c["family"] == "mine" for c in candidates) == 5  # all features + 4 top-k
+    shown = run_dvc(root, "metrics", "show", "--json").stdout
+    assert "reports/metrics/mine.json" in shown and "reports/ablation/mine/metrics.json" in shown
+    assert not ran_stages(run_dvc(root, "repro"))
+
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    ran = ran_stages(run_dvc(root, "repro"))
+    assert {"report", "register"} <= ran and not any("@" in name for name in ran)
+    assert "mine" not in layout.report.read_text()
+    assert all(c["family"] != "mine" for c in champion_record(layout)["candidates"])
+    assert "mine" not in run_dvc(root, "metrics", "show", "--json").stdout
+    assert not ran_stages(run_dvc(root, "repro"))
+    assert "changed" not in run_dvc(root, "status").stdout
+    # DVC's own ignore list beside the cached OOF files is not a dependency's content
+    with (root / "reports" / "oof" / ".gitignore").open("a") as ignore:
+        ignore.write("/reordered.csv\n")
+    assert "changed" not in run_dvc(root, "status").stdout

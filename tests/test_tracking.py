@@ -3,6 +3,7 @@ DVC, and must meet under one parent run per pipeline execution."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -26,6 +27,7 @@ from step_viability.tracking import (
     stage_run,
     tracking_uri,
 )
+from step_viability.tracking.runs import PipelineExecution, source_is_dirty
 
 TESTS_DIR = Path(__file__).resolve().parent
 FAMILIES = ("initial", "tsfresh")
@@ -102,6 +104,9 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
     assert sorted(stages) == ["balance", "label"]
     client = MlflowClient(tracking_uri(workspace))
     assert [a.path for a in client.list_artifacts(parent.info.run_id)] == ["params.yaml"]
+    assert parent.data.params == {
+        "params_yaml_sha256": hashlib.sha256(PARAMS_YAML.encode()).hexdigest(),
+        "profile": "None", "families": "", "dirty": "false"}
     # mlflow ui opens the experiment on its training runs, not on the GenAI view
     experiment = client.get_experiment(parent.info.experiment_id)
     assert experiment.tags["mlflow.experimentKind"] == "custom_model_development"
@@ -188,6 +193,35 @@ def test_pipeline_key_changes_with_params_and_experiment_only(
     monkeypatch.delenv("DVC_EXP_NAME")
     (twin / "params.yaml").write_text(PARAMS_YAML.replace("250", "251"))
     assert pipeline_key(twin) != baseline
+
+
+def test_parent_summary_names_profile_families_and_a_dirty_source(tmp_path: Path) -> None:
+    """The parent's params say what ran: a params hash, the profile, the families, and
+    whether the code or pipeline differed from the commit (the pipeline's outputs do not
+    count)."""
+    workspace = make_workspace(tmp_path / "repo", "profile: quick\nfeatures:\n  families:\n"
+                               "    statistical: []\n    mine: []\n")
+    (workspace / "src").mkdir()
+    (workspace / "src" / "code.py").write_text("x = 1\n")
+    (workspace / "reports").mkdir()
+    (workspace / "reports" / "out.json").write_text("{}\n")
+    git = ["git", "-C", str(workspace), "-c", "user.name=t", "-c", "user.email=t@t.invalid"]
+    for command in (["init", "-q"], ["add", "-A"], ["commit", "-q", "-m", "c"]):
+        subprocess.run([*git, *command], check=True, capture_output=True)
+    summary = PipelineExecution.of(workspace).summary()
+    assert {k: summary[k] for k in ("profile", "families", "dirty")} == {
+        "profile": "quick", "families": "statistical,mine", "dirty": "false"}
+    (workspace / "reports" / "out.json").write_text('{"changed": 1}\n')
+    (workspace / "params.yaml").write_text("profile: paper\n")  # an experiment's -S
+    assert not source_is_dirty(workspace)
+    (workspace / "src" / "new_module.py").write_text("y = 1\n")  # not yet added
+    assert source_is_dirty(workspace)
+    (workspace / "src" / "new_module.py").unlink()
+    key = pipeline_key(workspace)
+    (workspace / "src" / "code.py").write_text("x = 2\n")
+    assert source_is_dirty(workspace)
+    assert PipelineExecution.of(workspace).summary()["dirty"] == "true"
+    assert pipeline_key(workspace) == key  # dirtiness is recorded, it does not split a pipeline
 
 
 def test_logging_helpers_refuse_misuse() -> None:

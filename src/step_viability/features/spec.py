@@ -26,6 +26,9 @@ from step_viability.features.registry import BoundFeature, FeatureConfigError, b
 
 SeriesName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z][A-Za-z0-9_]*$")]
 FamilyName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]*$")]
+INITIAL = "initial"
+"""The name of the baseline on the initial state (stage ``baseline``, results ``initial``):
+no feature family may be called so."""
 
 
 class FeatureEntry(BaseModel):
@@ -59,6 +62,9 @@ class FeaturesConfig(BaseModel):
         if repeated:
             raise ValueError(f"series listed more than once: {', '.join(repeated)}")
         for family, entries in self.families.items():
+            if family == INITIAL:
+                raise ValueError(f"family name {INITIAL!r} is the initial-state baseline's; "
+                                 "choose another name")
             if not entries:
                 raise ValueError(f"family {family!r} has no features")
             feature_labels(entries, family)

@@ -29,7 +29,7 @@ from step_viability.modeling.metrics import (
     roc_points,
 )
 from step_viability.modeling.spec import IMPORTANCE_METHODS, ModelingParams
-from step_viability.modeling.tuning import TrialCallback, TuningResult, tune
+from step_viability.modeling.tuning import TrialCallback, TuningResult, tune, tuned_forest_params
 
 __all__ = [
     "IMPORTANCE_METHODS",
@@ -59,4 +59,5 @@ __all__ = [
     "top_features",
     "top_k",
     "tune",
+    "tuned_forest_params",
 ]

@@ -78,7 +78,8 @@ def _suggest(trial: optuna.Trial, params: ModelingParams) -> dict[str, Any]:
     }
 
 
-def _forest_params(params: ModelingParams, tuned: dict[str, Any]) -> ForestParams:
+def tuned_forest_params(params: ModelingParams, tuned: dict[str, Any]) -> ForestParams:
+    """``params.model`` with the ``tuned`` hyper-parameters in place of its own."""
     return ForestParams(**{**params.model.model_dump(), **tuned})
 
 
@@ -97,7 +98,7 @@ def _run_study(
     )
 
     def objective(trial: optuna.Trial) -> float:
-        forest = make_forest(_forest_params(params, _suggest(trial, params)), n_jobs)
+        forest = make_forest(tuned_forest_params(params, _suggest(trial, params)), n_jobs)
         inner = cross_validate(X, labels, forest, inner_folds)
         scores = evaluate(inner.oof, params.metrics.threshold).fold_metrics[tuning.scoring]
         trial.set_user_attr("inner_scores", scores.tolist())
@@ -150,7 +151,7 @@ def tune(
     for fold in range(params.cv.n_splits):
         train, held_out = folds != fold, folds == fold
         study = _run_study(X[train], labels[train], params, n_jobs, fold, fold, on_trial)
-        forest = make_forest(_forest_params(params, study.best_params), n_jobs)
+        forest = make_forest(tuned_forest_params(params, study.best_params), n_jobs)
         forest.fit(X[train], labels[train])
         p_stable[held_out] = stable_probability(forest, X[held_out])
         outer_rows.append(

@@ -38,6 +38,9 @@ from step_viability.report.results import (
     INITIAL,
     LABEL_COLUMN,
     Layout,
+    load_ablation,
+    load_importance,
+    load_tuning,
     read_json,
     read_optional_json,
     write_json,
@@ -85,17 +88,18 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
     optional (``None`` when absent)."""
     names = (*families, INITIAL)
     shap_tables = [pd.read_csv(layout.shap(f)).assign(family=f) for f in families]
+    ablation = load_ablation(layout, families)
     return ReportInputs(
         profile=profile,
         families=tuple(families),
         train={name: read_json(layout.metrics(name)) for name in names},
         rocs={name: pd.read_csv(layout.roc(name)) for name in names},
-        importance=read_json(layout.importance),
+        importance=load_importance(layout, families),
         shap=pd.concat(shap_tables, ignore_index=True),
-        ablation=read_json(layout.ablation_metrics),
-        ablation_details=read_json(layout.ablation_details),
-        ablation_roc=pd.read_csv(layout.ablation_roc),
-        tuning=read_json(layout.tuning),
+        ablation=ablation.metrics,
+        ablation_details=ablation.details,
+        ablation_roc=ablation.roc,
+        tuning=load_tuning(layout, families),
         dataset={name: read_optional_json(layout.dataset_dir / f"{name}.json")
                  for name in DATASET_REPORTS},
         champion=read_optional_json(layout.champion_record),

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,21 +36,28 @@ import pyarrow.parquet as pq
 
 from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
 from step_viability.dataset.storage import write_json
+from step_viability.features.spec import INITIAL
 from step_viability.modeling import METRIC_NAMES, Evaluation
 
-INITIAL = "initial"
 ID_COLUMN = "condition_id"
 LABEL_COLUMN = "label"
+IMPORTANCE_TABLES = ("features", "by_series", "top")
 
 __all__ = [
     "ID_COLUMN",
+    "IMPORTANCE_TABLES",
     "INITIAL",
     "LABEL_COLUMN",
+    "AblationResults",
     "Design",
     "Layout",
+    "checked_family",
     "evaluation_record",
     "finite_design",
+    "load_ablation",
     "load_design",
+    "load_importance",
+    "load_tuning",
     "read_json",
     "read_optional_json",
     "shap_table",
@@ -59,15 +66,29 @@ __all__ = [
 ]
 
 
-def stage_parser(doc: str, n_jobs_help: str | None = "forest threads") -> argparse.ArgumentParser:
-    """The arguments of every modeling stage: ``--params``, ``--root`` (the workspace) and,
-    when ``n_jobs_help`` is given, ``--n-jobs``; the description is the first line of ``doc``."""
+def stage_parser(doc: str, n_jobs_help: str | None = "forest threads",
+                 family_help: str | None = None) -> argparse.ArgumentParser:
+    """The arguments of every modeling stage: ``--params``, ``--root`` (the workspace),
+    ``--n-jobs`` when ``n_jobs_help`` is given and ``--family`` when ``family_help`` is; the
+    description is the first line of ``doc``."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
     parser.add_argument("--root", type=Path, default=Path("."), help="the workspace")
     if n_jobs_help is not None:
         parser.add_argument("--n-jobs", type=int, default=1, help=n_jobs_help)
+    if family_help is not None:
+        parser.add_argument("--family", required=True, help=family_help)
     return parser
+
+
+def checked_family(parser: argparse.ArgumentParser, family: str, families: Sequence[str],
+                   baseline: bool = False) -> str:
+    """``family`` when it is a key of ``features.families`` (or, with ``baseline``, the
+    initial-state baseline ``initial``); else the parser exits naming the choices."""
+    choices = [*families, *([INITIAL] if baseline else [])]
+    if family not in choices:
+        parser.error(f"--family {family!r}: not one of {choices}")
+    return family
 
 
 @dataclass(frozen=True)
@@ -100,40 +121,36 @@ class Layout:
     def importance_dir(self) -> Path:
         return self.root / "reports" / "importance"
 
-    @property
-    def importance(self) -> Path:
-        return self.importance_dir / "importance.json"
+    def importance(self, family: str) -> Path:
+        """The importance stage of ``family``: ranking, per-series and top-k tables."""
+        return self.importance_dir / family / "importance.json"
 
     def shap(self, family: str) -> Path:
-        return self.importance_dir / f"shap_{family}.csv"
-
-    @property
-    def ablation_metrics(self) -> Path:
-        return self.metrics("ablation")
+        return self.importance_dir / family / "shap.csv"
 
     @property
     def ablation_dir(self) -> Path:
         return self.root / "reports" / "ablation"
 
-    @property
-    def ablation_details(self) -> Path:
-        return self.ablation_dir / "details.json"
+    def ablation_metrics(self, family: str) -> Path:
+        """The DVC metrics of ablate@<family>: per arm the 8 metrics, with ``k``."""
+        return self.ablation_dir / family / "metrics.json"
+
+    def ablation_details(self, family: str) -> Path:
+        return self.ablation_dir / family / "details.json"
+
+    def ablation_oof(self, family: str) -> Path:
+        return self.ablation_dir / family / "oof.csv"
+
+    def ablation_roc(self, family: str) -> Path:
+        return self.ablation_dir / family / "roc.csv"
 
     @property
-    def ablation_oof(self) -> Path:
-        return self.ablation_dir / "oof.csv"
+    def tuning_dir(self) -> Path:
+        return self.root / "reports" / "tuning"
 
-    @property
-    def ablation_roc(self) -> Path:
-        return self.ablation_dir / "roc.csv"
-
-    @property
-    def tuning(self) -> Path:
-        return self.root / "reports" / "tuning.json"
-
-    @property
-    def tuning_trials(self) -> Path:
-        return self.root / "reports" / "tuning_trials.csv"
+    def tuning(self, family: str) -> Path:
+        return self.tuning_dir / f"{family}.json"
 
     @property
     def dataset_dir(self) -> Path:
@@ -232,6 +249,53 @@ def evaluation_record(evaluation: Evaluation) -> dict[str, Any]:
     }
     return {"metrics": {name: float(evaluation.metrics[name]) for name in METRIC_NAMES},
             "folds": folds}
+
+
+@dataclass(frozen=True)
+class AblationResults:
+    """The ablate@<family> results of several families, combined: ``metrics`` (``k``,
+    ``selection``, ``families.<family>.<arm>`` → 8 metrics), ``details`` (per family), and the
+    ``oof`` and ``roc`` tables of every family (a ``family`` column each)."""
+
+    metrics: dict[str, Any]
+    details: dict[str, Any]
+    oof: pd.DataFrame
+    roc: pd.DataFrame
+
+
+def load_importance(layout: Layout, families: Sequence[str]) -> dict[str, Any]:
+    """The importance@<family> records of ``families`` as one: ``methods``, ``top_k``,
+    ``cv_metrics`` per family and the tidy ``features``, ``by_series`` and ``top`` rows of every
+    family (each row names its ``family``)."""
+    records = [read_json(layout.importance(family)) for family in families]
+    return {"methods": records[0]["methods"], "top_k": records[0]["top_k"],
+            "cv_metrics": {r["family"]: r["cv_metrics"] for r in records},
+            **{key: [row for r in records for row in r[key]] for key in IMPORTANCE_TABLES}}
+
+
+def load_ablation(layout: Layout, families: Sequence[str]) -> AblationResults:
+    """The ablate@<family> files of ``families`` combined (:class:`AblationResults`)."""
+    metrics = [read_json(layout.ablation_metrics(family)) for family in families]
+    return AblationResults(
+        metrics={"k": metrics[0]["k"], "selection": metrics[0]["selection"],
+                 "families": {m["family"]: m["arms"] for m in metrics}},
+        details={family: read_json(layout.ablation_details(family)) for family in families},
+        oof=pd.concat([pd.read_csv(layout.ablation_oof(f)) for f in families],
+                      ignore_index=True),
+        roc=pd.concat([pd.read_csv(layout.ablation_roc(f)) for f in families],
+                      ignore_index=True))
+
+
+def load_tuning(layout: Layout, families: Sequence[str]) -> dict[str, Any]:
+    """The tune@<family> records of ``families`` as one: the settings (``n_trials``,
+    ``scoring``, ``inner_splits``), ``skipped`` (and its ``reason``) and, when not skipped,
+    ``families.<family>`` → that family's ``result``."""
+    records = [read_json(layout.tuning(family)) for family in families]
+    combined = {key: value for key, value in records[0].items()
+                if key not in ("family", "result")}
+    if not combined["skipped"]:
+        combined["families"] = {r["family"]: r["result"] for r in records}
+    return combined
 
 
 def write_csv(table: pd.DataFrame, path: Path) -> None:

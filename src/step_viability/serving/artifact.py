@@ -2,11 +2,13 @@
 C export are built from.
 
 ``champion.json`` (:class:`ChampionSpec`: the family's feature entries, the forest's input
-columns, the series, the threshold, the shortest accepted step and the operating point) and
-``forest.skops`` (the scikit-learn forest, byte-reproducible). :func:`load_classifier`
-rebuilds the served classifier from them. A light module: the served model imports it, so
-it needs nothing beyond the features, the flat forest and skops (no solver, no Dask, no
-Optuna); :data:`SERVED_SOURCES` lists the package files the served model carries.
+columns, the series, the threshold, the accepted step lengths, the operating point and the
+domain: physical bounds and training envelope, ``serving.domain``) and ``forest.skops`` (the
+scikit-learn forest, byte-reproducible). :func:`load_classifier` rebuilds the served
+classifier from them; an artifact written before the domain existed is refused. A light
+module: the served model imports it, so it needs nothing beyond the features, the flat
+forest and skops (no solver, no Dask, no Optuna); :data:`SERVED_SOURCES` lists the package
+files the served model carries.
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ from sklearn.ensemble import RandomForestClassifier
 
 import step_viability
 from step_viability.digest import files_sha256
-from step_viability.features.extract import plan_family
+from step_viability.features.extract import ExtractionPlan, plan_family
 from step_viability.features.spec import FeatureEntry, FeaturesConfig
 from step_viability.persistence import load_model, save_model
 from step_viability.serving.classifier import StepClassifier
+from step_viability.serving.domain import StepDomain
 from step_viability.serving.forest import flatten_forest
 
 SPEC_FILE = "champion.json"
@@ -33,15 +36,24 @@ CHAMPION_ARTIFACT = "champion"
 FOREST_FILE = "forest.skops"
 # What the served model imports, relative to the package directory.
 SERVED_SOURCES = ("__init__.py", "digest.py", "persistence.py", "features", "serving/__init__.py",
-                  "serving/artifact.py", "serving/classifier.py", "serving/forest.py",
-                  "serving/pyfunc_model.py")
+                  "serving/artifact.py", "serving/classifier.py", "serving/domain.py",
+                  "serving/forest.py", "serving/messages.py", "serving/pyfunc_model.py")
+
+
+def champion_plan(series: Sequence[str], family: str, entries: Sequence[dict[str, Any]],
+                  columns: Sequence[str]) -> ExtractionPlan:
+    """The features of ``columns`` of ``family`` (its feature ``entries``) over ``series``."""
+    config = FeaturesConfig(series=list(series), families={
+        family: [FeatureEntry.model_validate(e) for e in entries]})
+    return plan_family(config, family).select(columns)
 
 
 @dataclass(frozen=True)
 class ChampionSpec:
     """What the served model needs besides the forest (``champion.json``): the family's
     feature entries and the forest's input ``columns``, the input ``series``, the decision
-    ``threshold``, the accepted step lengths and the out-of-fold ``operating_point``."""
+    ``threshold``, the accepted step lengths, the out-of-fold ``operating_point`` and the
+    ``domain``."""
 
     candidate: str
     family: str
@@ -53,26 +65,33 @@ class ChampionSpec:
     min_samples: int
     max_samples: int
     operating_point: dict[str, float]
+    domain: StepDomain
 
     def classifier(self, forest: RandomForestClassifier) -> StepClassifier:
-        """The served classifier: the columns' plan and ``forest`` flattened."""
-        config = FeaturesConfig(series=list(self.series), families={
-            self.family: [FeatureEntry.model_validate(e) for e in self.entries]})
-        plan = plan_family(config, self.family).select(self.columns)
+        """The served classifier: the columns' plan, ``forest`` flattened, the domain."""
+        plan = champion_plan(self.series, self.family, self.entries, self.columns)
         return StepClassifier(plan, flatten_forest(forest), self.threshold, self.min_samples,
-                              self.max_samples)
+                              self.max_samples, self.domain)
 
     def to_json(self) -> dict[str, Any]:
         return {"candidate": self.candidate, "family": self.family, "method": self.method,
                 "series": list(self.series), "entries": list(self.entries),
                 "columns": list(self.columns), "threshold": self.threshold,
                 "min_samples": self.min_samples, "max_samples": self.max_samples,
-                "operating_point": self.operating_point}
+                "operating_point": self.operating_point, "domain": self.domain.to_json()}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> ChampionSpec:
+        """The spec of a ``champion.json``; ``ValueError`` when it has no ``domain`` (an
+        artifact written before the domain check: register the champion again)."""
+        if "domain" not in data:
+            raise ValueError(
+                f"{SPEC_FILE} has no 'domain' (the physical bounds and the training envelope "
+                "the served model checks every step against): it was written before the "
+                "domain check; rerun the register stage (dvc repro register)")
         return cls(**{**data, "series": tuple(data["series"]),
-                      "entries": tuple(data["entries"]), "columns": tuple(data["columns"])})
+                      "entries": tuple(data["entries"]), "columns": tuple(data["columns"]),
+                      "domain": StepDomain.from_json(data["domain"])})
 
 
 def save_champion(spec: ChampionSpec, forest: RandomForestClassifier, directory: Path) -> None:
@@ -84,8 +103,12 @@ def save_champion(spec: ChampionSpec, forest: RandomForestClassifier, directory:
 
 
 def load_champion(directory: Path) -> tuple[ChampionSpec, RandomForestClassifier]:
-    """The spec and the scikit-learn forest of an artifact directory."""
-    spec = ChampionSpec.from_json(json.loads((directory / SPEC_FILE).read_text()))
+    """The spec and the scikit-learn forest of an artifact directory; ``ValueError`` naming
+    the directory for an artifact without a domain."""
+    try:
+        spec = ChampionSpec.from_json(json.loads((directory / SPEC_FILE).read_text()))
+    except ValueError as error:
+        raise ValueError(f"{directory}: {error}") from None
     return spec, load_model(directory / FOREST_FILE)
 
 

@@ -1,5 +1,6 @@
 """Building the champion from the modeling stages' results: the candidates, the chosen
-forest refitted on every row, its spec, the planned steps it is measured on, and the
+forest refitted on every row, its spec and domain (the robot's physical bounds and the
+envelope of the training steps' features), the planned steps it is measured on, and the
 candidates' latencies for ``rule: latency_budget``. The artifact it produces is
 ``serving.artifact``."""
 
@@ -16,11 +17,14 @@ import pyarrow.parquet as pq
 from pydantic import BaseModel
 from sklearn.ensemble import RandomForestClassifier
 
+from step_viability.features.extract import ExtractionPlan, extract
 from step_viability.features.spec import FeaturesConfig
 from step_viability.modeling import make_forest
 from step_viability.modeling.spec import ModelingParams
-from step_viability.report.results import Layout, load_design, read_json
-from step_viability.serving.artifact import ChampionSpec
+from step_viability.report.results import Layout, load_ablation, load_design, load_importance
+from step_viability.robot.parameters import RABBIT, RobotParameters
+from step_viability.serving.artifact import ChampionSpec, champion_plan
+from step_viability.serving.domain import Envelope, StepDomain, physical_bounds
 from step_viability.serving.latency import timings_ms
 from step_viability.serving.selection import ALL_FEATURES, Candidate
 from step_viability.serving.spec import ChampionParams
@@ -30,11 +34,12 @@ def load_candidates(layout: Layout, features: FeaturesConfig,
                     modeling: ModelingParams) -> list[Candidate]:
     """Every candidate of ``serving.selection``, in tie-break order: per family of
     ``features.families``, the full-family forest (reports/oof/<family>.csv) then each
-    method's top-k (reports/ablation/oof.csv and details.json; features: the method's
-    full-data top-k of reports/importance/importance.json)."""
-    ranking = pd.DataFrame(read_json(layout.importance)["features"])
-    ablation_oof = pd.read_csv(layout.ablation_oof)
-    details = read_json(layout.ablation_details)
+    method's top-k (reports/ablation/<family>/oof.csv and details.json; features: the
+    method's full-data top-k of reports/importance/<family>/importance.json)."""
+    families = list(features.families)
+    ranking = pd.DataFrame(load_importance(layout, families)["features"])
+    ablation = load_ablation(layout, families)
+    ablation_oof, details = ablation.oof, ablation.details
     k = modeling.ablation.k
     candidates = []
     for family in features.families:
@@ -63,14 +68,29 @@ def fit_candidate(layout: Layout, candidate: Candidate, modeling: ModelingParams
     return forest.set_params(n_jobs=None)  # saved with the forest: keep the machine out
 
 
+def training_domain(plan: ExtractionPlan, steps: Sequence[Mapping[str, np.ndarray]],
+                    margin: float, robot: RobotParameters = RABBIT) -> StepDomain:
+    """The domain of a classifier computing ``plan`` (``serving.domain``): the physical
+    bounds of ``robot`` on ``plan.series`` and the envelope of ``plan.columns`` over
+    ``steps`` (the balanced training steps, their features computed as the served
+    classifier computes them), widened by ``margin``."""
+    X = np.array([extract(plan, np.stack([step[s] for s in plan.series]))[0] for step in steps])
+    bounds, reaches = physical_bounds(robot, plan.series)
+    return StepDomain(plan.series, bounds, reaches, Envelope.of(plan.columns, X, margin))
+
+
 def champion_spec(candidate: Candidate, features: FeaturesConfig,
-                  operating_point: dict[str, float], settings: ChampionParams) -> ChampionSpec:
-    """The spec of ``candidate``: its family's entries, the series, its operating point."""
+                  operating_point: dict[str, float], settings: ChampionParams,
+                  steps: Sequence[Mapping[str, np.ndarray]]) -> ChampionSpec:
+    """The spec of ``candidate``: its family's entries, the series, its operating point and
+    its :func:`training_domain` over ``steps`` (the steps it was fitted on)."""
     entries = tuple(e.model_dump(mode="json") for e in features.family(candidate.family))
+    plan = champion_plan(features.series, candidate.family, entries, candidate.features)
     return ChampionSpec(candidate.name, candidate.family, candidate.method,
                         tuple(features.series), entries, candidate.features,
                         operating_point["threshold"], settings.min_samples,
-                        settings.max_samples, operating_point)
+                        settings.max_samples, operating_point,
+                        training_domain(plan, steps, settings.envelope_margin))
 
 
 def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndarray]]:
@@ -90,7 +110,7 @@ def candidate_p99(layout: Layout, candidates: Sequence[Candidate], features: Fea
     p99 = {}
     for candidate in candidates:
         forest = fit_candidate(layout, candidate, modeling)
-        spec = champion_spec(candidate, features, {"threshold": 0.5}, settings)
+        spec = champion_spec(candidate, features, {"threshold": 0.5}, settings, steps)
         times = timings_ms(spec.classifier(forest).predict_step, steps,
                            settings.latency_calls, settings.latency_seed)
         p99[candidate.name] = float(np.percentile(times, 99))

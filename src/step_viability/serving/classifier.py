@@ -8,8 +8,13 @@ such steps (a mapping or a table with one cell per series and step) into arrays,
 champion's feature columns (``ExtractionPlan.select``) and evaluates the forest with
 :func:`~step_viability.serving.forest.predict_stable`.
 
-Decision: the step is predicted stable iff ``p_stable > threshold`` (the convention of
-``metrics.threshold``); the threshold is the operating point chosen by the register stage.
+Answer (:meth:`StepClassifier.answer`): a step inside the classifier's domain
+(``serving.domain``: physically possible, features within the training envelope) gets the
+forest's ``p_stable`` and is predicted stable iff ``p_stable > threshold`` (the convention of
+``metrics.threshold``; the threshold is the operating point chosen by the register stage). A
+step outside it gets ``in_domain`` false, ``stable`` false, ``p_stable`` 0 and the reasons; the
+forest is not asked. So ``p_stable > threshold`` is the decision in both cases (thresholds are
+>= 0).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy.typing as npt
 
 from step_viability.features.extract import ExtractionPlan, extract
 from step_viability.features.registry import BoundFeature
+from step_viability.serving.domain import StepDomain, Violation
 from step_viability.serving.forest import FlatForest, predict_stable
 
 FloatArray = npt.NDArray[np.float64]
@@ -42,21 +48,53 @@ class ColumnFeature:
     feature: BoundFeature
 
 
+@dataclass(frozen=True)
+class Answer:
+    """The answer for one step: ``p_stable`` (the forest's, 0 outside the domain), ``stable``
+    (in the domain and ``p_stable > threshold``) and the domain ``violations`` (none: in the
+    domain)."""
+
+    p_stable: float
+    stable: bool
+    violations: tuple[Violation, ...] = ()
+
+    @property
+    def in_domain(self) -> bool:
+        return not self.violations
+
+    @property
+    def first_bound(self) -> int:
+        """The index (``StepDomain.bound_names``) of the first bound broken, -1 if none: what
+        the C export reports."""
+        return self.violations[0].bound if self.violations else -1
+
+    @property
+    def domain(self) -> str:
+        """Every bound the step broke, ``"; "``-separated; empty in the domain."""
+        return "; ".join(v.message for v in self.violations)
+
+
 @dataclass(frozen=True, eq=False)
 class StepClassifier:
     """Features ``plan`` (its ``columns`` are the forest's inputs, in order) over the series
-    ``plan.series``, the flat ``forest`` and the decision ``threshold``."""
+    ``plan.series``, the flat ``forest``, the decision ``threshold``, the accepted step
+    lengths and the ``domain`` (over the same series and columns)."""
 
     plan: ExtractionPlan
     forest: FlatForest
     threshold: float
     min_samples: int
     max_samples: int
+    domain: StepDomain
 
     def __post_init__(self) -> None:
         if len(self.plan.columns) != self.forest.n_features:
             raise ValueError(f"the plan computes {len(self.plan.columns)} columns, the forest "
                              f"takes {self.forest.n_features}")
+        if (self.domain.series, self.domain.envelope.columns) != (self.series, self.columns):
+            raise ValueError(f"the domain is over series {self.domain.series} and columns "
+                             f"{self.domain.envelope.columns}, the classifier's are "
+                             f"{self.series} and {self.columns}")
 
     @property
     def series(self) -> tuple[str, ...]:
@@ -84,27 +122,72 @@ class StepClassifier:
                                  "(a constant or degenerate series?)")
         return values
 
+    def _step_features(self, i: int, step: FloatArray) -> FloatArray:
+        try:
+            return self.features(step)
+        except StepInputError as error:
+            raise StepInputError(f"step {i}: {error}") from None
+
     def predict_proba(self, steps: Sequence[FloatArray]) -> FloatArray:
-        """``p_stable`` of every validated step (see :func:`validated_steps`)."""
+        """The forest's P(stable) of every validated step (see :func:`validated_steps`),
+        without the domain check: the served answer is :meth:`answer`'s."""
         X = np.empty((len(steps), len(self.columns)))
         for i, step in enumerate(steps):
-            try:
-                X[i] = self.features(step)
-            except StepInputError as error:
-                raise StepInputError(f"step {i}: {error}") from None
+            X[i] = self._step_features(i, step)
         return predict_stable(self.forest, X)
+
+    def answer(self, steps: Sequence[FloatArray]) -> list[Answer]:
+        """The :class:`Answer` of every validated step: the physical bounds on its samples
+        first (features are not computed for an impossible step), then the features (raises
+        :class:`StepInputError` when one is undefined) and their envelope, then the forest on
+        the steps in the domain."""
+        X = np.empty((len(steps), len(self.columns)))
+        broken: list[list[Violation]] = []
+        for i, step in enumerate(steps):
+            violations = self.domain.series_violations(step)
+            if not violations:
+                X[i] = self._step_features(i, step)
+                violations = self.domain.feature_violations(X[i])
+            broken.append(violations)
+        inside = [i for i, violations in enumerate(broken) if not violations]
+        if len(inside) == len(steps):
+            p_stable = predict_stable(self.forest, X)
+        else:
+            p_stable = np.zeros(len(steps))
+            if inside:
+                p_stable[inside] = predict_stable(self.forest, X[inside])
+        return [Answer(p, not violations and p > self.threshold, tuple(violations))
+                for p, violations in zip(p_stable.tolist(), broken, strict=True)]
 
     def validated(self, rows: Sequence[Mapping[str, Any]]) -> list[FloatArray]:
         """:func:`validated_steps` with this classifier's series and length bounds."""
         return validated_steps(rows, self.series, self.min_samples, self.max_samples)
 
+    def answer_step(self, series: Mapping[str, Any]) -> Answer:
+        """The :class:`Answer` for one step given as ``{series name: samples}``: the robot's
+        call (raises :class:`StepInputError` for a malformed step)."""
+        return self.answer(self.validated([series]))[0]
+
     def predict_step(self, series: Mapping[str, Any]) -> float:
-        """``p_stable`` of one step given as ``{series name: samples}``: the robot's call."""
-        return float(self.predict_proba(self.validated([series]))[0])
+        """``answer_step(series).p_stable``: the forest's P(stable), 0 outside the domain."""
+        return self.answer_step(series).p_stable
 
 
 def _samples(value: Any, where: str) -> FloatArray:
     """``value`` as a flat float64 array of finite samples, or :class:`StepInputError`."""
+    if type(value) is np.ndarray and value.ndim == 1 and value.dtype == np.float64:
+        array = value  # the in-process caller's array: nothing to convert
+    else:
+        array = _float_array(value, where)
+    if not np.isfinite(array).all():
+        bad = int(np.flatnonzero(~np.isfinite(array))[0])
+        raise StepInputError(f"{where}: sample {bad} is {array[bad]} (NaN and infinity are "
+                             "not allowed)")
+    return array
+
+
+def _float_array(value: Any, where: str) -> FloatArray:
+    """``value`` as a flat float64 array, or :class:`StepInputError`."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         raise StepInputError(f"{where}: no samples (null, or the series is missing from this "
                              "step)")
@@ -129,12 +212,7 @@ def _samples(value: Any, where: str) -> FloatArray:
             v, int | float | np.integer | np.floating)), array[0] if array.size else None)
         raise StepInputError(f"{where}: expected numbers, got {odd!r} "
                              f"({type(odd).__name__})")
-    array = array.astype(np.float64)
-    if not np.isfinite(array).all():
-        bad = int(np.flatnonzero(~np.isfinite(array))[0])
-        raise StepInputError(f"{where}: sample {bad} is {array[bad]} (NaN and infinity are "
-                             "not allowed)")
-    return array
+    return array.astype(np.float64)
 
 
 def validated_steps(rows: Sequence[Mapping[str, Any]], series: Sequence[str],

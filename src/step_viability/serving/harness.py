@@ -1,6 +1,6 @@
 """Building and running the C export's harness (``serving.embedded`` writes the sources):
-compile with a C compiler, feed steps through stdin, read probabilities, labels, feature
-values or the time per step back.
+compile with a C compiler, feed steps through stdin, read the answers (probabilities, labels,
+the domain decision), feature values or the time per step back.
 
 Harness input: whitespace-separated numbers, first the number of steps, then per step its
 length ``N`` followed by the ``n_series * N`` samples, series-major; written with ``repr``
@@ -12,11 +12,14 @@ from __future__ import annotations
 import shutil
 import subprocess
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from step_viability.serving.classifier import Answer
 from step_viability.serving.embedded import HARNESS
 
 FloatArray = npt.NDArray[np.float64]
@@ -79,18 +82,55 @@ def harness_columns(executable: Path | str) -> list[str]:
     return result.stdout.split()
 
 
-def run_harness(executable: Path | str, steps: Sequence[npt.ArrayLike]
-                ) -> tuple[FloatArray, IntArray]:
-    """``p_stable`` and the label (1 stable, 0 unstable, -1 undefined) of every step, each a
-    ``(n_series, N)`` array in ``classifier.series`` order, computed by the C harness."""
+@dataclass(frozen=True)
+class HarnessAnswers:
+    """The C ``sv_answer`` of every step: ``p_stable`` (0 out of the domain, NaN undefined),
+    ``label`` (1 stable, 0 not, -1 undefined), ``in_domain`` (1, 0, or -1 undefined), the
+    first ``bound`` broken (an index of ``StepDomain.bound_names``, -1 if none) and the
+    ``value`` that broke it (NaN if none)."""
+
+    p_stable: FloatArray
+    label: IntArray
+    in_domain: IntArray
+    bound: IntArray
+    value: FloatArray
+
+
+def harness_answers(executable: Path | str, steps: Sequence[npt.ArrayLike]) -> HarnessAnswers:
+    """The C harness's answer for every step, each a ``(n_series, N)`` array in
+    ``classifier.series`` order."""
     n_series = _harness_series(executable)
     result = _run(executable, steps, n_series=n_series)
     rows = [line.split() for line in result.stdout.splitlines()]
-    if len(rows) != len(steps):
-        raise RuntimeError(f"expected {len(steps)} lines from the harness, got {len(rows)}")
-    p = np.array([float(row[0]) for row in rows], dtype=np.float64)
-    labels = np.array([int(row[1]) for row in rows], dtype=np.int64)
-    return p, labels
+    if len(rows) != len(steps) or any(len(row) != 5 for row in rows):
+        raise RuntimeError(f"expected {len(steps)} lines of 5 fields from the harness, got "
+                           f"{result.stdout[:200]!r}")
+    columns = list(zip(*rows, strict=True)) or [()] * 5
+    p_stable, label, in_domain, bound, value = (np.array(c, dtype=str) for c in columns)
+    return HarnessAnswers(p_stable.astype(np.float64), label.astype(np.int64),
+                          in_domain.astype(np.int64), bound.astype(np.int64),
+                          value.astype(np.float64))
+
+
+def agreement(c: HarnessAnswers, expected: Sequence[Answer]) -> dict[str, Any]:
+    """How the C answers ``c`` compare with Python's ``expected`` (``StepClassifier.answer``)
+    on the same steps: ``labels_equal``, ``domain_equal`` (in-domain flags and first broken
+    bounds), ``max_abs_diff`` of ``p_stable`` and ``n_out_of_domain``."""
+    return {
+        "labels_equal": bool(np.array_equal(c.label, [a.stable for a in expected])),
+        "domain_equal": bool(np.array_equal(c.in_domain, [a.in_domain for a in expected])
+                             and np.array_equal(c.bound, [a.first_bound for a in expected])),
+        "max_abs_diff": float(np.max(np.abs(c.p_stable - [a.p_stable for a in expected]),
+                                     initial=0.0)),
+        "n_out_of_domain": sum(not a.in_domain for a in expected),
+    }
+
+
+def run_harness(executable: Path | str, steps: Sequence[npt.ArrayLike]
+                ) -> tuple[FloatArray, IntArray]:
+    """``p_stable`` and the label of every step (:func:`harness_answers`)."""
+    answers = harness_answers(executable, steps)
+    return answers.p_stable, answers.label
 
 
 def harness_features(executable: Path | str, steps: Sequence[npt.ArrayLike]) -> FloatArray:

@@ -1,8 +1,8 @@
 """Latency profile of a classifier, from raw series to P(stable), measured in process.
 
-Single step: the wall time of ``classifier.predict_step(series)`` (validation, the
-champion's features, the forest) for ``calls`` steps drawn with replacement from the given
-steps; p50/p95/p99/max in milliseconds (``time.perf_counter_ns``). Batch: steps per second
+Single step: the wall time of ``classifier.predict_step(series)`` (validation, the domain
+check, the champion's features, the forest) for ``calls`` steps drawn with replacement from
+the given steps; p50/p95/p99/max in milliseconds (``time.perf_counter_ns``). Batch: steps per second
 of ``predict_proba`` on batches of ``batch`` validated steps. The scikit-learn reference path
 computes the same features and calls ``RandomForestClassifier.predict_proba`` instead; the
 pyfunc path calls the loaded MLflow model on a one-row DataFrame (MLflow's wrapper, the

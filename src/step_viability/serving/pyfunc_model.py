@@ -2,18 +2,26 @@
 
 Input: one row per planned step, one column per series of the champion (e.g. ``Q3``,
 ``CoM_y``, ``PSW_x``, ``PSW_y``), each cell the series' samples at 1 kHz. Output: one row
-per step, ``p_stable`` (the forest's probability of a stable step) and ``stable``
-(``p_stable > threshold``, the operating point chosen by the register stage).
+per step (:func:`output_frame`), ``p_stable`` (the forest's probability of a stable step; 0
+outside the domain), ``stable`` (in the domain and ``p_stable > threshold``, the operating
+point chosen by the register stage), ``in_domain`` and ``domain`` (the bounds of
+``serving.domain`` the step broke; empty in the domain).
 
 Every request is validated (``serving.classifier.validated_steps``) before any feature is
 computed; a bad one raises ``MlflowException`` with ``INVALID_PARAMETER_VALUE`` and a message
-naming the problem, which the scoring server answers with HTTP 400 (it would answer 500 to
-any other exception, and lets NaN and extra columns through to the model by itself).
+naming the problem (at most ``messages.MAX_MESSAGE_CHARS`` characters: it may quote the
+request), which the scoring server answers with HTTP 400 (it would answer 500 to any other
+exception, and lets NaN and extra columns through to the model by itself).
+
+The one param, ``threshold`` (declared in the signature, ``registry.signature``), replaces the
+registered operating point for one request; it must be a finite number in [0, 1] (400
+otherwise); absent or null, the registered threshold applies.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +33,8 @@ from mlflow.protos.databricks_pb2 import INVALID_PARAMETER_VALUE
 from mlflow.pyfunc import PythonModel, PythonModelContext
 
 from step_viability.serving.artifact import CHAMPION_ARTIFACT, load_classifier
-from step_viability.serving.classifier import StepClassifier, StepInputError
+from step_viability.serving.classifier import Answer, StepClassifier, StepInputError
+from step_viability.serving.messages import shorten
 
 
 def _is_batch_column(value: Any) -> bool:
@@ -58,6 +67,38 @@ def _rows(model_input: Any) -> list[Mapping[str, Any]]:
                          f"{type(model_input).__name__}")
 
 
+def _threshold(params: Mapping[str, Any] | None, registered: float) -> float:
+    """The request's ``threshold`` param (``registry.signature``), or the registered
+    operating point when it is absent or null; a finite number in [0, 1]."""
+    value = (params or {}).get("threshold")
+    if value is None:
+        return registered
+    if not isinstance(value, int | float) or isinstance(value, bool) or not (
+            math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise StepInputError(f"params: threshold must be a finite number in [0, 1], got "
+                             f"{value!r}")
+    return float(value)
+
+
+OUTPUT_COLUMNS = pd.Index(["p_stable", "stable", "in_domain", "domain"], dtype=object)
+
+
+def output_frame(answers: Sequence[Answer], threshold: float) -> pd.DataFrame:
+    """The answers as the output table: ``p_stable`` (float), ``stable`` (``in_domain`` and
+    ``p_stable > threshold``), ``in_domain`` (bool) and ``domain`` (str, empty in the
+    domain)."""
+    p_stable = np.array([a.p_stable for a in answers])
+    in_domain = np.array([a.in_domain for a in answers])
+    domain = np.array([a.domain for a in answers], dtype=object)
+    # For one step DataFrame({...}) costs 0.1 ms, as much as the features (pandas infers a
+    # string dtype for the names and the reasons); _from_arrays takes the columns as they are,
+    # for a fifth of that. A private method: pandas is pinned in the model's requirements
+    # (registry.SERVED_PACKAGES), and tests/test_serving.py checks the table it makes.
+    return pd.DataFrame._from_arrays(
+        [p_stable, in_domain & (p_stable > threshold), in_domain, domain],
+        columns=OUTPUT_COLUMNS, index=pd.RangeIndex(len(answers)), verify_integrity=False)
+
+
 class StepViabilityModel(PythonModel):
     """Raw series → features → compiled forest (module docstring)."""
 
@@ -65,22 +106,26 @@ class StepViabilityModel(PythonModel):
 
     def load_context(self, context: PythonModelContext) -> None:
         self.classifier = load_classifier(Path(context.artifacts[CHAMPION_ARTIFACT]))
-        # Compile the numba kernels now, not on the first request.
+        # Compile the numba kernels now, not on the first request (forest and features
+        # directly: the warm-up step need not be in the domain).
         n = max(self.classifier.min_samples, 64)
-        warm_up = {s: np.sin(np.linspace(0.0, 3.0 + i, n)) for i, s in
-                   enumerate(self.classifier.series)}
-        self.classifier.predict_step(warm_up)
+        warm_up = self.classifier.validated([{s: np.sin(np.linspace(0.0, 3.0 + i, n)) for i, s
+                                              in enumerate(self.classifier.series)}])
+        self.classifier.predict_proba(warm_up)
+        self.classifier.answer(warm_up)
 
     # No type hints: MLflow would read them as an input schema and warn; the signature
     # logged with the model is the schema.
     def predict(self, context, model_input, params=None):  # noqa: ANN001, ANN201
         classifier = self.classifier
         try:
+            threshold = _threshold(params, classifier.threshold)
             steps = classifier.validated(_rows(model_input))
-            p_stable = classifier.predict_proba(steps)
+            answers = classifier.answer(steps)
         except StepInputError as error:
-            raise MlflowException(str(error), error_code=INVALID_PARAMETER_VALUE) from None
-        return pd.DataFrame({"p_stable": p_stable, "stable": p_stable > classifier.threshold})
+            raise MlflowException(shorten(str(error)),
+                                  error_code=INVALID_PARAMETER_VALUE) from None
+        return output_frame(answers, threshold)
 
 
 set_model(StepViabilityModel())

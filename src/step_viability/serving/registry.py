@@ -28,7 +28,7 @@ from mlflow import MlflowClient
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.models import ModelSignature
 from mlflow.types import DataType
-from mlflow.types.schema import ColSpec, Schema
+from mlflow.types.schema import ColSpec, ParamSchema, ParamSpec, Schema
 
 import step_viability
 from step_viability.serving.artifact import CHAMPION_ARTIFACT, served_files
@@ -41,12 +41,22 @@ SERVED_PACKAGES = ("mlflow", "numba", "numpy", "pandas", "pydantic", "scikit-lea
 
 
 def signature() -> ModelSignature:
-    """Outputs only: ``p_stable`` and ``stable``. An input schema would make MLflow drop
-    extra columns before the model sees them (and coerce some types), so the model could not
-    reject a request with an unexpected series; the input is described by the input
-    example, the ``input_series`` metadata and docs/serving.md, and validated by the model."""
+    """Outputs ``p_stable``, ``stable``, ``in_domain`` and ``domain`` (``serving.domain``),
+    and one param, ``threshold`` (a double, default null: the registered operating point),
+    which the model validates (finite, in [0, 1]).
+
+    No input schema: it would make MLflow drop extra columns before the model sees them (and
+    coerce some types), so the model could not reject a request with an unexpected series;
+    the input is described by the input example, the ``input_series`` metadata and
+    docs/serving.md, and validated by the model. Without a params schema MLflow would drop
+    every param before the model sees it (with a warning), so a request's ``threshold``
+    would be ignored; undeclared params are still dropped by MLflow (the guard of
+    ``serving.serve`` answers them with 400)."""
     return ModelSignature(outputs=Schema([ColSpec(DataType.double, "p_stable"),
-                                          ColSpec(DataType.boolean, "stable")]))
+                                          ColSpec(DataType.boolean, "stable"),
+                                          ColSpec(DataType.boolean, "in_domain"),
+                                          ColSpec(DataType.string, "domain")]),
+                          params=ParamSchema([ParamSpec("threshold", DataType.double, None)]))
 
 
 def log_served_model(artifact_dir: Path, series: Sequence[str],

@@ -23,6 +23,9 @@ class ChampionParams(BaseModel):
     go to the fewer sensors (distinct series), then the fewer features, then the earlier
     candidate (families in params order, full family before its top-k, methods in
     ``ablation.methods`` order).
+
+    ``envelope_margin``: a served step is in the domain only if every feature lies within
+    ``[min − m·(max − min), max + m·(max − min)]`` of the training steps (``serving.domain``).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -37,6 +40,10 @@ class ChampionParams(BaseModel):
         150, ge=2, description="shortest step the served model accepts [samples at 1 kHz]")
     max_samples: int = Field(
         10_000, ge=2, description="longest step accepted: bounds the cost of one request")
+    envelope_margin: float = Field(
+        0.05, ge=0.0, le=1.0,
+        description="the training envelope of every feature, widened by this fraction of its "
+                    "range at each end (serving.domain)")
     model_name: str = Field("step-viability", min_length=1)
     alias: str = Field("champion", pattern=r"^[A-Za-z_][A-Za-z0-9_-]*$")
     latency_calls: int = Field(2000, ge=100, description="single-step calls of the profile")

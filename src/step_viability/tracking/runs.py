@@ -17,7 +17,7 @@ import re
 import subprocess
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from numbers import Real
 from pathlib import Path
 from typing import Any
@@ -102,14 +102,33 @@ def params_changed_since_commit(workspace: Path) -> list[str]:
                   if current.get(k) != committed.get(k))
 
 
+SOURCE_PATHS = ("src", "stages", "dvc.yaml", "pyproject.toml")
+
+
+def source_is_dirty(directory: Path) -> bool:
+    """Whether a file of ``SOURCE_PATHS`` (the code and the pipeline) differs from the commit
+    checked out in ``directory``, or is new and not ignored; False without git. The
+    pipeline's own outputs (dvc.lock, reports/) do not count, nor does params.yaml (its hash
+    is a param of its own: a ``dvc exp run -S`` is not dirty code)."""
+    try:
+        result = subprocess.run(["git", "-C", str(directory), "status", "--porcelain",
+                                 "--untracked-files=normal", "--", *SOURCE_PATHS],
+                                capture_output=True, text=True, check=False)
+    except FileNotFoundError:
+        return False
+    return result.returncode == 0 and bool(result.stdout.strip())
+
+
 @dataclass(frozen=True)
 class PipelineExecution:
     """What identifies one pipeline execution: the git commit, ``DVC_EXP_NAME`` and the
-    content of ``params.yaml`` of the workspace."""
+    content of ``params.yaml`` of the workspace; ``dirty`` is recorded with it, not part of
+    its identity."""
 
     git_commit: str | None
     dvc_exp_name: str | None
     params_text: str | None
+    dirty: bool = field(default=False, compare=False)
 
     @classmethod
     def of(cls, workspace: Path) -> PipelineExecution:
@@ -117,12 +136,26 @@ class PipelineExecution:
         params_path = workspace / PARAMS_FILE_NAME
         return cls(git_commit=git_commit(workspace),
                    dvc_exp_name=os.environ.get(DVC_EXP_NAME_ENV),
-                   params_text=params_path.read_text() if params_path.is_file() else None)
+                   params_text=params_path.read_text() if params_path.is_file() else None,
+                   dirty=source_is_dirty(workspace))
+
+    def summary(self) -> dict[str, str]:
+        """The parent run's params: ``params_yaml_sha256`` (of params.yaml's text), ``profile``,
+        ``families`` (comma-separated keys of ``features.families``) and ``dirty`` (whether
+        the code or the pipeline definition differed from the commit, see
+        :func:`source_is_dirty`)."""
+        params = yaml.safe_load(self.params_text or "") or {}
+        families = (params.get("features") or {}).get("families") or {}
+        return {"params_yaml_sha256": hashlib.sha256((self.params_text or "").encode()).hexdigest(),
+                "profile": str(params.get("profile")), "families": ",".join(families),
+                "dirty": str(self.dirty).lower()}
 
     @property
     def key(self) -> str:
         """A short hash of the three: the ``pipeline_key`` tag."""
-        canonical = json.dumps(asdict(self), sort_keys=True)
+        identity = {"git_commit": self.git_commit, "dvc_exp_name": self.dvc_exp_name,
+                    "params_text": self.params_text}
+        canonical = json.dumps(identity, sort_keys=True)
         return hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
 
@@ -156,6 +189,8 @@ def _find_or_create_parent(
     commit_label = execution.git_commit[:8] if execution.git_commit else "uncommitted"
     label = execution.dvc_exp_name or commit_label
     parent = client.create_run(experiment_id, tags=tags, run_name=f"pipeline {label} {key[:8]}")
+    for name, value in execution.summary().items():
+        client.log_param(parent.info.run_id, name, value)
     if execution.params_text is not None:
         client.log_text(parent.info.run_id, execution.params_text, PARAMS_FILE_NAME)
     return parent.info.run_id

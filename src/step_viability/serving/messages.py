@@ -1,0 +1,28 @@
+"""Bounded error messages: what an answer quotes of a request is capped.
+
+A message that names a bad value (a series name, a text sample) or that MLflow prefixes with
+its rendering of the input (``Failed to predict data '<input>'. Error: <the model's
+message>``) is as long as the request made it. :func:`shorten` keeps the beginning and the
+end of such a message (the end is where MLflow puts the model's own message) and says how
+many characters it left out. A light module (standard library only): the served model
+carries it (``artifact.SERVED_SOURCES``) and the request guard of ``serving.serve`` uses it.
+"""
+
+from __future__ import annotations
+
+# The served model's own messages (``StepInputError``) are cut to this many characters.
+MAX_MESSAGE_CHARS = 500
+
+
+def shorten(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """``text`` if it has at most ``limit`` characters; otherwise its first and last
+    characters around ``" ... [L characters, N left out] ... "``, at most ``limit`` characters in
+    all (only the beginning when ``limit`` is too small for the marker)."""
+    if len(text) <= limit:
+        return text
+    marker = f" ... [{len(text)} characters, {{}} left out] ... "
+    kept = limit - len(marker.format(len(text)))
+    if kept < 2:
+        return text[:max(limit, 0)]
+    head, tail = kept - kept // 2, kept // 2
+    return text[:head] + marker.format(len(text) - head - tail) + text[len(text) - tail:]
