@@ -16,6 +16,7 @@ import yaml
 from mlflow import MlflowClient
 from pydantic import ValidationError
 
+from step_viability.config import load_params
 from step_viability.features import (
     FeatureConfigError,
     FeaturesConfig,
@@ -23,7 +24,6 @@ from step_viability.features import (
     available_features,
     extract,
     extract_ragged,
-    load_features_config,
     not_computed,
     plan_family,
 )
@@ -42,7 +42,7 @@ def _config(families: dict, series: tuple[str, ...] = SERIES) -> FeaturesConfig:
 
 @pytest.fixture(scope="module")
 def feat_paper_config() -> FeaturesConfig:
-    return load_features_config(REPO / "params.yaml")
+    return load_params(REPO / "params.yaml").features
 
 
 # --- configuration -----------------------------------------------------------------------------
@@ -294,7 +294,7 @@ def test_stage_writes_a_sorted_table_and_its_report_identically_on_rerun(stage_w
     by_id = {step_id: i for i, step_id in enumerate(ids)}
     stored = feat_steps | {"PSW_y": [np.empty(0), *feat_steps["PSW_y"][1:]]}
     expected = extract_ragged(
-        plan_family(load_features_config(REPO / "params.yaml"), "advanced"), _ragged(stored)
+        plan_family(load_params(REPO / "params.yaml").features, "advanced"), _ragged(stored)
     )
     np.testing.assert_array_equal(
         np.column_stack([table[c].to_numpy() for c in table.column_names[2:]]),

@@ -1,4 +1,5 @@
-"""SHA-256 of a set of files, each labelled (standard library only: the served model uses it).
+"""SHA-256 of a file, and of a set of files, each labelled (standard library only: the served
+model uses it).
 
 The digest is that of ``label₁ \\0 bytes₁ \\0 label₂ \\0 bytes₂ \\0 …`` in the given order, so
 renaming, editing, adding or removing a file changes it.
@@ -17,3 +18,8 @@ def files_sha256(labelled: Iterable[tuple[str, Path]]) -> str:
     for label, path in labelled:
         digest.update(label.encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()
+
+
+def file_sha256(path: Path) -> str:
+    """The hex SHA-256 of one file's bytes (what ``sha256sum`` prints)."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()

@@ -17,7 +17,7 @@ from step_viability.features.registry import (
     available_features,
     bind_feature,
 )
-from step_viability.features.spec import FeatureEntry, FeaturesConfig, load_features_config
+from step_viability.features.spec import FeatureEntry, FeaturesConfig
 
 __all__ = [
     "FEATURES",
@@ -30,7 +30,6 @@ __all__ = [
     "bind_feature",
     "extract",
     "extract_ragged",
-    "load_features_config",
     "not_computed",
     "plan_family",
 ]

@@ -16,10 +16,8 @@ or a bad parameter fails before any data is read.
 from __future__ import annotations
 
 from collections import Counter
-from pathlib import Path
 from typing import Annotated, Any, Self
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from step_viability.features.registry import BoundFeature, FeatureConfigError, bind_feature
@@ -105,11 +103,3 @@ def feature_labels(entries: list[FeatureEntry], family: str = "") -> list[str]:
         suffix = "".join(f"_{key}{_format_value(feature.params[key])}" for key in differing)
         labels.append(feature.name + suffix)
     return labels
-
-
-def load_features_config(params_path: Path | str) -> FeaturesConfig:
-    """The validated ``features:`` section of a params.yaml file."""
-    params = yaml.safe_load(Path(params_path).read_text())
-    if not isinstance(params, dict) or "features" not in params:
-        raise FeatureConfigError(f"{params_path}: no 'features:' section")
-    return FeaturesConfig.model_validate(params["features"])

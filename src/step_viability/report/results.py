@@ -38,6 +38,7 @@ from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
 from step_viability.dataset.storage import write_json
 from step_viability.features.spec import INITIAL
 from step_viability.modeling import METRIC_NAMES, Evaluation
+from step_viability.tracking.runs import run_record_path
 
 ID_COLUMN = "condition_id"
 LABEL_COLUMN = "label"
@@ -196,7 +197,7 @@ class Layout:
         return self.serving_dir / "champion.json"
 
     def run_record(self, stage: str) -> Path:
-        return self.root / "reports" / "runs" / f"{stage}.json"
+        return run_record_path(stage, self.root)
 
 
 @dataclass(frozen=True)

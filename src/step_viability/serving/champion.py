@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 from pydantic import BaseModel
 from sklearn.ensemble import RandomForestClassifier
 
+from step_viability.digest import file_sha256
 from step_viability.features.extract import ExtractionPlan, extract
 from step_viability.features.spec import FeaturesConfig
 from step_viability.modeling import make_forest
@@ -129,10 +130,6 @@ def check_step_lengths(steps: Sequence[Mapping[str, np.ndarray]], settings: Cham
             f"{where} has steps of {min(lengths)} to {max(lengths)} samples, outside "
             f"champion.min_samples ({settings.min_samples}) .. champion.max_samples "
             f"({settings.max_samples})")
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def provenance(layout: Layout, candidate: Candidate, point: Mapping[str, float],
