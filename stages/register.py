@@ -124,7 +124,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                    **quantiles_ms(pyfunc_times, "pyfunc_"),
                    "forest_skops_bytes": (champion_dir / FOREST_FILE).stat().st_size,
                    "flat_forest_bytes": classifier.forest.nbytes,
-                   "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes}
+                   "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes,
+                   "load_average_1min": os.getloadavg()[0]}  # the machine is shared
         tags = {**origin, "git_commit": git_commit(layout.root) or "unknown",
                 **latency_tags(profile), DIGEST_TAG: digest}
         if experiment is None:

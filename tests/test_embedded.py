@@ -478,3 +478,12 @@ def test_float_cast_matches_numpy_beyond_float_range(gcc: str, tmp_path: Path) -
     with np.errstate(over="ignore"):
         expected = [float(np.float32(v)) for v in values]
     assert [float(v) for v in out] == expected
+
+
+def test_helper_dependencies_are_followed_at_any_depth() -> None:
+    """A helper's dependencies' dependencies are emitted too (not only one level)."""
+    table = {"a": (("b",), ""), "b": (("c",), ""), "c": ((), ""), "d": ((), "")}
+    assert embedded.helpers_with_dependencies({"a"}, table) == {"a", "b", "c"}
+    assert embedded.helpers_with_dependencies(set(), table) == set()
+    assert embedded.helpers_with_dependencies({"np_var"}) == {"np_var", "np_sum"}
+

@@ -430,6 +430,22 @@ static double sv_log_expected_rs(int size, double *w)
 }
 
 
+def helpers_with_dependencies(helpers: set[str],
+                              table: Mapping[str, tuple[tuple[str, ...], str]] | None = None
+                              ) -> set[str]:
+    """``helpers`` and every C helper they depend on, at any depth (``table``: the helpers'
+    dependencies and code, ``_HELPERS`` by default)."""
+    table = _HELPERS if table is None else table
+    needed: set[str] = set()
+    pending = list(helpers)
+    while pending:
+        helper = pending.pop()
+        if helper not in needed:
+            needed.add(helper)
+            pending.extend(table[helper][0])
+    return needed
+
+
 # --------------------------------------------------------------------------------------------
 # Literals
 
@@ -1181,9 +1197,7 @@ def _source(classifier: StepClassifier, name: str, table_samples: int) -> str:
             emitted.append(part)
         column_function.append(functions[key])
 
-    needed: set[str] = set().union(*(part.helpers for part in emitted))
-    for helper in list(needed):
-        needed |= set(_HELPERS[helper][0])
+    needed = helpers_with_dependencies(set().union(*(part.helpers for part in emitted)))
     helpers = [code for helper, (_, code) in _HELPERS.items() if helper in needed]
 
     used_series = sorted({c.series_index for c in columns})
