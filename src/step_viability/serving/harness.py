@@ -2,9 +2,8 @@
 compile with a C compiler, feed steps through stdin, read the answers (probabilities, labels,
 the domain decision), feature values or the time per step back.
 
-Harness input: whitespace-separated numbers, first the number of steps, then per step its
-length ``N`` followed by the ``n_series * N`` samples, series-major; written with ``repr``
-(shortest round trip), so the C side reads exactly the doubles Python holds.
+The harness's input and output formats are those of ``serving.embedded`` (its module
+docstring, and the comment at the top of the generated ``harness.c``).
 """
 
 from __future__ import annotations
