@@ -4,6 +4,7 @@ DVC, and must meet under one parent run per pipeline execution."""
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 import subprocess
@@ -117,8 +118,15 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
         assert run.data.params == {"balance.n_per_class": "250", "compute.n_workers": "2",
                                    "compute.retries": "2", "compute.shard_size": "64",
                                    "compute.scheduler_address": "None"}
-        assert run.data.metrics == {"counts.stable": 3.0, "counts.unstable": 2.0,
-                                    "stable_fraction": 0.6}
+        resources = {k: v for k, v in run.data.metrics.items() if k.startswith("resources.")}
+        assert {k: v for k, v in run.data.metrics.items() if k not in resources} == {
+            "counts.stable": 3.0, "counts.unstable": 2.0, "stable_fraction": 0.6}
+        # the stage process's wall time and peak memory (a Python process with mlflow: tens
+        # of MB at least, and it has run for longer than its imports)
+        assert set(resources) == {"resources.wall_s", "resources.peak_rss_mb",
+                                  "resources.peak_child_rss_mb"}
+        assert 0.1 < resources["resources.wall_s"] < 180
+        assert 30 < resources["resources.peak_rss_mb"] < 4000
         record = RunRecord.read(workspace / "reports" / "runs" / f"{name}.json")
         assert record == RunRecord(
             stage=name, run_id=run.info.run_id, parent_run_id=parent.info.run_id,
@@ -132,6 +140,16 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
         assert all(set(child.data.metrics) == {"accuracy"} for child in children)
         assert all(child.data.tags["stage"] == name for child in children)
     assert not (workspace / "stages" / "mlflow.db").exists()
+    # benchmarks/stage_resources.py reads them back per stage, for reports/paper/stages.json
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "stage_resources.py"
+    spec = importlib.util.spec_from_file_location("stage_resources", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    record = module.pipeline_resources(client)
+    assert set(record["stages"]) == {"balance", "label"}
+    assert all(s["wall_s"] > 0 and s["peak_rss_mb"] > 30 and s["status"] == "FINISHED"
+               for s in record["stages"].values())
+    assert record["pipeline_wall_s"] > 0 and record["params"]["dirty"] == "false"
 
 
 def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
@@ -152,6 +170,7 @@ def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
     assert parent.data.tags["dvc_exp_name"] == "paper-scale"
     assert parent.info.run_name.startswith("pipeline paper-scale")
     assert (stage.info.status, parent.info.status) == ("FAILED", "FAILED")
+    assert stage.data.metrics["resources.wall_s"] > 0  # a failed stage says what it used
     record = RunRecord.read(experiment_dir / "reports" / "runs" / "label.json")
     assert (record.run_id, record.parent_run_id) == (stage.info.run_id, parent.info.run_id)
     experiment = MlflowClient(tracking_uri(root)).get_experiment(record.experiment_id)

@@ -14,7 +14,9 @@ import hashlib
 import json
 import os
 import re
+import resource
 import subprocess
+import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -23,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import mlflow
+import psutil
 import yaml
 from mlflow import MlflowClient
 from pydantic import BaseModel
@@ -251,6 +254,19 @@ def log_figure_artifact(figure: Any, artifact_file: str, dpi: int = 150) -> None
     mlflow.log_figure(figure, artifact_file, save_kwargs={"dpi": dpi, "bbox_inches": "tight"})
 
 
+def process_resources() -> dict[str, float]:
+    """What this process has used so far: ``wall_s`` since it started (imports included),
+    ``peak_rss_mb``, its own peak resident memory, and ``peak_child_rss_mb``, the largest
+    peak of a child process that has ended (a Dask worker of a closed LocalCluster, say; 0
+    without one). Children running at the same time are not summed: this is a per-process
+    peak, not the stage's total."""
+    usage = {who: resource.getrusage(who).ru_maxrss / 1024  # KiB on Linux
+             for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)}
+    return {"wall_s": time.time() - psutil.Process().create_time(),
+            "peak_rss_mb": usage[resource.RUSAGE_SELF],
+            "peak_child_rss_mb": usage[resource.RUSAGE_CHILDREN]}
+
+
 @contextmanager
 def stage_run(
     stage_name: str,
@@ -264,8 +280,9 @@ def stage_run(
     Creates the store if needed (once, under an inter-process lock), finds or creates the
     parent, points this process's MLflow at the store and the project's experiment, starts
     the stage run (tags ``stage``, ``pipeline_key``, ``run_kind=stage`` and ``tags``), logs
-    ``params`` and writes the run-id record (default :func:`run_record_path`). The run, and
-    the parent, end ``FINISHED``, or ``FAILED`` if the block raises. Use one stage run per
+    ``params`` and writes the run-id record (default :func:`run_record_path`). On the way out
+    it logs :func:`process_resources` as ``resources.*`` metrics. The run, and the parent,
+    end ``FINISHED``, or ``FAILED`` if the block raises. Use one stage run per
     process; log with :func:`log_metrics` and friends, or the ``mlflow`` API, inside.
     """
     if not STAGE_NAME_PATTERN.fullmatch(stage_name):
@@ -298,7 +315,10 @@ def stage_run(
                 tracking_uri=RELATIVE_TRACKING_URI,
             ).write(record_path or run_record_path(stage_name, workspace))
             log_params(params or {})
-            yield run
+            try:
+                yield run
+            finally:  # also for a failed stage: what it used before it failed
+                log_metrics({"resources": process_resources()})
         parent_status = "FINISHED"
     finally:
         client.set_terminated(parent_run_id, status=parent_status)

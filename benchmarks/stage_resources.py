@@ -1,0 +1,91 @@
+"""Wall time and peak memory of every stage of one pipeline execution, from its MLflow runs.
+
+    python benchmarks/stage_resources.py --json reports/paper/stages.json          # the latest
+    python benchmarks/stage_resources.py --exp-name paper-run --json PATH          # dvc exp run -n
+
+Every stage run logs ``resources.wall_s``, ``resources.peak_rss_mb`` and
+``resources.peak_child_rss_mb`` when it ends (``tracking.runs.process_resources``: the stage
+process's own peak and the largest peak of a finished child, e.g. a Dask worker; concurrent
+children are not summed). This script finds the pipeline's parent run (the latest one, or the
+one of ``DVC_EXP_NAME`` = ``--exp-name``), takes the last run of each stage below it and
+writes, per stage, those three figures and the run's start and end; then the pipeline's wall
+time from its first stage's start to its last stage's end, the largest peak of any stage, and
+the size of ``data/`` now. A stage DVC restored from its cache did not run and is absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from mlflow import MlflowClient
+
+from step_viability.tracking import EXPERIMENT_NAME, tracking_uri
+from step_viability.tracking.runs import EXPERIMENT_NAME_TAG, RUN_KIND_TAG, STAGE_TAG
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def directory_bytes(path: Path) -> int:
+    """Bytes of the regular files below ``path`` (symbolic links not followed)."""
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and not f.is_symlink())
+
+
+def pipeline_resources(client: MlflowClient, exp_name: str | None = None) -> dict[str, Any]:
+    """The record of the module docstring for the latest pipeline parent (of ``exp_name``)."""
+    experiment = client.get_experiment_by_name(EXPERIMENT_NAME)
+    if experiment is None:
+        raise SystemExit(f"error: no experiment {EXPERIMENT_NAME!r} in the store")
+    wanted = f"tags.{RUN_KIND_TAG} = 'pipeline'" + (
+        f" and tags.{EXPERIMENT_NAME_TAG} = '{exp_name}'" if exp_name else "")
+    parents = client.search_runs([experiment.experiment_id], filter_string=wanted,
+                                 order_by=["attributes.start_time DESC"], max_results=1)
+    if not parents:
+        of = f" of experiment {exp_name!r}" if exp_name else ""
+        raise SystemExit(f"error: no pipeline run{of}")
+    parent = parents[0]
+    runs = client.search_runs(
+        [experiment.experiment_id], max_results=5000, order_by=["attributes.start_time ASC"],
+        filter_string=f"tags.mlflow.parentRunId = '{parent.info.run_id}' and "
+                      f"tags.{RUN_KIND_TAG} = 'stage'")
+    stages: dict[str, dict[str, Any]] = {}
+    for run in runs:  # ascending start: the last run of a stage wins
+        metrics = run.data.metrics
+        stages[run.data.tags[STAGE_TAG]] = {
+            "wall_s": metrics.get("resources.wall_s"),
+            "peak_rss_mb": metrics.get("resources.peak_rss_mb"),
+            "peak_child_rss_mb": metrics.get("resources.peak_child_rss_mb"),
+            "status": run.info.status,
+            "start_ms": run.info.start_time, "end_ms": run.info.end_time,
+        }
+    starts = [s["start_ms"] for s in stages.values() if s["start_ms"]]
+    ends = [s["end_ms"] for s in stages.values() if s["end_ms"]]
+    peaks = [max(s["peak_rss_mb"] or 0.0, s["peak_child_rss_mb"] or 0.0) for s in stages.values()]
+    return {
+        "pipeline_run": parent.info.run_name, "pipeline_run_id": parent.info.run_id,
+        "params": dict(parent.data.params), "stages": stages,
+        "pipeline_wall_s": (max(ends) - min(starts)) / 1000 if starts and ends else None,
+        "max_peak_rss_mb": max(peaks, default=None),
+        "data_bytes": directory_bytes(ROOT / "data") if (ROOT / "data").is_dir() else 0,
+        "load_average": list(os.getloadavg()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--exp-name", default=None, help="the DVC experiment's name")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    record = pipeline_resources(MlflowClient(tracking_uri(ROOT)), args.exp_name)
+    text = json.dumps(record, indent=2, sort_keys=True) + "\n"
+    print(text, end="")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
