@@ -136,11 +136,14 @@ class StepClassifier:
             X[i] = self._step_features(i, step)
         return predict_stable(self.forest, X)
 
-    def answer(self, steps: Sequence[FloatArray]) -> list[Answer]:
+    def answer(self, steps: Sequence[FloatArray],
+               threshold: float | None = None) -> list[Answer]:
         """The :class:`Answer` of every validated step: the physical bounds on its samples
         first (features are not computed for an impossible step), then the features (raises
         :class:`StepInputError` when one is undefined) and their envelope, then the forest on
-        the steps in the domain."""
+        the steps in the domain; stable iff in the domain and ``p_stable > threshold``
+        (default: the registered ``self.threshold``)."""
+        threshold = self.threshold if threshold is None else threshold
         X = np.empty((len(steps), len(self.columns)))
         broken: list[list[Violation]] = []
         for i, step in enumerate(steps):
@@ -156,7 +159,7 @@ class StepClassifier:
             p_stable = np.zeros(len(steps))
             if inside:
                 p_stable[inside] = predict_stable(self.forest, X[inside])
-        return [Answer(p, not violations and p > self.threshold, tuple(violations))
+        return [Answer(p, not violations and p > threshold, tuple(violations))
                 for p, violations in zip(p_stable.tolist(), broken, strict=True)]
 
     def validated(self, rows: Sequence[Mapping[str, Any]]) -> list[FloatArray]:

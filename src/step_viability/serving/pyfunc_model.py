@@ -83,19 +83,19 @@ def _threshold(params: Mapping[str, Any] | None, registered: float) -> float:
 OUTPUT_COLUMNS = pd.Index(["p_stable", "stable", "in_domain", "domain"], dtype=object)
 
 
-def output_frame(answers: Sequence[Answer], threshold: float) -> pd.DataFrame:
-    """The answers as the output table: ``p_stable`` (float), ``stable`` (``in_domain`` and
-    ``p_stable > threshold``), ``in_domain`` (bool) and ``domain`` (str, empty in the
-    domain)."""
+def output_frame(answers: Sequence[Answer]) -> pd.DataFrame:
+    """The answers as the output table: ``p_stable`` (float), ``stable``, ``in_domain``
+    (bool) and ``domain`` (str, empty in the domain)."""
     p_stable = np.array([a.p_stable for a in answers])
-    in_domain = np.array([a.in_domain for a in answers])
+    stable = np.array([a.stable for a in answers], dtype=bool)
+    in_domain = np.array([a.in_domain for a in answers], dtype=bool)
     domain = np.array([a.domain for a in answers], dtype=object)
     # For one step DataFrame({...}) costs 0.1 ms, as much as the features (pandas infers a
     # string dtype for the names and the reasons); _from_arrays takes the columns as they are,
     # for a fifth of that. A private method: pandas is pinned in the model's requirements
     # (registry.SERVED_PACKAGES), and tests/test_serving.py checks the table it makes.
     return pd.DataFrame._from_arrays(
-        [p_stable, in_domain & (p_stable > threshold), in_domain, domain],
+        [p_stable, stable, in_domain, domain],
         columns=OUTPUT_COLUMNS, index=pd.RangeIndex(len(answers)), verify_integrity=False)
 
 
@@ -121,11 +121,11 @@ class StepViabilityModel(PythonModel):
         try:
             threshold = _threshold(params, classifier.threshold)
             steps = classifier.validated(_rows(model_input))
-            answers = classifier.answer(steps)
+            answers = classifier.answer(steps, threshold)
         except StepInputError as error:
             raise MlflowException(shorten(str(error)),
                                   error_code=INVALID_PARAMETER_VALUE) from None
-        return output_frame(answers, threshold)
+        return output_frame(answers)
 
 
 set_model(StepViabilityModel())
