@@ -5,6 +5,7 @@ stages:
       - stages/conditions.py
       - src/step_viability/config.py
       - src/step_viability/dataset
+      - src/step_viability/workspace.py
       - src/step_viability/robot
       - src/step_viability/psv/capture_point.py
     params:
@@ -30,6 +31,7 @@ stages:
       - src/step_viability/robot
       - src/step_viability/compute
       - src/step_viability/digest.py
+      - src/step_viability/workspace.py
       - data/conditions.parquet
     params:
       - psv
@@ -60,6 +62,7 @@ stages:
       - stages/balance.py
       - src/step_viability/config.py
       - src/step_viability/dataset
+      - src/step_viability/workspace.py
       - data/labels.parquet
       - data/conditions.parquet
     params:
@@ -83,6 +86,7 @@ stages:
       deps:
         - data/steps.parquet
         - src/step_viability/features
+        - src/step_viability/workspace.py
         - stages/featurize.py
       params:
         - features.series
@@ -101,7 +105,8 @@ stages:
       - stages/train.py
       - src/step_viability/modeling
       - src/step_viability/persistence.py
-      - src/step_viability/report/results.py
+      - src/step_viability/dataset/schema.py   # the initial-state columns
+      - src/step_viability/workspace.py
     params:
       - model
       - cv
@@ -131,7 +136,7 @@ stages:
         - stages/train.py
         - src/step_viability/modeling
         - src/step_viability/persistence.py
-        - src/step_viability/report/results.py
+        - src/step_viability/workspace.py
       params:
         - model
         - cv
@@ -157,7 +162,7 @@ stages:
         - data/features/${key}.parquet
         - stages/importance.py
         - src/step_viability/modeling
-        - src/step_viability/report/results.py
+        - src/step_viability/workspace.py
         - src/step_viability/report/figures.py
       params:
         - model
@@ -177,7 +182,7 @@ stages:
         - data/features/${key}.parquet
         - stages/ablate.py
         - src/step_viability/modeling
-        - src/step_viability/report/results.py
+        - src/step_viability/workspace.py
       params:
         - model
         - cv
@@ -204,7 +209,7 @@ stages:
         - data/features/${key}.parquet
         - stages/tune.py
         - src/step_viability/modeling
-        - src/step_viability/report/results.py
+        - src/step_viability/workspace.py
       params:
         # the model keys tuning does not search (tuning.search_space sets all the others)
         - model.criterion
@@ -222,6 +227,8 @@ stages:
     deps:
       - stages/report.py
       - src/step_viability/report
+      - src/step_viability/modeling/results.py
+      - src/step_viability/workspace.py
       - reports/metrics
       - reports/plots
       - reports/importance
@@ -258,7 +265,7 @@ stages:
       - src/step_viability/features
       - src/step_viability/modeling
       - src/step_viability/robot/parameters.py   # the domain's physical bounds
-      - src/step_viability/report/results.py
+      - src/step_viability/workspace.py
       - src/step_viability/report/figures.py
       - data/steps.parquet
       - data/features
@@ -296,7 +303,7 @@ stages:
       - src/step_viability/persistence.py
       - src/step_viability/serving
       - src/step_viability/features
-      - src/step_viability/report/results.py
+      - src/step_viability/workspace.py
       - models/champion
       - data/steps.parquet
     params:

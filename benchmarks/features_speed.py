@@ -26,7 +26,8 @@ import numba
 import numpy as np
 from tsfresh.feature_extraction import feature_calculators as fc
 
-from step_viability.features import extract, load_features_config, plan_family
+from step_viability.config import load_params
+from step_viability.features import extract, plan_family
 from step_viability.features.extract import ExtractionPlan, FeatureTask
 from step_viability.features.synthetic import synthetic_steps
 
@@ -145,7 +146,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
-    config = load_features_config(args.params)
+    config = load_params(args.params).features
     plans = [plan_family(config, family) for family in FAMILIES]
     generated = synthetic_steps([args.length] * args.steps, seed=args.seed)
     series = plans[0].series  # the families share params.yaml's series, in this order

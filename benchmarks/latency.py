@@ -25,7 +25,8 @@ kept in data/benchmark/ so a rerun reuses them). Reported on them:
   ``--clients`` concurrent clients of ``--requests`` requests each →
   ``http_concurrent_rps``, ``http_concurrent_p50_ms``/``http_concurrent_p99_ms``; the
   clients run in this process, on the same cores as the server;
-- C: the export compiled with gcc -O2, labels, probabilities and in-domain flags against
+- C: the export compiled with gcc (``c_export.harness.compile_harness``: its
+  ``COMPILE_FLAGS`` and ``DEFAULT_CFLAGS``), labels, probabilities and in-domain flags against
   Python on every held-out step, and its time per step (``c_us_per_step``);
 - the champion's held-out metrics at its operating point, of the served answer (honest: PSV
   labels of steps that took no part in training, selection or threshold);
@@ -60,8 +61,9 @@ from step_viability.config import load_params
 from step_viability.dataset.label_run import label_pool
 from step_viability.dataset.selection import CoverageGrid, label_subset
 from step_viability.modeling import classification_metrics
-from step_viability.serving import embedded, harness
 from step_viability.serving.artifact import load_champion
+from step_viability.serving.c_export import harness
+from step_viability.serving.c_export.sources import write_c_sources
 from step_viability.serving.latency import quantiles_ms, sklearn_step_predictor, timings_ms
 from step_viability.serving.serve import forget_package_modules
 from step_viability.tracking import tracking_uri
@@ -243,7 +245,7 @@ def main() -> None:
                                                               args.requests)
 
     with tempfile.TemporaryDirectory() as directory:
-        embedded.write_c_sources(classifier, directory)
+        write_c_sources(classifier, directory)
         executable = harness.compile_harness(directory)
         c_answers = harness.harness_answers(executable, validated)
         c_us = harness.time_harness(executable, validated)

@@ -18,17 +18,10 @@ import mlflow
 import pandas as pd
 
 from step_viability.config import load_stage_params
-from step_viability.modeling import ablate
-from step_viability.report.results import (
-    Layout,
-    checked_family,
-    evaluation_record,
-    load_design,
-    stage_parser,
-    write_csv,
-    write_json,
-)
+from step_viability.modeling import ablate, evaluation_record
+from step_viability.modeling.design import load_design
 from step_viability.tracking import child_run, log_metrics, stage_run
+from step_viability.workspace import Layout, checked_family, stage_parser, write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

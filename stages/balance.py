@@ -10,40 +10,34 @@ stable fraction of the labelled sample against the paper's 44.4%, per-variable c
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 import pyarrow.parquet as pq
 
 from step_viability.config import load_stage_params
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import balance_report, select_steps, write_steps
-from step_viability.dataset.storage import write_json
 from step_viability.tracking import log_json_artifact, log_metrics, stage_run
+from step_viability.workspace import Layout, stage_parser, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--conditions", type=Path, default=Path("data/conditions.parquet"))
-    parser.add_argument("--labels", type=Path, default=Path("data/labels.parquet"))
-    parser.add_argument("--out", type=Path, default=Path("data/steps.parquet"))
-    parser.add_argument("--report", type=Path, default=Path("reports/dataset/balance.json"))
+    parser = stage_parser(__doc__, n_jobs_help=None)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
+    layout = Layout(args.root)
 
     dataset, profile = params.dataset, params.active_profile
     tracked = {"profile": params.profile, "n_per_class": profile.n_per_class,
                "dataset": {"coverage_bins": dataset.coverage_bins, "seed": dataset.seed}}
-    with stage_run("balance", params=tracked):
-        pool = pq.read_table(args.conditions)
+    with stage_run("balance", params=tracked, record_path=layout.run_record("balance")):
+        pool = pq.read_table(layout.conditions)
         coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
-        selection = select_steps(args.labels, profile.n_per_class, coverage, dataset.seed)
-        write_steps(args.labels, selection, args.out)
-        report = balance_report(selection, args.labels, pool)
-        write_json(report, args.report)
+        selection = select_steps(layout.labels, profile.n_per_class, coverage, dataset.seed)
+        write_steps(layout.labels, selection, layout.steps)
+        report = balance_report(selection, layout.labels, pool)
+        write_json(report, layout.dataset_report("balance"))
         log_json_artifact(report, "balance.json")
         log_metrics({"n_per_class": report["n_per_class"], "n_steps": report["n_steps"],
                      "short_of_requested": report["short_of_requested"],

@@ -9,34 +9,31 @@ filter, the pool size against the paper's 74,618).
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 from step_viability.config import load_stage_params
 from step_viability.dataset.pool import build_pool
-from step_viability.dataset.storage import write_json, write_table
 from step_viability.robot.model import build_model
 from step_viability.tracking import log_metrics, stage_run
+from step_viability.workspace import Layout, stage_parser, write_json, write_table
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--out", type=Path, default=Path("data/conditions.parquet"))
-    parser.add_argument("--report", type=Path, default=Path("reports/dataset/conditions.json"))
+    parser = stage_parser(__doc__, n_jobs_help=None)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
+    layout = Layout(args.root)
 
     dataset = params.dataset
     limits = {name: getattr(params.psv, name)
               for name in ("step_duration", "max_step_length", "min_com_height")}
     with stage_run("conditions", params={"dataset": {"grid": dataset.grid,
                                                      "filters": dataset.filters},
-                                         "psv": limits}):
+                                         "psv": limits},
+                   record_path=layout.run_record("conditions")):
         table, report = build_pool(dataset.grid, dataset.filters, params.psv, build_model())
-        write_table(table, args.out)
-        write_json(report, args.report)
+        write_table(table, layout.conditions)
+        write_json(report, layout.dataset_report("conditions"))
         log_metrics({key: report[key] for key in
                      ("n_grid_states", "n_after_filter", "n_passing_filter_alone", "pool_size",
                       "pool_over_paper", "n_postures")})

@@ -22,17 +22,17 @@ from pathlib import Path
 import mlflow
 
 from step_viability.config import load_stage_params
-from step_viability.report.results import Layout, stage_parser, write_json
 from step_viability.serving.artifact import load_classifier
-from step_viability.serving.champion import raw_steps
-from step_viability.serving.embedded import write_c_sources
-from step_viability.serving.harness import (
+from step_viability.serving.c_export.harness import (
     agreement,
     compile_harness,
     harness_answers,
     time_harness,
 )
+from step_viability.serving.c_export.sources import write_c_sources
+from step_viability.serving.champion import raw_steps
 from step_viability.tracking import log_metrics, stage_run
+from step_viability.workspace import Layout, stage_parser, write_json
 
 TOLERANCE = 1e-6
 

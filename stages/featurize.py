@@ -11,9 +11,7 @@ and the issues file as an artifact.
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import mlflow
 
@@ -27,16 +25,14 @@ from step_viability.features.table import (
     write_feature_table,
 )
 from step_viability.tracking import log_metrics, stage_run
+from step_viability.workspace import Layout, stage_parser
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--family", required=True, help="a key of features.families")
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--steps", type=Path, default=Path("data/steps.parquet"))
-    parser.add_argument("--out-dir", type=Path, default=Path("data/features"))
+    parser = stage_parser(__doc__, n_jobs_help=None, family_help="a key of features.families")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
+    layout = Layout(args.root)
     try:
         plan = plan_family(params.features, args.family)
     except FeatureConfigError as error:
@@ -45,11 +41,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     features = {entry["label"]: {"name": entry["name"], **entry["params"]}
                 for entry in describe(plan)}
     tracked = {"family": args.family, "series": list(plan.series), "features": features}
-    with stage_run(f"featurize@{args.family}", params=tracked):
-        table, issues = feature_table(read_step_table(args.steps, plan.series), plan,
+    stage = f"featurize@{args.family}"
+    with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
+        table, issues = feature_table(read_step_table(layout.steps, plan.series), plan,
                                       args.family)
-        issues_path = args.out_dir / f"{args.family}.issues.json"
-        write_feature_table(table, issues, args.out_dir / f"{args.family}.parquet", issues_path)
+        issues_path = layout.feature_issues(args.family)
+        write_feature_table(table, issues, layout.features(args.family), issues_path)
         undefined = issues["not_computed"]
         log_metrics({"n_steps": issues["n_steps"], "n_columns": len(plan.columns),
                      "n_undefined_values": sum(map(len, undefined.values())),

@@ -28,19 +28,13 @@ from step_viability.modeling import (
     cross_validate,
     evaluate,
     make_forest,
+    shap_table,
     top_k,
 )
+from step_viability.modeling.design import load_design
 from step_viability.report.figures import series_importance_figure, top_features_figure
-from step_viability.report.results import (
-    Layout,
-    checked_family,
-    load_design,
-    shap_table,
-    stage_parser,
-    write_csv,
-    write_json,
-)
 from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
+from step_viability.workspace import Layout, checked_family, stage_parser, write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

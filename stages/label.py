@@ -12,9 +12,7 @@ compute.n_workers processes, or on compute.scheduler_address / DASK_SCHEDULER_AD
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import pyarrow.parquet as pq
 
@@ -26,25 +24,20 @@ from step_viability.dataset.label_run import (
     timing_report,
 )
 from step_viability.dataset.selection import CoverageGrid, label_subset
-from step_viability.dataset.storage import write_json
 from step_viability.tracking import log_figure_artifact, log_json_artifact, log_metrics, stage_run
+from step_viability.workspace import Layout, stage_parser, write_figure, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--conditions", type=Path, default=Path("data/conditions.parquet"))
-    parser.add_argument("--shards", type=Path, default=Path("data/labels/shards"))
-    parser.add_argument("--out", type=Path, default=Path("data/labels.parquet"))
-    parser.add_argument("--timing", type=Path, default=Path("data/labels/timing.parquet"))
-    parser.add_argument("--reports", type=Path, default=Path("reports/dataset"))
+    parser = stage_parser(__doc__, n_jobs_help=None)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
+    layout = Layout(args.root)
 
     dataset, profile = params.dataset, params.active_profile
     sampling = dataset.label_sampling
-    pool = pq.read_table(args.conditions)
+    pool = pq.read_table(layout.conditions)
     coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
     ids = label_subset(pool, profile.n_label, sampling.method, sampling.variable,
                        sampling.value_range, sampling.bins, coverage, dataset.seed)
@@ -52,16 +45,17 @@ def main(argv: Sequence[str] | None = None) -> None:
                "dataset": {"label_sampling": sampling, "coverage_bins": dataset.coverage_bins,
                            "seed": dataset.seed},
                "compute": params.compute.model_dump(exclude={"scheduler_address"})}
-    with stage_run("label", params=tracked):
-        run = label_pool(pool, ids, params.psv, dataset.grid, params.compute, args.shards,
-                         args.out, args.timing, progress=not args.no_progress)
-        report = label_report(args.out, pool, sampling.variable, sampling.value_range,
+    with stage_run("label", params=tracked, record_path=layout.run_record("label")):
+        run = label_pool(pool, ids, params.psv, dataset.grid, params.compute,
+                         layout.label_shards, layout.labels, layout.label_timing,
+                         progress=not args.no_progress)
+        report = label_report(layout.labels, pool, sampling.variable, sampling.value_range,
                               sampling.bins)
-        timing = timing_report(args.timing)
-        write_json(report, args.reports / "labels.json")
-        write_json(timing, args.reports / "solver_time.json")
-        figure = solver_time_figure(args.timing)
-        figure.savefig(args.reports / "solver_time.png", dpi=150, bbox_inches="tight")
+        timing = timing_report(layout.label_timing)
+        write_json(report, layout.dataset_report("labels"))
+        write_json(timing, layout.dataset_report("solver_time"))
+        figure = solver_time_figure(layout.label_timing)
+        write_figure(figure, layout.solver_time_figure, dpi=150, bbox_inches="tight")
         log_figure_artifact(figure, "solver_time.png")
         log_json_artifact(report, "labels.json")
         log_json_artifact(timing, "solver_time.json")

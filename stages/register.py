@@ -32,7 +32,6 @@ from mlflow import MlflowClient
 from step_viability.config import load_stage_params
 from step_viability.modeling import roc_points
 from step_viability.report.figures import champion_figure, save_png
-from step_viability.report.results import Layout, stage_parser, write_json
 from step_viability.serving.artifact import FOREST_FILE, SPEC_FILE, artifact_digest, save_champion
 from step_viability.serving.champion import (
     candidate_p99,
@@ -66,6 +65,7 @@ from step_viability.tracking.runs import (
     git_commit,
     params_changed_since_commit,
 )
+from step_viability.workspace import Layout, stage_parser, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

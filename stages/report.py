@@ -17,9 +17,9 @@ import mlflow
 
 from step_viability.config import load_stage_params
 from step_viability.report.document import write_report
-from step_viability.report.results import Layout, stage_parser
 from step_viability.robot.model import build_model
 from step_viability.tracking import log_metrics, stage_run
+from step_viability.workspace import Layout, stage_parser
 
 
 def main(argv: Sequence[str] | None = None) -> None:

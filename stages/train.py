@@ -20,19 +20,19 @@ import mlflow
 from mlflow.models import infer_signature
 
 from step_viability.config import load_stage_params
-from step_viability.modeling import assign_folds, cross_validate, evaluate, make_forest
+from step_viability.features.spec import INITIAL
+from step_viability.modeling import (
+    assign_folds,
+    cross_validate,
+    evaluate,
+    evaluation_record,
+    make_forest,
+)
+from step_viability.modeling.design import load_design
 from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
-from step_viability.report.results import (
-    Layout,
-    checked_family,
-    evaluation_record,
-    load_design,
-    stage_parser,
-    write_csv,
-    write_json,
-)
 from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
+from step_viability.workspace import Layout, checked_family, stage_parser, write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -40,7 +40,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout = Layout(args.root)
-    name = checked_family(parser, args.family, list(params.features.families), baseline=True)
+    name = checked_family(parser, args.family, [*params.features.families, INITIAL])
 
     modeling = params.modeling
     design = load_design(layout, name)

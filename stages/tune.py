@@ -23,16 +23,10 @@ import optuna
 import pandas as pd
 
 from step_viability.config import load_stage_params
-from step_viability.modeling import TrialCallback, tune, tuned_forest_params
-from step_viability.report.results import (
-    Layout,
-    checked_family,
-    evaluation_record,
-    load_design,
-    stage_parser,
-    write_json,
-)
+from step_viability.modeling import TrialCallback, evaluation_record, tune, tuned_forest_params
+from step_viability.modeling.design import load_design
 from step_viability.tracking import log_metrics, log_params, stage_run
+from step_viability.workspace import Layout, checked_family, stage_parser, write_json
 
 ALL_ROWS_STUDY = "all rows"
 

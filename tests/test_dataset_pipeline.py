@@ -25,13 +25,14 @@ from mlflow import MlflowClient
 
 from conftest import make_workspace, stage_environment, tiny_params
 from step_viability.compute import ComputeParams
+from step_viability.compute.faults import FAULT_DIR_ENV, FAULTS_ENV
 from step_viability.config import load_params
-from step_viability.dataset.label_run import LABELS_SCHEMA, label_pool, label_report
-from step_viability.dataset.labelling import FAULT_DIR_ENV, FAULTS_ENV
+from step_viability.dataset.label_run import label_pool, label_report
+from step_viability.dataset.schema import LABELS_SCHEMA, STEPS_SCHEMA
 from step_viability.dataset.selection import CoverageGrid
-from step_viability.dataset.steps import STEPS_SCHEMA, select_steps, write_steps
-from step_viability.dataset.storage import write_table
+from step_viability.dataset.steps import select_steps, write_steps
 from step_viability.tracking import tracking_uri
+from step_viability.workspace import write_table
 
 DVC = str(Path(sys.executable).with_name("dvc"))
 # The dataset stages and the featurize stage that reads their table. The modeling stages

@@ -14,13 +14,13 @@ import pytest
 
 from step_viability.dataset.filters import FilterSpec, com_states, filter_masks
 from step_viability.dataset.grid import GridSpec, initial_conditions
-from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
-from step_viability.dataset.pool import CAPTURE_RATIO_COLUMN, POOL_SCHEMA, build_pool
+from step_viability.dataset.pool import build_pool
 from step_viability.dataset.sampling import stratified_round_robin
+from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_COLUMNS, POOL_SCHEMA
 from step_viability.dataset.selection import CoverageGrid, balanced_selection, label_subset
-from step_viability.dataset.storage import write_batches, write_table
 from step_viability.psv.settings import PSVSettings
 from step_viability.robot.model import N_Q, build_model
+from step_viability.workspace import write_batches, write_table
 
 SMALL_GRID = GridSpec(max_speed=6.0)
 

@@ -162,8 +162,10 @@ def artifact(tmp_path: Path) -> Path:
     forest = RandomForestClassifier(n_estimators=3, random_state=0).fit(
         rng.normal(size=(40, 2)), rng.integers(0, 2, 40))
     entries = ({"name": "mean", "params": {}}, {"name": "minimum", "params": {}})
-    spec = ChampionSpec("statistical/top-mdi", "statistical", "mdi", SERIES, entries, COLUMNS,
-                        0.3, 150, 10_000, {"threshold": 0.3}, domain())
+    spec = ChampionSpec(candidate="statistical/top-mdi", family="statistical", method="mdi",
+                        series=SERIES, entries=entries, columns=COLUMNS, threshold=0.3,
+                        min_samples=150, max_samples=10_000, operating_point={"threshold": 0.3},
+                        domain=domain())
     save_champion(spec, forest, tmp_path)
     return tmp_path
 

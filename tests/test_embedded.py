@@ -1,4 +1,4 @@
-"""The embedded C export (serving/embedded.py), compiled with the real gcc: every feature of the
+"""The embedded C export (serving/c_export/), compiled with the real gcc: every feature of the
 registry (defaults, non-default parameters, every family of params.yaml) against the Python
 implementation, and a whole classifier's answers (labels, probabilities and the domain decision:
 the first bound broken and its value) on held-out and out-of-domain steps."""
@@ -29,8 +29,9 @@ from step_viability.features.registry import FEATURES, BoundFeature, bind_featur
 from step_viability.features.spec import FeaturesConfig
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.robot.parameters import RABBIT
-from step_viability.serving import embedded
-from step_viability.serving import harness as c_harness
+from step_viability.serving.c_export import harness as c_harness
+from step_viability.serving.c_export.helpers import HELPERS, INCLUDES, helpers_with_dependencies
+from step_viability.serving.c_export.sources import c_sources, write_c_sources
 from step_viability.serving.classifier import StepClassifier, StepInputError
 from step_viability.serving.domain import (
     Envelope,
@@ -42,7 +43,7 @@ from step_viability.serving.domain import (
 from step_viability.serving.forest import FlatForest, flatten_forest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-STRICT = ("-O2", "-Wall", "-Wextra", "-pedantic", "-Werror")
+STRICT = (*c_harness.DEFAULT_CFLAGS, "-pedantic", "-Werror")
 SLOPES = ("corr_dim", "hurst_rs", "dfa")  # least-squares slopes: 0 ± rounding when degenerate
 
 # Non-default parameters, on top of every feature's defaults and the families of params.yaml.
@@ -136,7 +137,7 @@ def _classifier(entries: list[dict[str, Any]], columns: list[str] | None = None,
 
 
 def _build(classifier: StepClassifier, directory: Path, gcc: str, **options: Any) -> Path:
-    embedded.write_c_sources(classifier, directory, **options)
+    write_c_sources(classifier, directory, **options)
     return c_harness.compile_harness(directory, cc=gcc, flags=STRICT)
 
 
@@ -202,7 +203,7 @@ def test_runtime_tables_match_python(gcc: str, tmp_path: Path,
     log E[R/S]_n are computed at run time: still Python's values to 1e-9."""
     entries = [e for e in _all_entries() if e["name"] in ("hurst_rs", "dfa")]
     classifier = _classifier(entries)
-    source = embedded.c_sources(classifier, table_samples=16)["step_viability.c"]
+    source = c_sources(classifier, table_samples=16)["step_viability.c"]
     assert "sv_polynomial_basis(size" in source and "sv_log_expected_rs(size" in source
     harness = _build(classifier, tmp_path, gcc, table_samples=16)
     _assert_features_match(classifier, c_harness.harness_features(harness, feature_steps),
@@ -359,7 +360,7 @@ def test_the_domain_constants_are_in_the_source(
     training envelope, named as Python names them; a NaN in a series only the domain reads
     (PSW_x is no column's) makes the step undefined, as Python refuses it."""
     classifier, harness, held_out = trained
-    sources = embedded.c_sources(classifier)
+    sources = c_sources(classifier)
     source, header = sources["step_viability.c"], sources["step_viability.h"]
     names = classifier.domain.bound_names()
     assert f"#define SV_N_BOUNDS {len(names)}" in header and "sv_answer_work" in header
@@ -397,7 +398,7 @@ def test_generated_files(gcc: str, tmp_path: Path,
     """Every file says it is generated, from which columns and the threshold; the Makefile
     builds the harness; only the features the classifier uses are emitted."""
     classifier = trained[0]
-    paths = embedded.write_c_sources(classifier, tmp_path)
+    paths = write_c_sources(classifier, tmp_path)
     assert sorted(p.name for p in paths) == ["Makefile", "harness.c", "step_viability.c",
                                              "step_viability.h"]
     for path in paths:
@@ -426,18 +427,18 @@ def test_rejects_bad_input(tmp_path: Path) -> None:
     classifier = _classifier([{"name": "mean"}])
     for name in ("step-viability", "1st", "harness", ""):
         with pytest.raises(ValueError, match="C identifier"):
-            embedded.c_sources(classifier, name)
+            c_sources(classifier, name)
     with pytest.raises(ValueError, match="table_samples"):
-        embedded.c_sources(classifier, table_samples=0)
+        c_sources(classifier, table_samples=0)
     with pytest.raises(ValueError, match=r"quantile q=1e-20"):
-        embedded.c_sources(_classifier([{"name": "quantile", "params": {"q": 1e-20}}]))
+        c_sources(_classifier([{"name": "quantile", "params": {"q": 1e-20}}]))
     mean = FEATURES["mean"].function
     with pytest.raises(ValueError, match="'median' has no C export"):
-        embedded.c_sources(_with_feature(BoundFeature("median", {}, mean)))
+        c_sources(_with_feature(BoundFeature("median", {}, mean)))
     with pytest.raises(ValueError, match="not the registry's function"):
-        embedded.c_sources(_with_feature(BoundFeature("variance", {}, mean)))
+        c_sources(_with_feature(BoundFeature("variance", {}, mean)))
     with pytest.raises(ValueError, match="method"):
-        embedded.c_sources(_with_feature(
+        c_sources(_with_feature(
             BoundFeature("quantile", {"q": 0.1, "method": "cubic"}, FEATURES["quantile"].function)))
     with pytest.raises(FileNotFoundError, match="not found"):
         c_harness.compile_harness(tmp_path, cc="no-such-compiler-here")
@@ -459,14 +460,15 @@ def test_float_cast_matches_numpy_beyond_float_range(gcc: str, tmp_path: Path) -
     """The forest's float32 cast of the features, ``sv_to_float`` of the generated source,
     against numpy at and around FLT_MAX and its rounding boundary (plain ``(float)x`` is
     undefined behaviour in C99 there)."""
-    source = embedded.c_sources(_classifier([{"name": "mean"}]))["step_viability.c"]
+    source = c_sources(_classifier([{"name": "mean"}]))["step_viability.c"]
     start = source.index("static float sv_to_float")
     function = source[start:source.index("double sv_forest", start)]
     (tmp_path / "cast.c").write_text(
         "#include <float.h>\n#include <math.h>\n#include <stdio.h>\n" + function
         + 'int main(void) { double v; while (scanf("%lf", &v) == 1) '
           'printf("%.17g\\n", (double)sv_to_float(v)); return 0; }\n')
-    subprocess.run([gcc, "-std=c99", "-O2", "-o", str(tmp_path / "cast"),
+    subprocess.run([gcc, *c_harness.COMPILE_FLAGS, *c_harness.DEFAULT_CFLAGS, "-o",
+                    str(tmp_path / "cast"),
                     str(tmp_path / "cast.c"), "-lm"], check=True, capture_output=True)
     top = float(np.finfo(np.float32).max)
     edge = top + 2.0**103  # half an ulp above FLT_MAX: ties round to even, i.e. to infinity
@@ -483,7 +485,22 @@ def test_float_cast_matches_numpy_beyond_float_range(gcc: str, tmp_path: Path) -
 def test_helper_dependencies_are_followed_at_any_depth() -> None:
     """A helper's dependencies' dependencies are emitted too (not only one level)."""
     table = {"a": (("b",), ""), "b": (("c",), ""), "c": ((), ""), "d": ((), "")}
-    assert embedded.helpers_with_dependencies({"a"}, table) == {"a", "b", "c"}
-    assert embedded.helpers_with_dependencies(set(), table) == set()
-    assert embedded.helpers_with_dependencies({"np_var"}) == {"np_var", "np_sum"}
+    assert helpers_with_dependencies({"a"}, table) == {"a", "b", "c"}
+    assert helpers_with_dependencies(set(), table) == set()
+    assert helpers_with_dependencies({"np_var"}) == {"np_var", "np_sum"}
 
+
+
+def test_every_runtime_helper_compiles_with_what_it_requires(gcc: str, tmp_path: Path) -> None:
+    """Every runtime/*.c file compiles after the standard headers and only the helpers it
+    declares it requires (helpers.REQUIRES): a missing requirement fails here."""
+    for name in HELPERS:
+        needed = helpers_with_dependencies({name})
+        code = "".join(f"#include <{header}>\n" for header in INCLUDES) + "".join(
+            helper.code for other, helper in HELPERS.items() if other in needed)
+        path = tmp_path / f"{name}.c"
+        path.write_text(code)
+        result = subprocess.run([gcc, *c_harness.COMPILE_FLAGS, *STRICT, "-fsyntax-only",
+                                 "-Wno-unused-function", str(path)], capture_output=True,
+                                text=True)
+        assert result.returncode == 0, (name, result.stderr)

@@ -31,6 +31,7 @@ from step_viability.features.spec import FeatureEntry, feature_labels
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.features.table import METADATA_KEY
 from step_viability.tracking import RunRecord, tracking_uri
+from step_viability.workspace import Layout
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_FAMILIES = ("statistical", "temporal", "advanced")
@@ -271,6 +272,7 @@ def _write_step_table(path: Path, steps: dict[str, list[np.ndarray]], ids: list[
         ),
         "Q1": pa.array([[0.0]] * len(ids), pa.list_(pa.float64())),
     }
+    path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(columns), path)
 
 
@@ -278,15 +280,15 @@ def test_stage_writes_a_sorted_table_and_its_report_identically_on_rerun(stage_w
                                                                         feat_steps):
     tmp_path = stage_workspace
     ids = [17, 3, 12, 8, 5, 1, 30, 2, 40, 9]
-    _write_step_table(tmp_path / "steps.parquet", feat_steps, ids)
+    first, second = Layout(tmp_path / "first"), Layout(tmp_path / "second")
     args = ["--family", "advanced", "--params", str(REPO / "params.yaml")]
-    args += ["--steps", str(tmp_path / "steps.parquet")]
-    _stage().main([*args, "--out-dir", str(tmp_path / "first")])
-    _stage().main([*args, "--out-dir", str(tmp_path / "second")])
-    for name in ("advanced.parquet", "advanced.issues.json"):
-        assert (tmp_path / "first" / name).read_bytes() == (tmp_path / "second" / name).read_bytes()
+    for layout in (first, second):
+        _write_step_table(layout.steps, feat_steps, ids)
+        _stage().main([*args, "--root", str(layout.root)])
+    for path in (first.features("advanced"), first.feature_issues("advanced")):
+        assert path.read_bytes() == (second.root / path.relative_to(first.root)).read_bytes()
 
-    table = pq.read_table(tmp_path / "first" / "advanced.parquet")
+    table = pq.read_table(first.features("advanced"))
     assert table.column_names[:4] == ["condition_id", "label", "Q3__tra_lag1", "Q3__tra_lag5"]
     assert table.num_columns == 2 + 28
     assert table["condition_id"].to_pylist() == sorted(ids)
@@ -306,7 +308,7 @@ def test_stage_writes_a_sorted_table_and_its_report_identically_on_rerun(stage_w
         "name": "corr_dim",
         "params": {"emb_dim": 2, "lag": 1, "radii": {"min": 0.1, "max": 0.5, "factor": 1.03}},
     }
-    issues = json.loads((tmp_path / "first" / "advanced.issues.json").read_text())
+    issues = json.loads(first.feature_issues("advanced").read_text())
     assert issues["n_steps"] == 10
     # the empty step (8), the 7-, 1- and 2-sample steps (5, 40, 9)
     assert issues["not_computed"]["Q3__tra_lag5"] == [5, 8, 9, 40]
@@ -318,7 +320,7 @@ def test_stage_fails_on_a_bad_config_before_reading_any_step(stage_workspace, ca
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["features"]["families"]["advanced"][0]["params"] = {"lag": -1}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
-    args = ["--params", str(tmp_path / "params.yaml"), "--steps", str(tmp_path / "missing.parquet")]
+    args = ["--params", str(tmp_path / "params.yaml"), "--root", str(tmp_path)]  # no steps
     with pytest.raises(SystemExit) as stopped:
         _stage().main(["--family", "advanced", *args])
     assert stopped.value.code == 2
@@ -328,23 +330,25 @@ def test_stage_fails_on_a_bad_config_before_reading_any_step(stage_workspace, ca
     assert stopped.value.code == 2 and "unknown family 'nonexistent'" in capsys.readouterr().err
     assert not (tmp_path / "mlflow.db").exists()  # nothing was started
     with pytest.raises(FeatureConfigError, match="missing columns"):
-        steps = tmp_path / "steps.parquet"
+        steps = Layout(tmp_path).steps
+        steps.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.table({"condition_id": [1], "label": pa.array([1], pa.int8())}), steps)
         _stage().main(["--family", "statistical", "--params", str(REPO / "params.yaml"),
-                       "--steps", str(steps)])
+                       "--root", str(tmp_path)])
 
 
 def test_stage_is_an_mlflow_run_with_the_family_and_its_counts(stage_workspace, feat_steps):
     tmp_path = stage_workspace
     ids = list(range(1, 11))
-    _write_step_table(tmp_path / "steps.parquet", feat_steps, ids)
+    layout = Layout(tmp_path)
+    _write_step_table(layout.steps, feat_steps, ids)
     _stage().main(["--family", "statistical", "--params", str(REPO / "params.yaml"),
-                   "--steps", str(tmp_path / "steps.parquet"), "--out-dir", str(tmp_path)])
+                   "--root", str(tmp_path)])
     record = RunRecord.read(tmp_path / "reports" / "runs" / "featurize@statistical.json")
     run = MlflowClient(tracking_uri(tmp_path)).get_run(record.run_id)
     assert run.data.tags["stage"] == "featurize@statistical"
     assert run.data.params["features.quantile.q"] == "0.1"
     assert run.data.params["features.quantile.method"] == "higher"
     assert run.data.metrics["n_steps"] == 10 and run.data.metrics["n_columns"] == 28
-    issues = json.loads((tmp_path / "statistical.issues.json").read_text())
+    issues = json.loads(layout.feature_issues("statistical").read_text())
     assert run.data.metrics["n_undefined_values"] == sum(map(len, issues["not_computed"].values()))

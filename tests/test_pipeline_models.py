@@ -39,14 +39,14 @@ from sklearn.metrics import (
 )
 
 from conftest import VENV_BIN, make_workspace, run_dvc
-from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
 from step_viability.modeling.spec import ForestParams, SearchSpace
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
-from step_viability.report.results import Layout, write_json
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.tracking import RunRecord, tracking_uri
+from step_viability.workspace import Layout, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 FAMILIES = ("statistical", "temporal", "advanced")

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from step_viability.dataset.grid import closure_q5
+from step_viability.dataset.schema import CHANNELS
 from step_viability.psv.backend import cached_problem
 from step_viability.psv.settings import PSVSettings
 from step_viability.psv.solve import CONVERGED, post_impact_states, solve_psv
-from step_viability.psv.trajectory import CHANNELS, planned_channels, resimulate_step
+from step_viability.psv.trajectory import planned_channels, resimulate_step
 from step_viability.robot import RABBIT, build_model
 
 

@@ -37,19 +37,19 @@ from sklearn.metrics import roc_auc_score
 
 from conftest import VENV_BIN, make_workspace, merge, run_dvc, stage_environment
 from step_viability.config import ParamsError, parse_params
-from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.features.synthetic import synthetic_step
 from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
+from step_viability.modeling.results import load_ablation
 from step_viability.persistence import canonical_skops, load_model, save_model
-from step_viability.report.results import Layout, load_ablation
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.robot.parameters import RABBIT
 from step_viability.serving.artifact import load_champion, load_classifier
+from step_viability.serving.c_export.harness import agreement, compile_harness, harness_answers
 from step_viability.serving.champion import raw_steps
 from step_viability.serving.classifier import StepClassifier, StepInputError, validated_steps
 from step_viability.serving.domain import Envelope, max_com_height
 from step_viability.serving.forest import flatten_forest, predict_stable
-from step_viability.serving.harness import agreement, compile_harness, harness_answers
 from step_viability.serving.selection import (
     ALL_FEATURES,
     Candidate,
@@ -57,6 +57,7 @@ from step_viability.serving.selection import (
     select_champion,
 )
 from step_viability.serving.spec import ChampionParams
+from step_viability.workspace import Layout
 from test_pipeline_models import load_stage, run_stages, write_params
 
 REPO = Path(__file__).resolve().parents[1]
@@ -118,8 +119,7 @@ def featurize(root: Path) -> None:
     stage = load_stage("featurize")
     for family in ("statistical", "temporal", "advanced"):
         stage.main(["--family", family, "--params", str(root / "params.yaml"),
-                    "--steps", str(root / "data" / "steps.parquet"),
-                    "--out-dir", str(root / "data" / "features")])
+                    "--root", str(root)])
 
 
 @pytest.fixture(scope="module")

@@ -36,7 +36,7 @@ from pydantic import (
 from step_viability.compute import ComputeParams
 from step_viability.dataset.filters import FilterSpec
 from step_viability.dataset.grid import GridSpec
-from step_viability.dataset.pool import POOL_SCHEMA
+from step_viability.dataset.schema import POOL_SCHEMA
 from step_viability.features.spec import FeaturesConfig
 from step_viability.modeling.spec import (
     AblationParams,

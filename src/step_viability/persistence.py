@@ -47,11 +47,12 @@ def canonical_skops(data: bytes) -> bytes:
 
 def save_model(model: Any, path: Path) -> None:
     """Save a fitted scikit-learn model with skops (no pickle), byte-reproducibly
-    (:func:`canonical_skops`)."""
+    (:func:`canonical_skops`), atomically."""
     import skops.io
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(canonical_skops(skops.io.dumps(model)))
+    from step_viability.workspace import write_bytes  # not at load time: keeps loading light
+
+    write_bytes(canonical_skops(skops.io.dumps(model)), path)
 
 
 def load_model(path: Path) -> Any:

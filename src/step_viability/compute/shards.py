@@ -2,8 +2,9 @@
 deterministic consolidation into one file sorted by ``condition_id``.
 
 A shard directory holds ``manifest.json`` (the fingerprint of the inputs that give the
-rows their meaning) and ``shard-<sequence>.parquet`` files written with a temporary name
-and ``os.replace``, so that a killed writer leaves either a whole shard or none. Shards
+rows their meaning) and ``shard-<sequence>.parquet`` files written atomically
+(``workspace.atomic_output``: a temporary name, then ``os.replace``), so that a killed
+writer leaves either a whole shard or none. Shards
 are numbered in the order they were written, across runs; when one ``condition_id``
 appears in several shards (a failed row recomputed by a later run), the latest wins.
 """
@@ -14,18 +15,25 @@ import functools
 import hashlib
 import json
 import logging
-import os
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from pydantic import BaseModel
+
+from step_viability.workspace import (
+    OUTPUT_ROW_GROUP_SIZE,
+    PARQUET_WRITE_OPTIONS,
+    TMP_PREFIX,
+    write_batches,
+    write_json,
+    write_parquet,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -36,21 +44,6 @@ FAILED_STATUS = "failed"
 MANIFEST_NAME = "manifest.json"
 SHARD_PREFIX = "shard-"
 SHARD_SUFFIX = ".parquet"
-TMP_PREFIX = ".tmp-"
-
-# Writer settings of every file this module writes. Nothing here depends on time, host or
-# chunk layout, so equal tables give equal bytes (for one pyarrow version: its version
-# string is part of the parquet footer).
-PARQUET_WRITE_OPTIONS: dict[str, Any] = {
-    "version": "2.6",
-    "compression": "zstd",
-    "compression_level": 3,
-    "use_dictionary": True,
-    "write_statistics": True,
-    "data_page_version": "1.0",
-    "store_schema": True,
-}
-OUTPUT_ROW_GROUP_SIZE = 1024
 SHARD_READ_CACHE_SIZE = 16
 
 
@@ -85,22 +78,6 @@ def validate_result_schema(schema: pa.Schema) -> None:
         pa.types.is_string(status_type) or pa.types.is_large_string(status_type)
     ):
         raise ValueError(f"the result schema needs a string {STATUS_COLUMN!r} column")
-
-
-@contextmanager
-def atomic_output(path: Path) -> Iterator[BinaryIO]:
-    """Yield a binary sink for ``path`` that becomes ``path`` only when the block succeeds:
-    written to a temporary file in the same directory, fsynced, then renamed into place,
-    so readers see the old file or the new one, never a torn one."""
-    tmp_path = path.with_name(f"{TMP_PREFIX}{path.name}")
-    try:
-        with open(tmp_path, "wb") as sink:
-            yield sink
-            sink.flush()
-            os.fsync(sink.fileno())
-        os.replace(tmp_path, path)
-    finally:
-        tmp_path.unlink(missing_ok=True)
 
 
 def _shard_sequence(path: Path) -> int | None:
@@ -142,8 +119,8 @@ class ShardDirectory:
             return
         table = pa.Table.from_pylist(self._buffer, schema=self.schema)
         name = f"{SHARD_PREFIX}{self.next_sequence:08d}{SHARD_SUFFIX}"
-        with atomic_output(self.path / name) as sink:
-            pq.write_table(table, sink, row_group_size=len(table), **PARQUET_WRITE_OPTIONS)
+        write_parquet(table, self.path / name, row_group_size=len(table),
+                      **PARQUET_WRITE_OPTIONS)
         self.next_sequence += 1
         self._buffer.clear()
 
@@ -169,11 +146,11 @@ class ShardDirectory:
 
     def consolidate(self, condition_ids: Iterable[int], output_path: Path) -> dict[str, int]:
         """Write the latest row of each of ``condition_ids`` to ``output_path``, sorted by
-        ``condition_id``, with fixed writer settings and row groups of
-        ``OUTPUT_ROW_GROUP_SIZE`` rows, so equal rows give byte-identical files whatever
-        the shard layout. Memory holds one row group and a few shards, not the whole
-        result. Returns the count of each status. Raises ``ValueError`` when an id has no
-        row."""
+        ``condition_id``, with the fixed writer settings and row groups of
+        ``OUTPUT_ROW_GROUP_SIZE`` rows of ``workspace.write_batches``, so equal rows give
+        byte-identical files whatever the shard layout. Memory holds one row group and a
+        few shards, not the whole result. Returns the count of each status. Raises
+        ``ValueError`` when an id has no row."""
         wanted = np.fromiter(sorted(set(condition_ids)), dtype=np.int64)
         shards = list_shards(self.path)
         shard_numbers, row_numbers, ids = _row_index(shards)
@@ -191,20 +168,19 @@ class ShardDirectory:
             lambda number: pq.read_table(shards[number]).cast(self.schema)
         )
         status_counts: Counter[str] = Counter()
-        output_path.parent.mkdir(parents=True, exist_ok=True)
-        with (
-            atomic_output(output_path) as sink,
-            pq.ParquetWriter(sink, self.schema, **PARQUET_WRITE_OPTIONS) as writer,
-        ):
+
+        def groups() -> Iterator[pa.Table]:
             for start in range(0, len(ids), OUTPUT_ROW_GROUP_SIZE):
                 group = slice(start, start + OUTPUT_ROW_GROUP_SIZE)
                 pieces = [
                     read_shard(int(number)).take(row_numbers[group][shard_numbers[group] == number])
                     for number in np.unique(shard_numbers[group])
                 ]
-                table = pa.concat_tables(pieces).sort_by(ID_COLUMN).combine_chunks()
+                table = pa.concat_tables(pieces).sort_by(ID_COLUMN)
                 status_counts.update(table[STATUS_COLUMN].to_pylist())
-                writer.write_table(table, row_group_size=OUTPUT_ROW_GROUP_SIZE)
+                yield table
+
+        write_batches(groups(), self.schema, output_path)
         return dict(sorted(status_counts.items()))
 
 
@@ -245,7 +221,7 @@ def open_shard_directory(
         for shard in shards:
             shard.unlink()
         shards = []
-        _write_json_atomically(manifest, manifest_path)
+        write_json(manifest, manifest_path)
     next_sequence = _shard_sequence(shards[-1]) + 1 if shards else 0
     return ShardDirectory(path=path, schema=schema, shard_size=shard_size,
                           next_sequence=next_sequence)
@@ -256,8 +232,3 @@ def _read_manifest(path: Path) -> Mapping[str, Any] | None:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-
-
-def _write_json_atomically(data: Mapping[str, Any], path: Path) -> None:
-    with atomic_output(path) as sink:
-        sink.write((json.dumps(data, indent=2, sort_keys=True) + "\n").encode())

@@ -30,8 +30,6 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from step_viability.robot.model import RobotModel
 
-STATE_COLUMNS = ("Q1", "Q2", "Q3", "Q4", "Q5", "dQ1", "dQ2", "dQ3", "dQ4", "dQ5")
-
 
 class GridSpec(BaseModel):
     """Lattice steps and the (unpublished) velocity range: the ``dataset.grid`` section of

@@ -25,28 +25,19 @@ from matplotlib.figure import Figure
 import step_viability
 from step_viability.compute import ComputeParams, MapSummary, fingerprint_of, map_to_parquet
 from step_viability.dataset.grid import GridSpec
-from step_viability.dataset.labelling import (
-    NONDETERMINISTIC_COLUMNS,
-    RESULT_SCHEMA,
-    condition_item,
-    failure_row,
-    label_condition,
-)
+from step_viability.dataset.labelling import condition_item, failure_row, label_condition
 from step_viability.dataset.pool import pool_states
+from step_viability.dataset.schema import LABELS_SCHEMA, RESULT_SCHEMA, TIMING_SCHEMA
 from step_viability.dataset.selection import border_bins
-from step_viability.dataset.storage import row_groups, write_batches, write_table
 from step_viability.digest import files_sha256
 from step_viability.psv.backend import resolve_backend
 from step_viability.psv.settings import PSVSettings
 from step_viability.stats import clopper_pearson
+from step_viability.workspace import row_groups, write_batches, write_table
 
 PAPER_STABLE_FRACTION = 0.444
 # Bump when label_condition changes what a row means: old shards are then discarded.
 LABEL_TASK_VERSION = 2
-LABELS_SCHEMA = pa.schema([f for f in RESULT_SCHEMA if f.name not in NONDETERMINISTIC_COLUMNS])
-TIMING_SCHEMA = pa.schema([pa.field("condition_id", pa.int64(), nullable=False),
-                           pa.field("status", pa.string(), nullable=False),
-                           pa.field("wall_time_s", pa.float64())])
 SUMMARY_COLUMNS = ("condition_id", "status", "label", "error")
 
 

@@ -21,22 +21,16 @@ from step_viability.dataset.filters import (
     masks_of_com,
 )
 from step_viability.dataset.grid import GridSpec, grid_postures, initial_conditions
-from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
+from step_viability.dataset.schema import (
+    CAPTURE_RATIO_COLUMN,
+    COM_COLUMNS,
+    INITIAL_STATE_COLUMNS,
+    POOL_SCHEMA,
+)
 from step_viability.psv.settings import PSVSettings
 from step_viability.robot.model import RobotModel
 
 PAPER_POOL_SIZE = 74_618
-COM_COLUMNS = ("S1_CoM_x", "S1_CoM_y", "S1_dCoM_x", "S1_dCoM_y")
-CAPTURE_RATIO_COLUMN = "S1_capture_ratio"
-
-POOL_SCHEMA = pa.schema(
-    [
-        pa.field("condition_id", pa.int64(), nullable=False),
-        *(pa.field(name, pa.float64(), nullable=False) for name in INITIAL_STATE_COLUMNS),
-        *(pa.field(name, pa.float64(), nullable=False) for name in COM_COLUMNS),
-        pa.field(CAPTURE_RATIO_COLUMN, pa.float64(), nullable=False),
-    ]
-)
 
 
 def build_pool(grid: GridSpec, filters: FilterSpec, limits: PSVSettings,

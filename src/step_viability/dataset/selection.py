@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
 from step_viability.dataset.sampling import cell_keys, equal_width_bins, stratified_round_robin
+from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 
 COVERAGE_HISTOGRAM_BINS = 10
 STABLE, UNSTABLE = 1, 0

@@ -1,5 +1,5 @@
-"""The balanced step table ``data/steps.parquet``: one row per selected step (schema in
-docs/dataset.md), read by the featurize stage."""
+"""The balanced step table ``data/steps.parquet``: one row per selected step
+(``dataset.schema.STEPS_SCHEMA``, docs/dataset.md), read by the featurize stage."""
 
 from __future__ import annotations
 
@@ -11,23 +11,18 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from step_viability.dataset.label_run import LABELS_SCHEMA, PAPER_STABLE_FRACTION
-from step_viability.dataset.labelling import INITIAL_STATE_COLUMNS
-from step_viability.dataset.pool import CAPTURE_RATIO_COLUMN
+from step_viability.dataset.label_run import PAPER_STABLE_FRACTION
+from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_COLUMNS, STEPS_SCHEMA
 from step_viability.dataset.selection import (
     BalancedSelection,
     CoverageGrid,
     balanced_selection,
     coverage_report,
 )
-from step_viability.dataset.storage import row_groups, write_batches
+from step_viability.workspace import row_groups, write_batches
 
 PAPER_N_PER_CLASS = 4000
 SELECTION_COLUMNS = ("condition_id", "status", "label", *INITIAL_STATE_COLUMNS)
-STEPS_SCHEMA = pa.schema(
-    [pa.field("label", pa.int8(), nullable=False) if f.name == "label" else f
-     for f in LABELS_SCHEMA if f.name != "error"]
-)
 
 
 def select_steps(labels_path: Path, n_per_class: int, coverage: CoverageGrid,

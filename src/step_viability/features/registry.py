@@ -110,3 +110,18 @@ def bind_feature(name: str, params: Mapping[str, Any] | None = None) -> BoundFea
         raise FeatureConfigError(f"feature {name!r}: {problems}") from None
     values = {field: getattr(validated, field) for field in type(validated).model_fields}
     return BoundFeature(name, values, feature.function)
+
+
+def registered(feature: BoundFeature) -> BoundFeature:
+    """``feature`` checked against the registry, for one not made by :func:`bind_feature`:
+    ``FeatureConfigError`` unless it is bound to the registry's function of its name and its
+    parameters are the ones :func:`bind_feature` validates them to (defaults filled in)."""
+    known = FEATURES.get(feature.name)
+    if known is not None and feature.function is not known.function:
+        raise FeatureConfigError(f"feature {feature.name!r} is bound to {feature.function!r}, "
+                                 "not the registry's function")
+    bound = bind_feature(feature.name, dict(feature.params))
+    if dict(bound.params) != dict(feature.params):
+        raise FeatureConfigError(f"feature {feature.name!r}: parameters {dict(feature.params)} "
+                                 f"are not the validated {dict(bound.params)}")
+    return bound

@@ -4,6 +4,8 @@ Step table (``data/steps.parquet``): one row per step, ``condition_id`` (int64),
 (int8) and each series as an Arrow ``list<double>`` (1 kHz samples, ragged). Feature table:
 ``condition_id``, ``label`` and one float64 column per feature, rows sorted by ``condition_id``;
 the family's definition is stored in the schema metadata under ``step_viability.features``.
+Both files are written atomically by ``step_viability.workspace``: the table with pyarrow's
+default writer settings (snappy), the issues as JSON in their own key order.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from step_viability.features.extract import (
     not_computed,
 )
 from step_viability.features.registry import FeatureConfigError
+from step_viability.workspace import write_json, write_parquet
 
 METADATA_KEY = b"step_viability.features"
 
@@ -109,6 +112,6 @@ def feature_table(
 def write_feature_table(
     table: pa.Table, issues: dict[str, Any], table_path: Path, issues_path: Path
 ) -> None:
-    table_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table, table_path)
-    issues_path.write_text(json.dumps(issues, indent=2) + "\n")
+    """Write the feature table and its issues report (module docstring), atomically."""
+    write_parquet(table, table_path)
+    write_json(issues, issues_path, sort_keys=False)

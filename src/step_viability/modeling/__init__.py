@@ -2,7 +2,8 @@
 feature-importance methods, top-k / PCA-k ablations and nested-CV tuning (``docs/modeling.md``).
 
 Results are plain dataclasses and DataFrames for the stages to write and the report to plot;
-nothing here logs, tracks or draws.
+nothing here logs, tracks or draws. ``modeling.design`` reads the design matrices (and holds
+their rule for non-finite values), ``modeling.results`` reads the stages' result files back.
 """
 
 from step_viability.modeling.ablation import PCA_ARM, AblationArm, AblationResult, ablate
@@ -18,6 +19,7 @@ from step_viability.modeling.importance import (
     by_series,
     compute_importances,
     series_of,
+    shap_table,
     top_features,
     top_k,
 )
@@ -26,6 +28,7 @@ from step_viability.modeling.metrics import (
     Evaluation,
     classification_metrics,
     evaluate,
+    evaluation_record,
     roc_points,
 )
 from step_viability.modeling.spec import IMPORTANCE_METHODS, ModelingParams
@@ -51,11 +54,13 @@ __all__ = [
     "compute_importances",
     "cross_validate",
     "evaluate",
+    "evaluation_record",
     "make_extra_trees",
     "make_forest",
     "make_pca_forest",
     "roc_points",
     "series_of",
+    "shap_table",
     "top_features",
     "top_k",
     "tune",

@@ -206,3 +206,15 @@ def top_features(table: pd.DataFrame, method: ImportanceMethod, k: int) -> tuple
     if rows.empty:
         raise ValueError(f"no importances for method {method!r}")
     return tuple(rows.sort_values("rank")["feature"])
+
+
+def shap_table(shap_values: pd.DataFrame, X: pd.DataFrame) -> pd.DataFrame:
+    """Tidy SHAP values for a summary plot: one row per (explained step, feature) with
+    ``row_id``, ``feature``, ``shap`` (stable class) and the feature's ``value``."""
+    def tidy(wide: pd.DataFrame, value_name: str) -> pd.DataFrame:
+        return wide.rename_axis("row_id").reset_index().melt(
+            id_vars="row_id", var_name="feature", value_name=value_name)
+
+    return tidy(shap_values, "shap").merge(
+        tidy(X.loc[shap_values.index, shap_values.columns], "value"),
+        on=["row_id", "feature"], how="left", validate="one_to_one")

@@ -32,7 +32,7 @@ Both are NaN when the labels hold a single class (they are undefined there).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 import pandas as pd
@@ -165,3 +165,14 @@ def evaluate(oof: pd.DataFrame, threshold: float = 0.5) -> Evaluation:
         fold_metrics=fold_metrics,
         roc=roc_points(oof["y_true"].to_numpy(), oof["p_stable"].to_numpy()),
     )
+
+
+def evaluation_record(evaluation: Evaluation) -> dict[str, Any]:
+    """``{"metrics": {8 metrics}, "folds": {"fold_0": {8 metrics}, ...}}`` for a metrics
+    file (DVC reads the nested numbers)."""
+    folds = {
+        f"fold_{int(row['fold'])}": {name: float(row[name]) for name in METRIC_NAMES}
+        for _, row in evaluation.fold_metrics.iterrows()
+    }
+    return {"metrics": {name: float(evaluation.metrics[name]) for name in METRIC_NAMES},
+            "folds": folds}

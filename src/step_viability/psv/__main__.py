@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from step_viability.config import load_stage_params
-from step_viability.dataset.grid import STATE_COLUMNS
+from step_viability.dataset.schema import STATE_COLUMNS
 
 
 def _state(text: str) -> float:

@@ -11,7 +11,8 @@ applied to (q, f = q̇) and (q̇, f = q̈); the torque u is the quadratic throug
 u_{j+1}.
 
 Samples are taken at t_i = i/f (f = 1000 Hz) for i = 0 … ⌊T·f⌋. Channels (names as in the
-paper): Q1..Q5, dQ1..dQ5, U1..U4, CoM_x, CoM_y, dCoM_x, dCoM_y, PSW_x, PSW_y, CP_x.
+paper, ``dataset.schema.CHANNELS``, the step table's columns): Q1..Q5, dQ1..dQ5, U1..U4,
+CoM_x, CoM_y, dCoM_x, dCoM_y, PSW_x, PSW_y, CP_x.
 """
 
 from __future__ import annotations
@@ -21,17 +22,12 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from step_viability.dataset.schema import CHANNELS
 from step_viability.psv.capture_point import capture_point
 from step_viability.robot.model import N_Q, N_U, RobotModel, build_model
 from step_viability.robot.parameters import RobotParameters
 
 SAMPLE_RATE_HZ = 1000.0
-CHANNELS = (
-    *(f"Q{i}" for i in range(1, 6)),
-    *(f"dQ{i}" for i in range(1, 6)),
-    *(f"U{i}" for i in range(1, 5)),
-    "CoM_x", "CoM_y", "dCoM_x", "dCoM_y", "PSW_x", "PSW_y", "CP_x",
-)
 
 
 def sample_times(duration: float, rate_hz: float = SAMPLE_RATE_HZ) -> np.ndarray:

@@ -4,7 +4,7 @@ conclusions checked (``step_viability.report.findings``) and the figures it show
 ``reports/figures/``.
 
 :func:`write_report` reads the result files of the train, importance, ablate and tune stages
-(``step_viability.report.results.Layout``), the dataset reports when present, and the step
+(``step_viability.workspace.Layout``), the dataset reports when present, and the step
 table for the stick figures; the text holds no run ids or times, so equal results give an
 equal report.
 """
@@ -22,7 +22,10 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
+from step_viability.dataset.schema import ID_COLUMN, LABEL_COLUMN
+from step_viability.features.spec import INITIAL
 from step_viability.modeling import METRIC_NAMES, PCA_ARM
+from step_viability.modeling.results import load_ablation, load_importance, load_tuning
 from step_viability.report import findings, paper
 from step_viability.report.figures import (
     label_of,
@@ -33,19 +36,15 @@ from step_viability.report.figures import (
     top_features_figure,
     tuning_figure,
 )
-from step_viability.report.results import (
-    ID_COLUMN,
-    INITIAL,
-    LABEL_COLUMN,
+from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
+from step_viability.workspace import (
     Layout,
-    load_ablation,
-    load_importance,
-    load_tuning,
     read_json,
     read_optional_json,
+    write_bytes,
     write_json,
+    write_text,
 )
-from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
 
 METRIC_LABELS = {"balanced_accuracy": "Balanced accuracy", "precision": "Precision",
                  "recall": "Recall", "f1": "F1 score", "specificity": "Specificity",
@@ -100,7 +99,7 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
         ablation_details=ablation.details,
         ablation_roc=ablation.roc,
         tuning=load_tuning(layout, families),
-        dataset={name: read_optional_json(layout.dataset_dir / f"{name}.json")
+        dataset={name: read_optional_json(layout.dataset_report(name))
                  for name in DATASET_REPORTS},
         champion=read_optional_json(layout.champion_record),
         audit=read_optional_json(layout.label_audit),
@@ -542,9 +541,9 @@ def write_report(layout: Layout, families: Sequence[str], profile: str,
         shutil.rmtree(figures_dir)  # no figure of an earlier run survives
     for file_name, figure in draw_figures(inputs, steps, robot).items():
         save_png(figure, figures_dir / file_name)
-    solver_png = layout.dataset_dir / "solver_time.png"
+    solver_png = layout.solver_time_figure
     if solver_png.is_file():
-        shutil.copyfile(solver_png, figures_dir / "solver_time.png")
+        write_bytes(solver_png.read_bytes(), figures_dir / "solver_time.png")
 
     dominant = findings.dominant_series(pd.DataFrame(inputs.importance["by_series"]))
     result = {
@@ -566,7 +565,6 @@ def write_report(layout: Layout, families: Sequence[str], profile: str,
         tuning_section(inputs), champion_section(inputs.champion), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
     ]
-    layout.report.parent.mkdir(parents=True, exist_ok=True)
-    layout.report.write_text("\n".join(sections).rstrip() + "\n")
+    write_text("\n".join(sections).rstrip() + "\n", layout.report)
     write_json(result, layout.findings)
     return result

@@ -16,6 +16,8 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from step_viability.workspace import write_figure  # noqa: E402
+
 DPI = 120
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
           "tab:pink", "tab:gray", "tab:olive", "tab:cyan")
@@ -36,9 +38,8 @@ def label_of(name: str) -> str:
 
 def save_png(figure: Figure, path: Path) -> None:
     """Write ``figure`` as PNG at a fixed dpi without the software/date metadata, so equal
-    figures give equal bytes."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=DPI, bbox_inches="tight", metadata={"Software": None})
+    figures give equal bytes (atomically)."""
+    write_figure(figure, path, dpi=DPI, bbox_inches="tight", metadata={"Software": None})
 
 
 def roc_area(roc: pd.DataFrame) -> float:

@@ -1,24 +1,25 @@
 """The champion's artifact directory (``models/champion/``), which the served model and the
 C export are built from.
 
-``champion.json`` (:class:`ChampionSpec`: the family's feature entries, the forest's input
+``champion.json`` (:class:`ChampionSpec`, a pydantic model dumped as it is: the family's
+feature entries, the ``features.spec.FeatureEntry`` models of params.yaml, the forest's input
 columns, the series, the threshold, the accepted step lengths, the operating point and the
 domain: physical bounds and training envelope, ``serving.domain``) and ``forest.skops`` (the
 scikit-learn forest, byte-reproducible). :func:`load_classifier` rebuilds the served
 classifier from them; an artifact written before the domain existed is refused. A light
 module: the served model imports it, so it needs nothing beyond the features, the flat
-forest and skops (no solver, no Dask, no Optuna); :data:`SERVED_SOURCES` lists the package
-files the served model carries.
+forest, pydantic and skops (no solver, no Dask, no Optuna); :data:`SERVED_SOURCES` lists the
+package files the served model carries.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, ValidationError
 from sklearn.ensemble import RandomForestClassifier
 
 import step_viability
@@ -40,32 +41,42 @@ SERVED_SOURCES = ("__init__.py", "digest.py", "persistence.py", "features", "ser
                   "serving/forest.py", "serving/messages.py", "serving/pyfunc_model.py")
 
 
-def champion_plan(series: Sequence[str], family: str, entries: Sequence[dict[str, Any]],
+def champion_plan(series: Sequence[str], family: str, entries: Sequence[FeatureEntry],
                   columns: Sequence[str]) -> ExtractionPlan:
     """The features of ``columns`` of ``family`` (its feature ``entries``) over ``series``."""
-    config = FeaturesConfig(series=list(series), families={
-        family: [FeatureEntry.model_validate(e) for e in entries]})
+    config = FeaturesConfig(series=list(series), families={family: list(entries)})
     return plan_family(config, family).select(columns)
 
 
-@dataclass(frozen=True)
-class ChampionSpec:
-    """What the served model needs besides the forest (``champion.json``): the family's
-    feature entries and the forest's input ``columns``, the input ``series``, the decision
-    ``threshold``, the accepted step lengths, the out-of-fold ``operating_point`` and the
-    ``domain``."""
+def _domain(value: Any) -> Any:
+    return StepDomain.from_json(value) if isinstance(value, Mapping) else value
+
+
+# In champion.json as StepDomain.to_json writes it.
+DomainField = Annotated[StepDomain, BeforeValidator(_domain),
+                        PlainSerializer(StepDomain.to_json, return_type=dict[str, Any])]
+
+
+class ChampionSpec(BaseModel):
+    """What the served model needs besides the forest (``champion.json``, this model's
+    ``model_dump``): the family's feature ``entries`` as params.yaml gives them and the
+    forest's input ``columns``, the input ``series``, the decision ``threshold``, the accepted
+    step lengths, the out-of-fold ``operating_point`` (the metrics and ``n_false_stable``)
+    and the ``domain``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
 
     candidate: str
     family: str
     method: str
     series: tuple[str, ...]
-    entries: tuple[dict[str, Any], ...]
+    entries: tuple[FeatureEntry, ...]
     columns: tuple[str, ...]
     threshold: float
     min_samples: int
     max_samples: int
-    operating_point: dict[str, float]
-    domain: StepDomain
+    operating_point: dict[str, int | float]
+    domain: DomainField
 
     def classifier(self, forest: RandomForestClassifier) -> StepClassifier:
         """The served classifier: the columns' plan, ``forest`` flattened, the domain."""
@@ -73,41 +84,29 @@ class ChampionSpec:
         return StepClassifier(plan, flatten_forest(forest), self.threshold, self.min_samples,
                               self.max_samples, self.domain)
 
-    def to_json(self) -> dict[str, Any]:
-        return {"candidate": self.candidate, "family": self.family, "method": self.method,
-                "series": list(self.series), "entries": list(self.entries),
-                "columns": list(self.columns), "threshold": self.threshold,
-                "min_samples": self.min_samples, "max_samples": self.max_samples,
-                "operating_point": self.operating_point, "domain": self.domain.to_json()}
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any]) -> ChampionSpec:
-        """The spec of a ``champion.json``; ``ValueError`` when it has no ``domain`` (an
-        artifact written before the domain check: register the champion again)."""
-        if "domain" not in data:
-            raise ValueError(
-                f"{SPEC_FILE} has no 'domain' (the physical bounds and the training envelope "
-                "the served model checks every step against): it was written before the "
-                "domain check; rerun the register stage (dvc repro register)")
-        return cls(**{**data, "series": tuple(data["series"]),
-                      "entries": tuple(data["entries"]), "columns": tuple(data["columns"]),
-                      "domain": StepDomain.from_json(data["domain"])})
-
 
 def save_champion(spec: ChampionSpec, forest: RandomForestClassifier, directory: Path) -> None:
-    """Write ``champion.json`` (sorted keys) and ``forest.skops`` into ``directory``."""
+    """Write ``champion.json`` (the spec's ``model_dump``, sorted keys) and ``forest.skops``
+    into ``directory``."""
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / SPEC_FILE).write_text(json.dumps(spec.to_json(), indent=2, sort_keys=True)
+    (directory / SPEC_FILE).write_text(json.dumps(spec.model_dump(), indent=2, sort_keys=True)
                                        + "\n")
     save_model(forest, directory / FOREST_FILE)
 
 
 def load_champion(directory: Path) -> tuple[ChampionSpec, RandomForestClassifier]:
     """The spec and the scikit-learn forest of an artifact directory; ``ValueError`` naming
-    the directory for an artifact without a domain."""
+    the directory for an artifact without a ``domain`` (written before the domain check:
+    register the champion again)."""
+    data = json.loads((directory / SPEC_FILE).read_text())
+    if "domain" not in data:
+        raise ValueError(
+            f"{directory}: {SPEC_FILE} has no 'domain' (the physical bounds and the training "
+            "envelope the served model checks every step against): it was written before the "
+            "domain check; rerun the register stage (dvc repro register)")
     try:
-        spec = ChampionSpec.from_json(json.loads((directory / SPEC_FILE).read_text()))
-    except ValueError as error:
+        spec = ChampionSpec.model_validate(data)
+    except ValidationError as error:
         raise ValueError(f"{directory}: {error}") from None
     return spec, load_model(directory / FOREST_FILE)
 

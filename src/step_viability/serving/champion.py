@@ -21,14 +21,16 @@ from step_viability.digest import file_sha256
 from step_viability.features.extract import ExtractionPlan, extract
 from step_viability.features.spec import FeaturesConfig
 from step_viability.modeling import make_forest
+from step_viability.modeling.design import load_design
+from step_viability.modeling.results import load_ablation, load_importance
 from step_viability.modeling.spec import ModelingParams
-from step_viability.report.results import Layout, load_ablation, load_design, load_importance
 from step_viability.robot.parameters import RABBIT, RobotParameters
 from step_viability.serving.artifact import ChampionSpec, champion_plan
 from step_viability.serving.domain import Envelope, StepDomain, physical_bounds
 from step_viability.serving.latency import timings_ms
 from step_viability.serving.selection import ALL_FEATURES, Candidate
 from step_viability.serving.spec import ChampionParams
+from step_viability.workspace import Layout
 
 
 def load_candidates(layout: Layout, features: FeaturesConfig,
@@ -85,13 +87,14 @@ def champion_spec(candidate: Candidate, features: FeaturesConfig,
                   steps: Sequence[Mapping[str, np.ndarray]]) -> ChampionSpec:
     """The spec of ``candidate``: its family's entries, the series, its operating point and
     its :func:`training_domain` over ``steps`` (the steps it was fitted on)."""
-    entries = tuple(e.model_dump(mode="json") for e in features.family(candidate.family))
+    entries = tuple(features.family(candidate.family))
     plan = champion_plan(features.series, candidate.family, entries, candidate.features)
-    return ChampionSpec(candidate.name, candidate.family, candidate.method,
-                        tuple(features.series), entries, candidate.features,
-                        operating_point["threshold"], settings.min_samples,
-                        settings.max_samples, operating_point,
-                        training_domain(plan, steps, settings.envelope_margin))
+    return ChampionSpec(candidate=candidate.name, family=candidate.family,
+                        method=candidate.method, series=tuple(features.series), entries=entries,
+                        columns=candidate.features, threshold=operating_point["threshold"],
+                        min_samples=settings.min_samples, max_samples=settings.max_samples,
+                        operating_point=operating_point,
+                        domain=training_domain(plan, steps, settings.envelope_margin))
 
 
 def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndarray]]:

@@ -48,7 +48,7 @@ value not bit-identical to it, such as the C export's, equal to Python's to roun
 
 Bounds are numbered in the order they are checked (:meth:`StepDomain.bound_names`): per
 series bound its lower then its upper end, the reach bounds, then per column its lower then
-its upper end. The C export (``serving.embedded``) checks the same bounds with the same
+its upper end. The C export (``serving.c_export``) checks the same bounds with the same
 constants in the same order and reports the first one broken.
 """
 

@@ -39,6 +39,7 @@ from step_viability.tracking.store import (
     tracking_uri,
     workspace_root,
 )
+from step_viability.workspace import Layout, json_text, write_json
 
 PIPELINE_KEY_TAG = "pipeline_key"
 RUN_KIND_TAG = "run_kind"
@@ -47,7 +48,6 @@ GIT_COMMIT_TAG = "git_commit"
 EXPERIMENT_NAME_TAG = "dvc_exp_name"
 DVC_EXP_NAME_ENV = "DVC_EXP_NAME"
 PARAMS_FILE_NAME = "params.yaml"
-RUN_RECORD_DIR = Path("reports") / "runs"
 STAGE_NAME_PATTERN = re.compile(r"[\w@.+-]+")
 
 
@@ -65,9 +65,8 @@ class RunRecord:
     tracking_uri: str
 
     def write(self, path: Path) -> None:
-        """Write the record as sorted, indented JSON."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(asdict(self), indent=2, sort_keys=True) + "\n")
+        """Write the record as sorted, indented JSON (atomically)."""
+        write_json(asdict(self), path)
 
     @classmethod
     def read(cls, path: Path) -> RunRecord:
@@ -76,8 +75,9 @@ class RunRecord:
 
 
 def run_record_path(stage_name: str, workspace: Path | None = None) -> Path:
-    """``<workspace>/reports/runs/<stage_name>.json``: declare it in the stage's ``outs``."""
-    return (workspace or workspace_root()) / RUN_RECORD_DIR / f"{stage_name}.json"
+    """``<workspace>/reports/runs/<stage_name>.json`` (``Layout.run_record``): declare it in
+    the stage's ``outs``."""
+    return Layout(workspace or workspace_root()).run_record(stage_name)
 
 
 def git_commit(directory: Path) -> str | None:
@@ -234,19 +234,10 @@ def log_metrics(metrics: Mapping[str, Any], step: int | None = None) -> None:
         mlflow.log_metrics(values, step=step)
 
 
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "tolist"):  # numpy arrays and scalars
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"cannot write a {type(value).__name__} as JSON")
-
-
 def log_json_artifact(data: Any, artifact_file: str) -> None:
     """Log ``data`` to the active run as a sorted, indented JSON artifact (numpy values and
     paths are converted)."""
-    text = json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
-    mlflow.log_text(text, artifact_file)
+    mlflow.log_text(json_text(data), artifact_file)
 
 
 def log_figure_artifact(figure: Any, artifact_file: str, dpi: int = 150) -> None:
