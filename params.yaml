@@ -116,7 +116,7 @@ profiles:
     n_per_class: 4000
 profile: quick
 
-# Modeling (docs/modeling.md; schema step_viability.modeling.spec). Paper-like defaults: a
+# Modeling (docs/modeling.md; schema step_viability.modeling.params). Paper-like defaults: a
 # 100-tree forest, stratified K = 5; tuning kept short so the quick profile runs in minutes.
 model:
   n_estimators: 100
@@ -158,7 +158,7 @@ tuning:
     class_weight: [null, balanced]
 
 # The champion, picked and registered by the register stage (docs/serving.md; schema
-# step_viability.serving.spec): which trained forest is served, its operating point, what the
+# step_viability.serving.params): which trained forest is served, its operating point, what the
 # served model accepts and where it is registered.
 champion:
   rule: best_top_k              # best_top_k | best_overall | latency_budget

@@ -36,10 +36,10 @@ from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.filters import com_states, masks_of_com  # noqa: E402
-from step_viability.dataset.grid import GridSpec, initial_conditions  # noqa: E402
+from step_viability.dataset.grid import GridParams, initial_conditions  # noqa: E402
 from step_viability.dataset.label_run import PAPER_STABLE_FRACTION  # noqa: E402
 from step_viability.dataset.pool import PAPER_POOL_SIZE, build_pool, pool_states  # noqa: E402
-from step_viability.psv.settings import PSVSettings  # noqa: E402
+from step_viability.psv.params import PSVParams  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 from step_viability.stats import clopper_pearson  # noqa: E402
 
@@ -65,13 +65,13 @@ CANDIDATES: dict[str, dict[str, Any]] = {
 }
 
 
-def pool_sizes(base: PSVSettings) -> list[dict[str, Any]]:
+def pool_sizes(base: PSVParams) -> list[dict[str, Any]]:
     """Pool size for every (minimum step time, max_speed) of the pool sweep."""
     model = build_model()
     filters = load_params().dataset.filters
     rows = []
     for max_speed in POOL_MAX_SPEEDS:
-        states = initial_conditions(GridSpec(max_speed=max_speed), model)
+        states = initial_conditions(GridParams(max_speed=max_speed), model)
         com = com_states(model, states)
         for step_time in POOL_STEP_TIMES:
             limits = base.model_copy(update={"step_duration": (step_time, base.step_duration[1])})
@@ -87,7 +87,7 @@ def pool_sizes(base: PSVSettings) -> list[dict[str, Any]]:
 def _label(condition_id: int, s1: np.ndarray, settings_json: str) -> dict[str, Any]:
     from step_viability.psv.solve import label_state
 
-    outcome = label_state(PSVSettings.model_validate_json(settings_json), s1)
+    outcome = label_state(PSVParams.model_validate_json(settings_json), s1)
     return {"condition_id": condition_id, "status": outcome.status, "reason": outcome.reason,
             "iterations": outcome.iterations, "attempts": outcome.attempts,
             "wall_time_s": outcome.wall_time_s}

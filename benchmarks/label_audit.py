@@ -38,7 +38,7 @@ from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
-from step_viability.psv.settings import PSVSettings  # noqa: E402
+from step_viability.psv.params import PSVParams  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 from step_viability.stats import clopper_pearson  # noqa: E402
 
@@ -47,7 +47,7 @@ STRONG_PAIRS = ((0.0, 1.0), (1.0, 0.0), (0.0, 0.5), (0.5, 0.0), (1.0, 0.5), (0.5
 FINER_INTEGRATOR = 5
 
 
-def _durations(settings: PSVSettings, fractions: tuple[float, ...],
+def _durations(settings: PSVParams, fractions: tuple[float, ...],
                pairs: tuple[tuple[float, float], ...]) -> list[tuple[float, float]]:
     lo, hi = settings.step_duration
     at = lambda f: lo + f * (hi - lo)  # noqa: E731
@@ -75,7 +75,7 @@ def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refin
     )
     from step_viability.psv.trajectory import resimulate_step
 
-    settings = PSVSettings.model_validate_json(settings_json)
+    settings = PSVParams.model_validate_json(settings_json)
 
     def on_mesh(intervals: int):
         return cached_problem(settings.model_copy(
@@ -125,7 +125,7 @@ def _read_records(path: Path | None) -> dict[int, dict[str, Any]]:
     return records
 
 
-def report(records: list[dict[str, Any]], settings: PSVSettings, refine: int,
+def report(records: list[dict[str, Any]], settings: PSVParams, refine: int,
            strong_intervals: int, pool_size: int, seed: int) -> dict[str, Any]:
     """The audit's figures (module docstring) from per-condition records."""
     status = Counter(r["default"]["status"] for r in records)

@@ -206,10 +206,10 @@ def main() -> None:
     load_start = os.getloadavg()
 
     params = load_params(args.params)
-    spec, forest = load_champion(ROOT / "models" / "champion")
-    classifier = spec.classifier(forest)
+    manifest, forest = load_champion(ROOT / "models" / "champion")
+    classifier = manifest.classifier(forest)
     table = held_out_table(args.n, args.params, args.seed).head(args.n)
-    steps = [{s: np.asarray(row[s], dtype=np.float64) for s in spec.series}
+    steps = [{s: np.asarray(row[s], dtype=np.float64) for s in manifest.series}
              for _, row in table.iterrows()]
     y_true = table["label"].to_numpy().astype(int)
 
@@ -224,7 +224,7 @@ def main() -> None:
     model_uri = f"models:/{params.champion.model_name}@{params.champion.alias}"
     forget_package_modules()  # the registered model runs the code it carries
     pyfunc = mlflow.pyfunc.load_model(model_uri)
-    frames = [pd.DataFrame([{s: step[s] for s in spec.series}]) for step in steps]
+    frames = [pd.DataFrame([{s: step[s] for s in manifest.series}]) for step in steps]
     sklearn_predict = sklearn_step_predictor(classifier, forest)
 
     times: dict[str, list[np.ndarray]] = {"": [], "sklearn_": [], "pyfunc_": []}
@@ -236,7 +236,7 @@ def main() -> None:
                                            len(steps), round_))
     stats = {k: quantiles_ms(np.concatenate(v), k) for k, v in times.items()}
 
-    bodies = [json.dumps({"dataframe_records": [{s: step[s].tolist() for s in spec.series}]})
+    bodies = [json.dumps({"dataframe_records": [{s: step[s].tolist() for s in manifest.series}]})
               .encode() for step in steps]
     with served(args.server, model_uri, args.http_workers) as url:
         http_times, http_diff = sequential_timings(url, bodies[:args.http_steps],
@@ -250,9 +250,10 @@ def main() -> None:
         c_answers = harness.harness_answers(executable, validated)
         c_us = harness.time_harness(executable, validated)
 
-    point = classification_metrics(y_true, p_answer, spec.threshold)
+    point = classification_metrics(y_true, p_answer, manifest.threshold)
     result: dict[str, Any] = {
-        "champion": spec.candidate, "columns": list(spec.columns), "threshold": spec.threshold,
+        "champion": manifest.candidate, "columns": list(manifest.columns),
+        "threshold": manifest.threshold,
         "n_held_out": len(steps),
         "n_from_labels_parquet": int(table["condition_id"].isin(pq.read_table(
             ROOT / "data" / "labels.parquet", columns=["condition_id"])["condition_id"]

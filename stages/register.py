@@ -32,10 +32,15 @@ from mlflow import MlflowClient
 from step_viability.config import load_stage_params
 from step_viability.modeling import roc_points
 from step_viability.report.figures import champion_figure, save_png
-from step_viability.serving.artifact import FOREST_FILE, SPEC_FILE, artifact_digest, save_champion
+from step_viability.serving.artifact import (
+    FOREST_FILE,
+    MANIFEST_FILE,
+    artifact_digest,
+    save_champion,
+)
 from step_viability.serving.champion import (
     candidate_p99,
-    champion_spec,
+    champion_manifest,
     check_step_lengths,
     fit_candidate,
     load_candidates,
@@ -90,9 +95,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         point = operating_point(champion.oof["y_true"], champion.oof["p_stable"],
                                 settings.target_specificity)
         forest = fit_candidate(layout, champion, modeling, args.n_jobs)
-        spec = champion_spec(champion, params.features, point, settings, steps)
-        save_champion(spec, forest, champion_dir)
-        classifier = spec.classifier(forest)
+        manifest = champion_manifest(champion, params.features, point, settings, steps)
+        save_champion(manifest, forest, champion_dir)
+        classifier = manifest.classifier(forest)
         origin = provenance(layout, champion, point, {
             "features": params.features, "model": modeling.model, "cv": modeling.cv,
             "importance": modeling.importance, "ablation": modeling.ablation,
@@ -102,7 +107,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     "n_folds": modeling.cv.n_splits,
                     "operating_point": point, "candidates": selection.table},
                    layout.champion_record)
-        example = [{s: steps[0][s].tolist() for s in spec.series}]
+        example = [{s: steps[0][s].tolist() for s in manifest.series}]
         write_json({"dataframe_records": example}, serving_dir / "example_request.json")
 
         digest = artifact_digest(champion_dir)
@@ -110,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         experiment = os.environ.get(DVC_EXP_NAME_ENV)
         version = existing = version_with_digest(client, settings.model_name, digest)
         if existing is None:
-            info = log_served_model(champion_dir, spec.series, pd.DataFrame(example))
+            info = log_served_model(champion_dir, manifest.series, pd.DataFrame(example))
             version = register_version(client, info.model_uri, settings.model_name,
                                        {**origin, DIGEST_TAG: digest})
 
@@ -130,12 +135,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                 **latency_tags(profile), DIGEST_TAG: digest}
         if experiment is None:
             version = refresh_version(client, version, settings.alias, tags,
-                                      describe_version(spec.candidate, tags, point, profile))
+                                      describe_version(manifest.candidate, tags, point, profile))
         elif existing is None:  # an experiment's own version; the alias stays where it is
             tags |= {EXPERIMENT_NAME_TAG: experiment,
                      "params_changed": ",".join(params_changed_since_commit(layout.root))}
             version = refresh_version(client, version, None, tags,
-                                      describe_version(spec.candidate, tags, point, profile))
+                                      describe_version(manifest.candidate, tags, point, profile))
         write_json(profile, serving_dir / "latency.json")
         save_png(champion_figure(roc_points(champion.oof["y_true"].to_numpy(),
                                             champion.oof["p_stable"].to_numpy()),
@@ -152,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                            "artifact_digest": digest})
         log_metrics({**point, "latency": profile})  # roc_auc etc. as in the train runs
         for path in (layout.champion_record, serving_dir / "latency.json",
-                     champion_dir / SPEC_FILE):
+                     champion_dir / MANIFEST_FILE):
             mlflow.log_artifact(str(path))
     print(f"champion {champion.name} ({', '.join(champion.features)}): OOF ROC AUC "
           f"{point['roc_auc']:.4f}, threshold {point['threshold']:.3g} (specificity "

@@ -20,7 +20,7 @@ import mlflow
 from mlflow.models import infer_signature
 
 from step_viability.config import load_stage_params
-from step_viability.features.spec import INITIAL
+from step_viability.features.params import INITIAL
 from step_viability.modeling import (
     assign_folds,
     cross_validate,

@@ -12,22 +12,22 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from step_viability.dataset.filters import FilterSpec, com_states, filter_masks
-from step_viability.dataset.grid import GridSpec, initial_conditions
+from step_viability.dataset.filters import FilterParams, com_states, filter_masks
+from step_viability.dataset.grid import GridParams, initial_conditions
 from step_viability.dataset.pool import build_pool
 from step_viability.dataset.sampling import stratified_round_robin
 from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_COLUMNS, POOL_SCHEMA
 from step_viability.dataset.selection import CoverageGrid, balanced_selection, label_subset
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q, build_model
 from step_viability.workspace import write_batches, write_table
 
-SMALL_GRID = GridSpec(max_speed=6.0)
+SMALL_GRID = GridParams(max_speed=6.0)
 
 
 @pytest.fixture(scope="module")
 def small_pool() -> tuple[pa.Table, dict]:
-    return build_pool(SMALL_GRID, FilterSpec(), PSVSettings(), build_model())
+    return build_pool(SMALL_GRID, FilterParams(), PSVParams(), build_model())
 
 
 def test_vectorised_com_matches_the_casadi_function() -> None:
@@ -44,8 +44,8 @@ def test_vectorised_com_matches_the_casadi_function() -> None:
 def test_pool_counts_follow_the_filters(small_pool: tuple[pa.Table, dict]) -> None:
     table, report = small_pool
     model = build_model()
-    masks = filter_masks(model, initial_conditions(SMALL_GRID, model), FilterSpec(),
-                         PSVSettings())
+    masks = filter_masks(model, initial_conditions(SMALL_GRID, model), FilterParams(),
+                         PSVParams())
     after = report["n_after_filter"]
     assert report["filter_order"] == ["com_height", "com_vertical_velocity", "capturability"]
     assert report["n_grid_states"] >= after["com_height"] >= after["com_vertical_velocity"]

@@ -16,8 +16,8 @@ from sklearn.ensemble import RandomForestClassifier
 from step_viability.robot.model import build_model
 from step_viability.robot.parameters import RABBIT, RobotParameters
 from step_viability.serving.artifact import (
-    SPEC_FILE,
-    ChampionSpec,
+    MANIFEST_FILE,
+    ChampionManifest,
     load_champion,
     load_classifier,
     save_champion,
@@ -162,18 +162,18 @@ def artifact(tmp_path: Path) -> Path:
     forest = RandomForestClassifier(n_estimators=3, random_state=0).fit(
         rng.normal(size=(40, 2)), rng.integers(0, 2, 40))
     entries = ({"name": "mean", "params": {}}, {"name": "minimum", "params": {}})
-    spec = ChampionSpec(candidate="statistical/top-mdi", family="statistical", method="mdi",
+    manifest = ChampionManifest(candidate="statistical/top-mdi", family="statistical", method="mdi",
                         series=SERIES, entries=entries, columns=COLUMNS, threshold=0.3,
                         min_samples=150, max_samples=10_000, operating_point={"threshold": 0.3},
                         domain=domain())
-    save_champion(spec, forest, tmp_path)
+    save_champion(manifest, forest, tmp_path)
     return tmp_path
 
 
 def test_the_artifact_carries_the_domain_and_an_old_one_is_refused(tmp_path: Path) -> None:
     directory = artifact(tmp_path / "champion")
-    spec, _ = load_champion(directory)
-    assert spec.domain == domain()
+    manifest, _ = load_champion(directory)
+    assert manifest.domain == domain()
     classifier = load_classifier(directory)
     assert classifier.domain == domain()
     # a genuine step, a 5 m CoM and all four series at 1.0
@@ -188,9 +188,9 @@ def test_the_artifact_carries_the_domain_and_an_old_one_is_refused(tmp_path: Pat
         dataclasses.replace(classifier, domain=dataclasses.replace(
             classifier.domain, envelope=Envelope(("x", "y"), (0, 0), (1, 1), 0.0)))
 
-    old = json.loads((directory / SPEC_FILE).read_text())
+    old = json.loads((directory / MANIFEST_FILE).read_text())
     del old["domain"]
-    (directory / SPEC_FILE).write_text(json.dumps(old))
+    (directory / MANIFEST_FILE).write_text(json.dumps(old))
     with pytest.raises(ValueError, match=r"champion: champion.json has no 'domain'.*rerun the "
                                          r"register stage"):
         load_classifier(directory)

@@ -25,8 +25,8 @@ from step_viability.features.extract import (
     extract_ragged,
     plan_family,
 )
+from step_viability.features.params import FeaturesParams
 from step_viability.features.registry import FEATURES, BoundFeature, bind_feature
-from step_viability.features.spec import FeaturesConfig
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.robot.parameters import RABBIT
 from step_viability.serving.c_export import harness as c_harness
@@ -128,7 +128,7 @@ def _open_domain(plan: ExtractionPlan) -> StepDomain:
 def _classifier(entries: list[dict[str, Any]], columns: list[str] | None = None,
                 forest: FlatForest | None = None, threshold: float = 0.5,
                 domain: StepDomain | None = None) -> StepClassifier:
-    config = FeaturesConfig.model_validate({"series": list(SERIES), "families": {"f": entries}})
+    config = FeaturesParams.model_validate({"series": list(SERIES), "families": {"f": entries}})
     plan = plan_family(config, "f")
     if columns is not None:
         plan = plan.select(columns)

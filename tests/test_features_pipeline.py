@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from step_viability.config import load_params
 from step_viability.features import (
     FeatureConfigError,
-    FeaturesConfig,
+    FeaturesParams,
     RaggedSeries,
     available_features,
     extract,
@@ -27,7 +27,7 @@ from step_viability.features import (
     not_computed,
     plan_family,
 )
-from step_viability.features.spec import FeatureEntry, feature_labels
+from step_viability.features.params import FeatureEntry, feature_labels
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.features.table import METADATA_KEY
 from step_viability.tracking import RunRecord, tracking_uri
@@ -37,12 +37,12 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER_FAMILIES = ("statistical", "temporal", "advanced")
 
 
-def _config(families: dict, series: tuple[str, ...] = SERIES) -> FeaturesConfig:
-    return FeaturesConfig.model_validate({"series": list(series), "families": families})
+def _config(families: dict, series: tuple[str, ...] = SERIES) -> FeaturesParams:
+    return FeaturesParams.model_validate({"series": list(series), "families": families})
 
 
 @pytest.fixture(scope="module")
-def feat_paper_config() -> FeaturesConfig:
+def feat_paper_config() -> FeaturesParams:
     return load_params(REPO / "params.yaml").features
 
 
@@ -127,7 +127,7 @@ def test_a_bad_parameter_fails_naming_the_feature_and_the_parameter(entry, probl
 )
 def test_a_malformed_section_fails(section, problem):
     with pytest.raises(ValidationError) as error:
-        FeaturesConfig.model_validate(section)
+        FeaturesParams.model_validate(section)
     assert problem in str(error.value)
 
 

@@ -41,7 +41,7 @@ from sklearn.metrics import (
 from conftest import VENV_BIN, make_workspace, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
-from step_viability.modeling.spec import ForestParams, SearchSpace
+from step_viability.modeling.params import ForestParams, SearchSpace
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
 from step_viability.report.stick import PLANNED_STEP_CHANNELS

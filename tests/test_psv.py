@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from step_viability.dataset.grid import closure_q5
-from step_viability.dataset.schema import CHANNELS
 from step_viability.psv.backend import cached_problem
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.channels import CHANNELS
+from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import CONVERGED, post_impact_states, solve_psv
 from step_viability.psv.trajectory import planned_channels, resimulate_step
 from step_viability.robot import RABBIT, build_model
@@ -31,7 +31,7 @@ UNVIABLE = _state(-0.942, 0.314, -0.628, 0.0, [-6.0] * 5)
 
 @pytest.fixture(scope="module")
 def problem():
-    return cached_problem(PSVSettings())
+    return cached_problem(PSVParams())
 
 
 @pytest.fixture(scope="module")
@@ -121,10 +121,10 @@ _SUBPROCESS = """
 import json, sys
 import numpy as np
 from step_viability.psv.backend import build_problem
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import solve_psv
 state = np.array(json.loads(sys.argv[1]))
-outcome = solve_psv(build_problem(PSVSettings()), state)
+outcome = solve_psv(build_problem(PSVParams()), state)
 print(json.dumps({"status": outcome.status, "margin": outcome.plan.margin}))
 """
 
@@ -141,7 +141,7 @@ def test_same_condition_same_label_in_two_processes(viable_outcome):
 
 
 def test_failed_solve_is_an_outcome_not_a_label():
-    settings = PSVSettings(max_iter=10)
+    settings = PSVParams(max_iter=10)
     outcome = solve_psv(cached_problem(settings), UNVIABLE)
     assert outcome.status == "failed"
     assert outcome.label is None
@@ -159,4 +159,4 @@ def test_failed_solve_is_an_outcome_not_a_label():
 )
 def test_bad_settings_are_rejected_naming_the_parameter(field, value):
     with pytest.raises(ValueError, match=field):
-        PSVSettings(**{field: value})
+        PSVParams(**{field: value})

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from step_viability.config import load_params
-from step_viability.dataset.filters import FilterSpec, capture_ratio
+from step_viability.dataset.filters import FilterParams, capture_ratio
 from step_viability.dataset.grid import closure_q5
 from step_viability.psv.backend import cached_problem
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import (
     bound_violated_by_s1,
     check_plan,
@@ -40,7 +40,7 @@ REGRESSION = {
     3022646: ([-0.314, 0.314, 0, 0, -0.446, -3, -3, -6, -15, -6], (0.15, 0.45)),
 }
 # the settings in force when they were found
-ISSUE_SETTINGS = PSVSettings(friction_coefficient=1.0, trunk_range=(-np.pi / 2, np.pi / 4),
+ISSUE_SETTINGS = PSVParams(friction_coefficient=1.0, trunk_range=(-np.pi / 2, np.pi / 4),
                              max_angular_velocity=20.0, min_com_height=0.231,
                              max_step_length=0.38)
 
@@ -72,7 +72,7 @@ def test_regression_conditions_are_stable_where_viable_plans_exist(condition_id)
 
 @pytest.fixture(scope="module")
 def problem():
-    return cached_problem(PSVSettings())
+    return cached_problem(PSVParams())
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +155,7 @@ def test_the_resimulation_check_decides(outcomes):
     """With an impossible re-simulation bound no certificate survives: the condition that
     was stable becomes 'failed' (a slack-free plan that does not re-simulate, even on the
     finer meshes), never stable."""
-    strict = PSVSettings(max_resimulation_error=1e-9, initial_guess_fractions=(0.5,))
+    strict = PSVParams(max_resimulation_error=1e-9, initial_guess_fractions=(0.5,))
     outcome = label_state(strict, VIABLE)
     assert outcome.status == "failed"
     assert "re-simulation" in outcome.reason
@@ -171,7 +171,7 @@ def test_a_state_outside_the_variable_bounds_is_unstable_without_a_search():
     # joint speeds of 25 rad/s, above the 20 rad/s bound of every node including the first,
     # which is S1: no plan exists with any slack (the slacks relax no variable bound)
     state = _state(-0.314, 0.314, 0.0, 0.0, [-25.0] * 5)
-    settings = PSVSettings()
+    settings = PSVParams()
     outcome = solve_psv(cached_problem(settings), state)
     assert outcome.label == 0
     assert outcome.reason == "S1 violates the joint speed bound of 20 rad/s"
@@ -182,10 +182,10 @@ def test_a_state_outside_the_variable_bounds_is_unstable_without_a_search():
 
 
 def test_starts_span_the_duration_bounds():
-    settings = PSVSettings(step_duration=(0.2, 0.4), initial_guess_fractions=(0.5, 0.0, 1.0))
+    settings = PSVParams(step_duration=(0.2, 0.4), initial_guess_fractions=(0.5, 0.0, 1.0))
     np.testing.assert_allclose(start_durations(settings), [(0.3, 0.3), (0.2, 0.2), (0.4, 0.4)])
     with pytest.raises(ValueError, match="initial_guess_fractions"):
-        PSVSettings(initial_guess_fractions=(1.5,))
+        PSVParams(initial_guess_fractions=(1.5,))
 
 
 def test_a_certificate_resampled_onto_a_finer_mesh_certifies_there(problem, outcomes):
@@ -207,13 +207,13 @@ def test_a_certificate_resampled_onto_a_finer_mesh_certifies_there(problem, outc
 
 def test_one_parameter_drives_the_duration_bound_and_the_filter():
     """psv.step_duration[0] is both the NLP's lower bound on T1, T2 and Δt_min of d_N."""
-    assert "min_step_time" not in FilterSpec.model_fields
-    assert "max_step_length" not in FilterSpec.model_fields
+    assert "min_step_time" not in FilterParams.model_fields
+    assert "max_step_length" not in FilterParams.model_fields
     com = np.array([[0.05, 0.26, 0.9, 0.0]])
     ratios = {}
     for t_min in (0.15, 0.25):
-        settings = PSVSettings(step_duration=(t_min, 0.45), initial_guess_fractions=(0.5,))
-        ratios[t_min] = capture_ratio(com, FilterSpec(), settings, RABBIT.g)[0]
+        settings = PSVParams(step_duration=(t_min, 0.45), initial_guess_fractions=(0.5,))
+        ratios[t_min] = capture_ratio(com, FilterParams(), settings, RABBIT.g)[0]
         problem = cached_problem(settings)
         lower = problem.unpack(problem.lbw)
         assert lower["T1"][0] == lower["T2"][0] == t_min
@@ -307,7 +307,7 @@ def _scripted(monkeypatch, script: list[tuple[str, dict | None]]):
 class _Problem:
     def __init__(self, name: str, intervals: int):
         self.name = name
-        self.settings = PSVSettings(intervals_per_step=intervals, refinement_intervals=())
+        self.settings = PSVParams(intervals_per_step=intervals, refinement_intervals=())
 
     def unpack(self, w):
         return {"q1": np.zeros((5, self.settings.intervals_per_step + 1))}
@@ -472,6 +472,6 @@ def test_the_conditions_stage_tracks_the_step_limits_the_filters_read():
 
     stage = yaml.safe_load(Path("dvc.yaml").read_text())["stages"]["conditions"]
     source = inspect.getsource(filters)
-    read = {name for name in PSVSettings.model_fields if f"limits.{name}" in source}
+    read = {name for name in PSVParams.model_fields if f"limits.{name}" in source}
     assert read == {"min_com_height", "max_step_length", "step_duration"}
     assert {f"psv.{name}" for name in read} <= set(stage["params"])

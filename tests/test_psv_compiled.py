@@ -17,7 +17,7 @@ import pytest
 
 from step_viability.psv import compiled
 from step_viability.psv.backend import build_problem
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import CONVERGED, initial_guesses, post_impact_states, solve_psv
 from step_viability.psv.transcription import Transcription, cp_offset, transcribe
 from step_viability.robot.model import N_Q, build_model
@@ -57,8 +57,8 @@ def _reference(t: Transcription) -> dict[str, ca.Function]:
 
 
 @pytest.mark.parametrize("settings", [
-    PSVSettings(intervals_per_step=5),
-    PSVSettings(intervals_per_step=5, margin_reference="S1", friction_coefficient=None),
+    PSVParams(intervals_per_step=5),
+    PSVParams(intervals_per_step=5, margin_reference="S1", friction_coefficient=None),
 ])
 def test_same_nlp_row_by_row(settings, monkeypatch):
     """What IPOPT receives from each backend (the compiled backend's functions uncompiled:
@@ -110,7 +110,7 @@ def test_same_nlp_row_by_row(settings, monkeypatch):
 
 @pytest.fixture(scope="module")
 def small_problems():
-    settings = PSVSettings(intervals_per_step=6)
+    settings = PSVParams(intervals_per_step=6)
     return {backend: build_problem(settings, backend=backend) for backend in ("sx", "compiled")}
 
 

@@ -50,13 +50,13 @@ from step_viability.serving.champion import raw_steps
 from step_viability.serving.classifier import StepClassifier, StepInputError, validated_steps
 from step_viability.serving.domain import Envelope, max_com_height
 from step_viability.serving.forest import flatten_forest, predict_stable
+from step_viability.serving.params import ChampionParams
 from step_viability.serving.selection import (
     ALL_FEATURES,
     Candidate,
     operating_point,
     select_champion,
 )
-from step_viability.serving.spec import ChampionParams
 from step_viability.workspace import Layout
 from test_pipeline_models import load_stage, run_stages, write_params
 
@@ -172,21 +172,21 @@ def test_champion_is_the_best_top_k_candidate_with_the_fewest_sensors(workspace:
     assert len(champion["sensors"]) == min(len(r["sensors"]) for r in top_k
                                            if r["roc_auc"] == best)
     assert len(rows) == 3 * (1 + 4)  # per family: the full forest and four top-k
-    spec, _ = load_champion(workspace.root / "models" / "champion")
-    assert len(spec.columns) == 3 and spec.candidate == record["champion"]
+    manifest, _ = load_champion(workspace.root / "models" / "champion")
+    assert len(manifest.columns) == 3 and manifest.candidate == record["champion"]
 
 
 def test_threshold_is_the_lowest_meeting_the_target_specificity(workspace: Layout) -> None:
     point = champion_record(workspace)["operating_point"]
-    spec, _ = load_champion(workspace.root / "models" / "champion")
-    family, method = spec.family, spec.method
+    manifest, _ = load_champion(workspace.root / "models" / "champion")
+    family, method = manifest.family, manifest.method
     oof = pd.read_csv(workspace.ablation_oof(family))
     oof = oof[oof["arm"] == method]
     unstable = oof.loc[oof["y_true"] == 0, "p_stable"].to_numpy()
     assert np.mean(unstable <= point["threshold"]) >= 0.95 == point["target_specificity"]
     lower = [t for t in np.unique(np.r_[0.0, oof["p_stable"]]) if t < point["threshold"]]
     assert all(np.mean(unstable <= t) < 0.95 for t in lower)
-    assert spec.threshold == point["threshold"]
+    assert manifest.threshold == point["threshold"]
 
 
 def candidate(family: str, method: str, features: tuple[str, ...], scores: list[float],
@@ -236,8 +236,8 @@ def test_operating_point_brute_force() -> None:
 
 def test_flat_forest_equals_sklearn_on_every_held_out_row(workspace: Layout,
                                                           held_out: Any) -> None:
-    spec, forest = load_champion(workspace.root / "models" / "champion")
-    classifier = spec.classifier(forest)
+    manifest, forest = load_champion(workspace.root / "models" / "champion")
+    classifier = manifest.classifier(forest)
     steps = classifier.validated(held_out[0])
     X = np.stack([classifier.features(step) for step in steps])
     expected = forest.predict_proba(X)[:, 1]
@@ -301,8 +301,8 @@ def test_c_export_gives_the_labels_of_python_on_every_held_out_step(
     probabilities and domain decisions of Python on every held-out step and on the issue's
     physically impossible steps."""
     executable = exported_harness(workspace, tmp_path)
-    spec, forest = load_champion(workspace.root / "models" / "champion")
-    classifier = spec.classifier(forest)
+    manifest, forest = load_champion(workspace.root / "models" / "champion")
+    classifier = manifest.classifier(forest)
     steps = classifier.validated(held_out[0] + list(impossible_steps(held_out).values()))
     expected = classifier.answer(steps)
     c = harness_answers(executable, steps)
@@ -537,11 +537,11 @@ def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: Layout
     model = mlflow.pyfunc.load_model("models:/step-viability@champion")
     frame = pd.DataFrame([{s: step[s].tolist() for s in SERIES} for step in held_out[0][:40]])
     served = model.predict(frame)
-    spec, forest = load_champion(workspace.root / "models" / "champion")
-    expected = spec.classifier(forest).predict_proba(
-        spec.classifier(forest).validated(held_out[0][:40]))
+    manifest, forest = load_champion(workspace.root / "models" / "champion")
+    expected = manifest.classifier(forest).predict_proba(
+        manifest.classifier(forest).validated(held_out[0][:40]))
     assert np.array_equal(served["p_stable"].to_numpy(), expected)
-    assert np.array_equal(served["stable"].to_numpy(), expected > spec.threshold)
+    assert np.array_equal(served["stable"].to_numpy(), expected > manifest.threshold)
     with pytest.raises(mlflow.exceptions.MlflowException, match="unexpected series"):
         model.predict(frame.assign(extra=frame["Q3"]))
     # the threshold param (signature) replaces the operating point, validated
@@ -577,8 +577,8 @@ def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: Lay
     answer = json.loads(result.stdout.strip().splitlines()[-1])
     assert "mlartifacts" in answer["package"] and "/code/step_viability/" in answer["package"]
     body = json.loads((workspace.serving_dir / "example_request.json").read_text())
-    spec, forest = load_champion(workspace.champion_dir)
-    assert answer["p"] == spec.classifier(forest).predict_step(body["dataframe_records"][0])
+    manifest, forest = load_champion(workspace.champion_dir)
+    assert answer["p"] == manifest.classifier(forest).predict_step(body["dataframe_records"][0])
 
 
 def test_rerunning_register_does_not_add_a_version(workspace: Layout) -> None:
@@ -741,8 +741,8 @@ def as_json(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def test_served_champion_answers_like_in_process(workspace: Layout, servers: dict[str, str],
                                                  kind: str, held_out: Any) -> None:
     steps = held_out[0][:5]
-    spec, forest = load_champion(workspace.root / "models" / "champion")
-    classifier = spec.classifier(forest)
+    manifest, forest = load_champion(workspace.root / "models" / "champion")
+    classifier = manifest.classifier(forest)
     expected = classifier.predict_proba(classifier.validated(steps))
     records = as_json(steps)
     for body in ({"dataframe_records": records},
@@ -753,7 +753,7 @@ def test_served_champion_answers_like_in_process(workspace: Layout, servers: dic
         assert status == 200, text
         predictions = json.loads(text)["predictions"]
         assert [p["p_stable"] for p in predictions] == pytest.approx(expected, abs=1e-12)
-        assert [p["stable"] for p in predictions] == list(expected > spec.threshold)
+        assert [p["stable"] for p in predictions] == list(expected > manifest.threshold)
 
 
 @pytest.mark.parametrize("kind", ["guarded", "plain"])

@@ -104,13 +104,47 @@ def test_no_import_cycle_between_modules() -> None:
     assert cycles(import_graph(top_level=True)) == []
 
 
-def test_serving_does_not_import_report() -> None:
-    serving, report = "step_viability.serving", "step_viability.report"
-    offenders = sorted(f"{module} imports {target}"
-                       for module, targets in import_graph().items()
-                       if package_of(module) == serving
-                       for target in targets if package_of(target) == report)
-    assert offenders == []
+# What each package of the library knows nothing of (docs/architecture.md, "Layers"): a
+# lower layer never imports a higher one. Command-line entry points (``__main__``) may read
+# params.yaml and the dataset's names.
+KNOWS_NOTHING_OF = {
+    "robot": {"psv", "dataset", "compute", "features", "modeling", "tracking", "report",
+              "serving", "config"},
+    "psv": {"dataset", "compute", "features", "modeling", "tracking", "report", "serving",
+            "config"},
+    "compute": {"psv", "robot", "dataset", "features", "modeling", "tracking", "report",
+                "serving", "config"},
+    "features": {"psv", "robot", "dataset", "compute", "modeling", "tracking", "report",
+                 "serving", "config"},
+    "dataset": {"features", "modeling", "tracking", "report", "serving", "config"},
+    "modeling": {"psv", "robot", "compute", "tracking", "report", "serving", "config"},
+    "tracking": {"psv", "robot", "dataset", "compute", "features", "modeling", "report",
+                 "serving", "config"},
+    "report": {"psv", "compute", "tracking", "serving", "config"},
+    "serving": {"psv", "dataset", "compute", "report"},
+}
+
+
+def layer_violations(graph: dict[str, set[str]]) -> list[str]:
+    """``module imports target`` for every import that :data:`KNOWS_NOTHING_OF` forbids."""
+    def package(module: str) -> str:
+        return package_of(module).removeprefix("step_viability.")
+
+    return sorted(f"{module} imports {target}" for module, targets in graph.items()
+                  if not module.endswith(".__main__")
+                  for target in targets
+                  if package(target) in KNOWS_NOTHING_OF.get(package(module), set()))
+
+
+def test_the_layer_check_sees_a_forbidden_import() -> None:
+    graph = {"step_viability.serving.champion": {"step_viability.report.results"},
+             "step_viability.psv.__main__": {"step_viability.config"}}
+    assert layer_violations(graph) == [
+        "step_viability.serving.champion imports step_viability.report.results"]
+
+
+def test_no_package_imports_a_layer_it_must_know_nothing_of() -> None:
+    assert layer_violations(import_graph()) == []
 
 
 def test_the_graph_sees_a_known_import() -> None:

@@ -3,16 +3,17 @@ bad value stops the run, with a message naming the parameter, before any work st
 
 Top-level sections (unknown keys are rejected at every level):
 
-* ``psv`` — :class:`~step_viability.psv.settings.PSVSettings`, the labelling solver;
-* ``features`` — :class:`~step_viability.features.spec.FeaturesConfig`;
+* ``psv`` — :class:`~step_viability.psv.params.PSVParams`, the labelling solver;
+* ``features`` — :class:`~step_viability.features.params.FeaturesParams`;
 * ``compute`` — :class:`~step_viability.compute.ComputeParams`, the Dask executor;
-* ``dataset`` — :class:`DatasetParams`: the grid, the filters, where to label and how to
-  balance (docs/dataset.md);
-* ``profile`` and ``profiles`` — the scale of a run: :class:`ProfileParams` by name
+* ``dataset`` — :class:`~step_viability.dataset.params.DatasetParams`: the grid, the
+  filters, where to label and how to balance (docs/dataset.md);
+* ``profile`` and ``profiles`` — the scale of a run:
+  :class:`~step_viability.dataset.params.ProfileParams` by name
   (``quick`` by default, ``paper`` for the paper's 4000 + 4000);
 * ``model``, ``cv``, ``metrics``, ``importance``, ``ablation``, ``tuning`` — the modeling
-  sections (:class:`~step_viability.modeling.spec.ModelingParams`), defaults when absent;
-* ``champion`` — :class:`~step_viability.serving.spec.ChampionParams`, the register stage.
+  sections (:class:`~step_viability.modeling.params.ModelingParams`), defaults when absent;
+* ``champion`` — :class:`~step_viability.serving.params.ChampionParams`, the register stage.
 """
 
 from __future__ import annotations
@@ -20,12 +21,10 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import yaml
 from pydantic import (
-    BaseModel,
-    ConfigDict,
     Field,
     ValidationError,
     ValidationInfo,
@@ -34,97 +33,28 @@ from pydantic import (
 )
 
 from step_viability.compute import ComputeParams
-from step_viability.dataset.filters import FilterSpec
-from step_viability.dataset.grid import GridSpec
-from step_viability.dataset.schema import POOL_SCHEMA
-from step_viability.features.spec import FeaturesConfig
-from step_viability.modeling.spec import (
-    AblationParams,
-    CrossValidationParams,
-    ForestParams,
-    ImportanceParams,
-    MetricsParams,
-    ModelingParams,
-    TuningParams,
-)
-from step_viability.psv.settings import PSVSettings
+from step_viability.dataset.params import DatasetParams, ProfileParams
+from step_viability.features.params import FeaturesParams
+from step_viability.modeling.params import ModelingParams
+from step_viability.psv.params import PSVParams
 from step_viability.psv.trajectory import SAMPLE_RATE_HZ
-from step_viability.serving.spec import ChampionParams
-
-POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
+from step_viability.serving.params import ChampionParams
 
 
 class ParamsError(ValueError):
     """A params.yaml that cannot be used; the message names every offending parameter."""
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class Params(ModelingParams):
+    """The whole params.yaml: the modeling sections (inherited from :class:`ModelingParams`)
+    and the others."""
 
-
-class LabelSamplingParams(_Section):
-    """``dataset.label_sampling``: where in the pool a labelled subset (``n_label`` set) is
-    drawn; with ``n_label: null`` the whole pool is labelled and this section is unused.
-
-    ``method: uniform`` (the default) draws the subset uniformly, so its stable fraction
-    estimates the pool's. ``method: border`` is a stratified round-robin
-    (``step_viability.dataset.sampling``): equal shares over ``bins`` equal-width bins of
-    the label-free pool column ``variable`` over ``value_range`` (rows outside it are never
-    drawn), and inside each bin equal shares over the coverage cells of the ten
-    initial-state variables, e.g. two bins of the initial CoM vertical velocity over
-    [−0.6, −0.2] m/s, next to the −0.6 m/s filter (docs/dataset.md). ``variable``,
-    ``value_range`` and ``bins`` are also the bins of the label report in both methods.
-    """
-
-    method: Literal["uniform", "border"] = "uniform"
-    variable: Literal[POOL_QUANTITIES] = "S1_dCoM_y"  # type: ignore[valid-type]
-    value_range: tuple[float, float] = (-0.6, -0.2)
-    bins: int = Field(2, ge=1)
-
-    @model_validator(mode="after")
-    def _ordered_range(self) -> LabelSamplingParams:
-        lo, hi = self.value_range
-        if not lo < hi:
-            raise ValueError(f"value_range must satisfy low < high, got {self.value_range}")
-        return self
-
-
-class DatasetParams(_Section):
-    """``dataset``: the grid and filters of section 2.3, the sampling, and the seed of every
-    random choice of the conditions, label and balance stages."""
-
-    grid: GridSpec = GridSpec()
-    filters: FilterSpec = FilterSpec()
-    label_sampling: LabelSamplingParams = LabelSamplingParams()
-    coverage_bins: int = Field(
-        2, ge=1, le=8,
-        description="equal-width bins per state variable; cells are their combinations")
-    seed: int = Field(0, ge=0)
-
-
-class ProfileParams(_Section):
-    """One scale of the pipeline: how many pool conditions to label (``null``: the whole
-    pool) and how many stable and unstable steps the balanced table keeps per class."""
-
-    n_label: int | None = Field(None, ge=1)
-    n_per_class: int = Field(ge=1)
-
-
-class Params(_Section):
-    """The whole params.yaml."""
-
-    psv: PSVSettings = PSVSettings()
-    features: FeaturesConfig
+    psv: PSVParams = PSVParams()
+    features: FeaturesParams
     compute: ComputeParams = ComputeParams()
     dataset: DatasetParams = DatasetParams()
     profiles: dict[str, ProfileParams] = Field(min_length=1)
     profile: str = Field("quick", validate_default=True)
-    model: ForestParams = ForestParams()
-    cv: CrossValidationParams = CrossValidationParams()
-    metrics: MetricsParams = MetricsParams()
-    importance: ImportanceParams = ImportanceParams()
-    ablation: AblationParams = AblationParams()
-    tuning: TuningParams = TuningParams()
     champion: ChampionParams = ChampionParams()
 
     @field_validator("profile")
@@ -172,9 +102,7 @@ class Params(_Section):
     @property
     def modeling(self) -> ModelingParams:
         """The modeling sections as one :class:`ModelingParams`."""
-        return ModelingParams(model=self.model, cv=self.cv, metrics=self.metrics,
-                              importance=self.importance, ablation=self.ablation,
-                              tuning=self.tuning)
+        return ModelingParams(**{name: getattr(self, name) for name in ModelingParams.model_fields})
 
 
 def _describe(error: dict[str, Any]) -> str:

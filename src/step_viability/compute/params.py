@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from step_viability.section import ParamsSection
 
 
 def _available_cpus() -> int:
@@ -12,7 +14,7 @@ def _available_cpus() -> int:
     return max(1, len(os.sched_getaffinity(0)))
 
 
-class ComputeParams(BaseModel):
+class ComputeParams(ParamsSection):
     """Executor settings, validated before any task starts.
 
     ``n_workers`` sizes the default ``LocalCluster`` (single-threaded worker processes);
@@ -22,8 +24,6 @@ class ComputeParams(BaseModel):
     of extra attempts Dask makes for a task that raises; ``shard_size`` is the number of
     result rows per shard file, i.e. the most work an interruption can lose.
     """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     n_workers: int = Field(default_factory=_available_cpus, ge=1)
     scheduler_address: str | None = Field(default=None, min_length=1)

@@ -11,7 +11,7 @@
    ``psv.max_step_length`` and Δt_min = ``psv.step_duration[0]``.
 
 The CoM height floor, the step length and the minimum step time are physical limits of the
-robot's step, so each has one home, the ``psv`` section (:class:`PSVSettings`), read by both
+robot's step, so each has one home, the ``psv`` section (:class:`PSVParams`), read by both
 the PSV problem and these filters.
 
 The CoM of a state is computed per posture: its position depends on q only and its velocity
@@ -23,20 +23,19 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from step_viability.psv.capture_point import capturability_bound, capture_point_offset
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q, RobotModel
+from step_viability.section import ParamsSection
 
 FILTER_NAMES = ("com_height", "com_vertical_velocity", "capturability")
 
 
-class FilterSpec(BaseModel):
+class FilterParams(ParamsSection):
     """Thresholds of the filters that are not step limits: the ``dataset.filters`` section of
     params.yaml (the CoM height floor, ℓ_max and Δt_min come from ``psv``)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     min_com_vertical_velocity: float = Field(-0.6, description="[m/s]")
     max_capture_steps: int = Field(3, ge=1, description="N of the N-step capturability filter")
@@ -68,30 +67,30 @@ def com_states(model: RobotModel, states: np.ndarray) -> np.ndarray:
     return np.hstack([position[posture_of_row], velocity])
 
 
-def capture_ratio(com: np.ndarray, spec: FilterSpec, limits: PSVSettings,
+def capture_ratio(com: np.ndarray, filters: FilterParams, limits: PSVParams,
                   g: float) -> np.ndarray:
     """|x_cp − x_foot| / d_N of CoM states (n, 4): ≤ 1 exactly when the state passes the
     capturability filter; near 1 means near the N-step capturability border."""
     height = np.maximum(com[:, 1], 1e-9)
     cp = np.abs(capture_point_offset(com[:, 0], height, com[:, 2], 0.0, g))
-    bound = capturability_bound(spec.max_capture_steps, height, limits.max_step_length,
+    bound = capturability_bound(filters.max_capture_steps, height, limits.max_step_length,
                                 limits.step_duration[0], g)
     with np.errstate(divide="ignore"):  # a CoM at the ground: d_N = 0, ratio inf
         return cp / bound
 
 
-def masks_of_com(model: RobotModel, com: np.ndarray, spec: FilterSpec,
-                 limits: PSVSettings) -> dict[str, np.ndarray]:
+def masks_of_com(model: RobotModel, com: np.ndarray, filters: FilterParams,
+                 limits: PSVParams) -> dict[str, np.ndarray]:
     """Boolean mask of each filter (``FILTER_NAMES`` order, each independent) from CoM states;
     ``limits`` gives the step limits (CoM height floor, ℓ_max, Δt_min)."""
     return {
         "com_height": com[:, 1] > limits.min_com_height,
-        "com_vertical_velocity": com[:, 3] > spec.min_com_vertical_velocity,
-        "capturability": capture_ratio(com, spec, limits, model.params.g) <= 1.0,
+        "com_vertical_velocity": com[:, 3] > filters.min_com_vertical_velocity,
+        "capturability": capture_ratio(com, filters, limits, model.params.g) <= 1.0,
     }
 
 
-def filter_masks(model: RobotModel, states: np.ndarray, spec: FilterSpec,
-                 limits: PSVSettings) -> dict[str, np.ndarray]:
+def filter_masks(model: RobotModel, states: np.ndarray, filters: FilterParams,
+                 limits: PSVParams) -> dict[str, np.ndarray]:
     """Boolean mask of each filter, in the order they are applied (each independent)."""
-    return masks_of_com(model, com_states(model, states), spec, limits)
+    return masks_of_com(model, com_states(model, states), filters, limits)

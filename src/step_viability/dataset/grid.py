@@ -26,23 +26,22 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from step_viability.robot.model import RobotModel
+from step_viability.section import ParamsSection
 
 
-class GridSpec(BaseModel):
+class GridParams(ParamsSection):
     """Lattice steps and the (unpublished) velocity range: the ``dataset.grid`` section of
     params.yaml (see docs/dataset.md for the choice of ``max_speed``)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     angle_step: float = Field(0.3140, gt=0.0, le=1.0, description="position lattice [rad]")
     speed_step: float = Field(3.0, gt=0.0, description="velocity lattice [rad/s]")
     max_speed: float = Field(15.0, gt=0.0, description="largest joint speed magnitude [rad/s]")
 
     @model_validator(mode="after")
-    def _at_least_one_speed(self) -> GridSpec:
+    def _at_least_one_speed(self) -> GridParams:
         if self.max_speed < self.speed_step:
             raise ValueError(f"max_speed ({self.max_speed}) must be >= speed_step "
                              f"({self.speed_step}): the grid would have no velocity")
@@ -63,9 +62,9 @@ def closure_q5(q1: float, q2: float, q4: float, l: tuple[float, ...]) -> float:
     return float(-np.arccos(c)) if -1.0 <= c <= 1.0 else float("nan")
 
 
-def grid_postures(spec: GridSpec, l: tuple[float, ...]) -> np.ndarray:
+def grid_postures(grid: GridParams, l: tuple[float, ...]) -> np.ndarray:
     """All lattice postures (Q1..Q5) that satisfy the position relations; shape (n, 5)."""
-    step = spec.angle_step
+    step = grid.angle_step
     rows = []
     for q1 in _lattice(-np.pi / 2, 0.0, step):
         for q2 in q1 + _lattice(0.0, np.pi, step):
@@ -81,19 +80,19 @@ def grid_postures(spec: GridSpec, l: tuple[float, ...]) -> np.ndarray:
     return np.asarray(rows, dtype=float).reshape(-1, 5)
 
 
-def speed_values(spec: GridSpec) -> np.ndarray:
+def speed_values(grid: GridParams) -> np.ndarray:
     """Joint speeds −Δv, −2Δv, … down to −max_speed."""
-    n = int(np.floor(spec.max_speed / spec.speed_step + 1e-9))
-    return -spec.speed_step * np.arange(1, n + 1)
+    n = int(np.floor(grid.max_speed / grid.speed_step + 1e-9))
+    return -grid.speed_step * np.arange(1, n + 1)
 
 
-def initial_conditions(spec: GridSpec, model: RobotModel) -> np.ndarray:
+def initial_conditions(grid: GridParams, model: RobotModel) -> np.ndarray:
     """Every grid state (Q1..Q5, dQ1..dQ5) meeting the section 2.3 relations; shape (n, 10).
 
     Rows are ordered by posture then velocity, so the row index is a stable condition id.
     """
-    postures = grid_postures(spec, model.params.l)
-    speeds = np.array(list(itertools.product(speed_values(spec), repeat=5)), dtype=float)
+    postures = grid_postures(grid, model.params.l)
+    speeds = np.array(list(itertools.product(speed_values(grid), repeat=5)), dtype=float)
     states = []
     for q in postures:
         foot = np.asarray(model.swing_foot(q, np.zeros(5))).ravel()

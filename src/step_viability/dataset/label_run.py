@@ -24,14 +24,14 @@ from matplotlib.figure import Figure
 
 import step_viability
 from step_viability.compute import ComputeParams, MapSummary, fingerprint_of, map_to_parquet
-from step_viability.dataset.grid import GridSpec
+from step_viability.dataset.grid import GridParams
 from step_viability.dataset.labelling import condition_item, failure_row, label_condition
 from step_viability.dataset.pool import pool_states
 from step_viability.dataset.schema import LABELS_SCHEMA, RESULT_SCHEMA, TIMING_SCHEMA
 from step_viability.dataset.selection import border_bins
 from step_viability.digest import files_sha256
 from step_viability.psv.backend import resolve_backend
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.stats import clopper_pearson
 from step_viability.workspace import row_groups, write_batches, write_table
 
@@ -60,7 +60,7 @@ def solver_source_digest() -> str:
     return files_sha256((path.relative_to(package).as_posix(), path) for path in files)
 
 
-def label_fingerprint(psv: PSVSettings, grid: GridSpec, backend: str) -> str:
+def label_fingerprint(psv: PSVParams, grid: GridParams, backend: str) -> str:
     """What gives a label row its meaning: the solver settings and backend (with the C
     flags), the grid (condition ids index it), the task version and the solver's source.
     Filters and the subset do not: a row stays valid when they change."""
@@ -69,7 +69,7 @@ def label_fingerprint(psv: PSVSettings, grid: GridSpec, backend: str) -> str:
                                       "cflags": os.environ.get("STEP_VIABILITY_CFLAGS", "")})
 
 
-def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVSettings, grid: GridSpec,
+def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: GridParams,
                compute: ComputeParams, shard_dir: Path, labels_path: Path, timing_path: Path,
                progress: bool = True) -> LabelRun:
     """Label the pool rows ``condition_ids`` and write ``labels_path`` (``LABELS_SCHEMA``,

@@ -20,15 +20,15 @@ import numpy as np
 from step_viability.compute.executor import condition_id_of
 from step_viability.compute.faults import inject_fault
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, OUTCOME_FIELDS, RESULT_SCHEMA
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import label_state
 from step_viability.psv.trajectory import planned_channels
 from step_viability.robot.model import build_model
 
 
 @functools.lru_cache(maxsize=2)
-def _settings(settings_json: str) -> PSVSettings:
-    return PSVSettings.model_validate_json(settings_json)
+def _settings(settings_json: str) -> PSVParams:
+    return PSVParams.model_validate_json(settings_json)
 
 
 def condition_item(condition_id: int, state: np.ndarray) -> dict[str, Any]:
@@ -49,7 +49,7 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
                     backend: str | None = None) -> dict[str, Any]:
     """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``)."""
     inject_fault(condition_id_of(item))
-    settings = _settings(settings_json or PSVSettings().model_dump_json())
+    settings = _settings(settings_json or PSVParams().model_dump_json())
     s1 = np.array([item[name] for name in INITIAL_STATE_COLUMNS], dtype=float)
     outcome = label_state(settings, s1, backend)
     row = _base_row(item, outcome.status)

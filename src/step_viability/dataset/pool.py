@@ -15,25 +15,25 @@ import pyarrow as pa
 
 from step_viability.dataset.filters import (
     FILTER_NAMES,
-    FilterSpec,
+    FilterParams,
     capture_ratio,
     com_states,
     masks_of_com,
 )
-from step_viability.dataset.grid import GridSpec, grid_postures, initial_conditions
+from step_viability.dataset.grid import GridParams, grid_postures, initial_conditions
 from step_viability.dataset.schema import (
     CAPTURE_RATIO_COLUMN,
     COM_COLUMNS,
     INITIAL_STATE_COLUMNS,
     POOL_SCHEMA,
 )
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.robot.model import RobotModel
 
 PAPER_POOL_SIZE = 74_618
 
 
-def build_pool(grid: GridSpec, filters: FilterSpec, limits: PSVSettings,
+def build_pool(grid: GridParams, filters: FilterParams, limits: PSVParams,
                model: RobotModel) -> tuple[pa.Table, dict[str, Any]]:
     """The filtered pool (``POOL_SCHEMA``, sorted by ``condition_id``) of the grid under the
     filters and the step limits of ``limits`` (``psv``), and its report: the

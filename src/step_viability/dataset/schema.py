@@ -15,19 +15,14 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from step_viability.psv.channels import CHANNELS
+
 ID_COLUMN = "condition_id"
 LABEL_COLUMN = "label"
 STATE_COLUMNS = ("Q1", "Q2", "Q3", "Q4", "Q5", "dQ1", "dQ2", "dQ3", "dQ4", "dQ5")
 INITIAL_STATE_COLUMNS = tuple(f"S1_{name}" for name in STATE_COLUMNS)
 COM_COLUMNS = ("S1_CoM_x", "S1_CoM_y", "S1_dCoM_x", "S1_dCoM_y")
 CAPTURE_RATIO_COLUMN = "S1_capture_ratio"
-# The 1 kHz channels of the planned step 1 (``psv.trajectory``), named as in the paper.
-CHANNELS = (
-    *(f"Q{i}" for i in range(1, 6)),
-    *(f"dQ{i}" for i in range(1, 6)),
-    *(f"U{i}" for i in range(1, 5)),
-    "CoM_x", "CoM_y", "dCoM_x", "dCoM_y", "PSW_x", "PSW_y", "CP_x",
-)
 # The PSV outcome of a labelled condition (``psv.solve.PSVOutcome.record``).
 OUTCOME_FIELDS = (
     ("reason", pa.string()),

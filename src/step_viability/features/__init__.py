@@ -11,20 +11,20 @@ from step_viability.features.extract import (
     not_computed,
     plan_family,
 )
+from step_viability.features.params import FeatureEntry, FeaturesParams
 from step_viability.features.registry import (
     FEATURES,
     FeatureConfigError,
     available_features,
     bind_feature,
 )
-from step_viability.features.spec import FeatureEntry, FeaturesConfig
 
 __all__ = [
     "FEATURES",
     "ExtractionPlan",
     "FeatureConfigError",
     "FeatureEntry",
-    "FeaturesConfig",
+    "FeaturesParams",
     "RaggedSeries",
     "available_features",
     "bind_feature",

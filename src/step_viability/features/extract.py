@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from step_viability.features.params import FeaturesParams, feature_labels
 from step_viability.features.registry import BoundFeature, FeatureConfigError
-from step_viability.features.spec import FeaturesConfig, feature_labels
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -70,7 +70,7 @@ class ExtractionPlan:
         return ExtractionPlan(self.series, tasks, tuple(columns), new_cells)
 
 
-def plan_family(config: FeaturesConfig, family: str) -> ExtractionPlan:
+def plan_family(config: FeaturesParams, family: str) -> ExtractionPlan:
     """The plan of one family of ``config``: every feature on every series, series-major."""
     entries = config.family(family)
     labels = feature_labels(entries, family)

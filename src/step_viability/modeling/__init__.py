@@ -31,7 +31,7 @@ from step_viability.modeling.metrics import (
     evaluation_record,
     roc_points,
 )
-from step_viability.modeling.spec import IMPORTANCE_METHODS, ModelingParams
+from step_viability.modeling.params import IMPORTANCE_METHODS, ModelingParams
 from step_viability.modeling.tuning import TrialCallback, TuningResult, tune, tuned_forest_params
 
 __all__ = [

@@ -19,7 +19,7 @@ from joblib import Parallel, delayed
 from sklearn.base import ClassifierMixin, clone
 from sklearn.model_selection import StratifiedKFold
 
-from step_viability.modeling.spec import CrossValidationParams
+from step_viability.modeling.params import CrossValidationParams
 
 OOF_COLUMNS = ("row_id", "fold", "y_true", "p_stable")
 

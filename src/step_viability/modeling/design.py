@@ -24,7 +24,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from step_viability.dataset.schema import ID_COLUMN, INITIAL_STATE_COLUMNS, LABEL_COLUMN
-from step_viability.features.spec import INITIAL
+from step_viability.features.params import INITIAL
 from step_viability.workspace import Layout
 
 

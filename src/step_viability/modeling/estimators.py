@@ -10,7 +10,7 @@ from sklearn.ensemble import ExtraTreesClassifier, RandomForestClassifier
 from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 
-from step_viability.modeling.spec import ForestParams
+from step_viability.modeling.params import ForestParams
 
 
 def make_forest(model: ForestParams, n_jobs: int = 1) -> RandomForestClassifier:

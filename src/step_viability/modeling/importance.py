@@ -37,7 +37,7 @@ from step_viability.modeling.cross_validation import (
 )
 from step_viability.modeling.estimators import make_extra_trees
 from step_viability.modeling.metrics import classification_metrics
-from step_viability.modeling.spec import IMPORTANCE_METHODS, ImportanceMethod, ModelingParams
+from step_viability.modeling.params import IMPORTANCE_METHODS, ImportanceMethod, ModelingParams
 
 SERIES_SEPARATOR = "__"
 

@@ -44,7 +44,7 @@ from step_viability.modeling.cross_validation import (
 )
 from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.metrics import Evaluation, classification_metrics, evaluate
-from step_viability.modeling.spec import CrossValidationParams, ForestParams, ModelingParams
+from step_viability.modeling.params import CrossValidationParams, ForestParams, ModelingParams
 
 TrialCallback = Callable[[dict[str, Any]], None]
 

@@ -22,15 +22,15 @@ import casadi as ca
 
 from step_viability.psv import compiled
 from step_viability.psv.derivatives import ipopt_solver, nlp_functions
+from step_viability.psv.params import PSVParams
 from step_viability.psv.problem import PSVProblem
-from step_viability.psv.settings import PSVSettings
 from step_viability.psv.transcription import Transcription, transcribe
 from step_viability.robot.model import RobotModel, build_model
 
 BACKENDS = ("compiled", "sx")
 
 
-def ipopt_options(settings: PSVSettings) -> dict:
+def ipopt_options(settings: PSVParams) -> dict:
     return {
         "print_level": 0,
         "sb": "yes",
@@ -68,7 +68,7 @@ def sx_functions(t: Transcription) -> dict[str, ca.Function]:
     return out
 
 
-def build_problem(settings: PSVSettings, model: RobotModel | None = None,
+def build_problem(settings: PSVParams, model: RobotModel | None = None,
                   backend: str | None = None) -> PSVProblem:
     """Transcribe the two-step problem with S1 as a parameter and create the IPOPT solver.
 
@@ -96,7 +96,7 @@ def build_problem(settings: PSVSettings, model: RobotModel | None = None,
 
 
 @lru_cache(maxsize=8)
-def cached_problem(settings: PSVSettings, backend: str | None = None) -> PSVProblem:
+def cached_problem(settings: PSVParams, backend: str | None = None) -> PSVProblem:
     """One transcription per process, settings and backend (IPOPT is not thread-safe: use
     processes)."""
     return build_problem(settings, backend=backend)

@@ -28,7 +28,7 @@ from pathlib import Path
 import casadi as ca
 
 from step_viability.psv.derivatives import ipopt_solver, nlp_functions
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.psv.transcription import Transcription
 from step_viability.robot.model import build_model
 
@@ -42,7 +42,7 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("STEP_VIABILITY_CACHE", Path.home() / ".cache" / "step-viability"))
 
 
-def _source_hash(settings: PSVSettings, flags: list[str]) -> str:
+def _source_hash(settings: PSVParams, flags: list[str]) -> str:
     here = Path(__file__).resolve()
     # solver-only settings and the settings that are only bounds (lbw, lbg, ubg: numbers
     # passed to IPOPT) do not change the generated code
@@ -77,7 +77,7 @@ def _source_hash(settings: PSVSettings, flags: list[str]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _compiled(fns: dict, settings: PSVSettings, flags: list[str]) -> dict:
+def _compiled(fns: dict, settings: PSVParams, flags: list[str]) -> dict:
     """C code of the five NLP functions, compiled once per settings and cached as a .so."""
     so = _cache_dir() / f"psv_nlp_{_source_hash(settings, flags)}.so"
     so.parent.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.robot.model import RobotModel
 
 
@@ -17,7 +17,7 @@ from step_viability.robot.model import RobotModel
 class PSVProblem:
     """The transcribed NLP, its bounds and the layout needed to read a solution."""
 
-    settings: PSVSettings
+    settings: PSVParams
     model: RobotModel
     solver: ca.Function
     lbw: np.ndarray

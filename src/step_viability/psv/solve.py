@@ -48,8 +48,8 @@ from typing import Any
 
 import numpy as np
 
+from step_viability.psv.params import PSVParams
 from step_viability.psv.problem import PSVProblem
-from step_viability.psv.settings import PSVSettings
 from step_viability.psv.trajectory import interpolate_step, resimulate_step
 from step_viability.psv.transcription import ANGLE_BOUND, cp_offset
 from step_viability.robot.impact import relabel
@@ -80,12 +80,12 @@ class PlanCheck:
     T1: float
     T2: float
 
-    def is_certificate(self, settings: PSVSettings) -> bool:
+    def is_certificate(self, settings: PSVParams) -> bool:
         """All three checks of the labelling rule pass."""
         return (self.slack_free(settings) and self.margin < 0
                 and self.resimulation_error <= settings.max_resimulation_error)
 
-    def slack_free(self, settings: PSVSettings) -> bool:
+    def slack_free(self, settings: PSVParams) -> bool:
         return self.constraint_violation <= (settings.constraint_tolerance
                                              + settings.violation_tolerance)
 
@@ -141,7 +141,7 @@ def _hermite_path(q_start: np.ndarray, v_start: np.ndarray, q_end: np.ndarray, v
     return path, velocity
 
 
-def start_durations(settings: PSVSettings) -> list[tuple[float, float]]:
+def start_durations(settings: PSVParams) -> list[tuple[float, float]]:
     """(T1, T2) of every start: T = T_min + f·(T_max − T_min) for each f of
     ``initial_guess_fractions``, the same for both steps."""
     lo, hi = settings.step_duration
@@ -277,7 +277,7 @@ def elastic_guess(problem: PSVProblem, s1: np.ndarray, w: np.ndarray) -> np.ndar
     return problem.pack(values)
 
 
-def bound_violated_by_s1(settings: PSVSettings, s1: np.ndarray) -> str | None:
+def bound_violated_by_s1(settings: PSVParams, s1: np.ndarray) -> str | None:
     """Which variable bound S1 itself violates, if any: the first node is S1, and no slack
     relaxes the bounds |q| ≤ π, |q̇| ≤ ``max_angular_velocity``, so the NLP then has no
     feasible point at all (a proof, not a search result)."""
@@ -314,7 +314,7 @@ def check_plan(problem: PSVProblem, s1: np.ndarray, w: np.ndarray,
     return check
 
 
-def _rank(check: PlanCheck, settings: PSVSettings) -> tuple:
+def _rank(check: PlanCheck, settings: PSVParams) -> tuple:
     """Order of converged attempts: certificates, then unresolved plans (slack-free with a
     negative margin), then slack-free plans by margin, then the rest by slack."""
     slack_free = check.slack_free(settings)
@@ -341,7 +341,7 @@ def _attempt(problem: PSVProblem, s1: np.ndarray, w0: np.ndarray) -> _Attempt:
     return _Attempt(status, iterations, check_plan(problem, s1, w, float(result["f"])), w)
 
 
-def _unresolved(check: PlanCheck, settings: PSVSettings) -> bool:
+def _unresolved(check: PlanCheck, settings: PSVParams) -> bool:
     """A slack-free plan with a negative margin that fails the re-simulation: the mesh does
     not resolve it, so the next step of the search is a finer mesh, not another start."""
     return (check.slack_free(settings) and check.margin < 0
@@ -441,13 +441,13 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         solution=solved_on.unpack(attempt.w), **common)
 
 
-def refined_settings(settings: PSVSettings) -> list[PSVSettings]:
+def refined_settings(settings: PSVParams) -> list[PSVParams]:
     """The settings of each refinement mesh (``refinement_intervals``), coarse to fine."""
     return [settings.model_copy(update={"intervals_per_step": n, "refinement_intervals": ()})
             for n in settings.refinement_intervals]
 
 
-def label_state(settings: PSVSettings, s1: np.ndarray, backend: str | None = None) -> PSVOutcome:
+def label_state(settings: PSVParams, s1: np.ndarray, backend: str | None = None) -> PSVOutcome:
     """:func:`solve_psv` on the process's cached problems of ``settings`` (and of its
     refinement mesh): how the pipeline, the command line and the benchmarks label a state."""
     from step_viability.psv.backend import cached_problem

@@ -11,7 +11,7 @@ applied to (q, f = q̇) and (q̇, f = q̈); the torque u is the quadratic throug
 u_{j+1}.
 
 Samples are taken at t_i = i/f (f = 1000 Hz) for i = 0 … ⌊T·f⌋. Channels (names as in the
-paper, ``dataset.schema.CHANNELS``, the step table's columns): Q1..Q5, dQ1..dQ5, U1..U4,
+paper, ``psv.channels.CHANNELS``, the step table's columns): Q1..Q5, dQ1..dQ5, U1..U4,
 CoM_x, CoM_y, dCoM_x, dCoM_y, PSW_x, PSW_y, CP_x.
 """
 
@@ -22,8 +22,8 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from step_viability.dataset.schema import CHANNELS
 from step_viability.psv.capture_point import capture_point
+from step_viability.psv.channels import CHANNELS
 from step_viability.robot.model import N_Q, N_U, RobotModel, build_model
 from step_viability.robot.parameters import RobotParameters
 

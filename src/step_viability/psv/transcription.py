@@ -59,7 +59,7 @@ import casadi as ca
 import numpy as np
 
 from step_viability.psv.capture_point import capture_point_offset
-from step_viability.psv.settings import PSVSettings
+from step_viability.psv.params import PSVParams
 from step_viability.robot.impact import RELABEL, impact_residual
 from step_viability.robot.model import N_Q, N_U, RobotModel
 
@@ -130,7 +130,7 @@ class Layout:
 class Transcription:
     """The NLP: layout of w, constraint blocks (in row order) and objective blocks."""
 
-    settings: PSVSettings
+    settings: PSVParams
     model: RobotModel
     layout: Layout
     constraints: list[Block]
@@ -161,7 +161,7 @@ def _sx_fun(name, xs, ps, out):
     )
 
 
-def transcribe(model: RobotModel, s: PSVSettings) -> Transcription:
+def transcribe(model: RobotModel, s: PSVParams) -> Transcription:
     """Layout of w and the constraint / objective blocks (in a fixed order)."""
     p = model.params
     n = s.intervals_per_step

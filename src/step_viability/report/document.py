@@ -23,7 +23,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from step_viability.dataset.schema import ID_COLUMN, LABEL_COLUMN
-from step_viability.features.spec import INITIAL
+from step_viability.features.params import INITIAL
 from step_viability.modeling import METRIC_NAMES, PCA_ARM
 from step_viability.modeling.results import load_ablation, load_importance, load_tuning
 from step_viability.report import findings, paper

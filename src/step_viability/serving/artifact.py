@@ -1,8 +1,8 @@
 """The champion's artifact directory (``models/champion/``), which the served model and the
 C export are built from.
 
-``champion.json`` (:class:`ChampionSpec`, a pydantic model dumped as it is: the family's
-feature entries, the ``features.spec.FeatureEntry`` models of params.yaml, the forest's input
+``champion.json`` (:class:`ChampionManifest`, a pydantic model dumped as it is: the family's
+feature entries, the ``features.params.FeatureEntry`` models of params.yaml, the forest's input
 columns, the series, the threshold, the accepted step lengths, the operating point and the
 domain: physical bounds and training envelope, ``serving.domain``) and ``forest.skops`` (the
 scikit-learn forest, byte-reproducible). :func:`load_classifier` rebuilds the served
@@ -25,13 +25,13 @@ from sklearn.ensemble import RandomForestClassifier
 import step_viability
 from step_viability.digest import files_sha256
 from step_viability.features.extract import ExtractionPlan, plan_family
-from step_viability.features.spec import FeatureEntry, FeaturesConfig
+from step_viability.features.params import FeatureEntry, FeaturesParams
 from step_viability.persistence import load_model, save_model
 from step_viability.serving.classifier import StepClassifier
 from step_viability.serving.domain import StepDomain
 from step_viability.serving.forest import flatten_forest
 
-SPEC_FILE = "champion.json"
+MANIFEST_FILE = "champion.json"
 # The name of the artifact directory in the logged pyfunc.
 CHAMPION_ARTIFACT = "champion"
 FOREST_FILE = "forest.skops"
@@ -44,7 +44,7 @@ SERVED_SOURCES = ("__init__.py", "digest.py", "persistence.py", "features", "ser
 def champion_plan(series: Sequence[str], family: str, entries: Sequence[FeatureEntry],
                   columns: Sequence[str]) -> ExtractionPlan:
     """The features of ``columns`` of ``family`` (its feature ``entries``) over ``series``."""
-    config = FeaturesConfig(series=list(series), families={family: list(entries)})
+    config = FeaturesParams(series=list(series), families={family: list(entries)})
     return plan_family(config, family).select(columns)
 
 
@@ -57,7 +57,7 @@ DomainField = Annotated[StepDomain, BeforeValidator(_domain),
                         PlainSerializer(StepDomain.to_json, return_type=dict[str, Any])]
 
 
-class ChampionSpec(BaseModel):
+class ChampionManifest(BaseModel):
     """What the served model needs besides the forest (``champion.json``, this model's
     ``model_dump``): the family's feature ``entries`` as params.yaml gives them and the
     forest's input ``columns``, the input ``series``, the decision ``threshold``, the accepted
@@ -85,36 +85,37 @@ class ChampionSpec(BaseModel):
                               self.max_samples, self.domain)
 
 
-def save_champion(spec: ChampionSpec, forest: RandomForestClassifier, directory: Path) -> None:
-    """Write ``champion.json`` (the spec's ``model_dump``, sorted keys) and ``forest.skops``
+def save_champion(manifest: ChampionManifest, forest: RandomForestClassifier,
+                  directory: Path) -> None:
+    """Write ``champion.json`` (the manifest's ``model_dump``, sorted keys) and ``forest.skops``
     into ``directory``."""
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / SPEC_FILE).write_text(json.dumps(spec.model_dump(), indent=2, sort_keys=True)
-                                       + "\n")
+    text = json.dumps(manifest.model_dump(), indent=2, sort_keys=True)
+    (directory / MANIFEST_FILE).write_text(text + "\n")
     save_model(forest, directory / FOREST_FILE)
 
 
-def load_champion(directory: Path) -> tuple[ChampionSpec, RandomForestClassifier]:
-    """The spec and the scikit-learn forest of an artifact directory; ``ValueError`` naming
+def load_champion(directory: Path) -> tuple[ChampionManifest, RandomForestClassifier]:
+    """The manifest and the scikit-learn forest of an artifact directory; ``ValueError`` naming
     the directory for an artifact without a ``domain`` (written before the domain check:
     register the champion again)."""
-    data = json.loads((directory / SPEC_FILE).read_text())
+    data = json.loads((directory / MANIFEST_FILE).read_text())
     if "domain" not in data:
         raise ValueError(
-            f"{directory}: {SPEC_FILE} has no 'domain' (the physical bounds and the training "
+            f"{directory}: {MANIFEST_FILE} has no 'domain' (the physical bounds and the training "
             "envelope the served model checks every step against): it was written before the "
             "domain check; rerun the register stage (dvc repro register)")
     try:
-        spec = ChampionSpec.model_validate(data)
+        manifest = ChampionManifest.model_validate(data)
     except ValidationError as error:
         raise ValueError(f"{directory}: {error}") from None
-    return spec, load_model(directory / FOREST_FILE)
+    return manifest, load_model(directory / FOREST_FILE)
 
 
 def load_classifier(directory: Path) -> StepClassifier:
     """The served classifier of an artifact directory written by :func:`save_champion`."""
-    spec, forest = load_champion(directory)
-    return spec.classifier(forest)
+    manifest, forest = load_champion(directory)
+    return manifest.classifier(forest)
 
 
 def served_files() -> list[Path]:
@@ -126,7 +127,7 @@ def served_files() -> list[Path]:
     return sorted(files)
 
 
-def artifact_digest(directory: Path, names: Sequence[str] = (SPEC_FILE, FOREST_FILE)) -> str:
+def artifact_digest(directory: Path, names: Sequence[str] = (MANIFEST_FILE, FOREST_FILE)) -> str:
     """SHA-256 over the artifact's files and :func:`served_files` (the code the served model
     carries): the champion's identity in the registry."""
     package = Path(step_viability.__file__).parent

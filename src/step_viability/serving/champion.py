@@ -1,5 +1,5 @@
 """Building the champion from the modeling stages' results: the candidates, the chosen
-forest refitted on every row, its spec and domain (the robot's physical bounds and the
+forest refitted on every row, its manifest and domain (the robot's physical bounds and the
 envelope of the training steps' features), the planned steps it is measured on, and the
 candidates' latencies for ``rule: latency_budget``. The artifact it produces is
 ``serving.artifact``."""
@@ -19,21 +19,21 @@ from sklearn.ensemble import RandomForestClassifier
 
 from step_viability.digest import file_sha256
 from step_viability.features.extract import ExtractionPlan, extract
-from step_viability.features.spec import FeaturesConfig
+from step_viability.features.params import FeaturesParams
 from step_viability.modeling import make_forest
 from step_viability.modeling.design import load_design
+from step_viability.modeling.params import ModelingParams
 from step_viability.modeling.results import load_ablation, load_importance
-from step_viability.modeling.spec import ModelingParams
 from step_viability.robot.parameters import RABBIT, RobotParameters
-from step_viability.serving.artifact import ChampionSpec, champion_plan
+from step_viability.serving.artifact import ChampionManifest, champion_plan
 from step_viability.serving.domain import Envelope, StepDomain, physical_bounds
 from step_viability.serving.latency import timings_ms
+from step_viability.serving.params import ChampionParams
 from step_viability.serving.selection import ALL_FEATURES, Candidate
-from step_viability.serving.spec import ChampionParams
 from step_viability.workspace import Layout
 
 
-def load_candidates(layout: Layout, features: FeaturesConfig,
+def load_candidates(layout: Layout, features: FeaturesParams,
                     modeling: ModelingParams) -> list[Candidate]:
     """Every candidate of ``serving.selection``, in tie-break order: per family of
     ``features.families``, the full-family forest (reports/oof/<family>.csv) then each
@@ -82,14 +82,14 @@ def training_domain(plan: ExtractionPlan, steps: Sequence[Mapping[str, np.ndarra
     return StepDomain(plan.series, bounds, reaches, Envelope.of(plan.columns, X, margin))
 
 
-def champion_spec(candidate: Candidate, features: FeaturesConfig,
+def champion_manifest(candidate: Candidate, features: FeaturesParams,
                   operating_point: dict[str, float], settings: ChampionParams,
-                  steps: Sequence[Mapping[str, np.ndarray]]) -> ChampionSpec:
-    """The spec of ``candidate``: its family's entries, the series, its operating point and
+                  steps: Sequence[Mapping[str, np.ndarray]]) -> ChampionManifest:
+    """The manifest of ``candidate``: its family's entries, the series, its operating point and
     its :func:`training_domain` over ``steps`` (the steps it was fitted on)."""
     entries = tuple(features.family(candidate.family))
     plan = champion_plan(features.series, candidate.family, entries, candidate.features)
-    return ChampionSpec(candidate=candidate.name, family=candidate.family,
+    return ChampionManifest(candidate=candidate.name, family=candidate.family,
                         method=candidate.method, series=tuple(features.series), entries=entries,
                         columns=candidate.features, threshold=operating_point["threshold"],
                         min_samples=settings.min_samples, max_samples=settings.max_samples,
@@ -107,15 +107,15 @@ def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndar
             for i in np.flatnonzero(keep)]
 
 
-def candidate_p99(layout: Layout, candidates: Sequence[Candidate], features: FeaturesConfig,
+def candidate_p99(layout: Layout, candidates: Sequence[Candidate], features: FeaturesParams,
                   modeling: ModelingParams, settings: ChampionParams,
                   steps: Sequence[Mapping[str, np.ndarray]]) -> dict[str, float]:
     """Single-step p99 [ms] of every candidate's fast path (for ``rule: latency_budget``)."""
     p99 = {}
     for candidate in candidates:
         forest = fit_candidate(layout, candidate, modeling)
-        spec = champion_spec(candidate, features, {"threshold": 0.5}, settings, steps)
-        times = timings_ms(spec.classifier(forest).predict_step, steps,
+        manifest = champion_manifest(candidate, features, {"threshold": 0.5}, settings, steps)
+        times = timings_ms(manifest.classifier(forest).predict_step, steps,
                            settings.latency_calls, settings.latency_seed)
         p99[candidate.name] = float(np.percentile(times, 99))
     return p99

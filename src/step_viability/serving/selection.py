@@ -25,7 +25,7 @@ import pandas as pd
 
 from step_viability.modeling.importance import series_of
 from step_viability.modeling.metrics import classification_metrics
-from step_viability.serving.spec import ChampionParams
+from step_viability.serving.params import ChampionParams
 
 ALL_FEATURES = "all"
 
@@ -79,7 +79,7 @@ class Selection:
 
 def select_champion(candidates: Sequence[Candidate], params: ChampionParams,
                     p99_ms: Mapping[str, float] | None = None) -> Selection:
-    """Apply ``params.rule`` (see :class:`~step_viability.serving.spec.ChampionParams`);
+    """Apply ``params.rule`` (see :class:`~step_viability.serving.params.ChampionParams`);
     ``p99_ms`` (candidate name → single-step p99) is needed by ``latency_budget`` only."""
     if params.rule == "latency_budget" and p99_ms is None:
         raise ValueError("champion.rule latency_budget needs the candidates' latencies")

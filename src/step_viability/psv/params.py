@@ -1,14 +1,16 @@
-"""Settings of the PSV optimal-control problem (the ``psv:`` section of params.yaml)."""
+"""The ``psv:`` section of params.yaml: the parameters of the PSV optimal-control problem."""
 
 from __future__ import annotations
 
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from step_viability.section import ParamsSection
 
 
-class PSVSettings(BaseModel):
+class PSVParams(ParamsSection):
     """Discretisation, physical constraints, labelling rule and solver options of PSV.
 
     Lengths in m, durations in s, angles in rad; see docs/psv.md for each constraint.
@@ -16,8 +18,6 @@ class PSVSettings(BaseModel):
     (0.74 · 1.04 · 0.30 m), so a viable plan never sinks below the states the dataset
     starts from.
     """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     intervals_per_step: int = Field(12, ge=4, le=200)
     step_duration: tuple[float, float] = (0.15, 0.45)
@@ -44,7 +44,7 @@ class PSVSettings(BaseModel):
     mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
 
     @model_validator(mode="after")
-    def _ordered_ranges(self) -> PSVSettings:
+    def _ordered_ranges(self) -> PSVParams:
         lo, hi = self.step_duration
         if not 0.0 < lo < hi:
             raise ValueError(

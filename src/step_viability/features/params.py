@@ -21,6 +21,7 @@ from typing import Annotated, Any, Self
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from step_viability.features.registry import BoundFeature, FeatureConfigError, bind_feature
+from step_viability.section import ParamsSection
 
 SeriesName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z][A-Za-z0-9_]*$")]
 FamilyName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]*$")]
@@ -46,10 +47,8 @@ class FeatureEntry(BaseModel):
         return bind_feature(self.name, self.params)
 
 
-class FeaturesConfig(BaseModel):
+class FeaturesParams(ParamsSection):
     """The series every feature is computed on, and the feature families by name."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     series: list[SeriesName] = Field(min_length=1)
     families: dict[FamilyName, list[FeatureEntry]] = Field(min_length=1)

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 
 from step_viability.modeling.metrics import MetricName
+from step_viability.section import ParamsSection
 
 ImportanceMethod = Literal["mdi", "extra_trees", "permutation", "shap"]
 IMPORTANCE_METHODS: tuple[ImportanceMethod, ...] = ("mdi", "extra_trees", "permutation", "shap")
@@ -22,11 +23,7 @@ ClassWeight = Literal["balanced", "balanced_subsample"] | None
 FeatureFraction = Annotated[float, Field(gt=0.0, le=1.0)]
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class ForestParams(_Section):
+class ForestParams(ParamsSection):
     """``model:`` hyper-parameters of the random forest (and of the Extra Trees used for
     importance, which shares them)."""
 
@@ -41,20 +38,20 @@ class ForestParams(_Section):
     random_state: int = Field(0, description="seed of the forest (bootstrap and feature draws)")
 
 
-class CrossValidationParams(_Section):
+class CrossValidationParams(ParamsSection):
     """``cv:`` stratified K-fold; the shuffle seed fixes the fold of every row."""
 
     n_splits: int = Field(5, ge=2)
     seed: int = 0
 
 
-class MetricsParams(_Section):
+class MetricsParams(ParamsSection):
     """``metrics:`` a step is predicted stable iff ``p_stable > threshold``."""
 
     threshold: float = Field(0.5, ge=0.0, lt=1.0)
 
 
-class ImportanceParams(_Section):
+class ImportanceParams(ParamsSection):
     """``importance:`` permutation scoring and repeats, SHAP sample, top-k list length."""
 
     permutation_scoring: MetricName = Field(
@@ -69,7 +66,7 @@ class ImportanceParams(_Section):
     top_k: int = Field(10, ge=1, description="features listed per method (paper Figure 5)")
 
 
-class AblationParams(_Section):
+class AblationParams(ParamsSection):
     """``ablation:`` forests on the top-k features of each method against PCA-k (Table 3)."""
 
     k: int = Field(5, ge=1, description="features kept per method and PCA components")
@@ -90,7 +87,7 @@ class AblationParams(_Section):
         return methods
 
 
-class SearchSpace(_Section):
+class SearchSpace(ParamsSection):
     """``tuning.search_space:`` inclusive [low, high] ranges; class_weight lists choices."""
 
     n_estimators: tuple[int, int] = (50, 300)
@@ -118,7 +115,7 @@ class SearchSpace(_Section):
         return bounds
 
 
-class TuningParams(_Section):
+class TuningParams(ParamsSection):
     """``tuning:`` Optuna TPE inside nested CV (outer folds = ``cv``)."""
 
     n_trials: int = Field(20, ge=0, description="trials per study; 0 skips tuning")
@@ -128,7 +125,7 @@ class TuningParams(_Section):
     search_space: SearchSpace = SearchSpace()
 
 
-class ModelingParams(_Section):
+class ModelingParams(ParamsSection):
     """All sections the modeling library reads, as they appear at the top of params.yaml."""
 
     model: ForestParams = ForestParams()

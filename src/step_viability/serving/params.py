@@ -7,12 +7,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from step_viability.section import ParamsSection
 
 SelectionRule = Literal["best_top_k", "best_overall", "latency_budget"]
 
 
-class ChampionParams(BaseModel):
+class ChampionParams(ParamsSection):
     """How the champion is chosen and served.
 
     ``rule``: ``best_top_k`` (default) — highest out-of-fold ROC AUC among the top-k
@@ -27,8 +29,6 @@ class ChampionParams(BaseModel):
     ``envelope_margin``: a served step is in the domain only if every feature lies within
     ``[min − m·(max − min), max + m·(max − min)]`` of the training steps (``serving.domain``).
     """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     rule: SelectionRule = "best_top_k"
     latency_budget_ms: float = Field(0.5, gt=0.0, description="p99 bound of rule latency_budget")

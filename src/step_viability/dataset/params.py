@@ -1,0 +1,66 @@
+"""The ``dataset`` section of params.yaml and the profiles: the grid and filters of section
+2.3 (:class:`~step_viability.dataset.grid.GridParams`,
+:class:`~step_viability.dataset.filters.FilterParams`), where in the pool to label, the
+coverage cells and the seed of every random choice of the conditions, label and balance
+stages; and :class:`ProfileParams`, the scale of a run (docs/dataset.md)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from step_viability.dataset.filters import FilterParams
+from step_viability.dataset.grid import GridParams
+from step_viability.dataset.schema import POOL_SCHEMA
+from step_viability.section import ParamsSection
+
+POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
+
+
+class LabelSamplingParams(ParamsSection):
+    """``dataset.label_sampling``: where in the pool a labelled subset (``n_label`` set) is
+    drawn; with ``n_label: null`` the whole pool is labelled and this section is unused.
+
+    ``method: uniform`` (the default) draws the subset uniformly, so its stable fraction
+    estimates the pool's. ``method: border`` is a stratified round-robin
+    (``step_viability.dataset.sampling``): equal shares over ``bins`` equal-width bins of
+    the label-free pool column ``variable`` over ``value_range`` (rows outside it are never
+    drawn), and inside each bin equal shares over the coverage cells of the ten
+    initial-state variables, e.g. two bins of the initial CoM vertical velocity over
+    [−0.6, −0.2] m/s, next to the −0.6 m/s filter (docs/dataset.md). ``variable``,
+    ``value_range`` and ``bins`` are also the bins of the label report in both methods.
+    """
+
+    method: Literal["uniform", "border"] = "uniform"
+    variable: Literal[POOL_QUANTITIES] = "S1_dCoM_y"  # type: ignore[valid-type]
+    value_range: tuple[float, float] = (-0.6, -0.2)
+    bins: int = Field(2, ge=1)
+
+    @model_validator(mode="after")
+    def _ordered_range(self) -> LabelSamplingParams:
+        lo, hi = self.value_range
+        if not lo < hi:
+            raise ValueError(f"value_range must satisfy low < high, got {self.value_range}")
+        return self
+
+
+class DatasetParams(ParamsSection):
+    """``dataset``: the grid and filters of section 2.3, the sampling, and the seed of every
+    random choice of the conditions, label and balance stages."""
+
+    grid: GridParams = GridParams()
+    filters: FilterParams = FilterParams()
+    label_sampling: LabelSamplingParams = LabelSamplingParams()
+    coverage_bins: int = Field(
+        2, ge=1, le=8,
+        description="equal-width bins per state variable; cells are their combinations")
+    seed: int = Field(0, ge=0)
+
+
+class ProfileParams(ParamsSection):
+    """One scale of the pipeline: how many pool conditions to label (``null``: the whole
+    pool) and how many stable and unstable steps the balanced table keeps per class."""
+
+    n_label: int | None = Field(None, ge=1)
+    n_per_class: int = Field(ge=1)
