@@ -169,3 +169,19 @@ def test_the_solver_check_would_see_casadi() -> None:
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=True)
     assert result.stdout.strip() == "True"
+
+
+def test_the_served_model_carries_every_module_it_imports() -> None:
+    """The pyfunc is logged with the files of ``SERVED_SOURCES`` only (models-from-code): every
+    module that loading it imports must be among them, or ``mlflow models serve`` fails."""
+    from step_viability.serving.artifact import served_files
+
+    graph = import_graph(top_level=True)
+    needed, todo = set(), ["step_viability.serving.pyfunc_model"]
+    while todo:
+        module = todo.pop()
+        if module not in needed:
+            needed.add(module)
+            todo.extend(graph[module])
+    served = {module_name(path) for path in served_files()}
+    assert sorted(needed - served) == []

@@ -36,7 +36,8 @@ MANIFEST_FILE = "champion.json"
 CHAMPION_ARTIFACT = "champion"
 FOREST_FILE = "forest.skops"
 # What the served model imports, relative to the package directory.
-SERVED_SOURCES = ("__init__.py", "digest.py", "persistence.py", "features", "serving/__init__.py",
+SERVED_SOURCES = ("__init__.py", "digest.py", "persistence.py", "section.py", "features",
+                  "serving/__init__.py",
                   "serving/artifact.py", "serving/classifier.py", "serving/domain.py",
                   "serving/forest.py", "serving/messages.py", "serving/pyfunc_model.py")
 
