@@ -21,7 +21,6 @@ share of unstable rows it would stop early on (the saving). Two processes.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from multiprocessing import Pool
 from pathlib import Path
@@ -38,6 +37,7 @@ from step_viability.dataset.schema import INITIAL_STATE_COLUMNS  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
 from step_viability.psv.params import PSVParams  # noqa: E402
 from step_viability.psv.solve import initial_guesses, refined_settings, solve_psv  # noqa: E402
+from step_viability.workspace import write_json  # noqa: E402
 
 SLACK_THRESHOLDS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 MARGIN_THRESHOLDS = (-0.05, -0.01, -0.002)
@@ -115,8 +115,7 @@ def main() -> None:
                   f"/{line['n_rescued']}, unstable stopped "
                   f"{line['unstable_stopped_fraction']:.2f}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(result, args.json, sort_keys=False)
 
 
 if __name__ == "__main__":
