@@ -16,9 +16,9 @@ stages:
       - psv.min_com_height
     outs:
       - data/conditions.parquet
-      - reports/runs/conditions.json
+      - ${reports}/runs/conditions.json
     metrics:
-      - reports/dataset/conditions.json:
+      - ${reports}/dataset/conditions.json:
           cache: false
 
   label:
@@ -36,7 +36,7 @@ stages:
     params:
       - psv
       - profile
-      - profiles
+      - profiles.${profile}
       - dataset.label_sampling
       - dataset.coverage_bins
       - dataset.seed
@@ -47,13 +47,13 @@ stages:
       - data/labels/timing.parquet:   # wall times: not deterministic, so not cached
           cache: false
       - data/labels.parquet
-      - reports/runs/label.json
-      - reports/dataset/solver_time.json:
+      - ${reports}/runs/label.json
+      - ${reports}/dataset/solver_time.json:
           cache: false
-      - reports/dataset/solver_time.png:
+      - ${reports}/dataset/solver_time.png:
           cache: false
     metrics:
-      - reports/dataset/labels.json:
+      - ${reports}/dataset/labels.json:
           cache: false
 
   balance:
@@ -67,14 +67,14 @@ stages:
       - data/conditions.parquet
     params:
       - profile
-      - profiles
+      - profiles.${profile}
       - dataset.coverage_bins
       - dataset.seed
     outs:
       - data/steps.parquet
-      - reports/runs/balance.json
+      - ${reports}/runs/balance.json
     metrics:
-      - reports/dataset/balance.json:
+      - ${reports}/dataset/balance.json:
           cache: false
 
   # One branch per family of params.yaml features.families (featurize@statistical, ...): editing
@@ -94,7 +94,7 @@ stages:
       outs:
         - data/features/${key}.parquet
         - data/features/${key}.issues.json
-        - reports/runs/featurize@${key}.json
+        - ${reports}/runs/featurize@${key}.json
 
   # The baseline: a forest on the 10 initial-state values of data/steps.parquet (its results
   # are named `initial`, which is why no feature family may be called so).
@@ -112,14 +112,14 @@ stages:
       - cv
       - metrics
     outs:
-      - reports/oof/initial.csv
+      - ${reports}/oof/initial.csv
       - models/initial.skops
-      - reports/runs/train@initial.json
+      - ${reports}/runs/train@initial.json
     metrics:
-      - reports/metrics/initial.json:
+      - ${reports}/metrics/initial.json:
           cache: false
     plots:
-      - reports/plots/roc_initial.csv:
+      - ${reports}/plots/roc_initial.csv:
           cache: false
           x: fpr
           y: tpr
@@ -142,14 +142,14 @@ stages:
         - cv
         - metrics
       outs:
-        - reports/oof/${key}.csv
+        - ${reports}/oof/${key}.csv
         - models/${key}.skops
-        - reports/runs/train@${key}.json
+        - ${reports}/runs/train@${key}.json
       metrics:
-        - reports/metrics/${key}.json:
+        - ${reports}/metrics/${key}.json:
             cache: false
       plots:
-        - reports/plots/roc_${key}.csv:
+        - ${reports}/plots/roc_${key}.csv:
             cache: false
             x: fpr
             y: tpr
@@ -170,9 +170,9 @@ stages:
         - metrics
         - importance
       outs:
-        - reports/importance/${key}:
+        - ${reports}/importance/${key}:
             cache: false
-        - reports/runs/importance@${key}.json
+        - ${reports}/runs/importance@${key}.json
 
   ablate:
     foreach: ${features.families}
@@ -190,15 +190,15 @@ stages:
         - importance
         - ablation
       outs:
-        - reports/ablation/${key}/details.json:
+        - ${reports}/ablation/${key}/details.json:
             cache: false
-        - reports/ablation/${key}/oof.csv:
+        - ${reports}/ablation/${key}/oof.csv:
             cache: false
-        - reports/ablation/${key}/roc.csv:
+        - ${reports}/ablation/${key}/roc.csv:
             cache: false
-        - reports/runs/ablate@${key}.json
+        - ${reports}/runs/ablate@${key}.json
       metrics:
-        - reports/ablation/${key}/metrics.json:
+        - ${reports}/ablation/${key}/metrics.json:
             cache: false
 
   tune:
@@ -218,9 +218,9 @@ stages:
         - metrics
         - tuning
       outs:
-        - reports/tuning/${key}.json:
+        - ${reports}/tuning/${key}.json:
             cache: false
-        - reports/runs/tune@${key}.json
+        - ${reports}/runs/tune@${key}.json
 
   report:
     cmd: python stages/report.py
@@ -229,27 +229,27 @@ stages:
       - src/step_viability/report
       - src/step_viability/modeling/results.py
       - src/step_viability/workspace.py
-      - reports/metrics
-      - reports/plots
-      - reports/importance
-      - reports/ablation
-      - reports/tuning
-      - reports/dataset
+      - ${reports}/metrics
+      - ${reports}/plots
+      - ${reports}/importance
+      - ${reports}/ablation
+      - ${reports}/tuning
+      - ${reports}/dataset
       - reports/benchmarks/label_audit.json   # committed by benchmarks/label_audit.py
-      - reports/baseline                      # committed snapshot of an earlier run
-      - reports/serving/champion.json
+      - ${reports}/baseline                      # committed snapshot of an earlier run
+      - ${reports}/serving/champion.json
       - data/steps.parquet
     params:
       - profile
       - features.families
     outs:
-      - reports/report.md:
+      - ${reports}/report.md:
           cache: false
-      - reports/figures:
+      - ${reports}/figures:
           cache: false
-      - reports/findings.json:
+      - ${reports}/findings.json:
           cache: false
-      - reports/runs/report.json
+      - ${reports}/runs/report.json
 
   # The champion (docs/serving.md): selection by champion.rule, refit, latency profile,
   # MLflow registry. latency.json is measured, hence not cached, which also turns DVC's run
@@ -269,9 +269,9 @@ stages:
       - src/step_viability/report/figures.py
       - data/steps.parquet
       - data/features
-      - reports/oof
-      - reports/ablation
-      - reports/importance
+      - ${reports}/oof
+      - ${reports}/ablation
+      - ${reports}/importance
     params:
       - features
       - model
@@ -281,16 +281,16 @@ stages:
       - champion
     outs:
       - models/champion
-      - reports/serving/example_request.json
-      - reports/serving/latency.json:
+      - ${reports}/serving/example_request.json
+      - ${reports}/serving/latency.json:
           cache: false
-      - reports/serving/registry.json:
+      - ${reports}/serving/registry.json:
           cache: false
-      - reports/serving/champion.png:
+      - ${reports}/serving/champion.png:
           cache: false
-      - reports/runs/register.json
+      - ${reports}/runs/register.json
     metrics:
-      - reports/serving/champion.json:
+      - ${reports}/serving/champion.json:
           cache: false
 
   # The champion as C (docs/serving.md), compiled and checked against Python on every
@@ -310,6 +310,6 @@ stages:
       - features.series
     outs:
       - models/embedded
-      - reports/runs/export.json
-      - reports/serving/embedded.json:
+      - ${reports}/runs/export.json
+      - ${reports}/serving/embedded.json:
           cache: false

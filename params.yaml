@@ -111,10 +111,12 @@ profiles:
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # uniform: about 17-23% unstable (docs/calibration.md)
     n_per_class: 250
-  paper:                          # section 2.3: the whole pool, 4000 + 4000
-    n_label: null
+  paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
+    n_label: 22400                # label_sample_size(4000, quick's counts): docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
+    reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick
+reports: reports                  # the active profile's results directory (dvc.yaml paths)
 
 # Modeling (docs/modeling.md; schema step_viability.modeling.params). Paper-like defaults: a
 # 100-tree forest, stratified K = 5; tuning kept short so the quick profile runs in minutes.

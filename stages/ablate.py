@@ -21,7 +21,7 @@ from step_viability.config import load_stage_params
 from step_viability.modeling import ablate, evaluation_record
 from step_viability.modeling.design import load_design
 from step_viability.tracking import child_run, log_metrics, stage_run
-from step_viability.workspace import Layout, checked_family, stage_parser, write_csv, write_json
+from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -30,7 +30,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     family = checked_family(parser, args.family, list(params.features.families))
-    layout, modeling = Layout(args.root), params.modeling
+    layout, modeling = params.layout(args.root), params.modeling
     settings = modeling.ablation
 
     design = load_design(layout, family)

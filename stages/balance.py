@@ -19,14 +19,14 @@ from step_viability.config import load_stage_params
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import balance_report, select_steps, write_steps
 from step_viability.tracking import log_json_artifact, log_metrics, stage_run
-from step_viability.workspace import Layout, stage_parser, write_json
+from step_viability.workspace import stage_parser, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__, n_jobs_help=None)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout = Layout(args.root)
+    layout = params.layout(args.root)
 
     dataset, profile = params.dataset, params.active_profile
     tracked = {"profile": params.profile, "n_per_class": profile.n_per_class,

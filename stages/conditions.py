@@ -15,14 +15,14 @@ from step_viability.config import load_stage_params
 from step_viability.dataset.pool import build_pool
 from step_viability.robot.model import build_model
 from step_viability.tracking import log_metrics, stage_run
-from step_viability.workspace import Layout, stage_parser, write_json, write_table
+from step_viability.workspace import stage_parser, write_json, write_table
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__, n_jobs_help=None)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout = Layout(args.root)
+    layout = params.layout(args.root)
 
     dataset = params.dataset
     limits = {name: getattr(params.psv, name)

@@ -32,7 +32,7 @@ from step_viability.serving.c_export.harness import (
 from step_viability.serving.c_export.sources import write_c_sources
 from step_viability.serving.champion import raw_steps
 from step_viability.tracking import log_metrics, stage_run
-from step_viability.workspace import Layout, stage_parser, write_json
+from step_viability.workspace import stage_parser, write_json
 
 TOLERANCE = 1e-6
 
@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--cc", default="gcc", help="C compiler of the check")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout = Layout(args.root)
+    layout = params.layout(args.root)
     out_dir = layout.embedded_dir
 
     with stage_run("export", params={"cc": args.cc},

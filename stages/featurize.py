@@ -25,14 +25,14 @@ from step_viability.features.table import (
     write_feature_table,
 )
 from step_viability.tracking import log_metrics, stage_run
-from step_viability.workspace import Layout, stage_parser
+from step_viability.workspace import stage_parser
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__, n_jobs_help=None, family_help="a key of features.families")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout = Layout(args.root)
+    layout = params.layout(args.root)
     try:
         plan = plan_family(params.features, args.family)
     except FeatureConfigError as error:

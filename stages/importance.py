@@ -34,7 +34,7 @@ from step_viability.modeling import (
 from step_viability.modeling.design import load_design
 from step_viability.report.figures import series_importance_figure, top_features_figure
 from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
-from step_viability.workspace import Layout, checked_family, stage_parser, write_csv, write_json
+from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     family = checked_family(parser, args.family, list(params.features.families))
-    layout, modeling = Layout(args.root), params.modeling
+    layout, modeling = params.layout(args.root), params.modeling
 
     design = load_design(layout, family)
     stage = f"importance@{family}"

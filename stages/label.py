@@ -25,7 +25,7 @@ from step_viability.dataset.label_run import (
 )
 from step_viability.dataset.selection import CoverageGrid, label_subset
 from step_viability.tracking import log_figure_artifact, log_json_artifact, log_metrics, stage_run
-from step_viability.workspace import Layout, stage_parser, write_figure, write_json
+from step_viability.workspace import stage_parser, write_figure, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -33,7 +33,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout = Layout(args.root)
+    layout = params.layout(args.root)
 
     dataset, profile = params.dataset, params.active_profile
     sampling = dataset.label_sampling
@@ -49,8 +49,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         run = label_pool(pool, ids, params.psv, dataset.grid, params.compute,
                          layout.label_shards, layout.labels, layout.label_timing,
                          progress=not args.no_progress)
-        report = label_report(layout.labels, pool, sampling.variable, sampling.value_range,
-                              sampling.bins)
+        drawn = "whole pool" if profile.n_label is None else sampling.method
+        report = label_report(layout.labels, pool, drawn, sampling.variable,
+                              sampling.value_range, sampling.bins)
         timing = timing_report(layout.label_timing)
         write_json(report, layout.dataset_report("labels"))
         write_json(timing, layout.dataset_report("solver_time"))

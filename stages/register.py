@@ -14,7 +14,8 @@ reports/serving/registry.json (name, version, alias, model URI) and
 reports/serving/champion.png. MLflow: run ``register`` with
 the operating point and latency as metrics, the pyfunc (models-from-code) logged when its
 artifact is new, registered as a version of ``champion.model_name`` with the alias
-``champion.alias``, the profile in the version's tags and description. In a DVC experiment
+``champion.alias`` (``<alias>-<profile>`` for a profile other than quick), the profile name
+and latency profile in the version's tags and description. In a DVC experiment
 (``DVC_EXP_NAME`` set) the alias does not move: a new artifact becomes a version tagged
 ``dvc_exp_name`` and ``params_changed``, an existing version is left as it is
 (docs/serving.md; ``python -m step_viability.serving.promote`` promotes explicitly).
@@ -29,7 +30,7 @@ import mlflow
 import pandas as pd
 from mlflow import MlflowClient
 
-from step_viability.config import load_stage_params
+from step_viability.config import DEFAULT_PROFILE, load_stage_params
 from step_viability.modeling import roc_points
 from step_viability.report.figures import champion_figure, save_png
 from step_viability.serving.artifact import (
@@ -55,9 +56,11 @@ from step_viability.serving.latency import (
 )
 from step_viability.serving.registry import (
     DIGEST_TAG,
+    PROFILE_TAG,
     describe_version,
     latency_tags,
     log_served_model,
+    profile_alias,
     refresh_version,
     register_version,
     version_with_digest,
@@ -70,14 +73,14 @@ from step_viability.tracking.runs import (
     git_commit,
     params_changed_since_commit,
 )
-from step_viability.workspace import Layout, stage_parser, write_json
+from step_viability.workspace import stage_parser, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout, settings, modeling = Layout(args.root), params.champion, params.modeling
+    layout, settings, modeling = params.layout(args.root), params.champion, params.modeling
     champion_dir, serving_dir = layout.champion_dir, layout.serving_dir
     steps = raw_steps(layout.steps, params.features.series)
     try:
@@ -113,11 +116,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         digest = artifact_digest(champion_dir)
         client = MlflowClient()
         experiment = os.environ.get(DVC_EXP_NAME_ENV)
-        version = existing = version_with_digest(client, settings.model_name, digest)
+        version = existing = version_with_digest(client, settings.model_name, digest,
+                                                 params.profile)
         if existing is None:
             info = log_served_model(champion_dir, manifest.series, pd.DataFrame(example))
             version = register_version(client, info.model_uri, settings.model_name,
-                                       {**origin, DIGEST_TAG: digest})
+                                       {**origin, PROFILE_TAG: params.profile,
+                                        DIGEST_TAG: digest})
 
         times = timings_ms(classifier.predict_step, steps, settings.latency_calls,
                            settings.latency_seed)
@@ -131,10 +136,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                    "flat_forest_bytes": classifier.forest.nbytes,
                    "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes,
                    "load_average_1min": os.getloadavg()[0]}  # the machine is shared
-        tags = {**origin, "git_commit": git_commit(layout.root) or "unknown",
+        alias = profile_alias(settings.alias, params.profile, DEFAULT_PROFILE)
+        tags = {**origin, PROFILE_TAG: params.profile,
+                "git_commit": git_commit(layout.root) or "unknown",
                 **latency_tags(profile), DIGEST_TAG: digest}
         if experiment is None:
-            version = refresh_version(client, version, settings.alias, tags,
+            version = refresh_version(client, version, alias, tags,
                                       describe_version(manifest.candidate, tags, point, profile))
         elif existing is None:  # an experiment's own version; the alias stays where it is
             tags |= {EXPERIMENT_NAME_TAG: experiment,
@@ -146,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                             champion.oof["p_stable"].to_numpy()),
                                  point, times, pyfunc_times, champion.name),
                  serving_dir / "champion.png")
-        alias = settings.alias if experiment is None else None
+        alias = alias if experiment is None else None
         registry = {"name": version.name, "version": int(version.version),
                     "alias": alias, "new_version": existing is None,
                     "model_uri": f"models:/{version.name}@{alias}" if alias

@@ -19,14 +19,14 @@ from step_viability.config import load_stage_params
 from step_viability.report.document import write_report
 from step_viability.robot.model import build_model
 from step_viability.tracking import log_metrics, stage_run
-from step_viability.workspace import Layout, stage_parser
+from step_viability.workspace import stage_parser
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__, n_jobs_help=None)
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout = Layout(args.root)
+    layout = params.layout(args.root)
 
     families = list(params.features.families)
     with stage_run("report", params={"profile": params.profile, "families": families},

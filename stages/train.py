@@ -32,14 +32,14 @@ from step_viability.modeling.design import load_design
 from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
 from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
-from step_viability.workspace import Layout, checked_family, stage_parser, write_csv, write_json
+from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__, family_help="'initial' or a key of features.families")
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
-    layout = Layout(args.root)
+    layout = params.layout(args.root)
     name = checked_family(parser, args.family, [*params.features.families, INITIAL])
 
     modeling = params.modeling

@@ -26,7 +26,7 @@ from step_viability.config import load_stage_params
 from step_viability.modeling import TrialCallback, evaluation_record, tune, tuned_forest_params
 from step_viability.modeling.design import load_design
 from step_viability.tracking import log_metrics, log_params, stage_run
-from step_viability.workspace import Layout, checked_family, stage_parser, write_json
+from step_viability.workspace import checked_family, stage_parser, write_json
 
 ALL_ROWS_STUDY = "all rows"
 
@@ -56,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     family = checked_family(parser, args.family, list(params.features.families))
-    layout, modeling = Layout(args.root), params.modeling
+    layout, modeling = params.layout(args.root), params.modeling
     settings = modeling.tuning
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 

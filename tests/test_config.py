@@ -24,8 +24,14 @@ def test_the_repository_params_load_with_quick_as_default() -> None:
     params = load_params(REPO_ROOT / "params.yaml")
     assert params.profile == "quick"
     assert set(params.profiles) >= {"quick", "paper"}
-    assert params.profiles["paper"].n_label is None
+    assert params.profiles["paper"].n_label == 22400  # sized: test_dataset_sampling
     assert params.profiles["paper"].n_per_class == 4000
+    assert params.layout(Path("w")).metrics("initial") == Path("w/reports/metrics/initial.json")
+    paper = parse_params(merge(repo_params(), {"profile": "paper", "reports": "reports/paper"}))
+    assert paper.layout(Path("w")).metrics("initial") == Path(
+        "w/reports/paper/metrics/initial.json")
+    assert paper.layout(Path("w")).label_audit == Path("w/reports/benchmarks/label_audit.json")
+    assert paper.layout(Path("w")).labels == Path("w/data/labels.parquet")
     assert params.dataset.grid.angle_step == pytest.approx(0.3140)
     assert params.dataset.filters.max_capture_steps == 3
     assert params.modeling.cv.n_splits >= 2  # the modeling sections, defaults when absent
@@ -49,6 +55,10 @@ def test_the_repository_params_load_with_quick_as_default() -> None:
          "dataset.grid.max_speed .* must not exceed psv.max_angular_velocity"),
         ({"profiles": {"tiny": {"n_per_class": 3}}},
          "profiles.tiny.n_per_class must be at least cv.n_splits"),
+        ({"profile": "paper"}, "reports: 'reports' is not the results directory of profile "
+         "'paper' .*-S reports=reports/paper"),
+        ({"reports": "reports/paper"}, "reports: 'reports/paper' is not the results directory "
+         "of profile 'quick'"),
     ],
 )
 def test_bad_values_name_the_parameter(overrides: dict[str, Any], message: str) -> None:

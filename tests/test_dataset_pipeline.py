@@ -182,7 +182,7 @@ def test_a_retried_fault_heals_and_a_permanent_one_is_a_failed_row_balance_drops
     assert "InjectedFaultError: injected fault, condition" in rows[broken]["error"]
     assert "gave up after 3 attempts" in rows[broken]["error"]
 
-    report = label_report(labels_path, pool, "S1_dCoM_y", (-0.6, -0.2), 2)
+    report = label_report(labels_path, pool, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2)
     assert report["counts"]["failed"] == 1
     assert [f["condition_id"] for f in report["failed"]] == [broken]
     selection = select_steps(labels_path, 5, CoverageGrid.of_pool(pool, 2), seed=0)

@@ -4,6 +4,7 @@ selection, balancing, deterministic parquet writing."""
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import casadi as ca
@@ -12,14 +13,22 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from step_viability.config import load_params
 from step_viability.dataset.filters import FilterParams, com_states, filter_masks
 from step_viability.dataset.grid import GridParams, initial_conditions
+from step_viability.dataset.label_run import label_report
 from step_viability.dataset.pool import build_pool
 from step_viability.dataset.sampling import stratified_round_robin
 from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_COLUMNS, POOL_SCHEMA
-from step_viability.dataset.selection import CoverageGrid, balanced_selection, label_subset
+from step_viability.dataset.selection import (
+    CoverageGrid,
+    balanced_selection,
+    label_sample_size,
+    label_subset,
+)
 from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q, build_model
+from step_viability.stats import clopper_pearson
 from step_viability.workspace import write_batches, write_table
 
 SMALL_GRID = GridParams(max_speed=6.0)
@@ -142,3 +151,90 @@ def test_written_bytes_do_not_depend_on_how_rows_are_split(tmp_path: Path) -> No
     assert digest["whole.parquet"] == digest["pieces.parquet"]
     assert pq.read_table(tmp_path / "pieces.parquet").equals(table)
     assert pq.ParquetFile(tmp_path / "whole.parquet").metadata.num_row_groups == 3
+
+
+def _synthetic_labels(pool: pa.Table, ids: np.ndarray, path: Path) -> float:
+    """Write labels for the pool rows ``ids`` (stable iff the initial CoM vertical velocity
+    is above the pool's 30% quantile, one row in 50 failed) and return the pool's stable
+    fraction under that rule."""
+    vy = pool["S1_dCoM_y"].to_numpy()
+    stable = vy > np.quantile(vy, 0.3)
+    row_of = {int(i): k for k, i in enumerate(pool["condition_id"].to_numpy())}
+    rows = np.array([row_of[int(i)] for i in ids])
+    status = np.where(stable[rows], "stable", "unstable").astype(object)
+    status[::50] = "failed"
+    write_table(pa.table({
+        "condition_id": pa.array(ids, pa.int64()), "status": status.tolist(),
+        "label": pa.array([None if s == "failed" else int(s == "stable") for s in status],
+                          pa.int8()),
+        "error": [None] * len(ids), "reason": [None] * len(ids),
+        **{name: pool[name].take(rows) for name in INITIAL_STATE_COLUMNS}}), path)
+    return float(stable.mean())
+
+
+def test_a_uniform_sample_estimates_the_pool_stable_fraction_and_a_border_one_does_not(
+        small_pool: tuple[pa.Table, dict], tmp_path: Path) -> None:
+    table, _ = small_pool
+    coverage = CoverageGrid.of_pool(table, bins=2)
+    covered = {"uniform": 0, "border": 0}
+    for seed in range(20):
+        for method in covered:
+            ids = label_subset(table, 300, method, "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed)
+            path = tmp_path / f"{method}-{seed}.parquet"
+            truth = _synthetic_labels(table, ids, path)
+            report = label_report(path, table, method, "S1_dCoM_y", (-0.6, -0.2), 2)
+            counts = report["counts"]
+            assert counts["failed"] == 6 and sum(counts.values()) == 300
+            assert (report["sampling"], report["n_pool"]) == (method, table.num_rows)
+            assert report["stable_fraction"] == counts["stable"] / 294
+            assert report["stable_fraction_ci95"] == clopper_pearson(counts["stable"], 294)
+            low, high = report["stable_fraction_ci95"]
+            covered[method] += int(low <= truth <= high)
+    assert covered["uniform"] >= 17  # a 95% interval: 19 of 20 expected
+    assert covered["border"] <= 3    # the border band is mostly unstable: not an estimate
+
+
+def test_balance_from_a_uniform_sample_spreads_each_class_evenly_over_the_cells(
+        small_pool: tuple[pa.Table, dict], tmp_path: Path) -> None:
+    table, _ = small_pool
+    coverage = CoverageGrid.of_pool(table, bins=2)
+    ids = label_subset(table, 2000, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=3)
+    _synthetic_labels(table, ids, tmp_path / "labels.parquet")
+    labels = pq.read_table(tmp_path / "labels.parquet")
+    selection = balanced_selection(labels, 200, coverage, seed=0)
+    assert (selection.n_per_class, selection.short) == (200, False)
+    chosen = np.isin(labels["condition_id"].to_numpy(), selection.condition_ids)
+    cells, label = coverage.cells(labels), labels["label"].to_numpy(zero_copy_only=False)
+    for value in (0, 1):
+        in_class = label == value
+        keys = np.unique(cells[in_class])
+        available = np.array([(in_class & (cells == k)).sum() for k in keys])
+        taken = np.array([(chosen & in_class & (cells == k)).sum() for k in keys])
+        assert taken.sum() == 200 and len(keys) > 10
+        # water-filling: a cell with rows left never has two fewer than another cell
+        open_cells = taken < available
+        assert taken[open_cells].min() >= taken.max() - 1
+
+
+def test_the_paper_sample_is_sized_from_the_quick_profile_labels() -> None:
+    root = Path(__file__).resolve().parents[1]
+    params = load_params(root / "params.yaml")
+    counts = json.loads((root / "reports" / "dataset" / "labels.json").read_text())["counts"]
+    paper = params.profiles["paper"]
+    assert params.profiles["quick"].n_label == sum(counts.values())
+    assert paper.n_label == label_sample_size(paper.n_per_class, counts)
+
+
+def test_label_sample_size_leaves_the_minority_class_enough_rows() -> None:
+    counts = {"stable": 780, "unstable": 200, "failed": 20}
+    n = label_sample_size(1000, counts, margin=1.0, round_to=1)
+    q_low = clopper_pearson(200, 980)[0]
+    f_high = clopper_pearson(20, 1000)[1]
+    assert n * q_low * (1 - f_high) >= 1000 > (n - 1) * q_low * (1 - f_high)
+    assert label_sample_size(1000, counts) % 100 == 0
+    assert label_sample_size(1000, counts, margin=1.2) > label_sample_size(1000, counts)
+    # the same sample with the classes swapped needs the same size: the minority decides
+    swapped = {"stable": 200, "unstable": 780, "failed": 20}
+    assert label_sample_size(1000, swapped) == label_sample_size(1000, counts)
+    with pytest.raises(ValueError, match="both classes"):
+        label_sample_size(1000, {"stable": 900, "unstable": 0, "failed": 0})

@@ -642,6 +642,44 @@ def test_an_experiment_registers_a_version_but_leaves_the_alias(workspace: Layou
     assert {p.name: p.read_bytes() for p in artifact.iterdir()} == before
 
 
+def test_a_paper_run_registers_its_own_version_and_alias_and_leaves_the_quick_one(
+        workspace: Layout) -> None:
+    """The register stage on ``profile: paper`` (its results under ``reports/paper``) adds a
+    version tagged ``profile=paper`` behind ``@champion-paper``, even for an artifact equal
+    to the quick champion's, and ``@champion`` stays; promoting a paper version moves
+    ``@champion-paper``, never ``@champion``."""
+    from step_viability.serving import promote
+
+    client = MlflowClient()
+    champion = client.get_model_version_by_alias("step-viability", "champion")
+    assert champion.tags["profile"] == "quick"
+    paper_layout = Layout(workspace.root, Path("reports/paper"))
+    for name in ("oof", "ablation", "importance", "metrics", "plots"):
+        shutil.copytree(workspace.reports_dir / name, paper_layout.reports_dir / name)
+    params = workspace.root / "params.yaml"
+    committed = params.read_text()
+    paper_params = yaml.safe_load(committed) | {"profile": "paper", "reports": "reports/paper"}
+    try:
+        params.write_text(yaml.safe_dump(paper_params, sort_keys=False))
+        with pytest.MonkeyPatch.context() as patch:
+            patch.chdir(workspace.root)
+            run_stages(workspace, {"register": [[]]})
+        paper = client.get_model_version_by_alias("step-viability", "champion-paper")
+        assert paper.tags["profile"] == "paper" and paper.version != champion.version
+        assert paper.tags["artifact_digest"] == champion.tags["artifact_digest"]
+        registry = json.loads((paper_layout.serving_dir / "registry.json").read_text())
+        assert (registry["alias"], registry["version"]) == ("champion-paper", int(paper.version))
+        still = client.get_model_version_by_alias("step-viability", "champion")
+        assert still.version == champion.version and still.tags["profile"] == "quick"
+        promote.main([str(paper.version), "--params", str(params), "--root",
+                      str(workspace.root)])
+        assert client.get_model_version_by_alias("step-viability", "champion").version \
+            == champion.version
+    finally:
+        params.write_text(committed)
+        shutil.rmtree(paper_layout.reports_dir)
+
+
 def test_params_changed_since_commit_names_the_edited_keys(tmp_path: Path) -> None:
     from step_viability.tracking.runs import params_changed_since_commit
 

@@ -11,6 +11,10 @@ Top-level sections (unknown keys are rejected at every level):
 * ``profile`` and ``profiles`` — the scale of a run:
   :class:`~step_viability.dataset.params.ProfileParams` by name
   (``quick`` by default, ``paper`` for the paper's 4000 + 4000);
+* ``reports`` — the directory of this run's results (``Layout.reports``). ``dvc.yaml``
+  interpolates it into every results path, and it must be the active profile's
+  ``reports``, so a paper run (``-S profile=paper -S reports=reports/paper``) cannot
+  overwrite the quick profile's committed results;
 * ``model``, ``cv``, ``metrics``, ``importance``, ``ablation``, ``tuning`` — the modeling
   sections (:class:`~step_viability.modeling.params.ModelingParams`), defaults when absent;
 * ``champion`` — :class:`~step_viability.serving.params.ChampionParams`, the register stage.
@@ -39,6 +43,9 @@ from step_viability.modeling.params import ModelingParams
 from step_viability.psv.params import PSVParams
 from step_viability.psv.trajectory import SAMPLE_RATE_HZ
 from step_viability.serving.params import ChampionParams
+from step_viability.workspace import DEFAULT_REPORTS, Layout
+
+DEFAULT_PROFILE = "quick"
 
 
 class ParamsError(ValueError):
@@ -54,7 +61,8 @@ class Params(ModelingParams):
     compute: ComputeParams = ComputeParams()
     dataset: DatasetParams = DatasetParams()
     profiles: dict[str, ProfileParams] = Field(min_length=1)
-    profile: str = Field("quick", validate_default=True)
+    profile: str = Field(DEFAULT_PROFILE, validate_default=True)
+    reports: Path = DEFAULT_REPORTS
     champion: ChampionParams = ChampionParams()
 
     @field_validator("profile")
@@ -87,6 +95,12 @@ class Params(ModelingParams):
                 f"champion.max_samples ({self.champion.max_samples}) must be at least the "
                 f"{longest} samples of the longest planned step (psv.step_duration[1] = "
                 f"{self.psv.step_duration[1]} s at 1 kHz)")
+        if self.reports != self.active_profile.reports:
+            raise ValueError(
+                f"reports: {self.reports.as_posix()!r} is not the results directory of "
+                f"profile {self.profile!r} ({self.active_profile.reports.as_posix()!r}); run "
+                f"with -S profile={self.profile} -S "
+                f"reports={self.active_profile.reports.as_posix()}")
         too_small = [name for name, p in self.profiles.items() if p.n_per_class < self.cv.n_splits]
         if too_small:
             raise ValueError(
@@ -98,6 +112,10 @@ class Params(ModelingParams):
     def active_profile(self) -> ProfileParams:
         """The profile ``profile`` names."""
         return self.profiles[self.profile]
+
+    def layout(self, root: Path) -> Layout:
+        """The stages' path table for the workspace ``root`` and this run's ``reports``."""
+        return Layout(root, self.reports)
 
     @property
     def modeling(self) -> ModelingParams:

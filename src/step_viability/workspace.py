@@ -37,7 +37,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
 TMP_PREFIX = ".tmp-"
-RUN_RECORD_DIR = Path("reports") / "runs"
+DEFAULT_REPORTS = Path("reports")
 
 # Writer settings of the dataset's parquet files and the executor's shards. Nothing here
 # depends on time, host or chunk layout, so equal tables give equal bytes (for one pyarrow
@@ -81,9 +81,17 @@ def checked_family(parser: argparse.ArgumentParser, family: str, choices: Sequen
 @dataclass(frozen=True)
 class Layout:
     """Every input and output path of the stages, under ``root`` (the workspace: the
-    directory of ``dvc.yaml``)."""
+    directory of ``dvc.yaml``). ``reports`` is the profile's results directory relative to
+    ``root`` (params ``reports``: ``reports`` for the quick profile, ``reports/paper`` for the
+    paper's), so two profiles' committed results live side by side; ``data/`` and
+    ``models/`` are DVC's cache-backed workspace, shared by the profiles."""
 
     root: Path = Path(".")
+    reports: Path = DEFAULT_REPORTS
+
+    @property
+    def reports_dir(self) -> Path:
+        return self.root / self.reports
 
     @property
     def conditions(self) -> Path:
@@ -117,7 +125,7 @@ class Layout:
 
     @property
     def dataset_dir(self) -> Path:
-        return self.root / "reports" / "dataset"
+        return self.reports_dir / "dataset"
 
     def dataset_report(self, name: str) -> Path:
         """``conditions``, ``labels``, ``solver_time`` or ``balance``: a dataset stage's
@@ -129,20 +137,20 @@ class Layout:
         return self.dataset_dir / "solver_time.png"
 
     def oof(self, name: str) -> Path:
-        return self.root / "reports" / "oof" / f"{name}.csv"
+        return self.reports_dir / "oof" / f"{name}.csv"
 
     def metrics(self, name: str) -> Path:
-        return self.root / "reports" / "metrics" / f"{name}.json"
+        return self.reports_dir / "metrics" / f"{name}.json"
 
     def roc(self, name: str) -> Path:
-        return self.root / "reports" / "plots" / f"roc_{name}.csv"
+        return self.reports_dir / "plots" / f"roc_{name}.csv"
 
     def model(self, name: str) -> Path:
         return self.root / "models" / f"{name}.skops"
 
     @property
     def importance_dir(self) -> Path:
-        return self.root / "reports" / "importance"
+        return self.reports_dir / "importance"
 
     def importance(self, family: str) -> Path:
         """The importance stage of ``family``: ranking, per-series and top-k tables."""
@@ -153,7 +161,7 @@ class Layout:
 
     @property
     def ablation_dir(self) -> Path:
-        return self.root / "reports" / "ablation"
+        return self.reports_dir / "ablation"
 
     def ablation_metrics(self, family: str) -> Path:
         """The DVC metrics of ablate@<family>: per arm the 8 metrics, with ``k``."""
@@ -170,7 +178,7 @@ class Layout:
 
     @property
     def tuning_dir(self) -> Path:
-        return self.root / "reports" / "tuning"
+        return self.reports_dir / "tuning"
 
     def tuning(self, family: str) -> Path:
         return self.tuning_dir / f"{family}.json"
@@ -179,24 +187,24 @@ class Layout:
     def baseline_dir(self) -> Path:
         """A committed snapshot of an earlier run's results (labels.json, findings.json,
         metrics/<name>.json, about.json) that the report compares this run with."""
-        return self.root / "reports" / "baseline"
+        return self.reports_dir / "baseline"
 
     @property
     def label_audit(self) -> Path:
         """The label audit (``benchmarks/label_audit.py --json``), committed with the labels."""
-        return self.root / "reports" / "benchmarks" / "label_audit.json"
+        return self.root / DEFAULT_REPORTS / "benchmarks" / "label_audit.json"
 
     @property
     def report(self) -> Path:
-        return self.root / "reports" / "report.md"
+        return self.reports_dir / "report.md"
 
     @property
     def figures_dir(self) -> Path:
-        return self.root / "reports" / "figures"
+        return self.reports_dir / "figures"
 
     @property
     def findings(self) -> Path:
-        return self.root / "reports" / "findings.json"
+        return self.reports_dir / "findings.json"
 
     @property
     def champion_dir(self) -> Path:
@@ -208,7 +216,7 @@ class Layout:
 
     @property
     def serving_dir(self) -> Path:
-        return self.root / "reports" / "serving"
+        return self.reports_dir / "serving"
 
     @property
     def champion_record(self) -> Path:
@@ -216,7 +224,7 @@ class Layout:
 
     def run_record(self, stage: str) -> Path:
         """The run-id record of ``stage`` (``tracking``): declare it in the stage's ``outs``."""
-        return self.root / RUN_RECORD_DIR / f"{stage}.json"
+        return self.reports_dir / "runs" / f"{stage}.json"
 
 
 @contextmanager

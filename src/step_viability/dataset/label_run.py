@@ -96,12 +96,14 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
     return LabelRun(summary=summary, labels_path=labels_path, timing_path=timing_path)
 
 
-def label_report(labels_path: Path, pool: pa.Table, variable: str,
+def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str,
                  value_range: tuple[float, float], bins: int) -> dict[str, Any]:
-    """Deterministic figures of a labelled sample: counts per status, the stable fraction
-    of the decided rows with its exact 95% interval (an estimate of the pool's when the
-    sample is uniform) against the paper's 44.4%, the stable fraction in each border bin of
-    ``variable``, the reasons of the outcomes, and the failed rows with their errors."""
+    """Deterministic figures of a labelled sample: how it was drawn (``sampling``:
+    ``uniform``, ``border`` or ``whole pool``) from a pool of how many conditions, counts per
+    status, the stable fraction of the decided rows with its exact 95% interval (an estimate
+    of the pool's when the sample is uniform or the whole pool) against the paper's 44.4%,
+    the stable fraction in each border bin of ``variable``, the reasons of the outcomes, and
+    the failed rows with their errors."""
     labels = pq.read_table(labels_path, columns=[*SUMMARY_COLUMNS, "reason"])
     status = np.array(labels["status"].to_pylist(), dtype=object)
     counts = {name: int((status == name).sum()) for name in ("stable", "unstable", "failed")}
@@ -122,6 +124,8 @@ def label_report(labels_path: Path, pool: pa.Table, variable: str,
                                          labels["error"].to_pylist(), strict=True)
               if s == "failed"]
     return {
+        "sampling": sampling,
+        "n_pool": len(pool),
         "n_labelled": len(labels),
         "counts": counts,
         "stable_fraction": counts["stable"] / decided if decided else None,

@@ -6,6 +6,7 @@ stages; and :class:`ProfileParams`, the scale of a run (docs/dataset.md)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -14,6 +15,7 @@ from step_viability.dataset.filters import FilterParams
 from step_viability.dataset.grid import GridParams
 from step_viability.dataset.schema import POOL_SCHEMA
 from step_viability.section import ParamsSection
+from step_viability.workspace import DEFAULT_REPORTS
 
 POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
 
@@ -60,7 +62,9 @@ class DatasetParams(ParamsSection):
 
 class ProfileParams(ParamsSection):
     """One scale of the pipeline: how many pool conditions to label (``null``: the whole
-    pool) and how many stable and unstable steps the balanced table keeps per class."""
+    pool), how many stable and unstable steps the balanced table keeps per class, and the
+    directory of its committed results (the top-level ``reports`` must name it)."""
 
     n_label: int | None = Field(None, ge=1)
     n_per_class: int = Field(ge=1)
+    reports: Path = DEFAULT_REPORTS

@@ -8,7 +8,8 @@ the pool's range of each variable (so the cells are the same for every stage):
   the labelled sample's stable fraction then estimates the pool's), or, with
   ``dataset.label_sampling.method: border``, equal shares over the border bins of a
   label-free quantity of S1 (the initial CoM vertical velocity by default), then equal
-  shares over coverage cells. ``n_label: null`` labels the whole pool.
+  shares over coverage cells. ``n_label: null`` labels the whole pool;
+  :func:`label_sample_size` sizes a uniform sample that can give ``n_per_class`` per class.
 * :func:`balanced_selection` — ``n_per_class`` stable and as many unstable labelled steps
   (fewer when a class is short: both take the minority count), equal shares over coverage
   cells within each class; failed rows never enter.
@@ -18,6 +19,8 @@ the pool's range of each variable (so the cells are the same for every stage):
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +29,7 @@ import pyarrow as pa
 
 from step_viability.dataset.sampling import cell_keys, equal_width_bins, stratified_round_robin
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
+from step_viability.stats import clopper_pearson
 
 COVERAGE_HISTOGRAM_BINS = 10
 STABLE, UNSTABLE = 1, 0
@@ -88,6 +92,29 @@ def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str
     picked = stratified_round_robin([border[inside], coverage.cells(pool.take(inside))],
                                     n_label, seed)
     return np.sort(ids[inside[picked]])
+
+
+def label_sample_size(n_per_class: int, counts: Mapping[str, int], margin: float = 1.1,
+                      round_to: int = 100) -> int:
+    """The size of a uniform sample of the pool from which both classes can give
+    ``n_per_class`` steps, sized from a calibration sample's ``counts`` (``stable``,
+    ``unstable``, ``failed``, e.g. the quick profile's uniform labels):
+
+        n = ⌈ n_per_class · margin / (q_lo · (1 − f_hi)) ⌉, rounded up to ``round_to``,
+
+    with q_lo the lower end of the exact 95% interval of the minority class's share of the
+    decided rows, and f_hi the upper end of that of the failed rows' share of all rows. The
+    ``margin`` leaves the coverage selection a choice and absorbs a pool whose fraction sits
+    below the calibration interval."""
+    decided = counts["stable"] + counts["unstable"]
+    minority = min(counts["stable"], counts["unstable"])
+    q_low = clopper_pearson(minority, decided)[0]
+    f_high = clopper_pearson(counts["failed"], decided + counts["failed"])[1]
+    if not q_low or f_high is None:
+        raise ValueError(f"the calibration sample {dict(counts)} cannot size a sample: it "
+                         "needs rows of both classes")
+    n = math.ceil(n_per_class * margin / (q_low * (1 - f_high)))
+    return -(-n // round_to) * round_to
 
 
 @dataclass(frozen=True)

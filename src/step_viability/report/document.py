@@ -38,6 +38,7 @@ from step_viability.report.figures import (
 )
 from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
 from step_viability.workspace import (
+    DEFAULT_REPORTS,
     Layout,
     read_json,
     read_optional_json,
@@ -53,6 +54,7 @@ FULL_ARM = "full"
 # Table 3's column order (MDI, Perm., ET, PCA), with this project's SHAP arm before PCA.
 ARM_ORDER = ("mdi", "permutation", "extra_trees", "shap", PCA_ARM)
 DATASET_REPORTS = ("conditions", "labels", "balance", "solver_time")
+ROC_AUC_DIFFERENCE = 0.03  # a difference from the paper the report lists for discussion
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,7 @@ class ReportInputs:
     """Everything the report shows, read from the stages' files (:func:`load_inputs`)."""
 
     profile: str
+    reports: str                                 # the results directory, e.g. reports/paper
     families: tuple[str, ...]
     train: dict[str, dict[str, Any]]            # name → metrics file (families + initial)
     rocs: dict[str, pd.DataFrame]                # name → OOF ROC points
@@ -90,6 +93,7 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
     ablation = load_ablation(layout, families)
     return ReportInputs(
         profile=profile,
+        reports=layout.reports.as_posix(),
         families=tuple(families),
         train={name: read_json(layout.metrics(name)) for name in names},
         rocs={name: pd.read_csv(layout.roc(name)) for name in names},
@@ -143,7 +147,7 @@ def changes_section(inputs: ReportInputs, dominant: Mapping[str, Any]) -> str:
     rows.append(["most informative series (mean over families and methods)",
                  ", then ".join(old_series), ", then ".join(new_series), ""])
     return "\n".join([
-        "## What changed since the earlier labels", "",
+        f"## {about.get('heading', 'What changed since the earlier labels')}", "",
         f"The earlier run (commit `{about['commit']}`): labels from {about['labels']}; "
         f"sampling: {about['sampling']}. This run: certificate labels (docs/psv.md) on the "
         "calibrated pool (docs/calibration.md), sampled as `params.yaml` says.", "",
@@ -194,6 +198,64 @@ def _verdict(comparison: Mapping[str, Any], subject: str, reference: str) -> str
 # --- sections ------------------------------------------------------------------------------
 
 
+def conclusions_section(result: Mapping[str, Any], k: int) -> str:
+    """The paper's three conclusions, each answered yes or no with the numbers behind it."""
+    baseline = result["families_vs_baseline"]
+    top_k = result["top_k_vs_pca"]
+    dominant = result["dominant_series"]
+    pairs = [(f, a, c) for f, arms in top_k.items() for a, c in arms.items()]
+    losers = [f"{f}/{label_of(a)} ({_signed(c['delta_roc_auc'])})" for f, a, c in pairs
+              if not c["beats"]]
+    deltas = [c["delta_roc_auc"] for _, _, c in pairs]
+    first_two = [e["series"] for e in dominant["overall"][:2]]
+    rows = [
+        ["Every family beats the initial-condition baseline",
+         _yes(all(c["beats"] for c in baseline.values())),
+         "; ".join(f"{name}: ROC AUC {c['roc_auc']:.4f} vs {c['reference_roc_auc']:.4f} "
+                   f"({_signed(c['delta_roc_auc'])})" for name, c in baseline.items())],
+        [f"Top-{k} features beat PCA-{k}", _yes(not losers),
+         f"{len(pairs) - len(losers)} of {len(pairs)} (family, method) pairs; ROC AUC gain "
+         f"{_signed(min(deltas))} to {_signed(max(deltas))}"
+         + (f"; not: {', '.join(losers)}" if losers else "")],
+        [f"{' then '.join(dominant['paper'])} are the most informative series",
+         _yes(dominant["top_two_match_paper"]),
+         "ours: " + ", then ".join(f"{e['series']} ({e['mean_percent']:.1f}%)"
+                                   for e in dominant["overall"][:2])
+         + ("" if first_two[:1] == list(dominant["paper"][:1]) else
+            f"; the paper's first, {dominant['paper'][0]}, is not ours")],
+    ]
+    return "\n".join(["## The paper's three conclusions, checked", "",
+                      _table(["conclusion", "holds here", "numbers"], rows), ""])
+
+
+def _yes(holds: bool) -> str:
+    return "yes" if holds else "**no**"
+
+
+def differences_section(inputs: ReportInputs) -> str:
+    """Every ROC AUC of Table 2 and Table 3 that differs from the paper's by more than
+    ``ROC_AUC_DIFFERENCE``, ours minus the paper's."""
+    rows = [[f"Table 2, {name}", _num(inputs.metrics(name)["roc_auc"]),
+             _num(paper.TABLE2[name]["roc_auc"]),
+             _signed(inputs.metrics(name)["roc_auc"] - paper.TABLE2[name]["roc_auc"])]
+            for name in inputs.names if name in paper.TABLE2]
+    for family, arms in inputs.ablation["families"].items():
+        for arm in _arm_order(list(arms)):
+            theirs = paper.TABLE3.get(family, {}).get(arm)
+            if theirs is not None:
+                ours = arms[arm]["roc_auc"]
+                rows.append([f"Table 3, {family} {label_of(arm)}", _num(ours),
+                             _num(theirs["roc_auc"]), _signed(ours - theirs["roc_auc"])])
+    large = [row for row in rows if abs(float(row[3])) > ROC_AUC_DIFFERENCE]
+    text = [f"## ROC AUC differences from the paper larger than {ROC_AUC_DIFFERENCE}", ""]
+    if not large:
+        return "\n".join([*text, f"None: every ROC AUC is within {ROC_AUC_DIFFERENCE} of "
+                          "the paper's.", ""])
+    return "\n".join([*text, f"{len(large)} of {len(rows)} ROC AUCs (the discussion of why: "
+                      "docs/paper_profile.md).", "",
+                      _table(["result", "ours", "paper", "ours − paper"], large), ""])
+
+
 def dataset_section(inputs: ReportInputs) -> str:
     """Pool size, stable fraction, balance and coverage beside the paper's."""
     conditions, labels, balance = (inputs.dataset[k] for k in ("conditions", "labels",
@@ -216,9 +278,12 @@ def dataset_section(inputs: ReportInputs) -> str:
                      ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))])
         low, high = labels.get("stable_fraction_ci95") or (None, None)
         interval = f" [{_percent(low)}, {_percent(high)}]" if low is not None else ""
+        estimates = labels.get("sampling") in ("uniform", "whole pool")
         rows.append(["stable fraction of the labelled (95% interval)",
                      _percent(labels["stable_fraction"]) + interval,
-                     _percent(paper.PAPER_STABLE_FRACTION), "failed solves excluded"])
+                     _percent(paper.PAPER_STABLE_FRACTION),
+                     ("estimates the pool's (a uniform sample); " if estimates else "")
+                     + "failed solves excluded"])
     audit = inputs.audit
     if audit:
         for kind, base in (("unstable", "unstable"), ("stable", "stable")):
@@ -241,7 +306,7 @@ def dataset_section(inputs: ReportInputs) -> str:
                      "\"uniform coverage\"",
                      f"max total-variation distance to the pool's marginals "
                      f"{max(v['tv_distance'] for v in coverage.values()):.3f}"])
-    missing = [f"`reports/dataset/{k}.json`" for k in ("conditions", "labels", "balance")
+    missing = [f"`{inputs.reports}/dataset/{k}.json`" for k in ("conditions", "labels", "balance")
                if not inputs.dataset[k]]
     text = ["## Dataset", ""]
     if rows:
@@ -530,6 +595,14 @@ def draw_figures(inputs: ReportInputs, steps: Mapping[str, Mapping[str, Any]],
     return figures
 
 
+def pipeline_command(inputs: ReportInputs) -> str:
+    """The command that regenerates this report: ``dvc repro`` for the default results
+    directory, else the experiment run of the profile."""
+    if inputs.reports == DEFAULT_REPORTS.as_posix():
+        return "dvc repro"
+    return f"dvc exp run -S profile={inputs.profile} -S reports={inputs.reports}"
+
+
 def write_report(layout: Layout, families: Sequence[str], profile: str,
                  robot: Any) -> dict[str, Any]:
     """Write ``reports/report.md``, its figures in ``reports/figures/`` and
@@ -555,13 +628,16 @@ def write_report(layout: Layout, families: Sequence[str], profile: str,
     }
     sections = [
         "# Step viability: this project's results beside the paper's", "",
-        f"Profile `{inputs.profile}`. Generated by `dvc repro` (stage `report`) from the "
-        "result files under `reports/`; paper: Igual et al., *Time Series Classification "
-        "for Predicting Biped Robot Step Viability*, Sensors 2024, 24(22), 7107. MLflow run "
-        "ids of every stage: `reports/runs/*.json`.", "",
+        f"Profile `{inputs.profile}`. Generated by `{pipeline_command(inputs)}` (stage "
+        f"`report`) from the result files under `{inputs.reports}/`; paper: Igual et al., "
+        "*Time Series Classification for Predicting Biped Robot Step Viability*, Sensors "
+        "2024, 24(22), 7107. MLflow run ids of every stage: "
+        f"`{inputs.reports}/runs/*.json`.", "",
+        conclusions_section(result, inputs.ablation["k"]),
         dataset_section(inputs), changes_section(inputs, dominant),
         table2_section(inputs, result["families_vs_baseline"]),
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
+        differences_section(inputs),
         tuning_section(inputs), champion_section(inputs.champion), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
     ]

@@ -2,9 +2,12 @@
 
     python -m step_viability.serving.promote VERSION [--params params.yaml] [--root .]
 
-Moves ``champion.alias`` (``champion``) of ``champion.model_name`` (``step-viability``) in
-the workspace's MLflow store to ``VERSION``: the explicit promotion of a version that a DVC
-experiment registered (experiments never move the alias themselves, docs/serving.md).
+Moves the alias of the version's profile (``champion.alias``, ``champion``, for the quick
+profile; ``champion-<profile>`` for another, ``serving.registry.profile_alias``) of
+``champion.model_name`` (``step-viability``) in the workspace's MLflow store to ``VERSION``:
+the explicit promotion of a version that a DVC experiment registered (experiments never
+move the alias themselves, docs/serving.md). A paper-profile version thus never becomes
+``@champion``.
 Prints the version's model URI, its experiment and the params it changed.
 """
 
@@ -18,16 +21,20 @@ from mlflow import MlflowClient
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 
-from step_viability.config import load_stage_params
+from step_viability.config import DEFAULT_PROFILE, load_stage_params
+from step_viability.serving.registry import PROFILE_TAG, profile_alias
 from step_viability.tracking.runs import EXPERIMENT_NAME_TAG
 from step_viability.tracking.store import tracking_uri
 
 
-def promote(client: MlflowClient, name: str, alias: str, version: int) -> ModelVersion:
-    """Point ``alias`` of the registered model ``name`` at ``version`` (which must exist)."""
+def promote(client: MlflowClient, name: str, alias: str, version: int) -> tuple[ModelVersion, str]:
+    """Point the alias of ``version``'s profile (``alias`` for the default profile) of the
+    registered model ``name`` at ``version`` (which must exist); returns it and the alias."""
     found = client.get_model_version(name, str(version))
-    client.set_registered_model_alias(name, alias, found.version)
-    return client.get_model_version(name, found.version)
+    profile = found.tags.get(PROFILE_TAG, DEFAULT_PROFILE)
+    moved = profile_alias(alias, profile, DEFAULT_PROFILE)
+    client.set_registered_model_alias(name, moved, found.version)
+    return client.get_model_version(name, found.version), moved
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -40,11 +47,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     settings = load_stage_params(args.params).champion
     client = MlflowClient(tracking_uri=tracking_uri(args.root))
     try:
-        version = promote(client, settings.model_name, settings.alias, args.version)
+        version, alias = promote(client, settings.model_name, settings.alias, args.version)
     except MlflowException as error:
         parser.exit(2, f"error: cannot promote version {args.version} of "
                        f"{settings.model_name}: {error.message}\n")
-    print(f"models:/{version.name}@{settings.alias} = version {version.version} "
+    print(f"models:/{version.name}@{alias} = version {version.version} "
           f"(experiment {version.tags.get(EXPERIMENT_NAME_TAG, 'none')}, params changed: "
           f"{version.tags.get('params_changed') or 'none'})")
 

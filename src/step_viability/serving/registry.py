@@ -2,15 +2,18 @@
 per distinct artifact, the alias pointing at it, and its tags.
 
 A version is identified by ``artifact_digest`` (``serving.artifact.artifact_digest``: the
-artifact files and the source the model carries): registering an artifact that already has
-a version moves the alias to it and rewrites its tags (the latency profile is measured
-again) and description instead of creating a new version, so rerunning the register stage
-on unchanged inputs adds no version. A DVC experiment (``DVC_EXP_NAME`` set) registers a new
-artifact as a version tagged with the experiment and the params it changed, and neither
-moves the alias nor touches an existing version; ``python -m step_viability.serving.promote``
-moves the alias explicitly. Model-version metrics are empty with a SQLite store,
-so the latency profile lives in the version's tags (``latency.<key>``), its description and
-a JSON artifact of the run.
+artifact files and the source the model carries) and its ``profile``: registering an
+artifact that already has a version on that profile moves the alias to it and rewrites its
+tags (the latency profile is measured again) and description instead of creating a new
+version, so rerunning the register stage on unchanged inputs adds no version. A DVC
+experiment (``DVC_EXP_NAME`` set) registers a new artifact as a version tagged with the
+experiment and the params it changed, and neither moves the alias nor touches an existing
+version; ``python -m step_viability.serving.promote``
+moves the alias explicitly. Every version is tagged with the ``profile`` it was trained on; a
+profile other than the default one points its own alias, ``<alias>-<profile>`` (e.g.
+``champion-paper``), so a paper run never moves the quick profile's alias. Model-version
+metrics are empty with a SQLite store, so the latency profile lives in the version's tags
+(``latency.<key>``), its description and a JSON artifact of the run.
 """
 
 from __future__ import annotations
@@ -34,10 +37,17 @@ import step_viability
 from step_viability.serving.artifact import CHAMPION_ARTIFACT, served_files
 
 DIGEST_TAG = "artifact_digest"
+PROFILE_TAG = "profile"
 LATENCY_TAG_PREFIX = "latency."
 # The models-from-code file; not imported here (it calls mlflow.models.set_model).
 PYFUNC_FILE = Path(__file__).with_name("pyfunc_model.py")
 SERVED_PACKAGES = ("mlflow", "numba", "numpy", "pandas", "pydantic", "scikit-learn", "skops")
+
+
+def profile_alias(alias: str, profile: str, default_profile: str) -> str:
+    """The alias a registration on ``profile`` points: ``alias`` for the default profile,
+    ``<alias>-<profile>`` for any other."""
+    return alias if profile == default_profile else f"{alias}-{profile}"
 
 
 def signature() -> ModelSignature:
@@ -80,12 +90,15 @@ def log_served_model(artifact_dir: Path, series: Sequence[str],
             pip_requirements=[f"{p}=={installed_version(p)}" for p in SERVED_PACKAGES])
 
 
-def version_with_digest(client: MlflowClient, name: str, digest: str) -> ModelVersion | None:
-    """The version of ``name`` registered for ``digest``, if any."""
+def version_with_digest(client: MlflowClient, name: str, digest: str,
+                        profile: str) -> ModelVersion | None:
+    """The version of ``name`` registered for ``digest`` on ``profile``, if any (a version
+    without a profile tag predates the tag and belongs to the default profile's alias)."""
     if client.search_registered_models(filter_string=f"name = '{name}'") == []:
         return None
     for version in client.search_model_versions(f"name = '{name}'"):
-        if version.tags.get(DIGEST_TAG) == digest:
+        if version.tags.get(DIGEST_TAG) == digest and \
+                version.tags.get(PROFILE_TAG, profile) == profile:
             return version
     return None
 
