@@ -3,14 +3,20 @@
     python benchmarks/stage_resources.py --json reports/paper/stages.json          # the latest
     python benchmarks/stage_resources.py --exp-name paper-run --json PATH          # dvc exp run -n
 
-Every stage run logs ``resources.wall_s``, ``resources.peak_rss_mb`` and
-``resources.peak_child_rss_mb`` when it ends (``tracking.runs.process_resources``: the stage
+Every stage run logs ``resources.wall_s``, ``resources.cpu_s``, ``resources.peak_rss_mb``
+and ``resources.peak_child_rss_mb`` when it ends (``tracking.runs.process_resources``: the stage
 process's own peak and the largest peak of a finished child, e.g. a Dask worker; concurrent
 children are not summed). This script finds the pipeline's parent run (the latest one, or the
 one of ``DVC_EXP_NAME`` = ``--exp-name``), takes the last run of each stage below it and
-writes, per stage, those three figures and the run's start and end; then the pipeline's wall
+writes, per stage, those figures, ``cores_busy`` (CPU time over wall time) and the run's
+start and end; then the pipeline's wall
 time from its first stage's start to its last stage's end, the largest peak of any stage, and
 the size of ``data/`` now. A stage DVC restored from its cache did not run and is absent.
+
+A label stage that resumed from shards computed only part of its rows in this run: its record
+says how many (``n_resumed``, ``n_computed``), and ``label_solver`` sums the solver wall time
+of every labelled row (``data/labels/timing.parquet``), with that sum over the run's workers:
+the labelling's wall time from empty at the load the rows were solved under.
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 from mlflow import MlflowClient
 
 from step_viability.tracking import EXPERIMENT_NAME, tracking_uri
@@ -32,6 +40,17 @@ ROOT = Path(__file__).resolve().parents[1]
 def directory_bytes(path: Path) -> int:
     """Bytes of the regular files below ``path`` (symbolic links not followed)."""
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and not f.is_symlink())
+
+
+def label_solver(timing_path: Path, n_workers: int) -> dict[str, Any] | None:
+    """Rows, summed solver wall time [s] and that sum over ``n_workers`` of the labelled rows
+    in ``timing_path``, or None when it is absent."""
+    if not timing_path.is_file():
+        return None
+    times = pq.read_table(timing_path, columns=["wall_time_s"])["wall_time_s"]
+    total = float(pc.sum(times).as_py() or 0.0)
+    return {"n_rows": len(times), "solver_s": total, "n_workers": n_workers,
+            "solver_s_per_worker": total / n_workers}
 
 
 def pipeline_resources(client: MlflowClient, exp_name: str | None = None) -> dict[str, Any]:
@@ -52,10 +71,18 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None) -> dic
         filter_string=f"tags.mlflow.parentRunId = '{parent.info.run_id}' and "
                       f"tags.{RUN_KIND_TAG} = 'stage'")
     stages: dict[str, dict[str, Any]] = {}
+    label_workers = 1
     for run in runs:  # ascending start: the last run of a stage wins
+        if run.data.tags[STAGE_TAG] == "label":
+            label_workers = int(run.data.params.get("compute.n_workers", 1))
         metrics = run.data.metrics
         stages[run.data.tags[STAGE_TAG]] = {
+            **{key: metrics[key] for key in ("n_resumed", "n_computed") if key in metrics},
             "wall_s": metrics.get("resources.wall_s"),
+            "cpu_s": metrics.get("resources.cpu_s"),
+            "cores_busy": (metrics["resources.cpu_s"] / metrics["resources.wall_s"]
+                           if metrics.get("resources.cpu_s") and metrics.get("resources.wall_s")
+                           else None),
             "peak_rss_mb": metrics.get("resources.peak_rss_mb"),
             "peak_child_rss_mb": metrics.get("resources.peak_child_rss_mb"),
             "status": run.info.status,
@@ -70,6 +97,8 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None) -> dic
         "pipeline_wall_s": (max(ends) - min(starts)) / 1000 if starts and ends else None,
         "max_peak_rss_mb": max(peaks, default=None),
         "data_bytes": directory_bytes(ROOT / "data") if (ROOT / "data").is_dir() else 0,
+        "label_solver": label_solver(ROOT / "data" / "labels" / "timing.parquet",
+                                     label_workers),
         "load_average": list(os.getloadavg()),
     }
 

@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ from step_viability.tracking import (
     stage_run,
     tracking_uri,
 )
-from step_viability.tracking.runs import PipelineExecution, source_is_dirty
+from step_viability.tracking.runs import PipelineExecution, process_resources, source_is_dirty
 
 TESTS_DIR = Path(__file__).resolve().parent
 FAMILIES = ("initial", "tsfresh")
@@ -123,9 +124,10 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
             "counts.stable": 3.0, "counts.unstable": 2.0, "stable_fraction": 0.6}
         # the stage process's wall time and peak memory (a Python process with mlflow: tens
         # of MB at least, and it has run for longer than its imports)
-        assert set(resources) == {"resources.wall_s", "resources.peak_rss_mb",
-                                  "resources.peak_child_rss_mb"}
+        assert set(resources) == {"resources.wall_s", "resources.cpu_s",
+                                  "resources.peak_rss_mb", "resources.peak_child_rss_mb"}
         assert 0.1 < resources["resources.wall_s"] < 180
+        assert resources["resources.cpu_s"] > 0
         assert 30 < resources["resources.peak_rss_mb"] < 4000
         record = RunRecord.read(workspace / "reports" / "runs" / f"{name}.json")
         assert record == RunRecord(
@@ -258,3 +260,21 @@ def test_a_store_made_before_gets_the_experiment_kind(tmp_path: Path) -> None:
     assert "mlflow.experimentKind" not in client.get_experiment(old).tags
     assert ensure_experiment(client, tmp_path) == old
     assert client.get_experiment(old).tags["mlflow.experimentKind"] == "custom_model_development"
+
+
+def test_process_resources_counts_the_cpu_of_a_running_child() -> None:
+    """A child that has burnt 0.5 s of CPU and still runs (a joblib worker, say) is in
+    ``cpu_s``: a count of this process alone would miss it."""
+    spin = ("import sys, time\n"
+            "while time.process_time() < 0.5: pass\n"
+            "print('done', flush=True); sys.stdin.read()")
+    before = process_resources()["cpu_s"]
+    own = time.process_time()
+    child = subprocess.Popen([sys.executable, "-c", spin], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "done"
+        counted = process_resources()["cpu_s"] - before - (time.process_time() - own)
+    finally:
+        child.communicate("")
+    assert counted >= 0.4  # psutil reads CPU times in clock ticks

@@ -247,15 +247,25 @@ def log_figure_artifact(figure: Any, artifact_file: str, dpi: int = 150) -> None
 
 def process_resources() -> dict[str, float]:
     """What this process has used so far: ``wall_s`` since it started (imports included),
-    ``peak_rss_mb``, its own peak resident memory, and ``peak_child_rss_mb``, the largest
-    peak of a child process that has ended (a Dask worker of a closed LocalCluster, say; 0
-    without one). Children running at the same time are not summed: this is a per-process
-    peak, not the stage's total."""
-    usage = {who: resource.getrusage(who).ru_maxrss / 1024  # KiB on Linux
-             for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)}
+    ``cpu_s``, the CPU time (user + system) of its threads, of its ended children and of the
+    children still running (joblib's workers, say), so ``cpu_s / wall_s`` is the number of
+    cores kept busy on average; ``peak_rss_mb``, its own peak resident memory, and
+    ``peak_child_rss_mb``, the largest peak of a child process that has ended (a Dask worker
+    of a closed LocalCluster, say; 0 without one). Children running at the same time are not
+    summed: this is a per-process peak, not the stage's total."""
+    usage = {who: resource.getrusage(who) for who in (resource.RUSAGE_SELF,
+                                                      resource.RUSAGE_CHILDREN)}
+    cpu = sum(u.ru_utime + u.ru_stime for u in usage.values())
+    for child in psutil.Process().children(recursive=True):
+        try:
+            times = child.cpu_times()
+        except psutil.Error:  # ended meanwhile: counted in RUSAGE_CHILDREN once reaped
+            continue
+        cpu += times.user + times.system
     return {"wall_s": time.time() - psutil.Process().create_time(),
-            "peak_rss_mb": usage[resource.RUSAGE_SELF],
-            "peak_child_rss_mb": usage[resource.RUSAGE_CHILDREN]}
+            "cpu_s": cpu,
+            "peak_rss_mb": usage[resource.RUSAGE_SELF].ru_maxrss / 1024,  # KiB on Linux
+            "peak_child_rss_mb": usage[resource.RUSAGE_CHILDREN].ru_maxrss / 1024}
 
 
 @contextmanager
