@@ -399,6 +399,25 @@ def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layo
         ["family", "method"]).ngroups
     assert found["dominant_series"]["overall"][0]["series"] == mean.idxmax()
     assert mean.idxmax() == "Q3"  # the synthetic label is driven by Q3 first
+    # the three conclusions, answered at the top, agree with the sections below
+    every_family = all(found["families_vs_baseline"][f]["beats"] for f in FAMILIES)
+    every_pair = n_beat == len(FAMILIES) * len(IMPORTANCE_METHODS)
+    top_two = found["dominant_series"]["top_two_match_paper"]
+    conclusions = text[text.index("## The paper's three conclusions"):text.index("## Dataset")]
+    rows = [line.split(" | ")[1] for line in conclusions.splitlines()
+            if line.startswith("| ") and " | " in line][1:]
+    assert rows == [("yes" if holds else "**no**") for holds in (every_family, every_pair,
+                                                                  top_two)]
+    # every ROC AUC more than 0.03 from the paper's is listed, and no other
+    listed = text[text.index("## ROC AUC differences from the paper"):]
+    listed = listed[:listed.index("\n## ")]
+    for family in FAMILIES:
+        ours = json.loads(workspace.metrics(family).read_text())["metrics"]["roc_auc"]
+        line = f"| Table 2, {family} | {ours:.4f} | {paper.TABLE2[family]['roc_auc']:.4f} |"
+        assert (line in listed) == (abs(ours - paper.TABLE2[family]["roc_auc"]) > 0.03)
+        for arm, values in paper.TABLE3[family].items():
+            theirs, mine = values["roc_auc"], ablation[family][arm]["roc_auc"]
+            assert (f"| {mine:.4f} | {theirs:.4f} |" in listed) == (abs(mine - theirs) > 0.03)
 
 
 def digest(paths: list[Path]) -> dict[str, str]:
