@@ -1,8 +1,23 @@
 stages:
+  # The active profile and its results directory, checked first: a run whose `reports` is not
+  # its profile's stops here, before DVC removes any output under `reports` (docs/paper_profile.md).
+  profile:
+    cmd: python stages/profile.py
+    deps:
+      - stages/profile.py
+      - src/step_viability/config.py
+    params:
+      - profile
+      - reports
+      - profiles.${profile}
+    outs:
+      - data/profile.json
+
   conditions:
     cmd: python stages/conditions.py
     deps:
       - stages/conditions.py
+      - data/profile.json
       - src/step_viability/config.py
       - src/step_viability/dataset
       - src/step_viability/workspace.py

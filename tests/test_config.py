@@ -78,6 +78,7 @@ def test_a_default_profile_missing_from_profiles_is_rejected() -> None:
     ("stage", "overrides", "message"),
     [
         ("label", {"profile": "fast"}, "profile: 'fast' is not one of"),
+        ("profile", {"profile": "paper"}, "run with -S profile=paper -S reports=reports/paper"),
         ("balance", {"profiles": {"quick": {"n_per_class": -5}}},
          "profiles.quick.n_per_class: must be >= 1"),
         ("conditions", {"dataset": {"filters": {"max_capture_steps": 0}}},

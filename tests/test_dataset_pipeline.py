@@ -9,7 +9,9 @@ a coarse transcription, a small grid.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,6 +23,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
+import yaml
 from mlflow import MlflowClient
 
 from conftest import make_workspace, stage_environment, tiny_params
@@ -98,6 +101,42 @@ def test_one_parent_run_with_a_child_per_stage(reference: tuple[Path, str]) -> N
     assert (workspace / "reports" / "dataset" / "solver_time.png").stat().st_size > 1000
     record = (workspace / "reports" / "runs" / "label.json").read_text()
     assert stages["label"].info.run_id in record
+
+
+def test_a_second_profile_writes_its_results_beside_the_first_and_reuses_the_shards(
+        reference: tuple[Path, str], tmp_path: Path) -> None:
+    """``-S profile=… -S reports=…`` through ``dvc.yaml``'s ``${reports}``: a copy of the
+    reference workspace run on a second profile (the same six conditions, results under
+    ``reports/second``) labels nothing anew, writes its results there and leaves the first
+    profile's results as they were; a mismatched ``reports`` stops before any work."""
+    reference_dir, _ = reference
+    workspace = tmp_path / "ws"
+    shutil.copytree(reference_dir, workspace, symlinks=True,
+                    ignore=shutil.ignore_patterns("mlflow.db", "mlartifacts"))
+    first = {p.relative_to(workspace): sha256_of(p)
+             for p in sorted((workspace / "reports").rglob("*")) if p.is_file()}
+    params = yaml.safe_load((workspace / "params.yaml").read_text())
+    params["profiles"]["second"] = {**params["profiles"]["tiny"], "reports": "reports/second"}
+    (workspace / "params.yaml").write_text(yaml.safe_dump(params | {"profile": "second"}))
+    stopped = subprocess.run([DVC, "repro", *TARGETS], cwd=workspace, text=True,
+                             capture_output=True, env=stage_environment(), timeout=DEADLINE_S)
+    assert stopped.returncode != 0 and "-S reports=reports/second" in stopped.stderr + \
+        stopped.stdout
+    (workspace / "params.yaml").write_text(yaml.safe_dump(
+        params | {"profile": "second", "reports": "reports/second"}))
+    second = run([DVC, "repro", *TARGETS], workspace).stdout
+    assert "(6 resumed from shards, 0 computed)" in second, second
+    ours = json.loads((reference_dir / "reports" / "dataset" / "labels.json").read_text())
+    theirs = json.loads((workspace / "reports/second/dataset/labels.json").read_text())
+    assert theirs == ours
+    assert (workspace / "reports/second/runs/featurize@statistical.json").is_file()
+    assert {p.relative_to(workspace): sha256_of(p)
+            for p in sorted((workspace / "reports").rglob("*"))
+            if p.is_file() and "second" not in p.parts} == first
+    assert sha256_of(workspace / "data/labels.parquet") == \
+        sha256_of(reference_dir / "data/labels.parquet")
+    status = run([DVC, "status", *TARGETS], workspace).stdout
+    assert "Data and pipelines are up to date" in status, status
 
 
 def test_sigkill_then_rerun_gives_the_uninterrupted_file(reference: tuple[Path, str],

@@ -94,6 +94,11 @@ class Layout:
         return self.root / self.reports
 
     @property
+    def profile_record(self) -> Path:
+        """The profile stage's record of the active profile (checked before any stage)."""
+        return self.root / "data" / "profile.json"
+
+    @property
     def conditions(self) -> Path:
         """The pool of the conditions stage."""
         return self.root / "data" / "conditions.parquet"
