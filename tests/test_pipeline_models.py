@@ -175,7 +175,7 @@ def declared_outputs() -> dict[str, list[str]]:
     def paths(body: dict[str, Any], key: str = "") -> list[str]:
         entries = [e for kind in ("outs", "metrics", "plots") for e in body.get(kind, [])]
         names = [next(iter(e)) if isinstance(e, dict) else e for e in entries]
-        return [name.replace("${key}", key) for name in names]
+        return [name.replace("${key}", key).replace("${reports}", "reports") for name in names]
 
     declared = {f"{stage}@{key}": paths(stages[stage]["do"], key)
                 for stage in ("train", *PER_FAMILY_STAGES) for key in FAMILIES}
@@ -542,9 +542,9 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     pipeline["stages"] = {name: pipeline["stages"][name] for name in mine}
     # the champion comes from the register stage (tests/test_serving.py); its section of
     # the report then says it is not available
-    pipeline["stages"]["report"]["deps"].remove("reports/serving/champion.json")
+    pipeline["stages"]["report"]["deps"].remove("${reports}/serving/champion.json")
     pipeline["stages"]["report"]["deps"].remove("reports/benchmarks/label_audit.json")
-    pipeline["stages"]["report"]["deps"].remove("reports/baseline")
+    pipeline["stages"]["report"]["deps"].remove("${reports}/baseline")
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     layout = synthetic_workspace(root, MODELING_OVERRIDES)
     (layout.dataset_dir).mkdir(parents=True)
