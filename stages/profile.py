@@ -6,7 +6,8 @@ Validates params.yaml and writes data/profile.json (the profile's name, its resu
 ``reports`` and its scale). Every other stage depends on it through the conditions stage, so
 DVC runs it first. A run with a mismatched ``reports`` (``-S profile=paper`` without
 ``-S reports=reports/paper``) therefore stops here, naming the parameter, before DVC removes
-any output of the stages that write under ``reports``.
+any output of the stages that write under ``reports``. For the same reason it is the one stage
+without an MLflow run: a run record would be an output under ``reports``.
 """
 
 from __future__ import annotations
