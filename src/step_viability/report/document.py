@@ -207,7 +207,6 @@ def conclusions_section(result: Mapping[str, Any], k: int) -> str:
     losers = [f"{f}/{label_of(a)} ({_signed(c['delta_roc_auc'])})" for f, a, c in pairs
               if not c["beats"]]
     deltas = [c["delta_roc_auc"] for _, _, c in pairs]
-    first_two = [e["series"] for e in dominant["overall"][:2]]
     rows = [
         ["Every family beats the initial-condition baseline",
          _yes(all(c["beats"] for c in baseline.values())),
@@ -221,7 +220,7 @@ def conclusions_section(result: Mapping[str, Any], k: int) -> str:
          _yes(dominant["top_two_match_paper"]),
          "ours: " + ", then ".join(f"{e['series']} ({e['mean_percent']:.1f}%)"
                                    for e in dominant["overall"][:2])
-         + ("" if first_two[:1] == list(dominant["paper"][:1]) else
+         + ("" if dominant["first_matches_paper"] else
             f"; the paper's first, {dominant['paper'][0]}, is not ours")],
     ]
     return "\n".join(["## The paper's three conclusions, checked", "",
@@ -235,23 +234,19 @@ def _yes(holds: bool) -> str:
 def differences_section(inputs: ReportInputs) -> str:
     """Every ROC AUC of Table 2 and Table 3 that differs from the paper's by more than
     ``ROC_AUC_DIFFERENCE``, ours minus the paper's."""
-    rows = [[f"Table 2, {name}", _num(inputs.metrics(name)["roc_auc"]),
-             _num(paper.TABLE2[name]["roc_auc"]),
-             _signed(inputs.metrics(name)["roc_auc"] - paper.TABLE2[name]["roc_auc"])]
-            for name in inputs.names if name in paper.TABLE2]
-    for family, arms in inputs.ablation["families"].items():
-        for arm in _arm_order(list(arms)):
-            theirs = paper.TABLE3.get(family, {}).get(arm)
-            if theirs is not None:
-                ours = arms[arm]["roc_auc"]
-                rows.append([f"Table 3, {family} {label_of(arm)}", _num(ours),
-                             _num(theirs["roc_auc"]), _signed(ours - theirs["roc_auc"])])
-    large = [row for row in rows if abs(float(row[3])) > ROC_AUC_DIFFERENCE]
+    pairs = [(f"Table 2, {name}", inputs.metrics(name)["roc_auc"],
+              paper.TABLE2[name]["roc_auc"]) for name in inputs.names if name in paper.TABLE2]
+    pairs += [(f"Table 3, {family} {label_of(arm)}", arms[arm]["roc_auc"],
+               paper.TABLE3[family][arm]["roc_auc"])
+              for family, arms in inputs.ablation["families"].items()
+              for arm in _arm_order(list(arms)) if arm in paper.TABLE3.get(family, {})]
+    large = [[name, _num(ours), _num(theirs), _signed(ours - theirs)]
+             for name, ours, theirs in pairs if abs(ours - theirs) > ROC_AUC_DIFFERENCE]
     text = [f"## ROC AUC differences from the paper larger than {ROC_AUC_DIFFERENCE}", ""]
     if not large:
         return "\n".join([*text, f"None: every ROC AUC is within {ROC_AUC_DIFFERENCE} of "
                           "the paper's.", ""])
-    return "\n".join([*text, f"{len(large)} of {len(rows)} ROC AUCs (the discussion of why: "
+    return "\n".join([*text, f"{len(large)} of {len(pairs)} ROC AUCs (the discussion of why: "
                       "docs/paper_profile.md).", "",
                       _table(["result", "ours", "paper", "ours − paper"], large), ""])
 
