@@ -245,6 +245,7 @@ stages:
       - src/step_viability/modeling/results.py
       - src/step_viability/workspace.py
       - ${reports}/metrics
+      - ${reports}/oof
       - ${reports}/plots
       - ${reports}/importance
       - ${reports}/ablation
@@ -257,6 +258,7 @@ stages:
     params:
       - profile
       - features.families
+      - psv.trunk_range
     outs:
       - ${reports}/report.md:
           cache: false

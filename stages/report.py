@@ -5,8 +5,9 @@
 Reads the train, importance, ablate and tune results, reports/dataset/*.json when present and
 data/steps.parquet (two planned steps for the stick figure); writes reports/report.md, its
 figures in reports/figures/ and reports/findings.json (the paper's three conclusions, checked:
-families vs the initial baseline, top-k vs PCA-k, the dominant series). MLflow: run ``report``
-with the findings as metrics and the report and figures as artifacts.
+families vs the initial baseline, top-k vs PCA-k, the dominant series; and the out-of-fold
+ROC AUCs without the steps that start outside psv.trunk_range, from reports/oof/). MLflow:
+run ``report`` with the findings as metrics and the report and figures as artifacts.
 """
 
 from __future__ import annotations
@@ -29,15 +30,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     layout = params.layout(args.root)
 
     families = list(params.features.families)
-    with stage_run("report", params={"profile": params.profile, "families": families},
+    with stage_run("report", params={"profile": params.profile, "families": families,
+                           "trunk_range": params.psv.trunk_range},
                    record_path=layout.run_record("report")):
-        found = write_report(layout, families, params.profile, build_model())
+        found = write_report(layout, families, params.profile, build_model(),
+                             params.psv.trunk_range)
         log_metrics({
             "families_beating_baseline": sum(c["beats"] for c in
                                              found["families_vs_baseline"].values()),
             "top_k_beating_pca": sum(c["beats"] for arms in found["top_k_vs_pca"].values()
                                      for c in arms.values()),
             "dominant_series_match_paper": found["dominant_series"]["top_two_match_paper"],
+            "families_beating_baseline_inside_trunk_range": sum(
+                c["beats"] for c in found["trunk_start"]["families_vs_baseline_inside"].values()),
         })
         mlflow.log_artifact(str(layout.report))
         mlflow.log_artifact(str(layout.findings))

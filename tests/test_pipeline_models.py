@@ -45,6 +45,7 @@ from step_viability.modeling.params import ForestParams, SearchSpace
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
+from step_viability.report.trunk_start import trunk_start_summary
 from step_viability.tracking import RunRecord, tracking_uri
 from step_viability.workspace import Layout, write_json
 
@@ -418,6 +419,46 @@ def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layo
         for arm, values in paper.TABLE3[family].items():
             theirs, mine = values["roc_auc"], ablation[family][arm]["roc_auc"]
             assert (f"| {mine:.4f} | {theirs:.4f} |" in listed) == (abs(mine - theirs) > 0.03)
+
+
+def test_report_scores_the_oof_predictions_again_on_the_steps_starting_inside_the_trunk_range(
+        workspace: Layout) -> None:
+    found = json.loads(workspace.findings.read_text())["trunk_start"]
+    steps = pq.read_table(workspace.steps, columns=["condition_id", "S1_Q3"]).to_pandas()
+    lo, hi = found["trunk_range"]
+    inside = set(steps.loc[steps["S1_Q3"].between(lo, hi), "condition_id"])
+    assert found["n_inside"] == len(inside)
+    for name in NAMES:
+        oof = pd.read_csv(workspace.oof(name))
+        metrics = json.loads(workspace.metrics(name).read_text())["metrics"]
+        assert found["roc_auc"][name]["all"] == pytest.approx(metrics["roc_auc"], abs=1e-12)
+        kept = oof[oof["row_id"].isin(inside)]
+        assert found["roc_auc"][name]["inside"] == pytest.approx(
+            roc_auc_score(kept["y_true"], kept["p_stable"]), abs=1e-12)
+    section = workspace.report.read_text()
+    section = section[section.index("## Steps that start with the trunk outside"):]
+    assert f"| statistical | {found['roc_auc']['statistical']['all']:.4f} | " in section
+
+
+def test_trunk_start_summary_drops_the_steps_outside_the_closed_range() -> None:
+    steps = pd.DataFrame({"condition_id": [1, 2, 3, 4, 5, 6],
+                          "S1_Q3": [-0.9, 0.5, -0.5, 0.1, 0.2, 0.6],
+                          "label": [0, 1, 0, 1, 0, 0]})
+    y = steps["label"].to_numpy()
+    family = pd.DataFrame({"row_id": [6, 5, 4, 3, 2, 1], "y_true": y[::-1],
+                           "p_stable": [0.2, 0.3, 0.8, 0.7, 0.6, 0.1]})
+    initial = family.assign(p_stable=[0.1, 0.6, 0.9, 0.2, 0.7, 0.05])
+    found = trunk_start_summary(steps, {"fam": family, "initial": initial}, (-0.5, 0.5),
+                                "initial")
+    assert found["n_inside"] == 4 and found["n_outside"] == {"stable": 0, "unstable": 2}
+    assert found["outside_share_of_unstable"] == 0.5
+    # inside: stable {0.6, 0.8} against unstable {0.7, 0.3}; all: also against {0.1, 0.2}
+    assert found["roc_auc"]["fam"] == pytest.approx({"all": 7 / 8, "inside": 3 / 4})
+    assert found["roc_auc"]["initial"] == pytest.approx({"all": 1.0, "inside": 1.0})
+    assert not found["families_vs_baseline_inside"]["fam"]["beats"]
+    assert found["families_vs_baseline_inside"]["fam"]["delta_roc_auc"] == pytest.approx(-0.25)
+    with pytest.raises(ValueError, match="'fam' are not of the steps"):
+        trunk_start_summary(steps, {"fam": family.iloc[1:]}, (-0.5, 0.5), "initial")
 
 
 def digest(paths: list[Path]) -> dict[str, str]:

@@ -37,6 +37,7 @@ from step_viability.report.figures import (
     tuning_figure,
 )
 from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
+from step_viability.report.trunk_start import START_TRUNK, trunk_start_summary
 from step_viability.workspace import (
     DEFAULT_REPORTS,
     Layout,
@@ -66,6 +67,7 @@ class ReportInputs:
     families: tuple[str, ...]
     train: dict[str, dict[str, Any]]            # name → metrics file (families + initial)
     rocs: dict[str, pd.DataFrame]                # name → OOF ROC points
+    oof: dict[str, pd.DataFrame]                 # name → out-of-fold predictions
     importance: dict[str, Any]
     shap: pd.DataFrame
     ablation: dict[str, Any]
@@ -97,6 +99,7 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
         families=tuple(families),
         train={name: read_json(layout.metrics(name)) for name in names},
         rocs={name: pd.read_csv(layout.roc(name)) for name in names},
+        oof={name: pd.read_csv(layout.oof(name)) for name in names},
         importance=load_importance(layout, families),
         shap=pd.concat(shap_tables, ignore_index=True),
         ablation=ablation.metrics,
@@ -249,6 +252,36 @@ def differences_section(inputs: ReportInputs) -> str:
     return "\n".join([*text, f"{len(large)} of {len(pairs)} ROC AUCs (the discussion of why: "
                       "docs/paper_profile.md).", "",
                       _table(["result", "ours", "paper", "ours − paper"], large), ""])
+
+
+def trunk_start_section(summary: Mapping[str, Any], names: Sequence[str]) -> str:
+    """The steps that start with the trunk outside ``psv.trunk_range``
+    (:mod:`step_viability.report.trunk_start`): their count per class, and every model's ROC
+    AUC on all steps and on the steps that start inside."""
+    lo, hi = summary["trunk_range"]
+    outside = summary["n_outside"]
+    beats = summary["families_vs_baseline_inside"]
+    share = summary["outside_share_of_unstable"]
+    rows = [[label_of(name), _num(auc["all"]), _num(auc["inside"]),
+             _signed(auc["inside"] - auc["all"])]
+            for name in names for auc in [summary["roc_auc"][name]]]
+    return "\n".join([
+        "## Steps that start with the trunk outside the PSV's trunk range", "",
+        f"{outside['unstable'] + outside['stable']} of the {summary['n_steps']} steps start "
+        f"with the trunk angle S1_Q3 outside psv.trunk_range [{lo:.4f}, {hi:.4f}] rad: "
+        f"{outside['unstable']} unstable ({_percent(share)} of the unstable class) and "
+        f"{outside['stable']} stable. The PSV bounds the trunk at every node but the start, "
+        "so these steps are stable only if the trunk comes back within the first interval; "
+        "a classifier that reads the initial trunk angle scores them from the initial "
+        "condition alone. The table scores the same out-of-fold predictions again on the "
+        f"{summary['n_inside']} steps that start inside the range (no model is retrained).",
+        "", _table(["model", "ROC AUC, all steps", "ROC AUC, start inside", "difference"],
+                   rows), "",
+        "Every family beats the initial-condition baseline on the steps that start inside: "
+        + _yes(all(c["beats"] for c in beats.values())) + " ("
+        + "; ".join(f"{name}: ROC AUC {_signed(c['delta_roc_auc'])}, balanced accuracy "
+                    f"{_signed(c['delta_balanced_accuracy'])}" for name, c in beats.items())
+        + ").", ""])
 
 
 def dataset_section(inputs: ReportInputs) -> str:
@@ -598,10 +631,11 @@ def pipeline_command(inputs: ReportInputs) -> str:
     return f"dvc exp run -S profile={inputs.profile} -S reports={inputs.reports}"
 
 
-def write_report(layout: Layout, families: Sequence[str], profile: str,
-                 robot: Any) -> dict[str, Any]:
+def write_report(layout: Layout, families: Sequence[str], profile: str, robot: Any,
+                 trunk_range: tuple[float, float]) -> dict[str, Any]:
     """Write ``reports/report.md``, its figures in ``reports/figures/`` and
-    ``reports/findings.json``; returns the findings (the three checked conclusions)."""
+    ``reports/findings.json``; returns the findings (the three checked conclusions, and the
+    results without the steps that start outside ``trunk_range``)."""
     inputs = load_inputs(layout, families, profile)
     steps = planned_steps(layout.steps)
     figures_dir = layout.figures_dir
@@ -620,6 +654,9 @@ def write_report(layout: Layout, families: Sequence[str], profile: str,
         "top_k_vs_pca": findings.top_k_vs_pca(inputs.ablation["families"]),
         "dominant_series": dominant,
         "paper_table3_repeated_arms": list(paper.repeated_table3_arms()),
+        "trunk_start": trunk_start_summary(
+            pq.read_table(layout.steps, columns=[ID_COLUMN, START_TRUNK, LABEL_COLUMN])
+            .to_pandas(), inputs.oof, trunk_range, INITIAL),
     }
     sections = [
         "# Step viability: this project's results beside the paper's", "",
@@ -632,7 +669,7 @@ def write_report(layout: Layout, families: Sequence[str], profile: str,
         dataset_section(inputs), changes_section(inputs, dominant),
         table2_section(inputs, result["families_vs_baseline"]),
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
-        differences_section(inputs),
+        differences_section(inputs), trunk_start_section(result["trunk_start"], inputs.names),
         tuning_section(inputs), champion_section(inputs.champion), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
     ]
