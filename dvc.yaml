@@ -259,6 +259,7 @@ stages:
       - profile
       - features.families
       - psv.trunk_range
+      - psv.min_com_height
     outs:
       - ${reports}/report.md:
           cache: false

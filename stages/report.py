@@ -5,9 +5,11 @@
 Reads the train, importance, ablate and tune results, reports/dataset/*.json when present and
 data/steps.parquet (two planned steps for the stick figure); writes reports/report.md, its
 figures in reports/figures/ and reports/findings.json (the paper's three conclusions, checked:
-families vs the initial baseline, top-k vs PCA-k, the dominant series; and the out-of-fold
-ROC AUCs without the steps that start outside psv.trunk_range, from reports/oof/). MLflow:
-run ``report`` with the findings as metrics and the report and figures as artifacts.
+families vs the initial baseline, top-k vs PCA-k, the dominant series; and two shortcuts to
+the label: the out-of-fold ROC AUCs of reports/oof/ without the steps that start outside
+psv.trunk_range, and the ROC AUC of the planned series' crossing of the PSV's posture
+bounds). MLflow: run ``report`` with the findings as metrics and the report and figures as
+artifacts.
 """
 
 from __future__ import annotations
@@ -31,10 +33,11 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     families = list(params.features.families)
     with stage_run("report", params={"profile": params.profile, "families": families,
-                           "trunk_range": params.psv.trunk_range},
+                           "trunk_range": params.psv.trunk_range,
+                           "min_com_height": params.psv.min_com_height},
                    record_path=layout.run_record("report")):
         found = write_report(layout, families, params.profile, build_model(),
-                             params.psv.trunk_range)
+                             params.psv.trunk_range, params.psv.min_com_height)
         log_metrics({
             "families_beating_baseline": sum(c["beats"] for c in
                                              found["families_vs_baseline"].values()),
@@ -43,6 +46,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             "dominant_series_match_paper": found["dominant_series"]["top_two_match_paper"],
             "families_beating_baseline_inside_trunk_range": sum(
                 c["beats"] for c in found["trunk_start"]["families_vs_baseline_inside"].values()),
+            "plan_exceedance_roc_auc": found["plan_exceedance"]["roc_auc"]["all"],
         })
         mlflow.log_artifact(str(layout.report))
         mlflow.log_artifact(str(layout.findings))

@@ -44,8 +44,12 @@ from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
 from step_viability.modeling.params import ForestParams, SearchSpace
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
+from step_viability.report.shortcuts import (
+    plan_exceedance,
+    plan_exceedance_summary,
+    trunk_start_summary,
+)
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
-from step_viability.report.trunk_start import trunk_start_summary
 from step_viability.tracking import RunRecord, tracking_uri
 from step_viability.workspace import Layout, write_json
 
@@ -436,8 +440,44 @@ def test_report_scores_the_oof_predictions_again_on_the_steps_starting_inside_th
         assert found["roc_auc"][name]["inside"] == pytest.approx(
             roc_auc_score(kept["y_true"], kept["p_stable"]), abs=1e-12)
     section = workspace.report.read_text()
-    section = section[section.index("## Steps that start with the trunk outside"):]
+    section = section[section.index("### Steps that start with the trunk outside"):]
     assert f"| statistical | {found['roc_auc']['statistical']['all']:.4f} | " in section
+
+
+def test_report_scores_the_planned_series_crossing_of_the_posture_bounds(
+        workspace: Layout) -> None:
+    found = json.loads(workspace.findings.read_text())["plan_exceedance"]
+    steps = pq.read_table(workspace.steps, columns=["label", "Q3", "CoM_y"]).to_pandas()
+    lo, hi = -math.pi / 4, math.pi / 4  # params.yaml's psv.trunk_range, 0.231 m its floor
+    e = [max(np.max(q) - hi, lo - np.min(q), 0.231 - np.min(c))
+         for q, c in zip(steps["Q3"], steps["CoM_y"], strict=True)]
+    assert found["roc_auc"]["all"] == pytest.approx(
+        roc_auc_score(steps["label"], -np.array(e)), abs=1e-6)
+    text = workspace.report.read_text()
+    assert f"−e reaches ROC AUC {found['roc_auc']['all']:.4f} on all steps" in text
+
+
+def test_plan_exceedance_is_the_largest_crossing_of_a_posture_bound() -> None:
+    assert plan_exceedance([0.0, 0.9], [0.3, 0.4], (-0.8, 0.8), 0.25) == pytest.approx(0.1)
+    assert plan_exceedance([-0.85, 0.1], [0.3, 0.4], (-0.8, 0.8), 0.25) == pytest.approx(0.05)
+    assert plan_exceedance([0.0, 0.9], [0.1, 0.4], (-0.8, 0.8), 0.25) == pytest.approx(0.15)
+    # inside: the largest of the three (negative) distances to a bound
+    assert plan_exceedance([-0.5, 0.7], [0.3, 0.4], (-0.8, 0.8), 0.25) == pytest.approx(-0.05)
+
+
+def test_plan_exceedance_summary_scores_minus_e_as_a_classifier() -> None:
+    inside_q3, crossing_q3 = [0.0, 0.2], [0.0, 1.0]
+    steps = pd.DataFrame({"condition_id": [1, 2, 3, 4], "label": [1, 1, 0, 0],
+                          "S1_Q3": [0.0, 0.0, 0.0, 1.0],
+                          "Q3": [inside_q3, [0.0, 0.9], crossing_q3, crossing_q3],
+                          "CoM_y": [[0.3, 0.3], [0.3, 0.3], [0.3, 0.3], [0.3, 0.3]]})
+    found = plan_exceedance_summary(steps, (-0.8, 0.8), 0.25)
+    # stable e = −0.05, 0.1 against unstable e = 0.2, 0.2: every pair ranked right
+    assert found["roc_auc"] == pytest.approx({"all": 1.0, "inside": 1.0})
+    assert found["per_class"]["stable"]["share_crossing"] == 0.5
+    assert found["per_class"]["unstable"]["quantiles"]["q50"] == pytest.approx(0.2)
+    steps.loc[1, "Q3"] = [0.0, 1.5]  # a stable plan crossing further than both unstable
+    assert plan_exceedance_summary(steps, (-0.8, 0.8), 0.25)["roc_auc"]["all"] == 0.5
 
 
 def test_trunk_start_summary_drops_the_steps_outside_the_closed_range() -> None:

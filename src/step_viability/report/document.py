@@ -36,8 +36,13 @@ from step_viability.report.figures import (
     top_features_figure,
     tuning_figure,
 )
+from step_viability.report.shortcuts import (
+    PLAN_SERIES,
+    START_TRUNK,
+    plan_exceedance_summary,
+    trunk_start_summary,
+)
 from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
-from step_viability.report.trunk_start import START_TRUNK, trunk_start_summary
 from step_viability.workspace import (
     DEFAULT_REPORTS,
     Layout,
@@ -254,34 +259,53 @@ def differences_section(inputs: ReportInputs) -> str:
                       _table(["result", "ours", "paper", "ours − paper"], large), ""])
 
 
-def trunk_start_section(summary: Mapping[str, Any], names: Sequence[str]) -> str:
-    """The steps that start with the trunk outside ``psv.trunk_range``
-    (:mod:`step_viability.report.trunk_start`): their count per class, and every model's ROC
-    AUC on all steps and on the steps that start inside."""
-    lo, hi = summary["trunk_range"]
-    outside = summary["n_outside"]
-    beats = summary["families_vs_baseline_inside"]
-    share = summary["outside_share_of_unstable"]
+def shortcuts_section(trunk_start: Mapping[str, Any], exceedance: Mapping[str, Any],
+                      names: Sequence[str]) -> str:
+    """Two shortcuts to the label (:mod:`step_viability.report.shortcuts`): the steps that
+    start with the trunk outside ``psv.trunk_range``, with every model's ROC AUC on all
+    steps and on the steps that start inside; and the planned series that cross the trunk
+    and CoM-height bounds, scored as an untrained classifier."""
+    lo, hi = trunk_start["trunk_range"]
+    outside = trunk_start["n_outside"]
+    beats = trunk_start["families_vs_baseline_inside"]
     rows = [[label_of(name), _num(auc["all"]), _num(auc["inside"]),
              _signed(auc["inside"] - auc["all"])]
-            for name in names for auc in [summary["roc_auc"][name]]]
+            for name in names for auc in [trunk_start["roc_auc"][name]]]
+    crossing = [[name, str(c["n"]), _percent(c["share_crossing"]),
+                 *(_num(v) for v in c["quantiles"].values())]
+                for name, c in exceedance["per_class"].items()]
+    quantiles = next(iter(exceedance["per_class"].values()))["quantiles"]
     return "\n".join([
-        "## Steps that start with the trunk outside the PSV's trunk range", "",
-        f"{outside['unstable'] + outside['stable']} of the {summary['n_steps']} steps start "
-        f"with the trunk angle S1_Q3 outside psv.trunk_range [{lo:.4f}, {hi:.4f}] rad: "
-        f"{outside['unstable']} unstable ({_percent(share)} of the unstable class) and "
-        f"{outside['stable']} stable. The PSV bounds the trunk at every node but the start, "
-        "so these steps are stable only if the trunk comes back within the first interval; "
-        "a classifier that reads the initial trunk angle scores them from the initial "
-        "condition alone. The table scores the same out-of-fold predictions again on the "
-        f"{summary['n_inside']} steps that start inside the range (no model is retrained).",
-        "", _table(["model", "ROC AUC, all steps", "ROC AUC, start inside", "difference"],
-                   rows), "",
+        "## Shortcuts: what gives the label away without the features", "",
+        "### Steps that start with the trunk outside the PSV's trunk range", "",
+        f"{outside['unstable'] + outside['stable']} of the {trunk_start['n_steps']} steps "
+        f"start with the trunk angle S1_Q3 outside psv.trunk_range [{lo:.4f}, {hi:.4f}] rad: "
+        f"{outside['unstable']} unstable ({_percent(trunk_start['outside_share_of_unstable'])} "
+        f"of the unstable class) and {outside['stable']} stable. The PSV bounds the trunk at "
+        "every node but the start, so these steps are stable only if the trunk comes back "
+        "within the first interval; a classifier that reads the initial trunk angle scores "
+        "them from the initial condition alone. The table scores the same out-of-fold "
+        f"predictions again on the {trunk_start['n_inside']} steps that start inside the "
+        "range (no model is retrained).", "",
+        _table(["model", "ROC AUC, all steps", "ROC AUC, start inside", "difference"], rows),
+        "",
         "Every family beats the initial-condition baseline on the steps that start inside: "
         + _yes(all(c["beats"] for c in beats.values())) + " ("
         + "; ".join(f"{name}: ROC AUC {_signed(c['delta_roc_auc'])}, balanced accuracy "
                     f"{_signed(c['delta_balanced_accuracy'])}" for name, c in beats.items())
-        + ").", ""])
+        + ").", "",
+        "### Planned steps whose series cross the PSV's posture bounds", "",
+        "An unstable label's planned step is the plan with the least fall slack, so its "
+        f"series may show the bound it breaks. e = max(max Q3 − {hi:.4f}, {lo:.4f} − min Q3, "
+        f"{exceedance['min_com_height']:.3f} − min CoM_y) measures by how much a planned "
+        f"step's {' and '.join(PLAN_SERIES)} cross the trunk and CoM-height bounds (rad or m; "
+        "stable plans meet them at the collocation nodes, and may cross slightly between). "
+        "Scored as a classifier that was never trained, −e reaches ROC AUC "
+        f"{_num(exceedance['roc_auc']['all'])} on all steps and "
+        f"{_num(exceedance['roc_auc']['inside'])} on the steps that start inside the trunk "
+        "range.", "",
+        _table(["class", "steps", "e > 0", *(f"e, {k}" for k in quantiles)], crossing), "",
+    ])
 
 
 def dataset_section(inputs: ReportInputs) -> str:
@@ -632,10 +656,11 @@ def pipeline_command(inputs: ReportInputs) -> str:
 
 
 def write_report(layout: Layout, families: Sequence[str], profile: str, robot: Any,
-                 trunk_range: tuple[float, float]) -> dict[str, Any]:
+                 trunk_range: tuple[float, float], min_com_height: float) -> dict[str, Any]:
     """Write ``reports/report.md``, its figures in ``reports/figures/`` and
-    ``reports/findings.json``; returns the findings (the three checked conclusions, and the
-    results without the steps that start outside ``trunk_range``)."""
+    ``reports/findings.json``; returns the findings: the three checked conclusions and the
+    two shortcuts of :mod:`step_viability.report.shortcuts` (PSV bounds ``trunk_range``,
+    ``min_com_height``)."""
     inputs = load_inputs(layout, families, profile)
     steps = planned_steps(layout.steps)
     figures_dir = layout.figures_dir
@@ -648,15 +673,16 @@ def write_report(layout: Layout, families: Sequence[str], profile: str, robot: A
         write_bytes(solver_png.read_bytes(), figures_dir / "solver_time.png")
 
     dominant = findings.dominant_series(pd.DataFrame(inputs.importance["by_series"]))
+    plans = pq.read_table(layout.steps, columns=[ID_COLUMN, LABEL_COLUMN, START_TRUNK,
+                                                 *PLAN_SERIES]).to_pandas()
     result = {
         "families_vs_baseline": findings.families_vs_baseline(
             {name: inputs.metrics(name) for name in inputs.names}, INITIAL),
         "top_k_vs_pca": findings.top_k_vs_pca(inputs.ablation["families"]),
         "dominant_series": dominant,
         "paper_table3_repeated_arms": list(paper.repeated_table3_arms()),
-        "trunk_start": trunk_start_summary(
-            pq.read_table(layout.steps, columns=[ID_COLUMN, START_TRUNK, LABEL_COLUMN])
-            .to_pandas(), inputs.oof, trunk_range, INITIAL),
+        "trunk_start": trunk_start_summary(plans, inputs.oof, trunk_range, INITIAL),
+        "plan_exceedance": plan_exceedance_summary(plans, trunk_range, min_com_height),
     }
     sections = [
         "# Step viability: this project's results beside the paper's", "",
@@ -669,7 +695,8 @@ def write_report(layout: Layout, families: Sequence[str], profile: str, robot: A
         dataset_section(inputs), changes_section(inputs, dominant),
         table2_section(inputs, result["families_vs_baseline"]),
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
-        differences_section(inputs), trunk_start_section(result["trunk_start"], inputs.names),
+        differences_section(inputs),
+        shortcuts_section(result["trunk_start"], result["plan_exceedance"], inputs.names),
         tuning_section(inputs), champion_section(inputs.champion), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
     ]
