@@ -260,6 +260,8 @@ stages:
       - features.families
       - psv.trunk_range
       - psv.min_com_height
+      - champion.model_name
+      - champion.alias
     outs:
       - ${reports}/report.md:
           cache: false

@@ -457,6 +457,20 @@ def test_report_scores_the_planned_series_crossing_of_the_posture_bounds(
     assert f"−e reaches ROC AUC {found['roc_auc']['all']:.4f} on all steps" in text
 
 
+def test_champion_section_names_the_registry_uri_it_is_given() -> None:
+    champion = {"rule": "best_top_k", "champion": "statistical/top-mdi", "n_folds": 5,
+                "candidates": [{"candidate": "statistical/top-mdi", "champion": True,
+                                "roc_auc": 0.9, "n_features": 5, "sensors": ["Q3"],
+                                "eligible": True}],
+                "folds_using_each_feature": {"Q3__mean": 5},
+                "operating_point": {"threshold": 0.3, "target_specificity": 0.95,
+                                    "specificity": 0.96, "recall": 0.8, "precision": 0.9,
+                                    "n_false_stable": 3}}
+    text = document.champion_section(champion, "models:/step-viability@champion-paper")
+    assert "Served as `models:/step-viability@champion-paper`" in text
+    assert "@champion`" not in text
+
+
 def test_plan_exceedance_is_the_largest_crossing_of_a_posture_bound() -> None:
     assert plan_exceedance([0.0, 0.9], [0.3, 0.4], (-0.8, 0.8), 0.25) == pytest.approx(0.1)
     assert plan_exceedance([-0.85, 0.1], [0.3, 0.4], (-0.8, 0.8), 0.25) == pytest.approx(0.05)

@@ -528,9 +528,11 @@ def tuning_section(inputs: ReportInputs) -> str:
     ])
 
 
-def champion_section(champion: Mapping[str, Any] | None, n_shown: int = 8) -> str:
-    """The served model: the best candidates, the rule's choice, its operating point and how
-    many folds chose each of its features (docs/serving.md)."""
+def champion_section(champion: Mapping[str, Any] | None, served_uri: str,
+                     n_shown: int = 8) -> str:
+    """The served model (registered as ``served_uri``): the best candidates, the rule's
+    choice, its operating point and how many folds chose each of its features
+    (docs/serving.md)."""
     heading = "## Champion: the served classifier (not in the paper)"
     if champion is None:
         return f"{heading}\n\nNot available: the register stage has not run.\n"
@@ -553,7 +555,7 @@ def champion_section(champion: Mapping[str, Any] | None, n_shown: int = 8) -> st
         f"specificity {_num(point['specificity'])}, recall {_num(point['recall'])}, precision "
         f"{_num(point['precision'])}, {point['n_false_stable']} unstable steps predicted "
         "stable.", "",
-        "Served as `models:/step-viability@champion` (README, *Serve the champion*); its "
+        f"Served as `{served_uri}` (README, *Serve the champion*); its "
         "latency profile is in [serving/latency.json](serving/latency.json) and the registry "
         "tags, its ROC and latency histogram in [serving/champion.png](serving/champion.png), "
         "the C export's check in [serving/embedded.json](serving/embedded.json).", "",
@@ -656,11 +658,13 @@ def pipeline_command(inputs: ReportInputs) -> str:
 
 
 def write_report(layout: Layout, families: Sequence[str], profile: str, robot: Any,
-                 trunk_range: tuple[float, float], min_com_height: float) -> dict[str, Any]:
+                 trunk_range: tuple[float, float], min_com_height: float,
+                 served_uri: str) -> dict[str, Any]:
     """Write ``reports/report.md``, its figures in ``reports/figures/`` and
     ``reports/findings.json``; returns the findings: the three checked conclusions and the
     two shortcuts of :mod:`step_viability.report.shortcuts` (PSV bounds ``trunk_range``,
-    ``min_com_height``)."""
+    ``min_com_height``). ``served_uri`` is the registry URI of the profile's champion
+    (``models:/<name>@<alias>``)."""
     inputs = load_inputs(layout, families, profile)
     steps = planned_steps(layout.steps)
     figures_dir = layout.figures_dir
@@ -697,7 +701,7 @@ def write_report(layout: Layout, families: Sequence[str], profile: str, robot: A
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
         differences_section(inputs),
         shortcuts_section(result["trunk_start"], result["plan_exceedance"], inputs.names),
-        tuning_section(inputs), champion_section(inputs.champion), steps_section(steps),
+        tuning_section(inputs), champion_section(inputs.champion, served_uri), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
     ]
     write_text("\n".join(sections).rstrip() + "\n", layout.report)
