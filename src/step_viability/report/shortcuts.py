@@ -40,11 +40,13 @@ import numpy as np
 import pandas as pd
 
 from step_viability.dataset.schema import ID_COLUMN, LABEL_COLUMN
+from step_viability.dataset.selection import STABLE, UNSTABLE
+from step_viability.modeling.cross_validation import OOF_COLUMNS
 from step_viability.modeling.metrics import classification_metrics
 from step_viability.report import findings
 
 START_TRUNK = "S1_Q3"
-OOF_ID = "row_id"
+OOF_ID = OOF_COLUMNS[0]  # the step's condition id
 PLAN_SERIES = ("Q3", "CoM_y")
 EXCEEDANCE_QUANTILES = (0.1, 0.5, 0.9)
 
@@ -66,9 +68,9 @@ def trunk_start_summary(steps: pd.DataFrame, oof: Mapping[str, pd.DataFrame],
     outside = starts_outside_trunk_range(steps[START_TRUNK].to_numpy(), trunk_range)
     labels = steps[LABEL_COLUMN].to_numpy()
     inside_ids = set(steps.loc[~outside, ID_COLUMN].tolist())
-    n_unstable = int(np.sum(labels == 0))
-    n_outside = {"stable": int(np.sum(outside & (labels == 1))),
-                 "unstable": int(np.sum(outside & (labels == 0)))}
+    n_unstable = int(np.sum(labels == UNSTABLE))
+    n_outside = {"stable": int(np.sum(outside & (labels == STABLE))),
+                 "unstable": int(np.sum(outside & (labels == UNSTABLE)))}
     metrics_inside, roc_auc = {}, {}
     for name, table in oof.items():
         if set(table[OOF_ID]) != set(steps[ID_COLUMN]):
@@ -122,5 +124,5 @@ def plan_exceedance_summary(steps: pd.DataFrame, trunk_range: tuple[float, float
                                          np.quantile(e[y == label],
                                                      EXCEEDANCE_QUANTILES).tolist(),
                                          strict=True))}
-            for name, label in (("stable", 1), ("unstable", 0)) if np.any(y == label)},
+            for name, label in (("stable", STABLE), ("unstable", UNSTABLE)) if np.any(y == label)},
     }
