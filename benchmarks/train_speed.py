@@ -24,6 +24,7 @@ import pandas as pd
 from joblib.externals.loky import get_reusable_executor
 
 from step_viability.modeling import (
+    IMPORTANCE_METHODS,
     ModelingParams,
     ablate,
     assign_folds,
@@ -57,6 +58,11 @@ def _cpu_seconds() -> float:
         resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
     )
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _own_cpu_seconds() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    return own.ru_utime + own.ru_stime
 
 
 def synthetic_family(rows: int, seed: int) -> tuple[pd.DataFrame, np.ndarray]:
@@ -108,7 +114,13 @@ def main() -> None:
     evaluation = evaluate(cv_result.oof, params.metrics.threshold)
     make_forest(params.model, args.n_jobs).fit(X, y)  # the model a train stage would log
     trained = time.perf_counter()
-    importances = compute_importances(X, y, cv_result, params, args.n_jobs)
+    by_method, tables = {}, []
+    for method in IMPORTANCE_METHODS:  # one at a time, to see which of them use both cores
+        wall, cpu = time.perf_counter(), _own_cpu_seconds()
+        tables.append(compute_importances(X, y, cv_result, params, args.n_jobs, [method]).table)
+        seconds = time.perf_counter() - wall
+        by_method[method] = {"s": round(seconds, 2),
+                             "cores_busy": round((_own_cpu_seconds() - cpu) / seconds, 2)}
     ranked = time.perf_counter()
     ablation = ablate(X, y, params, args.n_jobs)
     done = time.perf_counter()
@@ -123,6 +135,8 @@ def main() -> None:
         "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "train_s": round(trained - start, 2),
         "importance_s": round(ranked - trained, 2),
+        # CPU seconds of this process (the forests' threads) per second of wall time
+        "importance_by_method": by_method,
         "ablate_s": round(done - ranked, 2),
         "total_s": round(done - start, 2),
         # CPU seconds of this process and its worker processes, data generation excluded:
@@ -132,11 +146,13 @@ def main() -> None:
             "all_features": round(evaluation.metrics["roc_auc"], 4),
             **{arm: round(v, 4) for arm, v in ablation.metrics["roc_auc"].items()},
         },
-        "top_series": by_series(importances.table).groupby("method")["series"].first().to_dict(),
+        "top_series": by_series(pd.concat(tables)).groupby("method")["series"].first().to_dict(),
     }
     print(f"{'phase':<12}{'seconds':>10}")
     for phase in ("train_s", "importance_s", "ablate_s", "total_s", "cpu_s"):
         print(f"{phase:<12}{result[phase]:>10.1f}")
+    for method, figures in by_method.items():
+        print(f"  {method:<12}{figures['s']:>8.1f} s on {figures['cores_busy']:.2f} cores")
     print("load average before/after:", result["load_average"])
     print("ROC AUC:", result["roc_auc"])
     if args.json:

@@ -85,14 +85,18 @@ def record_attempt(attempts_dir: Path, condition_id: int) -> int:
 
 
 def faulty_task(item: dict[str, Any], attempts_dir: Path, fail_once: frozenset[int],
-                always_fail: frozenset[int]) -> dict[str, Any]:
+                always_fail: frozenset[int],
+                returns_failed: frozenset[int] = frozenset()) -> dict[str, Any]:
     """``quick_row``, raising on the first attempt for ``fail_once`` ids and on every attempt
-    for ``always_fail`` ids; the attempt number goes into the row."""
+    for ``always_fail`` ids, and returning status ``failed`` (no error: an outcome, like a
+    solver that did not converge) for ``returns_failed`` ids; the attempt number goes into
+    the row."""
     condition_id = item["condition_id"]
     attempt = record_attempt(attempts_dir, condition_id)
     if condition_id in always_fail or (condition_id in fail_once and attempt == 1):
         raise InjectedFaultError(f"injected fault, condition {condition_id}, attempt {attempt}")
-    return {**quick_row(item), "attempt": attempt}
+    row = {**quick_row(item), "attempt": attempt}
+    return {**row, "status": "failed"} if condition_id in returns_failed else row
 
 
 def gated_task(item: dict[str, Any], gate: Path, open_below: int) -> dict[str, Any]:
@@ -272,7 +276,7 @@ def test_faults_are_retried_and_permanent_ones_become_failed_rows(
     attempts_dir = tmp_path / "attempts"
     attempts_dir.mkdir()
     task = functools.partial(faulty_task, attempts_dir=attempts_dir, fail_once=frozenset({2}),
-                             always_fail=frozenset({5}))
+                             always_fail=frozenset({5}), returns_failed=frozenset({6}))
     items = make_items(8)
 
     def run() -> Any:
@@ -290,14 +294,16 @@ def test_faults_are_retried_and_permanent_ones_become_failed_rows(
     assert rows[5]["status"] == "failed"
     assert "InjectedFaultError: injected fault, condition 5, attempt 3" in rows[5]["error"]
     assert "3 attempts" in rows[5]["error"]
+    assert rows[6] == {**quick_row(items[6]), "status": "failed"}
     assert [len(attempts_of(i)) for i in range(8)] == [1, 1, 2, 1, 1, 3, 1, 1]
     markers = {path.read_text() for path in attempts_dir.iterdir()}
     assert markers == {EXTERNAL_WORKER_MARKER}  # it ran where DASK_SCHEDULER_ADDRESS points
-    healthy = [quick_row(item)["status"] for item in items if item["condition_id"] != 5]
+    healthy = [quick_row(item)["status"] for item in items if item["condition_id"] not in (5, 6)]
     assert summary.status_counts == {
-        "failed": 1, **{status: healthy.count(status) for status in set(healthy)}}
+        "failed": 2, **{status: healthy.count(status) for status in set(healthy)}}
 
-    # A rerun tries the failed row again (three more attempts) and nothing else.
+    # A rerun tries the task that raised again (three more attempts) and nothing else: the
+    # failed outcome that the task returned itself (6) is final.
     again = run()
     assert (again.n_resumed, again.n_computed) == (7, 1)
     assert [len(attempts_of(i)) for i in range(8)] == [1, 1, 2, 1, 1, 6, 1, 1]
@@ -372,6 +378,11 @@ def test_bad_items_and_rows_fail_before_or_at_the_first_row(tmp_path: Path,
         map_to_parquet(quick_row, [{"condition_id": 1}, {"condition_id": 1}], **common)
     with pytest.raises(ValueError, match="not in the schema"):
         map_to_parquet(lambda item: {**quick_row(item), "extra": 1}, make_items(1), **common)
+    with pytest.raises(ValueError, match="error text in 'error'"):
+        map_to_parquet(functools.partial(faulty_task, attempts_dir=tmp_path,
+                                         fail_once=frozenset(), always_fail=frozenset({0})),
+                       make_items(1), **{**common, "failure_row": lambda item, text: {
+                           "condition_id": item["condition_id"], "status": "failed"}})
     with pytest.raises(ValueError, match="integer 'condition_id'"):
         map_to_parquet(quick_row, make_items(1), **{
             **common, "schema": pa.schema([("condition_id", pa.string()),

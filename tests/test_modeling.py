@@ -264,12 +264,16 @@ def test_series_aggregation_sums_feature_percentages(importances):
     assert all(ranks.tolist() == [1, 2, 3] for _, ranks in best.groupby("method")["rank"])
 
 
+@pytest.mark.parametrize("n_jobs", [1, 2])
 def test_permutation_importance_is_measured_on_held_out_folds(
-    informative_table, forest_cv, importances
+    informative_table, forest_cv, n_jobs
 ):
     """A plain loop (one prediction per shuffle, scikit-learn's ROC AUC) with the documented
-    draws: shuffle r of column j on fold k is draw j·R + r of default_rng(seed + k)."""
+    draws: shuffle r of column j on fold k is draw j·R + r of default_rng(seed + k), whether
+    the folds run in one thread or two."""
     X, y = informative_table
+    importances = compute_importances(X, y, forest_cv, small_params(), n_jobs,
+                                      methods=["permutation"])
     settings = small_params().importance
     folds, repeats = forest_cv.folds, settings.permutation_repeats
     drops = np.zeros((5, X.shape[1]))

@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 
 from step_viability.compute.params import ComputeParams
 from step_viability.compute.shards import (
+    ERROR_COLUMN,
     FAILED_STATUS,
     ID_COLUMN,
     STATUS_COLUMN,
@@ -189,6 +190,9 @@ def _row_of(future: Future, item: Item, schema: pa.Schema, failure_row: FailureR
     row = _validated_row(failure_row(item, text), condition_id, schema, "failure_row")
     if row[STATUS_COLUMN] != FAILED_STATUS:
         raise ValueError(f"failure_row must return status {FAILED_STATUS!r}")
+    if ERROR_COLUMN in schema.names and not row.get(ERROR_COLUMN):
+        raise ValueError(f"failure_row must put the error text in {ERROR_COLUMN!r}: a rerun "
+                         "tells a task that raised from a failed outcome by it")
     return row
 
 
@@ -208,17 +212,19 @@ def map_to_parquet(
     """Run ``task`` on every item not already done and write all rows to ``output_path``.
 
     Rows are written to ``shard_dir`` in shards of ``settings.shard_size`` as they arrive
-    (declare it ``persist: true`` in DVC). On start, the ids whose latest shard row has a
-    status other than ``failed`` are skipped: an interrupted run, even by SIGKILL, resumes
-    where it stopped, and failed rows are tried again. Shards written for another
-    ``fingerprint`` (see :func:`~step_viability.compute.shards.fingerprint_of`) or schema
-    are deleted first.
+    (declare it ``persist: true`` in DVC). On start, the ids whose latest shard row is final
+    are skipped (``ShardDirectory.finished_statuses``): an interrupted run, even by SIGKILL,
+    resumes where it stopped, and the failure rows of tasks that raised are tried again,
+    while a ``failed`` outcome the task returned itself (no ``error`` text) is kept. Shards
+    written for another ``fingerprint`` (see
+    :func:`~step_viability.compute.shards.fingerprint_of`) or schema are deleted first.
 
     A task that raises is retried ``settings.retries`` times by Dask; if it still raises,
-    ``failure_row(item, error_text)`` (which must return status ``failed``) takes its
-    place. ``output_path`` gets the latest row of every item, sorted by ``condition_id``,
-    byte-identical for equal rows whatever the interruptions. A progress bar shows ETA and
-    running status counts. No cluster is started when every item is already done.
+    ``failure_row(item, error_text)`` (which must return status ``failed``, and the text in
+    the ``error`` column when the schema has one) takes its place. ``output_path`` gets the
+    latest row of every item, sorted by ``condition_id``, byte-identical for equal rows
+    whatever the interruptions. A progress bar shows ETA and running status counts.
+    No cluster is started when every item is already done.
     """
     started = time.perf_counter()
     settings = settings or ComputeParams()
@@ -230,11 +236,8 @@ def map_to_parquet(
         items_by_id[condition_id] = item
 
     shards = open_shard_directory(shard_dir, schema, fingerprint, settings.shard_size)
-    done = {
-        condition_id: status
-        for condition_id, status in shards.latest_statuses().items()
-        if condition_id in items_by_id and status != FAILED_STATUS
-    }
+    done = {condition_id: status for condition_id, status in shards.finished_statuses().items()
+            if condition_id in items_by_id}
     pending = [items_by_id[i] for i in sorted(items_by_id.keys() - done.keys())]
     status_counts = Counter(done.values())
     logger.info("%d items: %d done in %s, %d to run", len(items_by_id), len(done), shard_dir,

@@ -6,7 +6,8 @@ rows their meaning) and ``shard-<sequence>.parquet`` files written atomically
 (``workspace.atomic_output``: a temporary name, then ``os.replace``), so that a killed
 writer leaves either a whole shard or none. Shards
 are numbered in the order they were written, across runs; when one ``condition_id``
-appears in several shards (a failed row recomputed by a later run), the latest wins.
+appears in several shards (the failure row of a task that raised, recomputed by a later
+run), the latest wins.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ logger = logging.getLogger(__name__)
 ID_COLUMN = "condition_id"
 STATUS_COLUMN = "status"
 FAILED_STATUS = "failed"
+ERROR_COLUMN = "error"  # the error text of a task that kept raising (``failure_row``)
 
 MANIFEST_NAME = "manifest.json"
 SHARD_PREFIX = "shard-"
@@ -124,25 +126,35 @@ class ShardDirectory:
         self.next_sequence += 1
         self._buffer.clear()
 
-    def latest_statuses(self) -> dict[int, str]:
-        """``condition_id -> status`` of the latest row of every id in the shards.
+    def finished_statuses(self) -> dict[int, str]:
+        """``condition_id -> status`` of every id whose latest shard row is final: any status
+        but ``failed``, or ``failed`` without an ``error`` text (an outcome the task itself
+        returned, which a rerun of the same deterministic task would repeat). The failure
+        row of a task that raised carries its error text and is left out, so it is tried
+        again; without an ``error`` column in the schema every failed row is.
 
         A shard that cannot be read (truncated or corrupt: not written by this module, or
         damaged on disk) is deleted with a warning; its rows are then simply missing and
         get recomputed.
         """
-        statuses: dict[int, str] = {}
+        columns = [ID_COLUMN, STATUS_COLUMN]
+        has_error = ERROR_COLUMN in self.schema.names
+        latest: dict[int, tuple[str, bool]] = {}
         for shard in list_shards(self.path):
             try:
-                columns = pq.read_table(shard, columns=[ID_COLUMN, STATUS_COLUMN])
+                table = pq.read_table(shard, columns=columns + [ERROR_COLUMN] * has_error)
             except (pa.ArrowException, OSError) as error:
                 logger.warning("deleting unreadable shard %s (%s); its rows will be recomputed",
                                shard, error)
                 shard.unlink()
                 continue
-            ids = columns[ID_COLUMN].to_pylist()
-            statuses.update(zip(ids, columns[STATUS_COLUMN].to_pylist(), strict=True))
-        return statuses
+            raised = (table[ERROR_COLUMN].is_valid().to_pylist() if has_error
+                      else [True] * len(table))
+            latest.update(zip(table[ID_COLUMN].to_pylist(),
+                              zip(table[STATUS_COLUMN].to_pylist(), raised, strict=True),
+                              strict=True))
+        return {condition_id: status for condition_id, (status, raised) in latest.items()
+                if status != FAILED_STATUS or not raised}
 
     def consolidate(self, condition_ids: Iterable[int], output_path: Path) -> dict[str, int]:
         """Write the latest row of each of ``condition_ids`` to ``output_path``, sorted by

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from joblib import Parallel, delayed
 from sklearn.ensemble import RandomForestClassifier
 
 from step_viability.modeling.cross_validation import (
@@ -84,34 +85,47 @@ def _extra_trees_mdi(
 
 
 def _held_out_permutation(
-    X: pd.DataFrame, labels: np.ndarray, cv_result: CrossValidationResult, params: ModelingParams
+    X: pd.DataFrame, labels: np.ndarray, cv_result: CrossValidationResult, params: ModelingParams,
+    n_jobs: int = 1,
 ) -> np.ndarray:
     """Mean over folds k and repeats r of metric(held-out fold) − metric(held-out fold with
     column j shuffled). Shuffle r of column j on fold k is draw number j·R + r of
-    ``default_rng(importance.seed + k)`` (R = ``permutation_repeats``). The R shuffled copies
-    of a column are predicted in one call: with one call per shuffle, as scikit-learn's
-    ``permutation_importance`` makes, the forest's per-call overhead dominates (measured 4×
-    slower at 1500 rows, 1.8× at 8000)."""
+    ``default_rng(importance.seed + k)`` (R = ``permutation_repeats``), so the result does
+    not depend on ``n_jobs``. All J·R shuffled copies of a fold (J columns) are predicted in
+    one call, and the K folds run in ``n_jobs`` threads: the forest's per-call and per-tree
+    Python overhead, which holds the GIL, is paid once per fold and overlaps with the other
+    fold's tree traversal, which does not hold it. Memory: about n_jobs · (rows / K) · J · R
+    feature values. Measured on the paper profile's 8000 rows (``benchmarks/train_speed.py``):
+    one call per column took 5.2 s on 1.2 cores, this 2.0–2.6 s on 1.7–1.8; one call per
+    shuffle, as scikit-learn's ``permutation_importance`` makes, is slower still."""
     settings, threshold = params.importance, params.metrics.threshold
 
     def score(y_true: np.ndarray, p_stable: np.ndarray) -> float:
         return classification_metrics(y_true, p_stable, threshold)[settings.permutation_scoring]
 
-    folds, repeats = cv_result.folds, settings.permutation_repeats
-    drops = np.empty((len(cv_result.estimators), X.shape[1]))
-    for fold, forest in enumerate(cv_result.estimators):
+    folds, repeats, n_columns = cv_result.folds, settings.permutation_repeats, X.shape[1]
+
+    def fold_drops(fold: int) -> np.ndarray:
+        forest = cv_result.estimators[fold]
         held_out = X[folds == fold]
         y_held_out, n_rows = labels[folds == fold], len(held_out)
         baseline = score(y_held_out, stable_probability(forest, held_out))
         rng = np.random.default_rng(settings.seed + fold)
+        copies = n_columns * repeats  # copy j·R + r has column j shuffled (draw j·R + r)
+        shuffled = {column: np.tile(held_out[column].to_numpy(), copies) for column in X.columns}
         for j, column in enumerate(X.columns):
-            shuffled = pd.concat([held_out] * repeats, ignore_index=True)
-            shuffled[column] = np.concatenate(
-                [held_out[column].to_numpy()[rng.permutation(n_rows)] for _ in range(repeats)]
-            )
-            p_shuffled = stable_probability(forest, shuffled).reshape(repeats, n_rows)
-            drops[fold, j] = baseline - np.mean([score(y_held_out, p) for p in p_shuffled])
-    return drops.mean(axis=0)
+            values = held_out[column].to_numpy()
+            for r in range(repeats):
+                block = slice((j * repeats + r) * n_rows, (j * repeats + r + 1) * n_rows)
+                shuffled[column][block] = values[rng.permutation(n_rows)]
+        p_shuffled = stable_probability(forest, pd.DataFrame(shuffled)).reshape(
+            n_columns, repeats, n_rows)
+        return np.array([baseline - np.mean([score(y_held_out, p) for p in per_column])
+                         for per_column in p_shuffled])
+
+    drops = Parallel(n_jobs=n_jobs, prefer="threads")(
+        delayed(fold_drops)(fold) for fold in range(len(cv_result.estimators)))
+    return np.mean(drops, axis=0)
 
 
 def _held_out_shap(
@@ -175,7 +189,7 @@ def compute_importances(
         elif method == "extra_trees":
             raw = _extra_trees_mdi(X, labels, cv_result.folds, params, n_jobs)
         elif method == "permutation":
-            raw = _held_out_permutation(X, labels, cv_result, params)
+            raw = _held_out_permutation(X, labels, cv_result, params, n_jobs)
         elif method == "shap":
             shap_values = _held_out_shap(X, cv_result, params)
             raw = shap_values.abs().mean(axis=0).to_numpy()
