@@ -243,6 +243,7 @@ stages:
       - stages/report.py
       - src/step_viability/report
       - src/step_viability/modeling/results.py
+      - src/step_viability/serving/registry.py   # the champion's registry URI
       - src/step_viability/workspace.py
       - ${reports}/metrics
       - ${reports}/oof

@@ -60,6 +60,7 @@ from step_viability.serving.registry import (
     describe_version,
     latency_tags,
     log_served_model,
+    model_uri,
     profile_alias,
     refresh_version,
     register_version,
@@ -126,7 +127,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         times = timings_ms(classifier.predict_step, steps, settings.latency_calls,
                            settings.latency_seed)
-        served = mlflow.pyfunc.load_model(f"models:/{version.name}/{version.version}")
+        served = mlflow.pyfunc.load_model(model_uri(version.name, version=version.version))
         pyfunc_times = pyfunc_timings_ms(served, steps, settings.latency_calls,
                                          settings.latency_seed)
         profile = {**latency_profile(classifier, steps, times, settings.latency_batch,
@@ -156,8 +157,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         alias = alias if experiment is None else None
         registry = {"name": version.name, "version": int(version.version),
                     "alias": alias, "new_version": existing is None,
-                    "model_uri": f"models:/{version.name}@{alias}" if alias
-                    else f"models:/{version.name}/{version.version}",
+                    "model_uri": model_uri(version.name, alias=alias) if alias
+                    else model_uri(version.name, version=version.version),
                     "source": version.source, "artifact_digest": digest}
         write_json(registry, serving_dir / "registry.json")
         mlflow.log_params({"family": champion.family, "candidate": champion.name,

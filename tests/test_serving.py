@@ -51,6 +51,7 @@ from step_viability.serving.classifier import StepClassifier, StepInputError, va
 from step_viability.serving.domain import Envelope, max_com_height
 from step_viability.serving.forest import flatten_forest, predict_stable
 from step_viability.serving.params import ChampionParams
+from step_viability.serving.registry import model_uri, profile_alias
 from step_viability.serving.selection import (
     ALL_FEATURES,
     Candidate,
@@ -1040,3 +1041,15 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
     with (root / "reports" / "oof" / ".gitignore").open("a") as ignore:
         ignore.write("/reordered.csv\n")
     assert "changed" not in run_dvc(root, "status").stdout
+
+
+def test_registry_uris_and_profile_aliases():
+    """The default profile owns the plain alias; another profile's alias carries its name."""
+    assert profile_alias("champion", "quick", "quick") == "champion"
+    assert profile_alias("champion", "paper", "quick") == "champion-paper"
+    assert model_uri("step-viability", alias="champion-paper") == (
+        "models:/step-viability@champion-paper")
+    assert model_uri("step-viability", version=8) == "models:/step-viability/8"
+    for both_or_neither in ({"alias": "champion", "version": 8}, {}):
+        with pytest.raises(ValueError, match="exactly one"):
+            model_uri("step-viability", **both_or_neither)

@@ -22,7 +22,7 @@ from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 
 from step_viability.config import DEFAULT_PROFILE, load_stage_params
-from step_viability.serving.registry import PROFILE_TAG, profile_alias
+from step_viability.serving.registry import PROFILE_TAG, model_uri, profile_alias
 from step_viability.tracking.runs import EXPERIMENT_NAME_TAG
 from step_viability.tracking.store import tracking_uri
 
@@ -51,7 +51,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     except MlflowException as error:
         parser.exit(2, f"error: cannot promote version {args.version} of "
                        f"{settings.model_name}: {error.message}\n")
-    print(f"models:/{version.name}@{alias} = version {version.version} "
+    print(f"{model_uri(version.name, alias=alias)} = version {version.version} "
           f"(experiment {version.tags.get(EXPERIMENT_NAME_TAG, 'none')}, params changed: "
           f"{version.tags.get('params_changed') or 'none'})")
 

@@ -50,6 +50,14 @@ def profile_alias(alias: str, profile: str, default_profile: str) -> str:
     return alias if profile == default_profile else f"{alias}-{profile}"
 
 
+def model_uri(name: str, *, alias: str | None = None, version: int | str | None = None) -> str:
+    """The registry URI of a model version: ``models:/<name>@<alias>`` by its alias, else
+    ``models:/<name>/<version>`` by its number."""
+    if (alias is None) == (version is None):
+        raise ValueError("model_uri needs exactly one of alias and version")
+    return f"models:/{name}@{alias}" if alias is not None else f"models:/{name}/{version}"
+
+
 def signature() -> ModelSignature:
     """Outputs ``p_stable``, ``stable``, ``in_domain`` and ``domain`` (``serving.domain``),
     and one param, ``threshold`` (a double, default null: the registered operating point),
