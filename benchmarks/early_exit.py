@@ -16,12 +16,20 @@ row that a later start certifies looks like that after start 1. This reruns star
 and reports, for thresholds τ of the fall slack and μ of the margin, how many rescued rows
 start 1 would have wrongly stopped on (false unstable labels the rule would add) against the
 share of unstable rows it would stop early on (the saving). Two processes.
+
+With ``--outside-trunk`` the rows are instead up to ``n`` labelled rows whose start S1_Q3
+lies outside ``psv.trunk_range`` (every status), the candidates for a one-start search
+(docs/paper_profile.md, "What the 2.5 h target would take"), and the JSON counts start 1's
+status against the whole search's label:
+
+    python benchmarks/early_exit.py --outside-trunk --n 300 --labels PATH --json PATH
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+from collections import Counter
 from multiprocessing import Pool
 from pathlib import Path
 from typing import Any
@@ -37,6 +45,7 @@ from step_viability.dataset.schema import INITIAL_STATE_COLUMNS  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
 from step_viability.psv.params import PSVParams  # noqa: E402
 from step_viability.psv.solve import initial_guesses, refined_settings, solve_psv  # noqa: E402
+from step_viability.report.shortcuts import starts_outside_trunk_range  # noqa: E402
 from step_viability.workspace import write_json  # noqa: E402
 
 SLACK_THRESHOLDS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
@@ -74,6 +83,36 @@ def rule_table(rows: list[dict[str, Any]], column: str, thresholds: tuple[float,
             for t in thresholds]
 
 
+def first_starts(settings: PSVParams, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`first_start` on every row, in two processes."""
+    with Pool(2) as pool:
+        return list(tqdm(pool.imap(first_start, [(settings, r) for r in rows], chunksize=2),
+                         total=len(rows), desc="start 1", unit="cond"))
+
+
+def outside_trunk(settings: PSVParams, table: Any, args: argparse.Namespace) -> None:
+    """Start 1 alone on up to ``args.n`` rows that start outside ``psv.trunk_range``."""
+    outside = table[starts_outside_trunk_range(table["S1_Q3"].to_numpy(), settings.trunk_range)]
+    drawn = outside.sample(min(args.n, len(outside)), random_state=args.seed)
+    results = first_starts(settings, drawn.to_dict("records"))
+    pairs = Counter((r["label"], r["start1_status"]) for r in results)
+    result = {
+        "labels": str(args.labels), "n_labelled": len(table), "n_outside": len(outside),
+        "n_rerun": len(results),
+        "search_label_by_start1_status": [{"search": a, "start1": b, "n": n}
+                                          for (a, b), n in sorted(pairs.items())],
+        "mean_search_iterations": float(np.mean([r["search_iterations"] for r in results])),
+        "mean_start1_iterations": float(np.mean([r["start1_iterations"] for r in results])),
+        "rows": results,
+    }
+    for line in result["search_label_by_start1_status"]:
+        print(f"whole search {line['search']:>9}, start 1 {line['start1']:>9}: {line['n']}")
+    print(f"iterations: whole search {result['mean_search_iterations']:.0f}, "
+          f"start 1 {result['mean_start1_iterations']:.0f}")
+    if args.json:
+        write_json(result, args.json, sort_keys=False)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=150, help="unstable rows to rerun")
@@ -81,20 +120,22 @@ def main() -> None:
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
     parser.add_argument("--labels", type=Path, default=Path("data/labels.parquet"))
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--outside-trunk", action="store_true",
+                        help="rerun rows that start outside psv.trunk_range instead")
     args = parser.parse_args()
 
     settings = load_params(args.params).psv
     columns = ["condition_id", "status", "certificate_attempt", "iterations",
                *INITIAL_STATE_COLUMNS]
     table = pq.read_table(args.labels, columns=columns).to_pandas()
+    if args.outside_trunk:
+        outside_trunk(settings, table, args)
+        return
     stable = table[table.status == "stable"]
     later = stable[stable.certificate_attempt >= 2]  # start 1's refinement is attempt 2
     unstable = table[table.status == "unstable"]
     unstable = unstable.sample(min(args.n, len(unstable)), random_state=args.seed)
-    rows = [*later.to_dict("records"), *unstable.to_dict("records")]
-    with Pool(2) as pool:
-        results = list(tqdm(pool.imap(first_start, [(settings, r) for r in rows], chunksize=2),
-                            total=len(rows), desc="start 1", unit="cond"))
+    results = first_starts(settings, [*later.to_dict("records"), *unstable.to_dict("records")])
     rescued = [r for r in results if r["label"] == "stable" and r["start1_status"] != "stable"]
     unstable_rows = [r for r in results if r["label"] == "unstable"]
     result = {
