@@ -18,9 +18,10 @@ kept in data/benchmark/ so a rerun reuses them). Reported on them:
 - agreement: the flat forest against scikit-learn on every held-out step (``max_abs_diff``);
   HTTP and C against the classifier's answer (``StepClassifier.answer``: 0 and not stable
   outside the domain), ``n_out_of_domain`` held-out steps outside it;
-- HTTP: ``models:/<name>@<alias>`` served on 127.0.0.1 by the documented launcher
-  (``python -m step_viability.serving.serve --workers W``; ``--server mlflow`` for
-  ``mlflow models serve``), one step per request on a new connection: sequentially
+- HTTP: ``models:/<name>@<alias>`` (the active profile's alias) served on 127.0.0.1 by the
+  documented launcher (``python -m step_viability.serving.serve --workers W``;
+  ``--server mlflow`` for ``mlflow models serve``), one step per request on a new
+  connection: sequentially
   (``--http-steps``, after 20 untimed requests) → ``http_p50_ms``/``http_p99_ms``; then
   ``--clients`` concurrent clients of ``--requests`` requests each →
   ``http_concurrent_rps``, ``http_concurrent_p50_ms``/``http_concurrent_p99_ms``; the
@@ -57,7 +58,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
-from step_viability.config import load_params
+from step_viability.config import DEFAULT_PROFILE, load_params
 from step_viability.dataset.label_run import label_pool
 from step_viability.dataset.selection import CoverageGrid, label_subset
 from step_viability.modeling import classification_metrics
@@ -65,6 +66,8 @@ from step_viability.serving.artifact import load_champion
 from step_viability.serving.c_export import harness
 from step_viability.serving.c_export.sources import write_c_sources
 from step_viability.serving.latency import quantiles_ms, sklearn_step_predictor, timings_ms
+from step_viability.serving.registry import model_uri as registry_uri
+from step_viability.serving.registry import profile_alias
 from step_viability.serving.serve import forget_package_modules
 from step_viability.tracking import tracking_uri
 
@@ -221,7 +224,9 @@ def main() -> None:
     p_sklearn = forest.predict_proba(X)[:, 1]
 
     mlflow.set_tracking_uri(tracking_uri(ROOT))
-    model_uri = f"models:/{params.champion.model_name}@{params.champion.alias}"
+    # the active profile's alias, as the register stage set it for models/champion
+    model_uri = registry_uri(params.champion.model_name, alias=profile_alias(
+        params.champion.alias, params.profile, DEFAULT_PROFILE))
     forget_package_modules()  # the registered model runs the code it carries
     pyfunc = mlflow.pyfunc.load_model(model_uri)
     frames = [pd.DataFrame([{s: step[s] for s in manifest.series}]) for step in steps]

@@ -29,6 +29,7 @@ from distributed import Client, LocalCluster
 from pydantic import ValidationError
 
 from step_viability.compute import ComputeParams, map_to_parquet, resolve_scheduler_address
+from step_viability.compute.shards import open_shard_directory
 from step_viability.compute.synthetic import RESULT_SCHEMA as SYNTHETIC_SCHEMA
 from step_viability.compute.synthetic import cpu_bound_task
 from step_viability.compute.synthetic import failure_row as synthetic_failure_row
@@ -378,12 +379,40 @@ def test_bad_items_and_rows_fail_before_or_at_the_first_row(tmp_path: Path,
         map_to_parquet(quick_row, [{"condition_id": 1}, {"condition_id": 1}], **common)
     with pytest.raises(ValueError, match="not in the schema"):
         map_to_parquet(lambda item: {**quick_row(item), "extra": 1}, make_items(1), **common)
-    with pytest.raises(ValueError, match="error text in 'error'"):
-        map_to_parquet(functools.partial(faulty_task, attempts_dir=tmp_path,
+    attempts_dir = tmp_path / "attempts"
+    attempts_dir.mkdir()
+    with pytest.raises(ValueError, match="error text in 'error'"):  # before any task runs
+        map_to_parquet(functools.partial(faulty_task, attempts_dir=attempts_dir,
                                          fail_once=frozenset(), always_fail=frozenset({0})),
                        make_items(1), **{**common, "failure_row": lambda item, text: {
                            "condition_id": item["condition_id"], "status": "failed"}})
+    assert not list(attempts_dir.iterdir())
     with pytest.raises(ValueError, match="integer 'condition_id'"):
         map_to_parquet(quick_row, make_items(1), **{
             **common, "schema": pa.schema([("condition_id", pa.string()),
                                            ("status", pa.string())])})
+
+
+def test_a_failed_row_is_final_unless_it_carries_an_error_text(tmp_path: Path) -> None:
+    """Null and empty error: an outcome, final. Error text: a task that raised, to retry,
+    also when an earlier row of the same id was final (the latest row decides). Without an
+    error column every failed row is retried."""
+    shards = open_shard_directory(tmp_path / "with", SCHEMA, "x", 2)
+    rows = [{"condition_id": 1, "status": "failed", "error": None},
+            {"condition_id": 2, "status": "failed", "error": ""},
+            {"condition_id": 3, "status": "failed", "error": "RuntimeError: boom"},
+            {"condition_id": 4, "status": "stable", "error": None},
+            {"condition_id": 4, "status": "failed", "error": "KilledWorker"},
+            {"condition_id": 5, "status": "failed", "error": "RuntimeError: boom"},
+            {"condition_id": 5, "status": "unstable", "error": None}]
+    for row in rows:
+        shards.add(row)
+    shards.flush()
+    assert shards.finished_statuses() == {1: "failed", 2: "failed", 5: "unstable"}
+
+    plain = pa.schema([SCHEMA.field("condition_id"), SCHEMA.field("status")])
+    shards = open_shard_directory(tmp_path / "without", plain, "x", 2)
+    for row in ({"condition_id": 1, "status": "failed"}, {"condition_id": 2, "status": "stable"}):
+        shards.add(row)
+    shards.flush()
+    assert shards.finished_statuses() == {2: "stable"}

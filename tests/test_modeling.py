@@ -292,6 +292,16 @@ def test_permutation_importance_is_measured_on_held_out_folds(
     np.testing.assert_allclose(raw, drops.mean(axis=0), atol=1e-12)
 
 
+def test_permutation_importance_is_the_same_in_one_thread_or_two(informative_table):
+    """Bit for bit, with two-thread forests inside two fold threads (as the stage runs)."""
+    X, y = informative_table
+    params = small_params()
+    threaded = cross_validate(X, y, make_forest(params.model, 2), assign_folds(y, params.cv))
+    one, two = (compute_importances(X, y, threaded, params, n_jobs, methods=["permutation"])
+                .table.set_index("feature")["importance"] for n_jobs in (1, 2))
+    assert one.to_dict() == two.to_dict()
+
+
 def test_shap_explains_each_sampled_row_with_its_held_out_forest(forest_cv, importances):
     import shap
 

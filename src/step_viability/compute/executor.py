@@ -186,8 +186,15 @@ def _row_of(future: Future, item: Item, schema: pa.Schema, failure_row: FailureR
     if future.status != "error":
         raise RuntimeError(f"task for condition {condition_id} ended as {future.status!r}; "
                            "rerun to resume")
-    text = _failure_text(future.exception(), retries)
-    row = _validated_row(failure_row(item, text), condition_id, schema, "failure_row")
+    return _failure_row_of(failure_row, item, _failure_text(future.exception(), retries),
+                           schema)
+
+
+def _failure_row_of(failure_row: FailureRowFunction, item: Item, text: str,
+                    schema: pa.Schema) -> Row:
+    """``failure_row(item, text)``, checked: status ``failed`` and, when the schema has an
+    ``error`` column, the text in it (a rerun tells a task that raised by it)."""
+    row = _validated_row(failure_row(item, text), condition_id_of(item), schema, "failure_row")
     if row[STATUS_COLUMN] != FAILED_STATUS:
         raise ValueError(f"failure_row must return status {FAILED_STATUS!r}")
     if ERROR_COLUMN in schema.names and not row.get(ERROR_COLUMN):
@@ -244,6 +251,8 @@ def map_to_parquet(
                 len(pending))
 
     if pending:
+        # a bad failure_row would only show once a task kept raising, maybe hours in
+        _failure_row_of(failure_row, pending[0], "a check of failure_row", schema)
         with (
             dask_client(settings) as client,
             tqdm(total=len(items_by_id), initial=len(done), desc=description, unit="task",

@@ -128,10 +128,11 @@ class ShardDirectory:
 
     def finished_statuses(self) -> dict[int, str]:
         """``condition_id -> status`` of every id whose latest shard row is final: any status
-        but ``failed``, or ``failed`` without an ``error`` text (an outcome the task itself
-        returned, which a rerun of the same deterministic task would repeat). The failure
-        row of a task that raised carries its error text and is left out, so it is tried
-        again; without an ``error`` column in the schema every failed row is.
+        but ``failed``, or ``failed`` with no (or an empty) ``error`` text, an outcome the
+        task itself returned, which a rerun of the same deterministic task would repeat. The
+        failure row of a task that raised carries its error text and is left out, so it is
+        tried again; without an ``error`` column in the schema every failed row is. (So a
+        task should not put text in ``error`` of a ``failed`` outcome it returns.)
 
         A shard that cannot be read (truncated or corrupt: not written by this module, or
         damaged on disk) is deleted with a warning; its rows are then simply missing and
@@ -148,7 +149,7 @@ class ShardDirectory:
                                shard, error)
                 shard.unlink()
                 continue
-            raised = (table[ERROR_COLUMN].is_valid().to_pylist() if has_error
+            raised = ([bool(text) for text in table[ERROR_COLUMN].to_pylist()] if has_error
                       else [True] * len(table))
             latest.update(zip(table[ID_COLUMN].to_pylist(),
                               zip(table[STATUS_COLUMN].to_pylist(), raised, strict=True),

@@ -94,9 +94,12 @@ def _held_out_permutation(
     not depend on ``n_jobs``. All J·R shuffled copies of a fold (J columns) are predicted in
     one call, and the K folds run in ``n_jobs`` threads: the forest's per-call and per-tree
     Python overhead, which holds the GIL, is paid once per fold and overlaps with the other
-    fold's tree traversal, which does not hold it. Memory: about n_jobs · (rows / K) · J · R
-    feature values. Measured on the paper profile's 8000 rows (``benchmarks/train_speed.py``):
-    one call per column took 5.2 s on 1.2 cores, this 2.0–2.6 s on 1.7–1.8; one call per
+    fold's tree traversal, which does not hold it. The copies are float32, the type the
+    trees compare features in, so the predictions are those of the original columns.
+    Memory: n_jobs · (rows / K) · J² · R float32 values, plus the row chunks
+    ``stable_probability`` predicts (about 2 × 25 MB per fold at the paper's 8000 × 28).
+    Measured side by side on the paper profile's statistical family: one call per column
+    took 5.2 s on 1.2 cores, this 2.0–2.6 s on 1.7–1.8, with identical scores; one call per
     shuffle, as scikit-learn's ``permutation_importance`` makes, is slower still."""
     settings, threshold = params.importance, params.metrics.threshold
 
@@ -111,19 +114,18 @@ def _held_out_permutation(
         y_held_out, n_rows = labels[folds == fold], len(held_out)
         baseline = score(y_held_out, stable_probability(forest, held_out))
         rng = np.random.default_rng(settings.seed + fold)
-        copies = n_columns * repeats  # copy j·R + r has column j shuffled (draw j·R + r)
-        shuffled = {column: np.tile(held_out[column].to_numpy(), copies) for column in X.columns}
-        for j, column in enumerate(X.columns):
-            values = held_out[column].to_numpy()
+        values = held_out.to_numpy(dtype=np.float32)
+        shuffled = np.tile(values, (n_columns * repeats, 1))  # copy j·R + r: column j shuffled
+        for j in range(n_columns):
             for r in range(repeats):
-                block = slice((j * repeats + r) * n_rows, (j * repeats + r + 1) * n_rows)
-                shuffled[column][block] = values[rng.permutation(n_rows)]
-        p_shuffled = stable_probability(forest, pd.DataFrame(shuffled)).reshape(
-            n_columns, repeats, n_rows)
+                start = (j * repeats + r) * n_rows
+                shuffled[start:start + n_rows, j] = values[rng.permutation(n_rows), j]
+        copies = pd.DataFrame(shuffled, columns=X.columns, copy=False)
+        p_shuffled = stable_probability(forest, copies).reshape(n_columns, repeats, n_rows)
         return np.array([baseline - np.mean([score(y_held_out, p) for p in per_column])
                          for per_column in p_shuffled])
 
-    drops = Parallel(n_jobs=n_jobs, prefer="threads")(
+    drops = Parallel(n_jobs=n_jobs, require="sharedmem")(
         delayed(fold_drops)(fold) for fold in range(len(cv_result.estimators)))
     return np.mean(drops, axis=0)
 
