@@ -58,7 +58,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
-from step_viability.config import DEFAULT_PROFILE, load_params
+from step_viability.config import load_params
 from step_viability.dataset.label_run import label_pool
 from step_viability.dataset.selection import CoverageGrid, label_subset
 from step_viability.modeling import classification_metrics
@@ -225,8 +225,8 @@ def main() -> None:
 
     mlflow.set_tracking_uri(tracking_uri(ROOT))
     # the active profile's alias, as the register stage set it for models/champion
-    model_uri = registry_uri(params.champion.model_name, alias=profile_alias(
-        params.champion.alias, params.profile, DEFAULT_PROFILE))
+    model_uri = registry_uri(params.champion.model_name,
+                             alias=profile_alias(params.champion.alias, params.profile))
     forget_package_modules()  # the registered model runs the code it carries
     pyfunc = mlflow.pyfunc.load_model(model_uri)
     frames = [pd.DataFrame([{s: step[s] for s in manifest.series}]) for step in steps]

@@ -30,7 +30,7 @@ import mlflow
 import pandas as pd
 from mlflow import MlflowClient
 
-from step_viability.config import DEFAULT_PROFILE, load_stage_params
+from step_viability.config import load_stage_params
 from step_viability.modeling import roc_points
 from step_viability.report.figures import champion_figure, save_png
 from step_viability.serving.artifact import (
@@ -137,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                    "flat_forest_bytes": classifier.forest.nbytes,
                    "n_trees": classifier.forest.n_trees, "n_nodes": classifier.forest.n_nodes,
                    "load_average_1min": os.getloadavg()[0]}  # the machine is shared
-        alias = profile_alias(settings.alias, params.profile, DEFAULT_PROFILE)
+        alias = profile_alias(settings.alias, params.profile)
         tags = {**origin, PROFILE_TAG: params.profile,
                 "git_commit": git_commit(layout.root) or "unknown",
                 **latency_tags(profile), DIGEST_TAG: digest}

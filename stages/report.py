@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import mlflow
 
-from step_viability.config import DEFAULT_PROFILE, load_stage_params
+from step_viability.config import load_stage_params
 from step_viability.report.document import write_report
 from step_viability.robot.model import build_model
 from step_viability.serving.registry import model_uri, profile_alias
@@ -38,8 +38,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                            "min_com_height": params.psv.min_com_height},
                    record_path=layout.run_record("report")):
         champion = params.champion
-        served_uri = model_uri(champion.model_name, alias=profile_alias(
-            champion.alias, params.profile, DEFAULT_PROFILE))
+        served_uri = model_uri(champion.model_name,
+                               alias=profile_alias(champion.alias, params.profile))
         found = write_report(layout, families, params.profile, build_model(),
                              params.psv.trunk_range, params.psv.min_com_height, served_uri)
         log_metrics({

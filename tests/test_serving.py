@@ -1045,8 +1045,8 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
 
 def test_registry_uris_and_profile_aliases():
     """The default profile owns the plain alias; another profile's alias carries its name."""
-    assert profile_alias("champion", "quick", "quick") == "champion"
-    assert profile_alias("champion", "paper", "quick") == "champion-paper"
+    assert profile_alias("champion", "quick") == "champion"
+    assert profile_alias("champion", "paper") == "champion-paper"
     assert model_uri("step-viability", alias="champion-paper") == (
         "models:/step-viability@champion-paper")
     assert model_uri("step-viability", version=8) == "models:/step-viability/8"

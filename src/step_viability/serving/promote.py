@@ -32,7 +32,7 @@ def promote(client: MlflowClient, name: str, alias: str, version: int) -> tuple[
     registered model ``name`` at ``version`` (which must exist); returns it and the alias."""
     found = client.get_model_version(name, str(version))
     profile = found.tags.get(PROFILE_TAG, DEFAULT_PROFILE)
-    moved = profile_alias(alias, profile, DEFAULT_PROFILE)
+    moved = profile_alias(alias, profile)
     client.set_registered_model_alias(name, moved, found.version)
     return client.get_model_version(name, found.version), moved
 

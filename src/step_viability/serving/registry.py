@@ -34,6 +34,7 @@ from mlflow.types import DataType
 from mlflow.types.schema import ColSpec, ParamSchema, ParamSpec, Schema
 
 import step_viability
+from step_viability.config import DEFAULT_PROFILE
 from step_viability.serving.artifact import CHAMPION_ARTIFACT, served_files
 
 DIGEST_TAG = "artifact_digest"
@@ -44,10 +45,10 @@ PYFUNC_FILE = Path(__file__).with_name("pyfunc_model.py")
 SERVED_PACKAGES = ("mlflow", "numba", "numpy", "pandas", "pydantic", "scikit-learn", "skops")
 
 
-def profile_alias(alias: str, profile: str, default_profile: str) -> str:
-    """The alias a registration on ``profile`` points: ``alias`` for the default profile,
-    ``<alias>-<profile>`` for any other."""
-    return alias if profile == default_profile else f"{alias}-{profile}"
+def profile_alias(alias: str, profile: str) -> str:
+    """The alias a registration on ``profile`` points: ``alias`` for the default profile
+    (``config.DEFAULT_PROFILE``), ``<alias>-<profile>`` for any other."""
+    return alias if profile == DEFAULT_PROFILE else f"{alias}-{profile}"
 
 
 def model_uri(name: str, *, alias: str | None = None, version: int | str | None = None) -> str:
