@@ -18,6 +18,7 @@ psv:
   violation_penalty: 1000.0     # weight of the fall slack that relaxes posture and contact limits
   violation_tolerance: 1.0e-4   # a certificate meets every row with the slacks at zero within constraint_tolerance + this (slack units)
   initial_guess_fractions: [0.5, 0.0, 0.3]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
+  starts_outside_trunk_range: 1 # only the first start(s) when S1's trunk is outside trunk_range; null: all (docs/psv.md)
   elastic_restart: true         # when no start converged: the first start again, slacks raised to make it elastic-feasible
   max_resimulation_error: 0.05  # a certificate's plan re-simulates open loop within this [rad]
   refinement_intervals: [24, 36]  # finer meshes for plans the coarse mesh does not resolve (see docs/psv.md)
@@ -99,6 +100,7 @@ dataset:
     variable: S1_dCoM_y           # CoM vertical velocity of S1 [m/s]: the border of the -0.6 filter
     value_range: [-0.6, -0.2]     # border method only (and the report's bins)
     bins: 2                       # equal shares over [-0.6, -0.4] and [-0.4, -0.2]
+    stop_at_n_per_class: true     # uniform: label the draw in order, stop once both classes have n_per_class (n_label caps it)
   coverage_bins: 2                # equal-width bins per state variable: 2^10 coverage cells
   seed: 0
 
@@ -112,7 +114,7 @@ profiles:
     n_label: 1600                 # uniform: about 17-23% unstable (docs/calibration.md)
     n_per_class: 250
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
-    n_label: 22400                # label_sample_size(4000, quick's counts): docs/dataset.md; null = the whole pool (a cluster)
+    n_label: 22400                # at most: the stop is expected near 19,900; label_sample_size(4000, quick's counts): docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
     reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick

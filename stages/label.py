@@ -1,8 +1,10 @@
-"""Stage label: the PSV engine over a coverage-stratified subset of the pool, on Dask.
+"""Stage label: the PSV engine over a subset of the pool (or all of it), on Dask.
 
     python stages/label.py
 
-reads data/conditions.parquet; writes the result shards to data/labels/shards (resumable: a
+reads data/conditions.parquet; labels the profile's subset (with
+dataset.label_sampling.stop_at_n_per_class, in the order of the draw until n_per_class of
+each class); writes the result shards to data/labels/shards (resumable: a
 rerun after an interruption computes only what is missing), data/labels.parquet (one row per
 labelled condition, sorted by condition_id, failed rows included; no wall times, so reruns give
 identical bytes), data/labels/timing.parquet (wall times), reports/dataset/labels.json (counts,
@@ -23,6 +25,7 @@ from step_viability.dataset.label_run import (
     solver_time_figure,
     timing_report,
 )
+from step_viability.dataset.params import sequential_stop
 from step_viability.dataset.selection import CoverageGrid, label_subset
 from step_viability.tracking import log_figure_artifact, log_json_artifact, log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_figure, write_json
@@ -41,17 +44,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
     ids = label_subset(pool, profile.n_label, sampling.method, sampling.variable,
                        sampling.value_range, sampling.bins, coverage, dataset.seed)
-    tracked = {"profile": params.profile, "n_label": profile.n_label, "psv": params.psv,
+    stop = sequential_stop(sampling, profile)
+    tracked = {"profile": params.profile, "n_label": profile.n_label,
+               "stop_at_n_per_class": stop, "psv": params.psv,
                "dataset": {"label_sampling": sampling, "coverage_bins": dataset.coverage_bins,
                            "seed": dataset.seed},
                "compute": params.compute.model_dump(exclude={"scheduler_address"})}
     with stage_run("label", params=tracked, record_path=layout.run_record("label")):
         run = label_pool(pool, ids, params.psv, dataset.grid, params.compute,
                          layout.label_shards, layout.labels, layout.label_timing,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, stop_at_n_per_class=stop)
         drawn = "whole pool" if profile.n_label is None else sampling.method
         report = label_report(layout.labels, pool, drawn, sampling.variable,
-                              sampling.value_range, sampling.bins)
+                              sampling.value_range, sampling.bins, run.stopping_class)
         timing = timing_report(layout.label_timing)
         write_json(report, layout.dataset_report("labels"))
         write_json(timing, layout.dataset_report("solver_time"))

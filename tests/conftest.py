@@ -26,7 +26,8 @@ VENV_BIN = Path(sys.executable).parent
 # are found among a handful of conditions.
 TINY_OVERRIDES: dict[str, Any] = {
     "psv": {"intervals_per_step": 6, "refinement_intervals": [12]},
-    "dataset": {"grid": {"max_speed": 6.0}, "label_sampling": {"method": "border"}},
+    "dataset": {"grid": {"max_speed": 6.0}, "label_sampling": {"method": "border",
+                                                               "stop_at_n_per_class": False}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},
     "profiles": {"tiny": {"n_label": 6, "n_per_class": 2}},
     "cv": {"n_splits": 2},

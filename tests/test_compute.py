@@ -416,3 +416,57 @@ def test_a_failed_row_is_final_unless_it_carries_an_error_text(tmp_path: Path) -
         shards.add(row)
     shards.flush()
     assert shards.finished_statuses() == {2: "stable"}
+
+
+def test_a_quota_stops_at_the_shortest_prefix_and_reruns_extend_it(cluster_address: str,
+                                                                   tmp_path: Path) -> None:
+    items = make_items(60)[::-1]  # run order is item order, not id order
+    statuses = [quick_row(item)["status"] for item in items]
+    fifth_unstable = [i for i, s in enumerate(statuses) if s == "unstable"][4]
+    prefix = items[:fifth_unstable + 1]
+    assert statuses[:fifth_unstable + 1].count("stable") >= 3  # so {stable: 3} is met first
+
+    def run(quota: dict[str, int], address: str = cluster_address) -> Any:
+        return map_to_parquet(quick_row, items, schema=SCHEMA, failure_row=failure_row,
+                              shard_dir=tmp_path / "shards",
+                              output_path=tmp_path / "labels.parquet", fingerprint="quota",
+                              settings=ComputeParams(scheduler_address=address, shard_size=2),
+                              progress=False, quota=quota)
+
+    first = run({"stable": 3, "unstable": 5})
+    rows = pq.read_table(first.output_path).to_pylist()
+    assert rows == sorted((quick_row(item) for item in prefix), key=lambda r: r["condition_id"])
+    assert first.n_items == len(prefix) and first.n_resumed == 0
+    assert len(prefix) <= first.n_computed < len(items)
+    shard_ids = open_shard_directory(tmp_path / "shards", SCHEMA, "quota", 2).finished_statuses()
+    assert len(shard_ids) == first.n_computed  # rows past the prefix are kept, not written
+    first_bytes = sha256_of(first.output_path)
+
+    # the same quota again: nothing runs (this address has no cluster), the same bytes
+    again = run({"stable": 3, "unstable": 5}, "tcp://127.0.0.1:9")
+    assert (again.n_computed, sha256_of(again.output_path)) == (0, first_bytes)
+
+    # a larger quota resumes: the prefix grows, only what was missing runs
+    tenth_unstable = [i for i, s in enumerate(statuses) if s == "unstable"][9]
+    larger = run({"unstable": 10})
+    assert larger.n_items == tenth_unstable + 1
+    assert larger.n_resumed == first.n_computed
+    assert larger.n_computed <= len(items) - first.n_computed
+    assert [r["condition_id"] for r in pq.read_table(larger.output_path).to_pylist()] == \
+        sorted(item["condition_id"] for item in items[:tenth_unstable + 1])
+
+    # a quota the items cannot meet: all of them
+    everything = run({"unstable": 1000})
+    assert everything.n_items == len(items)
+    assert everything.status_counts == {s: statuses.count(s) for s in set(statuses)}
+
+
+@pytest.mark.parametrize("quota", [{}, {"stable": 0}])
+def test_an_empty_or_zero_quota_is_rejected_before_work(tmp_path: Path,
+                                                        quota: dict[str, int]) -> None:
+    with pytest.raises(ValueError, match="quota"):
+        map_to_parquet(quick_row, make_items(3), schema=SCHEMA, failure_row=failure_row,
+                       shard_dir=tmp_path / "shards", output_path=tmp_path / "out.parquet",
+                       fingerprint="q", settings=ComputeParams(scheduler_address="tcp://127.0.0.1:9"),
+                       progress=False, quota=quota)
+    assert not (tmp_path / "shards").exists()

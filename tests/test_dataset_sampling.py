@@ -28,7 +28,7 @@ from step_viability.dataset.selection import (
 )
 from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q, build_model
-from step_viability.stats import clopper_pearson
+from step_viability.stats import clopper_pearson, inverse_sampling_interval
 from step_viability.workspace import write_batches, write_table
 
 SMALL_GRID = GridParams(max_speed=6.0)
@@ -101,7 +101,8 @@ def test_label_subset_stays_in_the_band_and_is_seeded(small_pool: tuple[pa.Table
     assert np.array_equal(ids, label_subset(table, 30, "border", "S1_dCoM_y", (-0.6, -0.2), 2,
                                             coverage, seed=0))
     uniform = label_subset(table, 30, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=0)
-    assert len(uniform) == 30 and np.all(np.diff(uniform) > 0)
+    drawn = np.random.default_rng(0).permutation(table.num_rows)[:30]
+    assert np.array_equal(uniform, table["condition_id"].to_numpy()[drawn])  # in draw order
     assert np.isin(uniform, table["condition_id"].to_numpy()).all()
     assert np.array_equal(uniform, label_subset(table, 30, "uniform", "S1_dCoM_y", (-0.6, -0.2),
                                                 2, coverage, seed=0))
@@ -192,6 +193,36 @@ def test_a_uniform_sample_estimates_the_pool_stable_fraction_and_a_border_one_do
             covered[method] += int(low <= truth <= high)
     assert covered["uniform"] >= 17  # a 95% interval: 19 of 20 expected
     assert covered["border"] <= 3    # the border band is mostly unstable: not an estimate
+
+
+def test_a_sequentially_stopped_uniform_sample_reports_the_inverse_sampling_interval(
+        small_pool: tuple[pa.Table, dict], tmp_path: Path) -> None:
+    """Labels in the order of the uniform draw, stopped at the row where both classes reach
+    40: the minority (unstable) stopped it, the interval is the inverse-sampling one mapped
+    to the stable fraction, and it holds the pool's fraction in about 19 of 20 draws."""
+    table, _ = small_pool
+    coverage = CoverageGrid.of_pool(table, bins=2)
+    covered = 0
+    for seed in range(20):
+        order = label_subset(table, 1000, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2, coverage,
+                             seed)
+        truth = _synthetic_labels(table, order, tmp_path / "drawn.parquet")
+        drawn = pq.read_table(tmp_path / "drawn.parquet")
+        status = drawn["status"].to_pylist()
+        stop = next(k for k in range(len(status))
+                    if min(status[:k + 1].count("stable"), status[:k + 1].count("unstable")) >= 40)
+        write_table(drawn.slice(0, stop + 1), tmp_path / "stopped.parquet")
+        report = label_report(tmp_path / "stopped.parquet", table, "uniform", "S1_dCoM_y",
+                              (-0.6, -0.2), 2, stopping_class=status[stop])
+        counts = report["counts"]
+        decided = counts["stable"] + counts["unstable"]
+        assert (status[stop], counts["unstable"], report["stopping_class"]) == (
+            "unstable", 40, "unstable")
+        low, high = inverse_sampling_interval(40, decided)
+        assert report["stable_fraction_ci95"] == [1 - high, 1 - low]
+        assert report["stable_fraction_ci95"] != clopper_pearson(counts["stable"], decided)
+        covered += int(1 - high <= truth <= 1 - low)
+    assert covered >= 17
 
 
 def test_balance_from_a_uniform_sample_spreads_each_class_evenly_over_the_cells(

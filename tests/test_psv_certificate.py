@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from step_viability.config import load_params
 from step_viability.dataset.filters import FilterParams, capture_ratio
@@ -359,7 +360,8 @@ def test_the_elastic_restart_concludes_where_no_start_converges():
     """The deep-lean state ends every default start at the iteration limit (it used to be
     'failed'); restarted inside the elastic inequalities, IPOPT converges to a plan that
     needs the fall slack: unstable, a conclusion."""
-    settings = load_params("params.yaml").psv
+    settings = load_params("params.yaml").psv.model_copy(
+        update={"starts_outside_trunk_range": None})  # every start, though the trunk is out
     outcome = label_state(settings, UNVIABLE_TRUNK)
     starts = len(settings.initial_guess_fractions)
     assert outcome.attempts == starts + 1
@@ -369,6 +371,33 @@ def test_the_elastic_restart_concludes_where_no_start_converges():
     assert outcome.plan.violation > 0.1
     off = label_state(settings.model_copy(update={"elastic_restart": False}), UNVIABLE_TRUNK)
     assert (off.status, off.reason, off.attempts) == ("failed", "no start converged", starts)
+
+
+def test_a_trunk_outside_its_range_narrows_the_search_to_its_first_starts():
+    """params.yaml searches a state whose trunk starts outside ``trunk_range`` with start 1
+    (and the elastic restart) only; the plan found is the full search's restart plan, and
+    the reason says the search was narrowed. States inside the range keep every start."""
+    settings = load_params("params.yaml").psv
+    assert settings.starts_outside_trunk_range == 1
+    assert len(start_durations(settings, UNVIABLE_TRUNK)) == 1
+    assert len(start_durations(settings, LEANING_BACK)) == 1    # 57° back: outside too
+    assert len(start_durations(settings, VIABLE)) == 3          # upright
+    edge = VIABLE.copy()
+    edge[2] = settings.trunk_range[0]
+    assert len(start_durations(settings, edge)) == 3            # the range is closed
+    narrowed = label_state(settings, UNVIABLE_TRUNK)
+    # explicit starts (how the audit's stronger search passes them) are never narrowed
+    problem = cached_problem(settings)
+    full = solve_psv(problem, UNVIABLE_TRUNK,
+                     initial_guesses(problem, UNVIABLE_TRUNK, start_durations(settings)))
+    assert (full.attempts, full.reason) == (4, "no certificate: best plan needs the fall slack")
+    assert (narrowed.status, narrowed.attempts) == ("unstable", 2)  # start 1, then the restart
+    assert narrowed.reason == ("no certificate: best plan needs the fall slack (1 of 3 starts: "
+                               "S1's trunk is outside trunk_range)")
+    assert narrowed.iterations <= full.iterations - 2 * settings.max_iter
+    assert narrowed.plan.violation == pytest.approx(full.plan.violation)
+    with pytest.raises(ValidationError, match="starts_outside_trunk_range"):
+        PSVParams(starts_outside_trunk_range=4)
 
 
 def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):

@@ -1,10 +1,12 @@
-"""Exact binomial intervals."""
+"""Exact binomial intervals, for a fixed number of trials and for inverse sampling."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
+from scipy.stats import binom
 
-from step_viability.stats import clopper_pearson
+from step_viability.stats import clopper_pearson, inverse_sampling_interval
 
 
 @pytest.mark.parametrize(("k", "n", "low", "high"), [
@@ -20,3 +22,33 @@ def test_clopper_pearson_matches_known_intervals(k, n, low, high):
 
 def test_no_trials_no_interval():
     assert clopper_pearson(0, 0) == [None, None]
+
+
+@pytest.mark.parametrize(("r", "n"), [(1, 1), (1, 7), (5, 40), (250, 1150), (4000, 19900)])
+def test_inverse_sampling_ends_solve_the_negative_binomial_tails(r, n):
+    """N, the trial of the r-th success: P(N <= n | low) = P(Bin(n, low) >= r) = 2.5% and
+    P(N >= n | high) = P(Bin(n - 1, high) <= r - 1) = 2.5%, by the binomial's own cdf."""
+    low, high = inverse_sampling_interval(r, n)
+    assert binom.sf(r - 1, n, low) == pytest.approx(0.025, rel=1e-6)
+    if r == n:
+        assert high == 1.0
+    else:
+        assert binom.cdf(r - 1, n - 1, high) == pytest.approx(0.025, rel=1e-6)
+    cp_low, cp_high = clopper_pearson(r, n)
+    assert low == pytest.approx(cp_low) and high <= cp_high  # n is not fixed: shorter
+
+
+def test_inverse_sampling_covers_the_probability_of_a_stopped_sample():
+    """A sequential sample stopped at the r-th success: the interval holds q about 95% of
+    the time (seeded simulation of 4000 stops)."""
+    q, r = 0.2, 30
+    rng = np.random.default_rng(0)
+    trials = r + rng.negative_binomial(r, q, size=4000)  # failures before the r-th success
+    covered = [low <= q <= high for low, high in (inverse_sampling_interval(r, int(n))
+                                                  for n in trials)]
+    assert 0.94 <= np.mean(covered) <= 0.965
+
+
+def test_inverse_sampling_without_a_success_has_no_interval():
+    assert inverse_sampling_interval(0, 5) == [None, None]
+    assert inverse_sampling_interval(3, 2) == [None, None]

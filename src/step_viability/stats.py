@@ -17,3 +17,24 @@ def clopper_pearson(successes: int, trials: int, level: float = 0.95) -> list[fl
     high = 1.0 if successes == trials else float(beta.ppf(1 - alpha / 2, successes + 1,
                                                           trials - successes))
     return [low, high]
+
+
+def inverse_sampling_interval(successes: int, trials: int,
+                              level: float = 0.95) -> list[float | None]:
+    """Exact confidence interval of a success probability q under inverse sampling: trials
+    ran until the ``successes``-th success, which was trial ``trials`` (a negative binomial
+    count, the case of a sequential stop at a quota). With r successes in n trials,
+
+        P(N ≤ n | q) = P(Bin(n, q) ≥ r),    P(N ≥ n | q) = P(Bin(n − 1, q) ≤ r − 1),
+
+    so the ends solve each tail = α/2: [B(α/2; r, n − r + 1), B(1 − α/2; r, n − r)] with B
+    the beta quantile, the upper end 1 when r = n. The lower end is Clopper–Pearson's, the
+    upper one at most Clopper–Pearson's (which treats n as fixed); [None, None] without
+    successes."""
+    if successes < 1 or trials < successes:
+        return [None, None]
+    alpha = 1 - level
+    low = float(beta.ppf(alpha / 2, successes, trials - successes + 1))
+    high = 1.0 if successes == trials else float(beta.ppf(1 - alpha / 2, successes,
+                                                          trials - successes))
+    return [low, high]

@@ -24,7 +24,9 @@ and is passed as ``functools.partial(label_condition, settings_json=...)``. Only
 
 from __future__ import annotations
 
+import itertools
 import logging
+import math
 import os
 import time
 from collections import Counter
@@ -58,6 +60,8 @@ WORKER_ENVIRONMENT = {
     "OPENBLAS_NUM_THREADS": "1",
 }
 WORKER_WAIT_TIMEOUT_S = 120.0
+# Tasks in flight per worker thread: enough to keep a worker busy, few to run past a quota.
+IN_FLIGHT_PER_THREAD = 2
 
 Item = Any
 Row = dict[str, Any]
@@ -67,9 +71,11 @@ FailureRowFunction = Callable[[Item, str], Row]
 
 @dataclass(frozen=True)
 class MapSummary:
-    """What :func:`map_to_parquet` did: ``n_resumed`` rows came from shards of an earlier,
-    interrupted run, ``n_computed`` tasks ran now, ``status_counts`` counts the statuses of
-    the consolidated output."""
+    """What :func:`map_to_parquet` did: ``n_items`` rows were written (all items, or the
+    prefix a ``quota`` stopped at), ``n_resumed`` items were already done in the shards of
+    an earlier run, ``n_computed`` tasks ran now (with a quota, a few of them past the
+    prefix: kept in the shards, not written), ``status_counts`` counts the statuses of the
+    consolidated output."""
 
     output_path: Path
     n_items: int
@@ -203,6 +209,46 @@ def _failure_row_of(failure_row: FailureRowFunction, item: Item, text: str,
     return row
 
 
+class _Prefix:
+    """The prefix of ``order`` a map writes: all of it without a ``quota``; with one, the
+    shortest prefix whose statuses hold every quota count (it grows as rows arrive)."""
+
+    def __init__(self, order: list[int], quota: Mapping[str, int] | None) -> None:
+        if quota is not None and (not quota or any(n < 1 for n in quota.values())):
+            raise ValueError("a quota needs at least one status, each with a count >= 1, "
+                             f"got {dict(quota)}")
+        self.order, self.quota = order, dict(quota or {})
+        self.statuses: dict[int, str] = {}
+        self.length = 0  # the statuses of order[:length] are all known
+        self.counts: Counter[str] = Counter()
+
+    def add(self, statuses: Mapping[int, str]) -> None:
+        self.statuses.update(statuses)
+        while (not self.complete and self.length < len(self.order)
+               and self.order[self.length] in self.statuses):
+            self.counts[self.statuses[self.order[self.length]]] += 1
+            self.length += 1
+
+    @property
+    def complete(self) -> bool:
+        """Every quota count is met by ``order[:length]``, or every status is known."""
+        met = bool(self.quota) and all(self.counts[s] >= n for s, n in self.quota.items())
+        return met or self.length == len(self.order)
+
+    @property
+    def ids(self) -> list[int]:
+        """The ids to write: ``order[:length]`` with a quota, all of ``order`` without."""
+        return self.order[:self.length] if self.quota else self.order
+
+    def projected_length(self) -> int:
+        """The expected length: all items without a quota; with one, the known prefix
+        scaled by the slowest status's count so far against its quota."""
+        if not self.quota or self.length == 0:
+            return len(self.order)
+        scale = max(n / max(self.counts[s], 1) for s, n in self.quota.items())
+        return min(len(self.order), max(self.length, math.ceil(self.length * scale)))
+
+
 def map_to_parquet(
     task: TaskFunction,
     items: Sequence[Item],
@@ -215,6 +261,7 @@ def map_to_parquet(
     settings: ComputeParams | None = None,
     progress: bool = True,
     description: str = "tasks",
+    quota: Mapping[str, int] | None = None,
 ) -> MapSummary:
     """Run ``task`` on every item not already done and write all rows to ``output_path``.
 
@@ -232,6 +279,14 @@ def map_to_parquet(
     latest row of every item, sorted by ``condition_id``, byte-identical for equal rows
     whatever the interruptions. A progress bar shows ETA and running status counts.
     No cluster is started when every item is already done.
+
+    Items run in their order, ``IN_FLIGHT_PER_THREAD`` per worker thread in flight at a
+    time. With a ``quota`` (status → count) the map is sequential: it stops at the shortest
+    prefix of ``items`` whose rows hold at least the quota's count of every status in it (or
+    at all items), cancels what is still running and writes that prefix only. The prefix
+    depends on the rows alone, not on their timing, so the output is the same whatever the
+    interruptions. The bar's total is then the prefix length projected from the counts so
+    far.
     """
     started = time.perf_counter()
     settings = settings or ComputeParams()
@@ -241,46 +296,63 @@ def map_to_parquet(
         if condition_id in items_by_id:
             raise ValueError(f"duplicate {ID_COLUMN} {condition_id} among the items")
         items_by_id[condition_id] = item
+    prefix = _Prefix(list(items_by_id), quota)
 
     shards = open_shard_directory(shard_dir, schema, fingerprint, settings.shard_size)
     done = {condition_id: status for condition_id, status in shards.finished_statuses().items()
             if condition_id in items_by_id}
-    pending = [items_by_id[i] for i in sorted(items_by_id.keys() - done.keys())]
+    prefix.add(done)
+    to_run = [] if prefix.complete else [item for i, item in items_by_id.items()
+                                         if i not in done]
     status_counts = Counter(done.values())
-    logger.info("%d items: %d done in %s, %d to run", len(items_by_id), len(done), shard_dir,
-                len(pending))
+    logger.info("%d items: %d done in %s, %d to run at most", len(items_by_id), len(done),
+                shard_dir, len(to_run))
 
-    if pending:
+    n_computed = 0
+    if to_run:
         # a bad failure_row would only show once a task kept raising, maybe hours in
-        _failure_row_of(failure_row, pending[0], "a check of failure_row", schema)
+        _failure_row_of(failure_row, to_run[0], "a check of failure_row", schema)
+        pending = iter(to_run)
         with (
             dask_client(settings) as client,
-            tqdm(total=len(items_by_id), initial=len(done), desc=description, unit="task",
-                 disable=not progress, dynamic_ncols=True) as bar,
+            tqdm(total=prefix.projected_length(), initial=len(done), desc=description,
+                 unit="task", disable=not progress, dynamic_ncols=True) as bar,
         ):
-            futures = client.map(task, pending, retries=settings.retries, pure=False)
-            item_of_key = {future.key: item for future, item in zip(futures, pending,
-                                                                     strict=True)}
-            # Only the iterator keeps the futures, so each result is released on arrival.
-            completed = as_completed(futures)
-            del futures
+            window = IN_FLIGHT_PER_THREAD * max(1, sum(client.nthreads().values()))
+            in_flight: dict[str, tuple[Future, Item]] = {}
+            completed = as_completed()
+
+            def submit(count: int) -> None:
+                for item in itertools.islice(pending, count):
+                    future = client.submit(task, item, retries=settings.retries, pure=False)
+                    in_flight[future.key] = (future, item)
+                    completed.add(future)
+
+            submit(window)
             try:
                 for future in completed:
-                    item = item_of_key.pop(future.key)
+                    _, item = in_flight.pop(future.key)
                     row = _row_of(future, item, schema, failure_row, settings.retries)
                     shards.add(row)
+                    n_computed += 1
                     status_counts[row[STATUS_COLUMN]] += 1
+                    prefix.add({row[ID_COLUMN]: row[STATUS_COLUMN]})
+                    bar.total = prefix.projected_length()
                     bar.set_postfix(dict(sorted(status_counts.items())), refresh=False)
                     bar.update(1)
+                    if prefix.complete:
+                        client.cancel([f for f, _ in in_flight.values()])
+                        break
+                    submit(1)
             finally:
                 shards.flush()
 
-    final_counts = shards.consolidate(items_by_id, output_path)
+    final_counts = shards.consolidate(prefix.ids, output_path)
     return MapSummary(
         output_path=output_path,
-        n_items=len(items_by_id),
+        n_items=len(prefix.ids),
         n_resumed=len(done),
-        n_computed=len(pending),
+        n_computed=n_computed,
         status_counts=final_counts,
         wall_time_s=time.perf_counter() - started,
     )

@@ -32,7 +32,7 @@ from step_viability.dataset.selection import border_bins
 from step_viability.digest import files_sha256
 from step_viability.psv.backend import resolve_backend
 from step_viability.psv.params import PSVParams
-from step_viability.stats import clopper_pearson
+from step_viability.stats import clopper_pearson, inverse_sampling_interval
 from step_viability.workspace import row_groups, write_batches, write_table
 
 PAPER_STABLE_FRACTION = 0.444
@@ -41,13 +41,18 @@ LABEL_TASK_VERSION = 2
 SUMMARY_COLUMNS = ("condition_id", "status", "label", "error")
 
 
+CLASS_STATUSES = ("stable", "unstable")
+
+
 @dataclass(frozen=True)
 class LabelRun:
-    """A finished labelling run: the executor's summary and the two files written."""
+    """A finished labelling run: the executor's summary, the two files written, and the
+    class whose quota stopped a sequential run (``None``: every condition was labelled)."""
 
     summary: MapSummary
     labels_path: Path
     timing_path: Path
+    stopping_class: str | None = None
 
 
 def solver_source_digest() -> str:
@@ -71,12 +76,20 @@ def label_fingerprint(psv: PSVParams, grid: GridParams, backend: str) -> str:
 
 def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: GridParams,
                compute: ComputeParams, shard_dir: Path, labels_path: Path, timing_path: Path,
-               progress: bool = True) -> LabelRun:
+               progress: bool = True, stop_at_n_per_class: int | None = None) -> LabelRun:
     """Label the pool rows ``condition_ids`` and write ``labels_path`` (``LABELS_SCHEMA``,
-    sorted by condition id) and ``timing_path`` (``TIMING_SCHEMA``)."""
-    rows = pool.filter(pc.is_in(pool["condition_id"], pa.array(condition_ids, pa.int64())))
-    if len(rows) != len(set(condition_ids.tolist())):
+    sorted by condition id) and ``timing_path`` (``TIMING_SCHEMA``).
+
+    With ``stop_at_n_per_class`` the conditions are labelled in the given order and only the
+    shortest prefix holding that many stable and unstable rows is written (see
+    ``map_to_parquet``'s quota): a sequential uniform sample when the order is a uniform
+    draw's (:func:`~step_viability.dataset.selection.label_subset`)."""
+    if len(set(condition_ids.tolist())) != len(condition_ids):
+        raise ValueError("duplicate condition ids")
+    positions = pc.index_in(pa.array(condition_ids, pa.int64()), pool["condition_id"])
+    if positions.null_count:
         raise ValueError("some condition ids are not in the pool")
+    rows = pool.take(positions)  # in the order of condition_ids
     states = pool_states(rows)
     items = [condition_item(int(i), s) for i, s in
              zip(rows["condition_id"].to_numpy(), states, strict=True)]
@@ -89,21 +102,37 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
         output_path=consolidated, fingerprint=label_fingerprint(psv, grid, backend),
         settings=compute,
         progress=progress, description="label",
+        quota=None if stop_at_n_per_class is None else dict.fromkeys(CLASS_STATUSES,
+                                                                     stop_at_n_per_class),
     )
     write_batches(row_groups(consolidated, LABELS_SCHEMA.names), LABELS_SCHEMA, labels_path)
     write_table(pq.read_table(consolidated, columns=TIMING_SCHEMA.names), timing_path)
+    stopping_class = None
+    if stop_at_n_per_class is not None and all(
+            summary.status_counts.get(c, 0) >= stop_at_n_per_class for c in CLASS_STATUSES):
+        last = int(condition_ids[summary.n_items - 1])  # the row that met the quota
+        written = pq.read_table(consolidated, columns=["condition_id", "status"])
+        stopping_class = written.filter(pc.equal(written["condition_id"], last))["status"][0]
+        stopping_class = stopping_class.as_py()
     consolidated.unlink()
-    return LabelRun(summary=summary, labels_path=labels_path, timing_path=timing_path)
+    return LabelRun(summary=summary, labels_path=labels_path, timing_path=timing_path,
+                    stopping_class=stopping_class)
 
 
 def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str,
-                 value_range: tuple[float, float], bins: int) -> dict[str, Any]:
+                 value_range: tuple[float, float], bins: int,
+                 stopping_class: str | None = None) -> dict[str, Any]:
     """Deterministic figures of a labelled sample: how it was drawn (``sampling``:
     ``uniform``, ``border`` or ``whole pool``) from a pool of how many conditions, counts per
     status, the stable fraction of the decided rows with its exact 95% interval (an estimate
     of the pool's when the sample is uniform or the whole pool) against the paper's 44.4%,
     the stable fraction in each border bin of ``variable``, the reasons of the outcomes, and
-    the failed rows with their errors."""
+    the failed rows with their errors.
+
+    ``stopping_class`` names the class whose quota stopped a sequential sample
+    (``LabelRun.stopping_class``): the decided rows are then an inverse sample of that
+    class, and the interval is :func:`~step_viability.stats.inverse_sampling_interval`'s
+    (mapped to the stable fraction) instead of Clopper–Pearson's."""
     labels = pq.read_table(labels_path, columns=[*SUMMARY_COLUMNS, "reason"])
     status = np.array(labels["status"].to_pylist(), dtype=object)
     counts = {name: int((status == name).sum()) for name in ("stable", "unstable", "failed")}
@@ -129,13 +158,26 @@ def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str
         "n_labelled": len(labels),
         "counts": counts,
         "stable_fraction": counts["stable"] / decided if decided else None,
-        "stable_fraction_ci95": clopper_pearson(counts["stable"], decided),
+        "stable_fraction_ci95": stable_fraction_interval(counts, stopping_class),
+        "stopping_class": stopping_class,
         "paper_stable_fraction": PAPER_STABLE_FRACTION,
         "reasons": dict(sorted(Counter(r or "task error" for r in
                                        labels["reason"].to_pylist()).items())),
         "stable_fraction_by_border_bin": {"variable": variable, "bins": per_bin},
         "failed": [{"condition_id": i, "error": e} for i, e in failed],
     }
+
+
+def stable_fraction_interval(counts: dict[str, int],
+                             stopping_class: str | None) -> list[float | None]:
+    """The exact 95% interval of the stable fraction of the decided rows: Clopper–Pearson's
+    for a fixed-size sample; for a sequential one stopped by ``stopping_class``'s quota,
+    the inverse-sampling interval of that class's share (1 − it for ``unstable``)."""
+    decided = counts["stable"] + counts["unstable"]
+    if stopping_class is None:
+        return clopper_pearson(counts["stable"], decided)
+    low, high = inverse_sampling_interval(counts[stopping_class], decided)
+    return [low, high] if stopping_class == "stable" else [1 - high, 1 - low]
 
 
 def timing_report(timing_path: Path) -> dict[str, Any]:

@@ -32,18 +32,28 @@ class LabelSamplingParams(ParamsSection):
     initial-state variables, e.g. two bins of the initial CoM vertical velocity over
     [−0.6, −0.2] m/s, next to the −0.6 m/s filter (docs/dataset.md). ``variable``,
     ``value_range`` and ``bins`` are also the bins of the label report in both methods.
+
+    ``stop_at_n_per_class: true`` (uniform only) labels the draw in its order and stops at
+    the shortest prefix holding the profile's ``n_per_class`` stable and unstable rows, so
+    ``n_label`` is then the most it labels; the stable fraction's interval is then that of
+    inverse sampling (``stats.inverse_sampling_interval``). ``n_label: null`` labels the
+    whole pool whatever this says.
     """
 
     method: Literal["uniform", "border"] = "uniform"
     variable: Literal[POOL_QUANTITIES] = "S1_dCoM_y"  # type: ignore[valid-type]
     value_range: tuple[float, float] = (-0.6, -0.2)
     bins: int = Field(2, ge=1)
+    stop_at_n_per_class: bool = False
 
     @model_validator(mode="after")
     def _ordered_range(self) -> LabelSamplingParams:
         lo, hi = self.value_range
         if not lo < hi:
             raise ValueError(f"value_range must satisfy low < high, got {self.value_range}")
+        if self.stop_at_n_per_class and self.method != "uniform":
+            raise ValueError("stop_at_n_per_class needs method: uniform (a border draw's "
+                             "prefixes are not a uniform sample)")
         return self
 
 
@@ -68,3 +78,11 @@ class ProfileParams(ParamsSection):
     n_label: int | None = Field(None, ge=1)
     n_per_class: int = Field(ge=1)
     reports: Path = DEFAULT_REPORTS
+
+
+def sequential_stop(sampling: LabelSamplingParams, profile: ProfileParams) -> int | None:
+    """The per-class count at which labelling stops (``stop_at_n_per_class``: the profile's
+    ``n_per_class``), or ``None`` for a fixed-size run (no stop, or the whole pool)."""
+    if sampling.stop_at_n_per_class and profile.n_label is not None:
+        return profile.n_per_class
+    return None

@@ -71,20 +71,20 @@ def border_bins(values: np.ndarray, value_range: tuple[float, float], bins: int)
 def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str,
                  value_range: tuple[float, float], bins: int, coverage: CoverageGrid,
                  seed: int) -> np.ndarray:
-    """The sorted condition ids to label: the whole pool when ``n_label`` is None; else, with
-    ``method`` ``"uniform"``, the first ``n_label`` rows of a seeded permutation (a uniform
-    draw without replacement, nested: a larger ``n_label`` contains a smaller one's);
-    with ``"border"``, ``n_label`` (at most the rows with ``variable`` inside
-    ``value_range``) spread equally over ``bins`` bins of ``variable`` and, inside each,
-    over coverage cells."""
+    """The condition ids to label: the whole pool when ``n_label`` is None (sorted); else,
+    with ``method`` ``"uniform"``, the first ``n_label`` rows of a seeded permutation in the
+    order of the draw (a uniform draw without replacement, nested: a larger ``n_label``
+    contains a smaller one's, and every prefix is itself a uniform draw, so a sequential
+    stop can label them in this order); with ``"border"``, ``n_label`` (at most the rows with
+    ``variable`` inside ``value_range``) spread equally over ``bins`` bins of ``variable``
+    and, inside each, over coverage cells (sorted)."""
     ids = pool["condition_id"].to_numpy()
     if n_label is None:
         return np.sort(ids)
     if method == "uniform":
         # the first n_label of one seeded permutation: a larger n_label keeps every
         # condition of a smaller one (and its labelled shards)
-        rows = np.random.default_rng(seed).permutation(len(ids))[:n_label]
-        return np.sort(ids[rows])
+        return ids[np.random.default_rng(seed).permutation(len(ids))[:n_label]]
     if method != "border":
         raise ValueError(f"unknown label sampling method {method!r}: use uniform or border")
     border = border_bins(pool[variable].to_numpy(), value_range, bins)

@@ -35,6 +35,7 @@ class PSVParams(ParamsSection):
     violation_penalty: float = Field(1000.0, gt=0.0)
     violation_tolerance: float = Field(1e-4, ge=0.0)
     initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0, 0.3), min_length=1)
+    starts_outside_trunk_range: int | None = Field(None, ge=1)
     elastic_restart: bool = True
     max_resimulation_error: float = Field(0.05, gt=0.0)
     refinement_intervals: tuple[int, ...] = (24, 36)
@@ -58,6 +59,10 @@ class PSVParams(ParamsSection):
         if any(b <= a for a, b in zip(meshes, meshes[1:], strict=False)) or meshes[-1] > 200:
             raise ValueError("psv.refinement_intervals must increase from above "
                              "psv.intervals_per_step up to at most 200 ([] for no refinement)")
+        n_starts = self.starts_outside_trunk_range
+        if n_starts is not None and n_starts > len(self.initial_guess_fractions):
+            raise ValueError("psv.starts_outside_trunk_range must be at most the number of "
+                             "psv.initial_guess_fractions (null: all of them)")
         lo, hi = self.trunk_range
         if not lo < hi:
             raise ValueError(f"psv.trunk_range must satisfy min < max, got {self.trunk_range}")

@@ -55,6 +55,8 @@ from step_viability.psv.transcription import ANGLE_BOUND, cp_offset
 from step_viability.robot.impact import relabel
 from step_viability.robot.model import N_Q, N_U
 
+TRUNK_ANGLE = 2  # Q3, the trunk's absolute angle, in S1 = (q1..q5, dq1..dq5)
+
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 INFEASIBLE = "Infeasible_Problem_Detected"
 SLACKS = ("violation", "margin_slack")
@@ -141,11 +143,25 @@ def _hermite_path(q_start: np.ndarray, v_start: np.ndarray, q_end: np.ndarray, v
     return path, velocity
 
 
-def start_durations(settings: PSVParams) -> list[tuple[float, float]]:
+def start_durations(settings: PSVParams,
+                    s1: np.ndarray | None = None) -> list[tuple[float, float]]:
     """(T1, T2) of every start: T = T_min + f·(T_max − T_min) for each f of
-    ``initial_guess_fractions``, the same for both steps."""
+    ``initial_guess_fractions``, the same for both steps; for an S1 whose trunk angle lies
+    outside ``trunk_range``, only the first ``starts_outside_trunk_range`` of them
+    (:func:`trunk_starts_outside`)."""
     lo, hi = settings.step_duration
-    return [(lo + f * (hi - lo),) * 2 for f in settings.initial_guess_fractions]
+    durations = [(lo + f * (hi - lo),) * 2 for f in settings.initial_guess_fractions]
+    if s1 is not None and trunk_starts_outside(settings, s1):
+        return durations[:settings.starts_outside_trunk_range]
+    return durations
+
+
+def trunk_starts_outside(settings: PSVParams, s1: np.ndarray) -> bool:
+    """True when ``starts_outside_trunk_range`` is set and S1's trunk angle Q3 lies outside
+    the closed ``trunk_range`` (the range binds from node 1 on, 12.5–37.5 ms later)."""
+    lo, hi = settings.trunk_range
+    q3 = float(s1[TRUNK_ANGLE])
+    return settings.starts_outside_trunk_range is not None and not lo <= q3 <= hi
 
 
 def initial_guesses(problem: PSVProblem, s1: np.ndarray,
@@ -161,7 +177,7 @@ def initial_guesses(problem: PSVProblem, s1: np.ndarray,
     q_end = relabel(q_start)
     v_limit = settings.max_angular_velocity
     guesses = []
-    for t1, t2 in durations if durations is not None else start_durations(settings):
+    for t1, t2 in durations if durations is not None else start_durations(settings, s1):
         v1, v2 = (q_end - q_start) / t1, (q_end - q_start) / t2
         steps = {
             1: (t1, *_hermite_path(q_start, np.asarray(s1[N_Q:], dtype=float), q_end, v1, t1, n),
@@ -377,7 +393,9 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     resolve) is followed through the finer meshes of ``refined`` (:func:`_refine`) before
     the next start; the refined plan then stands for it. The outcome is that of the best
     plan of all attempts (``_rank``); a state outside the variable bounds is unstable
-    without a search (:func:`bound_violated_by_s1`)."""
+    without a search (:func:`bound_violated_by_s1`). The default starts of a state whose
+    trunk starts outside ``trunk_range`` are fewer (:func:`start_durations`), and its
+    reason says so."""
     s1 = np.asarray(s1, dtype=float)
     starts = list(guesses) if guesses is not None else initial_guesses(problem, s1)
     if not starts:
@@ -415,18 +433,22 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
               "wall_time_s": elapsed}
+    narrowed = "" if guesses is not None or not trunk_starts_outside(settings, s1) else (
+        f" ({len(starts)} of {len(settings.initial_guess_fractions)} starts: S1's trunk "
+        "is outside trunk_range)")
     if best is None:
         statuses = [a.solver_status for a in attempts]
         proven_infeasible = all(status == INFEASIBLE for status in statuses)
         return PSVOutcome(
             status="unstable" if proven_infeasible else "failed",
-            reason="every start proven infeasible" if proven_infeasible
-            else "no start converged",
+            reason=("every start proven infeasible" if proven_infeasible
+                    else "no start converged") + narrowed,
             plan=NO_PLAN, solver_status=statuses[-1], certificate_attempt=None, **common)
     _, attempt, solved_on, number = best
     check = attempt.check
     mesh = "" if solved_on is problem else (
         f" on the refined mesh of {solved_on.settings.intervals_per_step} intervals")
+    mesh += narrowed
     if check.is_certificate(solved_on.settings):
         status, reason = "stable", "certificate" + mesh
     elif _unresolved(check, solved_on.settings):
