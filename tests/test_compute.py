@@ -450,7 +450,8 @@ def test_a_quota_stops_at_the_shortest_prefix_and_reruns_extend_it(cluster_addre
     tenth_unstable = [i for i, s in enumerate(statuses) if s == "unstable"][9]
     larger = run({"unstable": 10})
     assert larger.n_items == tenth_unstable + 1
-    assert larger.n_resumed == first.n_computed
+    in_larger = {item["condition_id"] for item in items[:tenth_unstable + 1]}
+    assert larger.n_resumed == len(in_larger & shard_ids.keys())  # resumed rows it writes
     assert larger.n_computed <= len(items) - first.n_computed
     assert [r["condition_id"] for r in pq.read_table(larger.output_path).to_pylist()] == \
         sorted(item["condition_id"] for item in items[:tenth_unstable + 1])

@@ -247,12 +247,16 @@ def test_balance_from_a_uniform_sample_spreads_each_class_evenly_over_the_cells(
         assert taken[open_cells].min() >= taken.max() - 1
 
 
-def test_the_paper_sample_is_sized_from_the_quick_profile_labels() -> None:
+def test_the_paper_cap_is_sized_from_the_quick_profile_labels() -> None:
+    """The quick labels are a sequential sample stopped by its minority class inside its cap,
+    and the paper profile's cap is what ``label_sample_size`` gives from them."""
     root = Path(__file__).resolve().parents[1]
     params = load_params(root / "params.yaml")
-    counts = json.loads((root / "reports" / "dataset" / "labels.json").read_text())["counts"]
-    paper = params.profiles["paper"]
-    assert params.profiles["quick"].n_label == sum(counts.values())
+    report = json.loads((root / "reports" / "dataset" / "labels.json").read_text())
+    counts, quick, paper = report["counts"], params.profiles["quick"], params.profiles["paper"]
+    assert params.dataset.label_sampling.stop_at_n_per_class
+    assert report["stopping_class"] == "unstable" and counts["unstable"] == quick.n_per_class
+    assert report["n_labelled"] == sum(counts.values()) < quick.n_label
     assert paper.n_label == label_sample_size(paper.n_per_class, counts)
 
 

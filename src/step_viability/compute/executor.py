@@ -72,7 +72,7 @@ FailureRowFunction = Callable[[Item, str], Row]
 @dataclass(frozen=True)
 class MapSummary:
     """What :func:`map_to_parquet` did: ``n_items`` rows were written (all items, or the
-    prefix a ``quota`` stopped at), ``n_resumed`` items were already done in the shards of
+    prefix a ``quota`` stopped at), ``n_resumed`` of them were already done in the shards of
     an earlier run, ``n_computed`` tasks ran now (with a quota, a few of them past the
     prefix: kept in the shards, not written), ``status_counts`` counts the statuses of the
     consolidated output."""
@@ -347,11 +347,12 @@ def map_to_parquet(
             finally:
                 shards.flush()
 
-    final_counts = shards.consolidate(prefix.ids, output_path)
+    written = prefix.ids
+    final_counts = shards.consolidate(written, output_path)
     return MapSummary(
         output_path=output_path,
-        n_items=len(prefix.ids),
-        n_resumed=len(done),
+        n_items=len(written),
+        n_resumed=len(done.keys() & set(written)),
         n_computed=n_computed,
         status_counts=final_counts,
         wall_time_s=time.perf_counter() - started,
