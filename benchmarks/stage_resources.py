@@ -2,6 +2,7 @@
 
     python benchmarks/stage_resources.py --json reports/paper/stages.json          # the latest
     python benchmarks/stage_resources.py --exp-name paper-run --json PATH          # dvc exp run -n
+    python benchmarks/stage_resources.py --exp-name paper-run --pauses FILE --json PATH
 
 Every stage run logs ``resources.wall_s``, ``resources.cpu_s``, ``resources.peak_rss_mb``
 and ``resources.peak_child_rss_mb`` when it ends (``tracking.runs.process_resources``: the stage
@@ -17,6 +18,12 @@ A label stage that resumed from shards computed only part of its rows in this ru
 says how many (``n_resumed``, ``n_computed``), and ``label_solver`` sums the solver wall time
 of every labelled row (``data/labels/timing.parquet``), with that sum over the run's workers:
 the labelling's wall time from empty at the load the rows were solved under.
+
+``--pauses FILE`` names the intervals in which the run's processes were stopped on purpose
+(``kill -STOP`` on its process group, to measure something else on the machine, then
+``kill -CONT``): lines ``<ISO 8601 time> STOP|CONT [comment]``. Each stage and the pipeline
+then also get ``paused_s`` (the overlap of those intervals with their run) and
+``running_wall_s`` (wall time without it).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +61,34 @@ def label_solver(timing_path: Path, n_workers: int) -> dict[str, Any] | None:
             "solver_s_per_worker": total / n_workers}
 
 
-def pipeline_resources(client: MlflowClient, exp_name: str | None = None) -> dict[str, Any]:
+def read_pauses(path: Path) -> list[tuple[float, float]]:
+    """The (stop, continue) intervals [ms since the epoch] of a pause log (module docstring);
+    ``ValueError`` for a CONT without a STOP, or a STOP that never continued."""
+    intervals, stopped = [], None
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        stamp, event, *_ = line.split()
+        at = datetime.fromisoformat(stamp.replace("Z", "+00:00")).timestamp() * 1000
+        if event == "STOP" and stopped is None:
+            stopped = at
+        elif event == "CONT" and stopped is not None:
+            intervals.append((stopped, at))
+            stopped = None
+        else:
+            raise ValueError(f"{path}: unexpected {event!r} in {line!r}")
+    if stopped is not None:
+        raise ValueError(f"{path}: the last STOP has no CONT")
+    return intervals
+
+
+def paused_seconds(start_ms: float, end_ms: float, pauses: list[tuple[float, float]]) -> float:
+    """Seconds of [start_ms, end_ms] inside the pause intervals."""
+    return sum(max(0.0, min(end_ms, b) - max(start_ms, a)) for a, b in pauses) / 1000
+
+
+def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
+                       pauses: list[tuple[float, float]] | None = None) -> dict[str, Any]:
     """The record of the module docstring for the latest pipeline parent (of ``exp_name``)."""
     experiment = client.get_experiment_by_name(EXPERIMENT_NAME)
     if experiment is None:
@@ -91,10 +126,21 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None) -> dic
     starts = [s["start_ms"] for s in stages.values() if s["start_ms"]]
     ends = [s["end_ms"] for s in stages.values() if s["end_ms"]]
     peaks = [max(s["peak_rss_mb"] or 0.0, s["peak_child_rss_mb"] or 0.0) for s in stages.values()]
+    paused = {}
+    if pauses is not None:
+        for stage in stages.values():
+            if stage["start_ms"] and stage["end_ms"] and stage["wall_s"] is not None:
+                stage["paused_s"] = paused_seconds(stage["start_ms"], stage["end_ms"], pauses)
+                stage["running_wall_s"] = stage["wall_s"] - stage["paused_s"]
+        if starts and ends:
+            paused = {"pipeline_paused_s": paused_seconds(min(starts), max(ends), pauses)}
+            paused["pipeline_running_wall_s"] = (
+                (max(ends) - min(starts)) / 1000 - paused["pipeline_paused_s"])
     return {
         "pipeline_run": parent.info.run_name, "pipeline_run_id": parent.info.run_id,
         "params": dict(parent.data.params), "stages": stages,
         "pipeline_wall_s": (max(ends) - min(starts)) / 1000 if starts and ends else None,
+        **paused,
         "max_peak_rss_mb": max(peaks, default=None),
         "data_bytes": directory_bytes(ROOT / "data") if (ROOT / "data").is_dir() else 0,
         "label_solver": label_solver(ROOT / "data" / "labels" / "timing.parquet",
@@ -106,9 +152,12 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None) -> dic
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--exp-name", default=None, help="the DVC experiment's name")
+    parser.add_argument("--pauses", type=Path, default=None,
+                        help="log of the intervals the run was stopped (module docstring)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    record = pipeline_resources(MlflowClient(tracking_uri(ROOT)), args.exp_name)
+    pauses = read_pauses(args.pauses) if args.pauses else None
+    record = pipeline_resources(MlflowClient(tracking_uri(ROOT)), args.exp_name, pauses)
     text = json.dumps(record, indent=2, sort_keys=True) + "\n"
     print(text, end="")
     if args.json:

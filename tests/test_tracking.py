@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,24 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
     assert all(s["wall_s"] > 0 and s["peak_rss_mb"] > 30 and s["status"] == "FINISHED"
                for s in record["stages"].values())
     assert record["pipeline_wall_s"] > 0 and record["params"]["dirty"] == "false"
+    # a run stopped on purpose: the pause log's overlap with each run is taken off
+    label = record["stages"]["label"]
+    span = label["end_ms"] - label["start_ms"]
+    stop, cont = label["start_ms"] + span / 4, label["end_ms"] + 60_000  # past its end
+    def iso(ms: float) -> str:
+        return datetime.fromtimestamp(ms / 1000, tz=UTC).isoformat().replace("+00:00", "Z")
+    log = tmp_path / "pauses.log"
+    log.write_text(f"{iso(stop)} STOP measuring\n{iso(cont)} CONT\n")
+    paused = module.pipeline_resources(client, pauses=module.read_pauses(log))
+    label = paused["stages"]["label"]
+    assert label["paused_s"] == pytest.approx(0.75 * span / 1000, abs=2e-3)
+    assert label["running_wall_s"] == pytest.approx(label["wall_s"] - label["paused_s"])
+    assert paused["pipeline_paused_s"] >= label["paused_s"]
+    assert paused["pipeline_running_wall_s"] == pytest.approx(
+        paused["pipeline_wall_s"] - paused["pipeline_paused_s"])
+    log.write_text(f"{iso(stop)} STOP\n")
+    with pytest.raises(ValueError, match="no CONT"):
+        module.read_pauses(log)
 
 
 def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
