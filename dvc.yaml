@@ -46,6 +46,7 @@ stages:
       - src/step_viability/robot
       - src/step_viability/compute
       - src/step_viability/digest.py
+      - src/step_viability/stats.py
       - src/step_viability/workspace.py
       - data/conditions.parquet
     params:
@@ -244,6 +245,7 @@ stages:
       - src/step_viability/report
       - src/step_viability/modeling/results.py
       - src/step_viability/serving/registry.py   # the champion's registry URI
+      - src/step_viability/psv/params.py        # outside_trunk_range
       - src/step_viability/workspace.py
       - ${reports}/metrics
       - ${reports}/oof

@@ -43,9 +43,11 @@ from tqdm import tqdm  # noqa: E402
 from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
-from step_viability.psv.params import PSVParams  # noqa: E402
+from step_viability.psv.params import (
+    PSVParams,  # noqa: E402
+    outside_trunk_range,  # noqa: E402
+)
 from step_viability.psv.solve import initial_guesses, refined_settings, solve_psv  # noqa: E402
-from step_viability.report.shortcuts import starts_outside_trunk_range  # noqa: E402
 from step_viability.workspace import write_json  # noqa: E402
 
 SLACK_THRESHOLDS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
@@ -92,7 +94,7 @@ def first_starts(settings: PSVParams, rows: list[dict[str, Any]]) -> list[dict[s
 
 def outside_trunk(settings: PSVParams, table: Any, args: argparse.Namespace) -> None:
     """Start 1 alone on up to ``args.n`` rows that start outside ``psv.trunk_range``."""
-    outside = table[starts_outside_trunk_range(table["S1_Q3"].to_numpy(), settings.trunk_range)]
+    outside = table[outside_trunk_range(table["S1_Q3"].to_numpy(), settings.trunk_range)]
     drawn = outside.sample(min(args.n, len(outside)), random_state=args.seed)
     results = first_starts(settings, drawn.to_dict("records"))
     pairs = Counter((r["label"], r["start1_status"]) for r in results)

@@ -22,7 +22,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from step_viability.config import load_params
-from step_viability.report.shortcuts import starts_outside_trunk_range
+from step_viability.psv.params import outside_trunk_range
 from step_viability.workspace import write_json
 
 
@@ -30,7 +30,7 @@ def compare(old: pd.DataFrame, new: pd.DataFrame, trunk_range: tuple[float, floa
             columns: list[str]) -> dict[str, Any]:
     """The comparison described in the module docstring, on two label tables."""
     both = old.merge(new, on="condition_id", suffixes=("_old", "_new"))
-    outside = starts_outside_trunk_range(both["S1_Q3_new"].to_numpy(), trunk_range)
+    outside = outside_trunk_range(both["S1_Q3_new"].to_numpy(), trunk_range)
     groups = {}
     for name, rows in (("inside", both[~outside]), ("outside", both[outside])):
         pairs = Counter(zip(rows["status_old"], rows["status_new"], strict=True))

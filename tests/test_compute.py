@@ -29,6 +29,7 @@ from distributed import Client, LocalCluster
 from pydantic import ValidationError
 
 from step_viability.compute import ComputeParams, map_to_parquet, resolve_scheduler_address
+from step_viability.compute.executor import _Prefix
 from step_viability.compute.shards import open_shard_directory
 from step_viability.compute.synthetic import RESULT_SCHEMA as SYNTHETIC_SCHEMA
 from step_viability.compute.synthetic import cpu_bound_task
@@ -434,6 +435,7 @@ def test_a_quota_stops_at_the_shortest_prefix_and_reruns_extend_it(cluster_addre
                               progress=False, quota=quota)
 
     first = run({"stable": 3, "unstable": 5})
+    assert first.stopped_by == "unstable"  # the fifth unstable row ended the prefix
     rows = pq.read_table(first.output_path).to_pylist()
     assert rows == sorted((quick_row(item) for item in prefix), key=lambda r: r["condition_id"])
     assert first.n_items == len(prefix) and first.n_resumed == 0
@@ -471,3 +473,19 @@ def test_an_empty_or_zero_quota_is_rejected_before_work(tmp_path: Path,
                        fingerprint="q", settings=ComputeParams(scheduler_address="tcp://127.0.0.1:9"),
                        progress=False, quota=quota)
     assert not (tmp_path / "shards").exists()
+
+
+def test_the_prefix_grows_only_through_known_rows_and_projects_its_length() -> None:
+    prefix = _Prefix(list(range(10)), {"b": 2})
+    assert (prefix.length, prefix.projected_length(), prefix.complete) == (0, 10, False)
+    prefix.add({1: "b", 2: "a"})          # row 0 unknown: nothing counts yet
+    assert prefix.length == 0 and prefix.stopped_by is None
+    prefix.add({0: "a"})                   # rows 0-2 known: one "b" in 3 rows
+    assert (prefix.length, prefix.projected_length()) == (3, 6)  # 3 rows x 2/1
+    prefix.add({4: "b", 3: "a", 5: "b"})   # the second "b" is row 4: stop there
+    assert (prefix.length, prefix.complete, prefix.stopped_by) == (5, True, "b")
+    assert prefix.ids == [0, 1, 2, 3, 4]   # row 5 is known but past the prefix
+    unmet = _Prefix([7, 8], {"b": 5})
+    unmet.add({7: "b", 8: "a"})
+    assert (unmet.complete, unmet.stopped_by, unmet.ids) == (True, None, [7, 8])
+    assert _Prefix([7, 8], None).ids == [7, 8]

@@ -34,6 +34,7 @@ from step_viability.dataset.label_run import label_pool, label_report
 from step_viability.dataset.schema import LABELS_SCHEMA, STEPS_SCHEMA
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import select_steps, write_steps
+from step_viability.stats import inverse_sampling_interval
 from step_viability.tracking import tracking_uri
 from step_viability.workspace import write_table
 
@@ -188,6 +189,42 @@ def test_labels_through_a_scheduler_address_equal_the_local_ones(
                 tmp_path / "local.parquet", LABELS_SCHEMA)
     assert sha256_of(tmp_path / "labels.parquet") == sha256_of(tmp_path / "local.parquet")
     assert pq.read_schema(tmp_path / "labels.parquet").equals(LABELS_SCHEMA)
+
+
+def test_a_stopped_label_run_writes_the_prefix_and_names_the_class_that_stopped_it(
+    reference: tuple[Path, str], tmp_path: Path
+) -> None:
+    """The reference rows in reverse id order with a stop at one row of each class: from
+    the reference's shards (no cluster, nothing solved), the shortest such prefix is
+    written, its last row's class is ``stopping_class``, and the report's interval is the
+    inverse-sampling one of that class."""
+    workspace, _ = reference
+    params = load_params(workspace / "params.yaml")
+    pool = pq.read_table(workspace / "data" / "conditions.parquet")
+    local = pq.read_table(workspace / "data" / "labels.parquet").to_pylist()
+    order = [row["condition_id"] for row in reversed(local)]
+    status = {row["condition_id"]: row["status"] for row in local}
+    seen: list[str] = []
+    for condition_id in order:
+        seen.append(status[condition_id])
+        if {"stable", "unstable"} <= set(seen):
+            break
+    prefix = order[:len(seen)]
+    shutil.copytree(workspace / "data" / "labels" / "shards", tmp_path / "shards")
+    run = label_pool(pool, np.array(order), params.psv, params.dataset.grid,
+                     ComputeParams(scheduler_address="tcp://127.0.0.1:9"), tmp_path / "shards",
+                     tmp_path / "labels.parquet", tmp_path / "timing.parquet", progress=False,
+                     stop_at_n_per_class=1)
+    assert (run.summary.n_computed, run.stopping_class) == (0, seen[-1])
+    assert pq.read_table(tmp_path / "labels.parquet")["condition_id"].to_pylist() == \
+        sorted(prefix)
+    report = label_report(tmp_path / "labels.parquet", pool, "uniform", "S1_dCoM_y",
+                          (-0.6, -0.2), 2, run.stopping_class)
+    assert report["stopping_class"] == seen[-1]
+    decided = seen.count("stable") + seen.count("unstable")
+    low, high = inverse_sampling_interval(1, decided)
+    assert report["stable_fraction_ci95"] == (
+        [low, high] if seen[-1] == "stable" else [1 - high, 1 - low])
 
 
 def test_a_retried_fault_heals_and_a_permanent_one_is_a_failed_row_balance_drops(

@@ -21,6 +21,7 @@ from step_viability.psv.solve import (
     check_plan,
     constraint_violation,
     elastic_guess,
+    first_start_count,
     initial_guesses,
     label_state,
     resampled_guess,
@@ -379,12 +380,14 @@ def test_a_trunk_outside_its_range_narrows_the_search_to_its_first_starts():
     the reason says the search was narrowed. States inside the range keep every start."""
     settings = load_params("params.yaml").psv
     assert settings.starts_outside_trunk_range == 1
-    assert len(start_durations(settings, UNVIABLE_TRUNK)) == 1
-    assert len(start_durations(settings, LEANING_BACK)) == 1    # 57° back: outside too
-    assert len(start_durations(settings, VIABLE)) == 3          # upright
+    assert first_start_count(settings, UNVIABLE_TRUNK, 3) == 1
+    assert first_start_count(settings, LEANING_BACK, 3) == 1    # 57° back: outside too
+    assert first_start_count(settings, VIABLE, 3) == 3          # upright
     edge = VIABLE.copy()
     edge[2] = settings.trunk_range[0]
-    assert len(start_durations(settings, edge)) == 3            # the range is closed
+    assert first_start_count(settings, edge, 3) == 3            # the range is closed
+    assert first_start_count(settings.model_copy(update={"starts_outside_trunk_range": None}),
+                             UNVIABLE_TRUNK, 3) == 3
     narrowed = label_state(settings, UNVIABLE_TRUNK)
     # explicit starts (how the audit's stronger search passes them) are never narrowed
     problem = cached_problem(settings)
@@ -440,6 +443,43 @@ def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):
     off.settings = off.settings.model_copy(update={"elastic_restart": False})
     outcome = solve_psv(off, S1_ANY, [np.zeros(3)], [FINE])
     assert not restarted and outcome.status == "failed" and outcome.attempts == 1
+
+
+def test_a_narrowed_search_widens_when_its_first_start_reaches_no_conclusion(monkeypatch):
+    """Trunk outside the range, one first start: a conclusion there ends the search; no
+    conclusion (nothing converged, the elastic restart included, or an unresolved plan)
+    brings in the remaining starts, so the search ends failed only where the whole one
+    would."""
+    from step_viability.psv import solve
+
+    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: [np.zeros(3)] * 3)
+    monkeypatch.setattr(solve, "elastic_guess", lambda problem, s1, w: np.ones(3))
+    problem = _Problem("coarse", 12)
+    problem.settings = problem.settings.model_copy(update={"starts_outside_trunk_range": 1})
+    leaning = S1_ANY.copy()
+    leaning[2] = -1.256  # Q3 72° forward
+    three = [np.zeros(3)] * 3
+    calls = _scripted(monkeypatch, [("coarse", FALLS)])
+    outcome = solve_psv(problem, leaning, refined=[FINE])
+    assert (calls, outcome.status) == (["coarse"], "unstable")
+    assert outcome.reason.endswith("(1 of 3 starts: S1's trunk is outside trunk_range)")
+    # start 1 and the restart do not converge: starts 2 and 3 follow, 2 decides
+    calls = _scripted(monkeypatch, [("coarse", None), ("coarse", None), ("coarse", FALLS),
+                                    ("coarse", NO_GAIN)])
+    outcome = solve_psv(problem, leaning, refined=[FINE])
+    assert (len(calls), outcome.status, outcome.attempts) == (4, "unstable", 4)
+    assert "all 3 starts: S1's trunk is outside trunk_range and the first 1 reached" in \
+        outcome.reason
+    # an unresolved plan on every mesh is no conclusion either: start 2 certifies
+    calls = _scripted(monkeypatch, [("coarse", UNRESOLVED), ("fine", UNRESOLVED),
+                                    ("coarse", {})])
+    outcome = solve_psv(problem, leaning, refined=[FINE])
+    assert calls == ["coarse", "fine", "coarse"] and outcome.status == "stable"
+    # explicit starts are never narrowed; an upright state never is
+    calls = _scripted(monkeypatch, [("coarse", FALLS), ("coarse", FALLS), ("coarse", FALLS)])
+    assert solve_psv(problem, leaning, three, [FINE]).attempts == 3
+    calls = _scripted(monkeypatch, [("coarse", FALLS), ("coarse", FALLS), ("coarse", FALLS)])
+    assert solve_psv(problem, S1_ANY, refined=[FINE]).attempts == 3
 
 
 # leaning 57° back: the trunk row that the fall slack relaxes as q3 − σ ≤ 45° is violated

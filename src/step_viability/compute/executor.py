@@ -62,6 +62,7 @@ WORKER_ENVIRONMENT = {
 WORKER_WAIT_TIMEOUT_S = 120.0
 # Tasks in flight per worker thread: enough to keep a worker busy, few to run past a quota.
 IN_FLIGHT_PER_THREAD = 2
+WINDOW_REFRESH = 32  # results between two reads of the cluster's size
 
 Item = Any
 Row = dict[str, Any]
@@ -75,7 +76,8 @@ class MapSummary:
     prefix a ``quota`` stopped at), ``n_resumed`` of them were already done in the shards of
     an earlier run, ``n_computed`` tasks ran now (with a quota, a few of them past the
     prefix: kept in the shards, not written), ``status_counts`` counts the statuses of the
-    consolidated output."""
+    consolidated output; ``stopped_by`` is the status of the prefix's last row when a quota
+    stopped the map (the status whose count the stop fixed)."""
 
     output_path: Path
     n_items: int
@@ -83,6 +85,7 @@ class MapSummary:
     n_computed: int
     status_counts: dict[str, int]
     wall_time_s: float
+    stopped_by: str | None = None  # the status of the row that met the quota, if one did
 
 
 def condition_id_of(item: Item) -> int:
@@ -232,8 +235,13 @@ class _Prefix:
     @property
     def complete(self) -> bool:
         """Every quota count is met by ``order[:length]``, or every status is known."""
+        return self.stopped_by is not None or self.length == len(self.order)
+
+    @property
+    def stopped_by(self) -> str | None:
+        """The status of the row that met the quota, or None (no quota, or not met)."""
         met = bool(self.quota) and all(self.counts[s] >= n for s, n in self.quota.items())
-        return met or self.length == len(self.order)
+        return self.statuses[self.order[self.length - 1]] if met else None
 
     @property
     def ids(self) -> list[int]:
@@ -318,32 +326,45 @@ def map_to_parquet(
             tqdm(total=prefix.projected_length(), initial=len(done), desc=description,
                  unit="task", disable=not progress, dynamic_ncols=True) as bar,
         ):
-            window = IN_FLIGHT_PER_THREAD * max(1, sum(client.nthreads().values()))
             in_flight: dict[str, tuple[Future, Item]] = {}
             completed = as_completed()
 
-            def submit(count: int) -> None:
-                for item in itertools.islice(pending, count):
+            window = 0
+
+            def top_up(refresh: bool) -> None:
+                """Submit items until the window is full; ``refresh`` sizes it to the cluster
+                first (workers may join or leave during the run)."""
+                nonlocal window
+                if refresh:
+                    window = IN_FLIGHT_PER_THREAD * max(1, sum(client.nthreads().values()))
+                for item in itertools.islice(pending, max(0, window - len(in_flight))):
                     future = client.submit(task, item, retries=settings.retries, pure=False)
                     in_flight[future.key] = (future, item)
                     completed.add(future)
 
-            submit(window)
+            def record(future: Future) -> None:
+                nonlocal n_computed
+                _, item = in_flight.pop(future.key)
+                row = _row_of(future, item, schema, failure_row, settings.retries)
+                shards.add(row)
+                n_computed += 1
+                status_counts[row[STATUS_COLUMN]] += 1
+                prefix.add({row[ID_COLUMN]: row[STATUS_COLUMN]})
+
+            top_up(refresh=True)
             try:
-                for future in completed:
-                    _, item = in_flight.pop(future.key)
-                    row = _row_of(future, item, schema, failure_row, settings.retries)
-                    shards.add(row)
-                    n_computed += 1
-                    status_counts[row[STATUS_COLUMN]] += 1
-                    prefix.add({row[ID_COLUMN]: row[STATUS_COLUMN]})
-                    bar.total = prefix.projected_length()
+                for n_arrived, future in enumerate(completed, start=1):
+                    record(future)
+                    bar.total = max(prefix.projected_length(), bar.n + 1)
                     bar.set_postfix(dict(sorted(status_counts.items())), refresh=False)
                     bar.update(1)
                     if prefix.complete:
+                        # keep what has already arrived, cancel what still runs
+                        for ready in completed.next_batch(block=False):
+                            record(ready)
                         client.cancel([f for f, _ in in_flight.values()])
                         break
-                    submit(1)
+                    top_up(refresh=n_arrived % WINDOW_REFRESH == 0)
             finally:
                 shards.flush()
 
@@ -356,4 +377,5 @@ def map_to_parquet(
         n_computed=n_computed,
         status_counts=final_counts,
         wall_time_s=time.perf_counter() - started,
+        stopped_by=prefix.stopped_by,
     )

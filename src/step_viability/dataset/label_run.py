@@ -107,16 +107,9 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
     )
     write_batches(row_groups(consolidated, LABELS_SCHEMA.names), LABELS_SCHEMA, labels_path)
     write_table(pq.read_table(consolidated, columns=TIMING_SCHEMA.names), timing_path)
-    stopping_class = None
-    if stop_at_n_per_class is not None and all(
-            summary.status_counts.get(c, 0) >= stop_at_n_per_class for c in CLASS_STATUSES):
-        last = int(condition_ids[summary.n_items - 1])  # the row that met the quota
-        written = pq.read_table(consolidated, columns=["condition_id", "status"])
-        stopping_class = written.filter(pc.equal(written["condition_id"], last))["status"][0]
-        stopping_class = stopping_class.as_py()
     consolidated.unlink()
     return LabelRun(summary=summary, labels_path=labels_path, timing_path=timing_path,
-                    stopping_class=stopping_class)
+                    stopping_class=summary.stopped_by)
 
 
 def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str,

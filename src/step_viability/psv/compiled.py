@@ -58,6 +58,7 @@ def _source_hash(settings: PSVParams, flags: list[str]) -> str:
         "constraint_tolerance",
         "mu_strategy",
         "initial_guess_fractions",
+        "starts_outside_trunk_range",
         "elastic_restart",
         "max_resimulation_error",
         "violation_tolerance",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from step_viability.section import ParamsSection
@@ -67,3 +68,14 @@ class PSVParams(ParamsSection):
         if not lo < hi:
             raise ValueError(f"psv.trunk_range must satisfy min < max, got {self.trunk_range}")
         return self
+
+
+def outside_trunk_range(start_trunk: float | np.ndarray,
+                        trunk_range: tuple[float, float]) -> bool | np.ndarray:
+    """Q3 < lo or Q3 > hi for a start's trunk angle Q3 (element-wise; the range is closed).
+    The posture rows bind from node 1 on, 12.5–37.5 ms after S1, so such a start must bring
+    the trunk back inside by then."""
+    lo, hi = trunk_range
+    q3 = np.asarray(start_trunk, dtype=float)
+    outside = (q3 < lo) | (q3 > hi)
+    return bool(outside) if outside.ndim == 0 else outside

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from step_viability.psv.params import PSVParams
+from step_viability.psv.params import PSVParams, outside_trunk_range
 from step_viability.psv.problem import PSVProblem
 from step_viability.psv.trajectory import interpolate_step, resimulate_step
 from step_viability.psv.transcription import ANGLE_BOUND, cp_offset
@@ -143,25 +143,20 @@ def _hermite_path(q_start: np.ndarray, v_start: np.ndarray, q_end: np.ndarray, v
     return path, velocity
 
 
-def start_durations(settings: PSVParams,
-                    s1: np.ndarray | None = None) -> list[tuple[float, float]]:
+def start_durations(settings: PSVParams) -> list[tuple[float, float]]:
     """(T1, T2) of every start: T = T_min + f·(T_max − T_min) for each f of
-    ``initial_guess_fractions``, the same for both steps; for an S1 whose trunk angle lies
-    outside ``trunk_range``, only the first ``starts_outside_trunk_range`` of them
-    (:func:`trunk_starts_outside`)."""
+    ``initial_guess_fractions``, the same for both steps."""
     lo, hi = settings.step_duration
-    durations = [(lo + f * (hi - lo),) * 2 for f in settings.initial_guess_fractions]
-    if s1 is not None and trunk_starts_outside(settings, s1):
-        return durations[:settings.starts_outside_trunk_range]
-    return durations
+    return [(lo + f * (hi - lo),) * 2 for f in settings.initial_guess_fractions]
 
 
-def trunk_starts_outside(settings: PSVParams, s1: np.ndarray) -> bool:
-    """True when ``starts_outside_trunk_range`` is set and S1's trunk angle Q3 lies outside
-    the closed ``trunk_range`` (the range binds from node 1 on, 12.5–37.5 ms later)."""
-    lo, hi = settings.trunk_range
-    q3 = float(s1[TRUNK_ANGLE])
-    return settings.starts_outside_trunk_range is not None and not lo <= q3 <= hi
+def first_start_count(settings: PSVParams, s1: np.ndarray, n_starts: int) -> int:
+    """How many of ``n_starts`` default starts the search tries before it widens: all, or
+    ``starts_outside_trunk_range`` when S1's trunk angle is outside ``trunk_range``."""
+    narrowed = settings.starts_outside_trunk_range
+    if narrowed is None or not outside_trunk_range(s1[TRUNK_ANGLE], settings.trunk_range):
+        return n_starts
+    return min(narrowed, n_starts)
 
 
 def initial_guesses(problem: PSVProblem, s1: np.ndarray,
@@ -177,7 +172,7 @@ def initial_guesses(problem: PSVProblem, s1: np.ndarray,
     q_end = relabel(q_start)
     v_limit = settings.max_angular_velocity
     guesses = []
-    for t1, t2 in durations if durations is not None else start_durations(settings, s1):
+    for t1, t2 in durations if durations is not None else start_durations(settings):
         v1, v2 = (q_end - q_start) / t1, (q_end - q_start) / t2
         steps = {
             1: (t1, *_hermite_path(q_start, np.asarray(s1[N_Q:], dtype=float), q_end, v1, t1, n),
@@ -393,9 +388,13 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     resolve) is followed through the finer meshes of ``refined`` (:func:`_refine`) before
     the next start; the refined plan then stands for it. The outcome is that of the best
     plan of all attempts (``_rank``); a state outside the variable bounds is unstable
-    without a search (:func:`bound_violated_by_s1`). The default starts of a state whose
-    trunk starts outside ``trunk_range`` are fewer (:func:`start_durations`), and its
-    reason says so."""
+    without a search (:func:`bound_violated_by_s1`).
+
+    A state whose trunk starts outside ``trunk_range`` tries only the first
+    ``starts_outside_trunk_range`` default starts (:func:`first_start_count`; and the
+    elastic restart); when they reach no conclusion (the outcome would be failed), the
+    remaining starts follow, so such a search ends failed exactly when the whole one would.
+    The reason says which. Explicit ``guesses`` are never narrowed."""
     s1 = np.asarray(s1, dtype=float)
     starts = list(guesses) if guesses is not None else initial_guesses(problem, s1)
     if not starts:
@@ -423,19 +422,31 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
             best = (rank, attempt, solved_on, len(attempts))
         return attempt.check.is_certificate(solved_on.settings)
 
-    for w0 in starts:
-        if run(w0):
-            break
+    def undecided() -> bool:
+        """No conclusion yet: nothing converged and not all proved infeasibility, or the best
+        plan is unresolved (the outcome would be failed)."""
+        if best is None:
+            return not all(a.solver_status == INFEASIBLE for a in attempts)
+        return _unresolved(best[1].check, best[2].settings)
+
+    n_first = len(starts) if guesses is not None else first_start_count(settings, s1,
+                                                                          len(starts))
+    certified = any(run(w0) for w0 in starts[:n_first])  # any() stops at the first
     # no start converged (so none gave a certificate), and not all proved infeasibility
-    if best is None and settings.elastic_restart and not all(
-            a.solver_status == INFEASIBLE for a in attempts):
+    if best is None and settings.elastic_restart and undecided():
         run(elastic_guess(problem, s1, starts[0]))
+    narrowed = ""
+    if n_first < len(starts) and not certified:
+        if undecided():  # widen: the remaining starts, as the whole search would try them
+            any(run(w0) for w0 in starts[n_first:])
+            narrowed = (f" (all {len(starts)} starts: S1's trunk is outside trunk_range and "
+                        f"the first {n_first} reached no conclusion)")
+        else:
+            narrowed = (f" ({n_first} of {len(starts)} starts: S1's trunk is outside "
+                        "trunk_range)")
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
               "wall_time_s": elapsed}
-    narrowed = "" if guesses is not None or not trunk_starts_outside(settings, s1) else (
-        f" ({len(starts)} of {len(settings.initial_guess_fractions)} starts: S1's trunk "
-        "is outside trunk_range)")
     if best is None:
         statuses = [a.solver_status for a in attempts]
         proven_infeasible = all(status == INFEASIBLE for status in statuses)
