@@ -245,7 +245,6 @@ stages:
       - src/step_viability/report
       - src/step_viability/modeling/results.py
       - src/step_viability/serving/registry.py   # the champion's registry URI
-      - src/step_viability/psv/params.py        # outside_trunk_range
       - src/step_viability/workspace.py
       - ${reports}/metrics
       - ${reports}/oof

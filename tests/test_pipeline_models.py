@@ -649,3 +649,17 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     assert "| pool (conditions passing the filters) | 91,502 |" in layout.report.read_text()
     assert "Running stage" not in run_dvc(root, "repro").stdout
     assert "roc_auc" in run_dvc(root, "metrics", "show", "--json").stdout
+
+
+def test_the_report_and_the_solver_agree_on_which_starts_are_outside_the_trunk_range() -> None:
+    """The layers keep one rule in two places (report may not import psv): equal everywhere,
+    edges of the closed range included."""
+    from step_viability.psv.params import outside_trunk_range
+    from step_viability.report.shortcuts import starts_outside_trunk_range
+
+    trunk_range = (-0.7853982, 0.7853982)
+    values = np.array([-1.57, -0.942, -0.7853982, -0.785398, 0.0, 0.7853982, 0.79, np.inf])
+    expected = [True, True, False, False, False, False, True, True]
+    assert starts_outside_trunk_range(values, trunk_range).tolist() == expected
+    assert outside_trunk_range(values, trunk_range).tolist() == expected
+    assert [outside_trunk_range(v, trunk_range) for v in values] == expected

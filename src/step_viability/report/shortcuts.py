@@ -43,7 +43,6 @@ from step_viability.dataset.schema import ID_COLUMN, LABEL_COLUMN
 from step_viability.dataset.selection import STABLE, UNSTABLE
 from step_viability.modeling.cross_validation import OOF_COLUMNS
 from step_viability.modeling.metrics import classification_metrics
-from step_viability.psv.params import outside_trunk_range
 from step_viability.report import findings
 
 START_TRUNK = "S1_Q3"
@@ -52,13 +51,23 @@ PLAN_SERIES = ("Q3", "CoM_y")
 EXCEEDANCE_QUANTILES = (0.1, 0.5, 0.9)
 
 
+def starts_outside_trunk_range(start_trunk: np.ndarray,
+                               trunk_range: tuple[float, float]) -> np.ndarray:
+    """``S1_Q3 < lo or S1_Q3 > hi`` per step (the range is closed): the rule of
+    ``psv.params.outside_trunk_range``, which this layer may not import (a test keeps the
+    two equal)."""
+    start_trunk = np.asarray(start_trunk, dtype=float)
+    lo, hi = trunk_range
+    return (start_trunk < lo) | (start_trunk > hi)
+
+
 def trunk_start_summary(steps: pd.DataFrame, oof: Mapping[str, pd.DataFrame],
                         trunk_range: tuple[float, float], baseline: str) -> dict[str, Any]:
     """Counts of the steps (``condition_id``, ``S1_Q3``, ``label``) starting outside
     ``trunk_range`` per class, and per model (name → OOF table ``row_id``, ``y_true``,
     ``p_stable``) its ROC AUC on all steps and on those starting inside; the families
     against ``baseline`` on the inside steps (:func:`findings.families_vs_baseline`)."""
-    outside = outside_trunk_range(steps[START_TRUNK].to_numpy(), trunk_range)
+    outside = starts_outside_trunk_range(steps[START_TRUNK].to_numpy(), trunk_range)
     labels = steps[LABEL_COLUMN].to_numpy()
     inside_ids = set(steps.loc[~outside, ID_COLUMN].tolist())
     n_unstable = int(np.sum(labels == UNSTABLE))
@@ -101,7 +110,7 @@ def plan_exceedance_summary(steps: pd.DataFrame, trunk_range: tuple[float, float
     e = np.array([plan_exceedance(q, c, trunk_range, min_com_height)
                   for q, c in zip(steps["Q3"], steps["CoM_y"], strict=True)])
     y = steps[LABEL_COLUMN].to_numpy().astype(int)
-    inside = ~outside_trunk_range(steps[START_TRUNK].to_numpy(), trunk_range)
+    inside = ~starts_outside_trunk_range(steps[START_TRUNK].to_numpy(), trunk_range)
 
     def roc_auc(rows: np.ndarray) -> float:  # rank-based: −e is a score, not a probability
         return classification_metrics(y[rows], -e[rows])["roc_auc"]
