@@ -42,6 +42,7 @@ SUMMARY_COLUMNS = ("condition_id", "status", "label", "error")
 
 
 CLASS_STATUSES = ("stable", "unstable")
+STATUSES = (*CLASS_STATUSES, "failed")
 
 
 @dataclass(frozen=True)
@@ -84,8 +85,6 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
     shortest prefix holding that many stable and unstable rows is written (see
     ``map_to_parquet``'s quota): a sequential uniform sample when the order is a uniform
     draw's (:func:`~step_viability.dataset.selection.label_subset`)."""
-    if len(set(condition_ids.tolist())) != len(condition_ids):
-        raise ValueError("duplicate condition ids")
     positions = pc.index_in(pa.array(condition_ids, pa.int64()), pool["condition_id"])
     if positions.null_count:
         raise ValueError("some condition ids are not in the pool")
@@ -128,7 +127,7 @@ def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str
     (mapped to the stable fraction) instead of Clopper–Pearson's."""
     labels = pq.read_table(labels_path, columns=[*SUMMARY_COLUMNS, "reason"])
     status = np.array(labels["status"].to_pylist(), dtype=object)
-    counts = {name: int((status == name).sum()) for name in ("stable", "unstable", "failed")}
+    counts = {name: int((status == name).sum()) for name in STATUSES}
     decided = counts["stable"] + counts["unstable"]
     by_id = dict(zip(pool["condition_id"].to_pylist(), pool[variable].to_pylist(), strict=True))
     values = np.array([by_id[i] for i in labels["condition_id"].to_pylist()])
