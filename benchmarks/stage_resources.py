@@ -19,6 +19,14 @@ says how many (``n_resumed``, ``n_computed``), and ``label_solver`` sums the sol
 of every labelled row (``data/labels/timing.parquet``), with that sum over the run's workers:
 the labelling's wall time from empty at the load the rows were solved under.
 
+A kill interrupts a pipeline: its parent run and the stage then running never finish, and
+the rerun (``dvc exp run`` again) opens a new parent that resumes. The record then covers the
+attempts: the latest parent and, before it, every parent of the same experiment name that did
+not finish. A stage that ran in several attempts keeps the last run's figures and lists the
+earlier ones in ``earlier_attempts`` (an interrupted one ends where the next run of the stage
+starts; its memory was never logged), and ``attempts_wall_s`` sums all of them. The
+pipeline's wall time runs from the first attempt's first stage to the last stage's end.
+
 ``--pauses FILE`` names the intervals in which the run's processes were stopped on purpose
 (``kill -STOP`` on its process group, to measure something else on the machine, then
 ``kill -CONT``): lines ``<ISO 8601 time> STOP|CONT [comment]``. Each stage and the pipeline
@@ -38,6 +46,7 @@ from typing import Any
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from mlflow import MlflowClient
+from mlflow.entities import Run
 
 from step_viability.tracking import EXPERIMENT_NAME, tracking_uri
 from step_viability.tracking.runs import EXPERIMENT_NAME_TAG, RUN_KIND_TAG, STAGE_TAG
@@ -87,31 +96,65 @@ def paused_seconds(start_ms: float, end_ms: float, pauses: list[tuple[float, flo
     return sum(max(0.0, min(end_ms, b) - max(start_ms, a)) for a, b in pauses) / 1000
 
 
-def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
-                       pauses: list[tuple[float, float]] | None = None) -> dict[str, Any]:
-    """The record of the module docstring for the latest pipeline parent (of ``exp_name``)."""
-    experiment = client.get_experiment_by_name(EXPERIMENT_NAME)
-    if experiment is None:
-        raise SystemExit(f"error: no experiment {EXPERIMENT_NAME!r} in the store")
+def attempt_parents(client: MlflowClient, experiment_id: str,
+                    exp_name: str | None = None) -> list[Run]:
+    """The latest pipeline parent (of ``exp_name``) and the unfinished parents of the same
+    experiment name just before it, oldest first: the attempts of one execution."""
     wanted = f"tags.{RUN_KIND_TAG} = 'pipeline'" + (
         f" and tags.{EXPERIMENT_NAME_TAG} = '{exp_name}'" if exp_name else "")
-    parents = client.search_runs([experiment.experiment_id], filter_string=wanted,
-                                 order_by=["attributes.start_time DESC"], max_results=1)
+    parents = client.search_runs([experiment_id], filter_string=wanted,
+                                 order_by=["attributes.start_time DESC"], max_results=100)
     if not parents:
         of = f" of experiment {exp_name!r}" if exp_name else ""
         raise SystemExit(f"error: no pipeline run{of}")
-    parent = parents[0]
-    runs = client.search_runs(
-        [experiment.experiment_id], max_results=5000, order_by=["attributes.start_time ASC"],
-        filter_string=f"tags.mlflow.parentRunId = '{parent.info.run_id}' and "
-                      f"tags.{RUN_KIND_TAG} = 'stage'")
+    name = parents[0].data.tags.get(EXPERIMENT_NAME_TAG)
+    attempts = [parents[0]]
+    for parent in parents[1:]:
+        if parent.info.status == "FINISHED" or parent.data.tags.get(EXPERIMENT_NAME_TAG) != name:
+            break
+        attempts.append(parent)
+    return attempts[::-1]
+
+
+def attempt_record(start_ms: int, end_ms: int, status: str,
+                   pauses: list[tuple[float, float]] | None) -> dict[str, Any]:
+    """An earlier run of a stage: its span, and without the pauses if given."""
+    record = {"start_ms": start_ms, "end_ms": end_ms, "status": status,
+              "wall_s": (end_ms - start_ms) / 1000}
+    if pauses is not None:
+        record["paused_s"] = paused_seconds(start_ms, end_ms, pauses)
+        record["running_wall_s"] = record["wall_s"] - record["paused_s"]
+    return record
+
+
+def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
+                       pauses: list[tuple[float, float]] | None = None) -> dict[str, Any]:
+    """The record of the module docstring for the latest pipeline parent (of ``exp_name``)
+    and the interrupted attempts it resumed."""
+    experiment = client.get_experiment_by_name(EXPERIMENT_NAME)
+    if experiment is None:
+        raise SystemExit(f"error: no experiment {EXPERIMENT_NAME!r} in the store")
+    parents = attempt_parents(client, experiment.experiment_id, exp_name)
+    parent = parents[-1]
+    runs = sorted((run for attempt in parents for run in client.search_runs(
+        [experiment.experiment_id], max_results=5000,
+        filter_string=f"tags.mlflow.parentRunId = '{attempt.info.run_id}' and "
+                      f"tags.{RUN_KIND_TAG} = 'stage'")),
+        key=lambda run: run.info.start_time)
     stages: dict[str, dict[str, Any]] = {}
     label_workers = 1
     for run in runs:  # ascending start: the last run of a stage wins
-        if run.data.tags[STAGE_TAG] == "label":
+        name = run.data.tags[STAGE_TAG]
+        if name == "label":
             label_workers = int(run.data.params.get("compute.n_workers", 1))
+        earlier = []
+        if name in stages:
+            before = stages[name]
+            earlier = [*before.get("earlier_attempts", []), attempt_record(
+                before["start_ms"], before["end_ms"] or run.info.start_time, before["status"],
+                pauses)]
         metrics = run.data.metrics
-        stages[run.data.tags[STAGE_TAG]] = {
+        stages[name] = {
             **{key: metrics[key] for key in ("n_resumed", "n_computed") if key in metrics},
             "wall_s": metrics.get("resources.wall_s"),
             "cpu_s": metrics.get("resources.cpu_s"),
@@ -123,7 +166,12 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
             "status": run.info.status,
             "start_ms": run.info.start_time, "end_ms": run.info.end_time,
         }
-    starts = [s["start_ms"] for s in stages.values() if s["start_ms"]]
+        if earlier:
+            stages[name]["earlier_attempts"] = earlier
+            stages[name]["attempts_wall_s"] = (
+                sum(a["wall_s"] for a in earlier) + (stages[name]["wall_s"] or 0.0))
+    starts = [s["start_ms"] for s in stages.values() if s["start_ms"]] + [
+        a["start_ms"] for s in stages.values() for a in s.get("earlier_attempts", [])]
     ends = [s["end_ms"] for s in stages.values() if s["end_ms"]]
     peaks = [max(s["peak_rss_mb"] or 0.0, s["peak_child_rss_mb"] or 0.0) for s in stages.values()]
     paused = {}
@@ -132,12 +180,16 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
             if stage["start_ms"] and stage["end_ms"] and stage["wall_s"] is not None:
                 stage["paused_s"] = paused_seconds(stage["start_ms"], stage["end_ms"], pauses)
                 stage["running_wall_s"] = stage["wall_s"] - stage["paused_s"]
+                if "earlier_attempts" in stage:
+                    stage["attempts_running_wall_s"] = stage["running_wall_s"] + sum(
+                        a["running_wall_s"] for a in stage["earlier_attempts"])
         if starts and ends:
             paused = {"pipeline_paused_s": paused_seconds(min(starts), max(ends), pauses)}
             paused["pipeline_running_wall_s"] = (
                 (max(ends) - min(starts)) / 1000 - paused["pipeline_paused_s"])
     return {
         "pipeline_run": parent.info.run_name, "pipeline_run_id": parent.info.run_id,
+        "attempt_run_ids": [attempt.info.run_id for attempt in parents],
         "params": dict(parent.data.params), "stages": stages,
         "pipeline_wall_s": (max(ends) - min(starts)) / 1000 if starts and ends else None,
         **paused,

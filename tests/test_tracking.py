@@ -30,7 +30,14 @@ from step_viability.tracking import (
     stage_run,
     tracking_uri,
 )
-from step_viability.tracking.runs import PipelineExecution, process_resources, source_is_dirty
+from step_viability.tracking.runs import (
+    EXPERIMENT_NAME_TAG,
+    RUN_KIND_TAG,
+    STAGE_TAG,
+    PipelineExecution,
+    process_resources,
+    source_is_dirty,
+)
 
 TESTS_DIR = Path(__file__).resolve().parent
 FAMILIES = ("initial", "tsfresh")
@@ -144,10 +151,7 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
         assert all(child.data.tags["stage"] == name for child in children)
     assert not (workspace / "stages" / "mlflow.db").exists()
     # benchmarks/stage_resources.py reads them back per stage, for reports/paper/stages.json
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "stage_resources.py"
-    spec = importlib.util.spec_from_file_location("stage_resources", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_stage_resources()
     record = module.pipeline_resources(client)
     assert set(record["stages"]) == {"balance", "label"}
     assert all(s["wall_s"] > 0 and s["peak_rss_mb"] > 30 and s["status"] == "FINISHED"
@@ -171,6 +175,74 @@ def test_stage_processes_share_one_parent_and_record_their_runs(tmp_path: Path) 
     log.write_text(f"{iso(stop)} STOP\n")
     with pytest.raises(ValueError, match="no CONT"):
         module.read_pauses(log)
+
+
+def load_stage_resources():  # benchmarks/ is not a package
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "stage_resources.py"
+    spec = importlib.util.spec_from_file_location("stage_resources", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stage_resources_joins_a_killed_attempt_to_the_run_that_resumed_it(
+    tmp_path: Path,
+) -> None:
+    """A kill leaves a pipeline parent and its label run unfinished; the rerun of the same
+    experiment opens a new parent. The from-empty wall time spans both attempts, each
+    without its pauses; a finished earlier execution of the name is not an attempt."""
+    client = MlflowClient(tracking_uri(tmp_path))
+    experiment_id = client.create_experiment("step-viability")
+    t0 = 1_800_000_000_000
+
+    def parent(start: int, end: int | None, name: str = "paper-empty") -> str:
+        run = client.create_run(experiment_id, start_time=start, tags={
+            RUN_KIND_TAG: "pipeline", EXPERIMENT_NAME_TAG: name})
+        if end is not None:
+            client.set_terminated(run.info.run_id, "FINISHED", end_time=end)
+        return run.info.run_id
+
+    def stage(parent_id: str, name: str, start: int, end: int | None) -> None:
+        run = client.create_run(experiment_id, start_time=start, tags={
+            RUN_KIND_TAG: "stage", STAGE_TAG: name, "mlflow.parentRunId": parent_id})
+        if end is not None:
+            client.log_metric(run.info.run_id, "resources.wall_s", (end - start) / 1000)
+            client.log_metric(run.info.run_id, "resources.peak_rss_mb", 100.0)
+            client.set_terminated(run.info.run_id, "FINISHED", end_time=end)
+
+    finished_before = parent(t0 - 900_000, t0 - 100_000)  # an earlier, complete execution
+    stage(finished_before, "label", t0 - 800_000, t0 - 200_000)
+    killed = parent(t0, None)
+    stage(killed, "conditions", t0, t0 + 10_000)
+    stage(killed, "label", t0 + 10_000, None)  # killed 1,000 s in, while stopped
+    resumed = parent(t0 + 1_500_000, None)
+    stage(resumed, "label", t0 + 1_500_000, t0 + 1_800_000)
+    stage(resumed, "balance", t0 + 1_800_000, t0 + 1_810_000)
+
+    module = load_stage_resources()
+    record = module.pipeline_resources(client, "paper-empty")
+    assert record["attempt_run_ids"] == [killed, resumed]
+    label = record["stages"]["label"]
+    assert label["wall_s"] == 300 and label["attempts_wall_s"] == 300 + 1490
+    assert label["earlier_attempts"] == [{"start_ms": t0 + 10_000, "end_ms": t0 + 1_500_000,
+                                          "status": "RUNNING", "wall_s": 1490.0}]
+    assert set(record["stages"]) == {"conditions", "label", "balance"}
+    assert record["pipeline_wall_s"] == 1810
+    # stopped 1,010 s after the start until the rerun: that gap is not running time
+    def iso(ms: float) -> str:
+        return datetime.fromtimestamp(ms / 1000, tz=UTC).isoformat().replace("+00:00", "Z")
+    log = tmp_path / "pauses.log"
+    log.write_text(f"{iso(t0 + 1_010_000)} STOP\n{iso(t0 + 1_500_000)} CONT killed, rerun\n")
+    paused = module.pipeline_resources(client, "paper-empty", module.read_pauses(log))
+    assert paused["stages"]["label"]["attempts_running_wall_s"] == 300 + 1000
+    assert paused["pipeline_running_wall_s"] == 1810 - 490
+    # once an execution finishes, the next one starts afresh
+    client.set_terminated(resumed, "FINISHED", end_time=t0 + 1_810_000)
+    again = parent(t0 + 2_000_000, None)
+    stage(again, "label", t0 + 2_000_000, t0 + 2_050_000)
+    record = module.pipeline_resources(client, "paper-empty")
+    assert record["attempt_run_ids"] == [again]
+    assert "earlier_attempts" not in record["stages"]["label"]
 
 
 def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
