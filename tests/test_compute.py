@@ -22,6 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import dask
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -29,7 +30,7 @@ from distributed import Client, LocalCluster
 from pydantic import ValidationError
 
 from step_viability.compute import ComputeParams, map_to_parquet, resolve_scheduler_address
-from step_viability.compute.executor import _Prefix
+from step_viability.compute.executor import WORKER_ENVIRONMENT, _Prefix, start_local_cluster
 from step_viability.compute.shards import open_shard_directory
 from step_viability.compute.synthetic import RESULT_SCHEMA as SYNTHETIC_SCHEMA
 from step_viability.compute.synthetic import cpu_bound_task
@@ -331,6 +332,18 @@ def test_shards_of_other_inputs_are_discarded_and_subsets_need_no_cluster(
 
     changed = run(make_items(10), "params-b", cluster_address)
     assert (changed.n_resumed, changed.n_computed) == (0, 10)
+
+
+def test_local_workers_keep_glibc_malloc_trimming_and_one_thread() -> None:
+    """Dask's nanny would spawn them with MALLOC_TRIM_THRESHOLD_=65536 (IPOPT then faults
+    its memory in again on every iteration); the worker environment keeps one thread."""
+    assert dask.config.get("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_") == 65536
+    with start_local_cluster(1) as cluster, Client(cluster) as client:
+        environment = next(iter(client.run(lambda: dict(os.environ)).values()))
+    assert "MALLOC_TRIM_THRESHOLD_" not in environment
+    assert {key: environment[key] for key in WORKER_ENVIRONMENT} == WORKER_ENVIRONMENT
+    # the driver's configuration is left as it was
+    assert dask.config.get("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_") == 65536
 
 
 def test_multithreaded_workers_are_rejected(tmp_path: Path) -> None:

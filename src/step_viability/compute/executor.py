@@ -37,6 +37,7 @@ from numbers import Integral
 from pathlib import Path
 from typing import Any
 
+import dask
 import pyarrow as pa
 from distributed import Client, Future, KilledWorker, LocalCluster, as_completed
 from tqdm.auto import tqdm
@@ -59,6 +60,10 @@ WORKER_ENVIRONMENT = {
     "MKL_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
 }
+# Dask's nanny spawns workers with MALLOC_TRIM_THRESHOLD_=65536 (distributed.yaml), so glibc
+# returns freed memory to the kernel at once and IPOPT/MUMPS fault it in again: 3.7x the page
+# faults and 25-40% more time per label with two workers (docs/compute.md). None unsets it.
+NANNY_PRE_SPAWN_ENVIRONMENT = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 WORKER_WAIT_TIMEOUT_S = 120.0
 # Tasks in flight per worker thread: enough to keep a worker busy, few to run past a quota.
 IN_FLIGHT_PER_THREAD = 2
@@ -104,17 +109,20 @@ def resolve_scheduler_address(settings: ComputeParams) -> str | None:
 
 def start_local_cluster(n_workers: int) -> LocalCluster:
     """A LocalCluster of ``n_workers`` single-threaded worker processes on 127.0.0.1, with
-    one thread for OpenMP/BLAS. Its HTTP server (the dashboard, if bokeh is installed)
-    takes a free port, logged at INFO. Callers close it (it is a context manager). Scripts
-    that start one need an ``if __name__ == "__main__":`` guard: workers are spawned."""
-    cluster = LocalCluster(
-        n_workers=n_workers,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address="127.0.0.1:0",
-        env=WORKER_ENVIRONMENT,
-    )
+    one thread for OpenMP/BLAS and glibc's own malloc trimming (not Dask's
+    ``MALLOC_TRIM_THRESHOLD_=65536``, see ``NANNY_PRE_SPAWN_ENVIRONMENT``). Its HTTP server
+    (the dashboard, if bokeh is installed) takes a free port, logged at INFO. Callers close
+    it (it is a context manager). Scripts that start one need an
+    ``if __name__ == "__main__":`` guard: workers are spawned."""
+    with dask.config.set(NANNY_PRE_SPAWN_ENVIRONMENT):
+        cluster = LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
+            env=WORKER_ENVIRONMENT,
+        )
     logger.info("LocalCluster of %d workers, dashboard %s", n_workers, cluster.dashboard_link)
     return cluster
 
