@@ -9,6 +9,12 @@ timed map runs ``--n`` items end to end through ``map_to_parquet``: scheduling, 
 shards and consolidation included, cluster start-up excluded. ``--repeats`` keeps the best
 of several timed maps, which damps the noise of a shared machine.
 
+``--dask-malloc-trim`` measures every worker count twice, side by side: as the executor
+starts its workers (glibc's own malloc trimming) and with ``MALLOC_TRIM_THRESHOLD_=65536``,
+the value Dask's nanny would give them, set in the driver's environment, which the spawned
+workers inherit (docs/compute.md). The JSON then also holds the figures of the second arm
+and the ratio of the two throughputs.
+
 ``--task module:function`` names the task; its module must also define ``RESULT_SCHEMA``
 and ``failure_row`` (the task-module convention of ``docs/compute.md``). The default is the
 real PSV labelling task, given the ``psv:`` settings of ``--params`` when it takes a
@@ -28,7 +34,8 @@ import os
 import platform
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -78,11 +85,33 @@ def load_items(items_path: Path, params_path: Path, n: int, seed: int) -> list[d
     return pool.take(rows).to_pylist()
 
 
+DASK_MALLOC_TRIM = {"MALLOC_TRIM_THRESHOLD_": "65536"}  # distributed.yaml's pre-spawn value
+
+
+@contextmanager
+def driver_environment(variables: dict[str, str]) -> Iterator[None]:
+    """``os.environ`` with ``variables`` set, restored on exit."""
+    saved = {key: os.environ.get(key) for key in variables}
+    os.environ.update(variables)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 def measure(task: Callable[[Any], dict], schema: pa.Schema,
             failure_row: Callable[[Any, str], dict], items: list[dict[str, Any]],
-            n_workers: int, repeats: int) -> dict[str, Any]:
-    """Best wall time of ``repeats`` timed maps of ``items`` on ``n_workers`` workers."""
-    with start_local_cluster(n_workers) as cluster, tempfile.TemporaryDirectory() as scratch:
+            n_workers: int, repeats: int,
+            worker_variables: dict[str, str] | None = None) -> dict[str, Any]:
+    """Best wall time of ``repeats`` timed maps of ``items`` on ``n_workers`` workers,
+    spawned with ``worker_variables`` in their environment."""
+    with (driver_environment(worker_variables or {}),
+          start_local_cluster(n_workers) as cluster,
+          tempfile.TemporaryDirectory() as scratch):
         settings = ComputeParams(scheduler_address=cluster.scheduler_address, retries=0)
 
         def timed_map(run_items: list[dict[str, Any]], name: str) -> Any:
@@ -110,6 +139,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
     parser.add_argument("--seed", type=int, default=0, help="seed of the condition draw")
     parser.add_argument("--repeats", type=int, default=1, help="timed maps per worker count")
+    parser.add_argument("--dask-malloc-trim", action="store_true",
+                        help="also measure with Dask's MALLOC_TRIM_THRESHOLD_=65536")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
     if min(args.workers) < 1 or args.n < max(args.workers) or args.repeats < 1:
@@ -119,8 +150,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                           load_params(args.params).psv.model_dump_json())
     items = load_items(args.items, args.params, args.n, args.seed)
     load_before = os.getloadavg()[0]
-    by_workers = {w: measure(task, schema, failure_row, items, w, args.repeats)
-                  for w in sorted(set(args.workers))}
+    by_workers, with_dask_trim = {}, {}
+    for w in sorted(set(args.workers)):  # the two arms side by side at each count
+        by_workers[w] = measure(task, schema, failure_row, items, w, args.repeats)
+        if args.dask_malloc_trim:
+            with_dask_trim[w] = measure(task, schema, failure_row, items, w, args.repeats,
+                                        DASK_MALLOC_TRIM)
     throughput = {w: result["conditions_per_s"] for w, result in by_workers.items()}
     base = min(throughput)
     efficiency = {w: throughput[w] / (w / base * throughput[base]) for w in throughput}
@@ -134,6 +169,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "status_counts": {str(w): r["status_counts"] for w, r in by_workers.items()},
         "parallel_efficiency": efficiency[max(throughput)] if len(throughput) > 1 else None,
         "parallel_efficiency_by_workers": {str(w): value for w, value in efficiency.items()},
+        **({"dask_malloc_trim": {
+            "conditions_per_s": {str(w): r["conditions_per_s"] for w, r in with_dask_trim.items()},
+            "wall_time_s": {str(w): r["wall_time_s"] for w, r in with_dask_trim.items()},
+            "status_counts": {str(w): r["status_counts"] for w, r in with_dask_trim.items()},
+            "throughput_ratio_without_to_with": {
+                str(w): throughput[w] / r["conditions_per_s"] for w, r in with_dask_trim.items()},
+        }} if with_dask_trim else {}),
         "cpu_count": os.cpu_count(),
         "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
         "python": platform.python_version(),
@@ -144,6 +186,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for w in sorted(throughput):
         print(f"{w:>7}  {throughput[w]:>8.2f}  {by_workers[w]['wall_time_s']:>7.2f}  "
               f"{efficiency[w]:>10.3f}")
+    for w, r in with_dask_trim.items():
+        print(f"{w:>7}  {r['conditions_per_s']:>8.2f}  {r['wall_time_s']:>7.2f}  "
+              f"(MALLOC_TRIM_THRESHOLD_=65536: "
+              f"{throughput[w] / r['conditions_per_s']:.2f}x slower)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2) + "\n")
