@@ -3,6 +3,7 @@
     python benchmarks/stage_resources.py --json reports/paper/stages.json          # the latest
     python benchmarks/stage_resources.py --exp-name paper-run --json PATH          # dvc exp run -n
     python benchmarks/stage_resources.py --exp-name paper-run --pauses FILE --json PATH
+    python benchmarks/stage_resources.py --exp-name paper-run --attempts 3 --json PATH   # 2 kills
 
 Every stage run logs ``resources.wall_s``, ``resources.cpu_s``, ``resources.peak_rss_mb``
 and ``resources.peak_child_rss_mb`` when it ends (``tracking.runs.process_resources``: the stage
@@ -20,12 +21,14 @@ of every labelled row (``data/labels/timing.parquet``), with that sum over the r
 the labelling's wall time from empty at the load the rows were solved under.
 
 A kill interrupts a pipeline: its parent run and the stage then running never finish, and
-the rerun (``dvc exp run`` again) opens a new parent that resumes. The record then covers the
-attempts: the latest parent and, before it, every parent of the same experiment name that did
-not finish. A stage that ran in several attempts keeps the last run's figures and lists the
-earlier ones in ``earlier_attempts`` (an interrupted one ends where the next run of the stage
-starts; its memory was never logged), and ``attempts_wall_s`` sums all of them. The
-pipeline's wall time runs from the first attempt's first stage to the last stage's end.
+the rerun (``dvc exp run`` again) opens a new parent that resumes. ``--attempts N`` joins the
+latest N parents (of ``--exp-name``) as the attempts of one execution; which parents those
+are is the caller's knowledge, since a parent's status cannot tell (it reads FINISHED between
+two stages). A stage that ran in several attempts keeps the last run's figures and lists the
+earlier ones in ``earlier_attempts`` (a run killed before it ended is taken to end where the
+next attempt's parent starts; its memory was never logged), and ``attempts_wall_s`` sums all
+of them. The pipeline's wall time runs from the first attempt's first stage to the last
+stage's end.
 
 ``--pauses FILE`` names the intervals in which the run's processes were stopped on purpose
 (``kill -STOP`` on its process group, to measure something else on the machine, then
@@ -96,24 +99,18 @@ def paused_seconds(start_ms: float, end_ms: float, pauses: list[tuple[float, flo
     return sum(max(0.0, min(end_ms, b) - max(start_ms, a)) for a, b in pauses) / 1000
 
 
-def attempt_parents(client: MlflowClient, experiment_id: str,
-                    exp_name: str | None = None) -> list[Run]:
-    """The latest pipeline parent (of ``exp_name``) and the unfinished parents of the same
-    experiment name just before it, oldest first: the attempts of one execution."""
+def attempt_parents(client: MlflowClient, experiment_id: str, exp_name: str | None = None,
+                    n_attempts: int = 1) -> list[Run]:
+    """The latest ``n_attempts`` pipeline parents (of ``exp_name``), oldest first."""
     wanted = f"tags.{RUN_KIND_TAG} = 'pipeline'" + (
         f" and tags.{EXPERIMENT_NAME_TAG} = '{exp_name}'" if exp_name else "")
     parents = client.search_runs([experiment_id], filter_string=wanted,
-                                 order_by=["attributes.start_time DESC"], max_results=100)
-    if not parents:
-        of = f" of experiment {exp_name!r}" if exp_name else ""
-        raise SystemExit(f"error: no pipeline run{of}")
-    name = parents[0].data.tags.get(EXPERIMENT_NAME_TAG)
-    attempts = [parents[0]]
-    for parent in parents[1:]:
-        if parent.info.status == "FINISHED" or parent.data.tags.get(EXPERIMENT_NAME_TAG) != name:
-            break
-        attempts.append(parent)
-    return attempts[::-1]
+                                 order_by=["attributes.start_time DESC"],
+                                 max_results=n_attempts)
+    of = f" of experiment {exp_name!r}" if exp_name else ""
+    if len(parents) < n_attempts:
+        raise SystemExit(f"error: {n_attempts} attempts asked, {len(parents)} pipeline runs{of}")
+    return parents[::-1]
 
 
 def attempt_record(start_ms: int, end_ms: int, status: str,
@@ -128,20 +125,24 @@ def attempt_record(start_ms: int, end_ms: int, status: str,
 
 
 def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
-                       pauses: list[tuple[float, float]] | None = None) -> dict[str, Any]:
-    """The record of the module docstring for the latest pipeline parent (of ``exp_name``)
-    and the interrupted attempts it resumed."""
+                       pauses: list[tuple[float, float]] | None = None,
+                       n_attempts: int = 1) -> dict[str, Any]:
+    """The record of the module docstring for the latest ``n_attempts`` pipeline parents
+    (of ``exp_name``), taken as the attempts of one execution."""
     experiment = client.get_experiment_by_name(EXPERIMENT_NAME)
     if experiment is None:
         raise SystemExit(f"error: no experiment {EXPERIMENT_NAME!r} in the store")
-    parents = attempt_parents(client, experiment.experiment_id, exp_name)
+    parents = attempt_parents(client, experiment.experiment_id, exp_name, n_attempts)
     parent = parents[-1]
+    next_attempt_start = {before.info.run_id: after.info.start_time
+                          for before, after in zip(parents[:-1], parents[1:], strict=True)}
     runs = sorted((run for attempt in parents for run in client.search_runs(
         [experiment.experiment_id], max_results=5000,
         filter_string=f"tags.mlflow.parentRunId = '{attempt.info.run_id}' and "
                       f"tags.{RUN_KIND_TAG} = 'stage'")),
         key=lambda run: run.info.start_time)
     stages: dict[str, dict[str, Any]] = {}
+    ends: dict[str, int | None] = {}  # a stage's last run's end, or where a kill ended it
     label_workers = 1
     for run in runs:  # ascending start: the last run of a stage wins
         name = run.data.tags[STAGE_TAG]
@@ -151,8 +152,10 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
         if name in stages:
             before = stages[name]
             earlier = [*before.get("earlier_attempts", []), attempt_record(
-                before["start_ms"], before["end_ms"] or run.info.start_time, before["status"],
+                before["start_ms"], ends[name] or run.info.start_time, before["status"],
                 pauses)]
+        ends[name] = run.info.end_time or next_attempt_start.get(
+            run.data.tags["mlflow.parentRunId"])
         metrics = run.data.metrics
         stages[name] = {
             **{key: metrics[key] for key in ("n_resumed", "n_computed") if key in metrics},
@@ -204,12 +207,17 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--exp-name", default=None, help="the DVC experiment's name")
+    parser.add_argument("--attempts", type=int, default=1,
+                        help="the latest N pipeline runs are the attempts of one execution")
     parser.add_argument("--pauses", type=Path, default=None,
                         help="log of the intervals the run was stopped (module docstring)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     pauses = read_pauses(args.pauses) if args.pauses else None
-    record = pipeline_resources(MlflowClient(tracking_uri(ROOT)), args.exp_name, pauses)
+    if args.attempts < 1:
+        parser.error("--attempts must be at least 1")
+    record = pipeline_resources(MlflowClient(tracking_uri(ROOT)), args.exp_name, pauses,
+                                args.attempts)
     text = json.dumps(record, indent=2, sort_keys=True) + "\n"
     print(text, end="")
     if args.json:

@@ -189,18 +189,16 @@ def test_stage_resources_joins_a_killed_attempt_to_the_run_that_resumed_it(
     tmp_path: Path,
 ) -> None:
     """A kill leaves a pipeline parent and its label run unfinished; the rerun of the same
-    experiment opens a new parent. The from-empty wall time spans both attempts, each
-    without its pauses; a finished earlier execution of the name is not an attempt."""
+    experiment opens a new parent. ``n_attempts=2`` joins them: the from-empty wall time
+    spans both, each without its pauses, and the killed run ends where the rerun starts,
+    not where its own stage is run again."""
     client = MlflowClient(tracking_uri(tmp_path))
     experiment_id = client.create_experiment("step-viability")
     t0 = 1_800_000_000_000
 
-    def parent(start: int, end: int | None, name: str = "paper-empty") -> str:
-        run = client.create_run(experiment_id, start_time=start, tags={
-            RUN_KIND_TAG: "pipeline", EXPERIMENT_NAME_TAG: name})
-        if end is not None:
-            client.set_terminated(run.info.run_id, "FINISHED", end_time=end)
-        return run.info.run_id
+    def parent(start: int, name: str = "paper-empty") -> str:
+        return client.create_run(experiment_id, start_time=start, tags={
+            RUN_KIND_TAG: "pipeline", EXPERIMENT_NAME_TAG: name}).info.run_id
 
     def stage(parent_id: str, name: str, start: int, end: int | None) -> None:
         run = client.create_run(experiment_id, start_time=start, tags={
@@ -210,39 +208,39 @@ def test_stage_resources_joins_a_killed_attempt_to_the_run_that_resumed_it(
             client.log_metric(run.info.run_id, "resources.peak_rss_mb", 100.0)
             client.set_terminated(run.info.run_id, "FINISHED", end_time=end)
 
-    finished_before = parent(t0 - 900_000, t0 - 100_000)  # an earlier, complete execution
-    stage(finished_before, "label", t0 - 800_000, t0 - 200_000)
-    killed = parent(t0, None)
+    stage(parent(t0 - 900_000), "label", t0 - 800_000, t0 - 200_000)  # an earlier execution
+    killed = parent(t0)
     stage(killed, "conditions", t0, t0 + 10_000)
     stage(killed, "label", t0 + 10_000, None)  # killed 1,000 s in, while stopped
-    resumed = parent(t0 + 1_500_000, None)
-    stage(resumed, "label", t0 + 1_500_000, t0 + 1_800_000)
-    stage(resumed, "balance", t0 + 1_800_000, t0 + 1_810_000)
+    resumed = parent(t0 + 1_500_000)
+    stage(resumed, "conditions", t0 + 1_500_000, t0 + 1_520_000)  # run again first
+    stage(resumed, "label", t0 + 1_520_000, t0 + 1_820_000)
+    stage(resumed, "balance", t0 + 1_820_000, t0 + 1_830_000)
 
     module = load_stage_resources()
-    record = module.pipeline_resources(client, "paper-empty")
+    record = module.pipeline_resources(client, "paper-empty", n_attempts=2)
     assert record["attempt_run_ids"] == [killed, resumed]
     label = record["stages"]["label"]
     assert label["wall_s"] == 300 and label["attempts_wall_s"] == 300 + 1490
     assert label["earlier_attempts"] == [{"start_ms": t0 + 10_000, "end_ms": t0 + 1_500_000,
                                           "status": "RUNNING", "wall_s": 1490.0}]
+    assert record["stages"]["conditions"]["attempts_wall_s"] == 20 + 10
     assert set(record["stages"]) == {"conditions", "label", "balance"}
-    assert record["pipeline_wall_s"] == 1810
+    assert record["pipeline_wall_s"] == 1830
     # stopped 1,010 s after the start until the rerun: that gap is not running time
     def iso(ms: float) -> str:
         return datetime.fromtimestamp(ms / 1000, tz=UTC).isoformat().replace("+00:00", "Z")
     log = tmp_path / "pauses.log"
     log.write_text(f"{iso(t0 + 1_010_000)} STOP\n{iso(t0 + 1_500_000)} CONT killed, rerun\n")
-    paused = module.pipeline_resources(client, "paper-empty", module.read_pauses(log))
+    paused = module.pipeline_resources(client, "paper-empty", module.read_pauses(log), 2)
     assert paused["stages"]["label"]["attempts_running_wall_s"] == 300 + 1000
-    assert paused["pipeline_running_wall_s"] == 1810 - 490
-    # once an execution finishes, the next one starts afresh
-    client.set_terminated(resumed, "FINISHED", end_time=t0 + 1_810_000)
-    again = parent(t0 + 2_000_000, None)
-    stage(again, "label", t0 + 2_000_000, t0 + 2_050_000)
-    record = module.pipeline_resources(client, "paper-empty")
-    assert record["attempt_run_ids"] == [again]
-    assert "earlier_attempts" not in record["stages"]["label"]
+    assert paused["pipeline_running_wall_s"] == 1830 - 490
+    # one attempt is the latest parent alone; more than there are is an error
+    latest = module.pipeline_resources(client, "paper-empty")
+    assert latest["attempt_run_ids"] == [resumed]
+    assert "earlier_attempts" not in latest["stages"]["label"]
+    with pytest.raises(SystemExit, match="4 attempts asked, 3 pipeline runs"):
+        module.pipeline_resources(client, "paper-empty", n_attempts=4)
 
 
 def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
