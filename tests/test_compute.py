@@ -334,13 +334,21 @@ def test_shards_of_other_inputs_are_discarded_and_subsets_need_no_cluster(
     assert (changed.n_resumed, changed.n_computed) == (0, 10)
 
 
-def test_local_workers_keep_glibc_malloc_trimming_and_one_thread() -> None:
+def test_local_workers_keep_glibc_malloc_trimming_and_one_thread(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """Dask's nanny would spawn them with MALLOC_TRIM_THRESHOLD_=65536 (IPOPT then faults
-    its memory in again on every iteration); the worker environment keeps one thread."""
+    its memory in again on every iteration), also when it restarts one; the worker
+    environment keeps one thread, and the driver's environment is not given the value."""
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     assert dask.config.get("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_") == 65536
     with start_local_cluster(1) as cluster, Client(cluster) as client:
         environment = next(iter(client.run(lambda: dict(os.environ)).values()))
+        client.restart()
+        restarted = next(iter(client.run(lambda: dict(os.environ)).values()))
     assert "MALLOC_TRIM_THRESHOLD_" not in environment
+    assert "MALLOC_TRIM_THRESHOLD_" not in restarted
+    assert "MALLOC_TRIM_THRESHOLD_" not in os.environ
     assert {key: environment[key] for key in WORKER_ENVIRONMENT} == WORKER_ENVIRONMENT
     # the driver's configuration is left as it was
     assert dask.config.get("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_") == 65536
