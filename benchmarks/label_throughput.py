@@ -34,10 +34,10 @@ import os
 import platform
 import sys
 import tempfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
 import pyarrow as pa
@@ -88,19 +88,9 @@ def load_items(items_path: Path, params_path: Path, n: int, seed: int) -> list[d
 DASK_MALLOC_TRIM = {"MALLOC_TRIM_THRESHOLD_": "65536"}  # distributed.yaml's pre-spawn value
 
 
-@contextmanager
-def driver_environment(variables: dict[str, str]) -> Iterator[None]:
-    """``os.environ`` with ``variables`` set, restored on exit."""
-    saved = {key: os.environ.get(key) for key in variables}
-    os.environ.update(variables)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+def by_count(results: dict[int, dict[str, Any]], key: str) -> dict[str, Any]:
+    """``key`` of each worker count's result, keyed by the count as a string (JSON)."""
+    return {str(w): result[key] for w, result in results.items()}
 
 
 def measure(task: Callable[[Any], dict], schema: pa.Schema,
@@ -109,7 +99,7 @@ def measure(task: Callable[[Any], dict], schema: pa.Schema,
             worker_variables: dict[str, str] | None = None) -> dict[str, Any]:
     """Best wall time of ``repeats`` timed maps of ``items`` on ``n_workers`` workers,
     spawned with ``worker_variables`` in their environment."""
-    with (driver_environment(worker_variables or {}),
+    with (mock.patch.dict(os.environ, worker_variables or {}),
           start_local_cluster(n_workers) as cluster,
           tempfile.TemporaryDirectory() as scratch):
         settings = ComputeParams(scheduler_address=cluster.scheduler_address, retries=0)
@@ -165,14 +155,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "repeats": args.repeats,
         "workers": sorted(throughput),
         "conditions_per_s": {str(w): value for w, value in throughput.items()},
-        "wall_time_s": {str(w): r["wall_time_s"] for w, r in by_workers.items()},
-        "status_counts": {str(w): r["status_counts"] for w, r in by_workers.items()},
+        "wall_time_s": by_count(by_workers, "wall_time_s"),
+        "status_counts": by_count(by_workers, "status_counts"),
         "parallel_efficiency": efficiency[max(throughput)] if len(throughput) > 1 else None,
         "parallel_efficiency_by_workers": {str(w): value for w, value in efficiency.items()},
         **({"dask_malloc_trim": {
-            "conditions_per_s": {str(w): r["conditions_per_s"] for w, r in with_dask_trim.items()},
-            "wall_time_s": {str(w): r["wall_time_s"] for w, r in with_dask_trim.items()},
-            "status_counts": {str(w): r["status_counts"] for w, r in with_dask_trim.items()},
+            **{key: by_count(with_dask_trim, key)
+               for key in ("conditions_per_s", "wall_time_s", "status_counts")},
             "throughput_ratio_without_to_with": {
                 str(w): throughput[w] / r["conditions_per_s"] for w, r in with_dask_trim.items()},
         }} if with_dask_trim else {}),

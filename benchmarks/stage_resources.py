@@ -142,7 +142,7 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
                       f"tags.{RUN_KIND_TAG} = 'stage'")),
         key=lambda run: run.info.start_time)
     stages: dict[str, dict[str, Any]] = {}
-    ends: dict[str, int | None] = {}  # a stage's last run's end, or where a kill ended it
+    stage_ends: dict[str, int | None] = {}  # a stage's last run's end, or where a kill ended it
     label_workers = 1
     for run in runs:  # ascending start: the last run of a stage wins
         name = run.data.tags[STAGE_TAG]
@@ -152,9 +152,9 @@ def pipeline_resources(client: MlflowClient, exp_name: str | None = None,
         if name in stages:
             before = stages[name]
             earlier = [*before.get("earlier_attempts", []), attempt_record(
-                before["start_ms"], ends[name] or run.info.start_time, before["status"],
+                before["start_ms"], stage_ends[name] or run.info.start_time, before["status"],
                 pauses)]
-        ends[name] = run.info.end_time or next_attempt_start.get(
+        stage_ends[name] = run.info.end_time or next_attempt_start.get(
             run.data.tags["mlflow.parentRunId"])
         metrics = run.data.metrics
         stages[name] = {

@@ -62,7 +62,7 @@ WORKER_ENVIRONMENT = {
 }
 # Dask's nanny spawns workers with MALLOC_TRIM_THRESHOLD_=65536 (distributed.yaml), so glibc
 # returns freed memory to the kernel at once and IPOPT/MUMPS fault it in again: 3.7x the page
-# faults and 25-40% more time per label with two workers (docs/compute.md). None unsets it.
+# faults and 1.21-1.26x the time per label on 1-2 workers (docs/compute.md). None unsets it.
 NANNY_PRE_SPAWN_ENVIRONMENT = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 WORKER_WAIT_TIMEOUT_S = 120.0
 # Tasks in flight per worker thread: enough to keep a worker busy, few to run past a quota.
