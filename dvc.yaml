@@ -36,6 +36,32 @@ stages:
       - ${reports}/dataset/conditions.json:
           cache: false
 
+  # The warm-start library of the PSV search (psv.warm_start_library; null: an empty one).
+  library:
+    cmd: python stages/library.py
+    deps:
+      - stages/library.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset
+      - src/step_viability/psv
+      - src/step_viability/robot
+      - src/step_viability/compute
+      - src/step_viability/digest.py
+      - src/step_viability/workspace.py
+      - data/conditions.parquet
+    params:
+      - psv
+      - dataset.seed
+    outs:
+      - data/psv_library/shards:
+          persist: true
+          cache: false
+      - data/psv_library.parquet
+      - ${reports}/runs/library.json
+    metrics:
+      - ${reports}/dataset/library.json:
+          cache: false
+
   label:
     cmd: python stages/label.py
     deps:
@@ -49,6 +75,7 @@ stages:
       - src/step_viability/stats.py
       - src/step_viability/workspace.py
       - data/conditions.parquet
+      - data/psv_library.parquet
     params:
       - psv
       - profile

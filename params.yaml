@@ -20,6 +20,7 @@ psv:
   initial_guess_fractions: [0.5, 0.0, 0.3]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
   starts_outside_trunk_range: 1 # only the first start(s) when S1's trunk is outside trunk_range; null: all (docs/psv.md)
   elastic_restart: true         # when no start converged: the first start again, slacks raised to make it elastic-feasible
+  warm_start_library: 200       # the first start is the nearest certified plan of a library drawn from this many pool states; null: cold (docs/psv.md)
   max_resimulation_error: 0.05  # a certificate's plan re-simulates open loop within this [rad]
   refinement_intervals: [24, 36]  # finer meshes for plans the coarse mesh does not resolve (see docs/psv.md)
   max_iter: 400

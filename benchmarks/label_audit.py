@@ -37,7 +37,9 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
+from step_viability.dataset.labelling import library_for  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
+from step_viability.digest import file_sha256  # noqa: E402
 from step_viability.psv.params import PSVParams  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 from step_viability.stats import clopper_pearson  # noqa: E402
@@ -63,7 +65,7 @@ def _summary(outcome) -> dict[str, Any]:
 
 
 def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refine: int,
-                    strong_intervals: int) -> dict[str, Any]:
+                    strong_intervals: int, library_path: str) -> dict[str, Any]:
     """Default label of S1 and its audit (see the module docstring)."""
     from step_viability.psv.backend import cached_problem
     from step_viability.psv.solve import (
@@ -84,7 +86,7 @@ def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refin
     default = cached_problem(settings)
     refined = [cached_problem(fine) for fine in refined_settings(settings)]
     start = time.perf_counter()
-    outcome = label_state(settings, s1)
+    outcome = label_state(settings, s1, library=library_for(settings, Path(library_path)))
     record: dict[str, Any] = {"condition_id": condition_id, "default": _summary(outcome)}
     if outcome.status == "stable":
         mesh = outcome.solution["q1"].shape[1] - 1
@@ -190,10 +192,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--records", type=Path, default=None,
                         help="JSON lines of finished conditions (resume)")
+    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"),
+                        help="the default search's warm-start library (psv.warm_start_library)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
     params = load_params(args.params)
+    library_for(params.psv, args.library)  # a missing library stops here, before any work
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
     rows = np.sort(np.random.default_rng(args.seed).choice(len(pool), size=args.n,
                                                            replace=False))
@@ -204,7 +209,7 @@ def main() -> None:
     settings_json = params.psv.model_dump_json()
     with ProcessPoolExecutor(args.workers) as executor:
         futures = [executor.submit(audit_condition, i, s, settings_json, args.refine,
-                                   args.strong_intervals)
+                                   args.strong_intervals, str(args.library))
                    for i, s in todo]
         for future in tqdm(as_completed(futures), total=len(futures), desc="audit",
                            unit="cond"):
@@ -216,6 +221,8 @@ def main() -> None:
     records = [done[int(i)] for i in ids]
     result = report(records, params.psv, args.refine, args.strong_intervals, len(pool),
                     args.seed)
+    result["library_sha256"] = (file_sha256(args.library)
+                                if params.psv.warm_start_library is not None else None)
     for key in ("n", "stable", "unstable", "failed", "stable_fraction", "false_unstable_rate",
                 "false_unstable_rate_ci95", "false_stable_rate", "false_stable_rate_ci95",
                 "default_mean_iterations", "default_mean_s"):

@@ -21,6 +21,8 @@ real PSV labelling task, given the ``psv:`` settings of ``--params`` when it tak
 ``settings_json`` argument. Items are ``--n`` conditions drawn (seeded by ``--seed``) from
 the pool ``--items`` (``data/conditions.parquet``, the conditions stage's output); when that
 file is missing the pool is built in memory from the ``dataset:`` section of ``--params``.
+With ``psv.warm_start_library`` set, the task also gets the library file ``--library``, as the
+label stage gives it.
 """
 
 from __future__ import annotations
@@ -45,17 +47,19 @@ import pyarrow.parquet as pq
 
 from step_viability.compute import ComputeParams, map_to_parquet, start_local_cluster
 from step_viability.config import load_params
+from step_viability.dataset.labelling import library_for
 from step_viability.dataset.pool import build_pool
+from step_viability.digest import file_sha256
 from step_viability.robot.model import build_model
 
 DEFAULT_TASK = "step_viability.dataset.labelling:label_condition"
 
 
-def load_task(dotted: str,
-              settings_json: str) -> tuple[Callable[[Any], dict], pa.Schema,
-                                           Callable[[Any, str], dict]]:
-    """The task function named ``module:function`` (given ``settings_json`` when it takes
-    that argument), and its module's ``RESULT_SCHEMA`` and ``failure_row``."""
+def load_task(dotted: str, settings_json: str,
+              library: tuple[str, str] | None = None) -> tuple[Callable[[Any], dict], pa.Schema,
+                                                               Callable[[Any, str], dict]]:
+    """The task function named ``module:function`` (given ``settings_json`` and ``library``
+    when it takes those arguments), and its module's ``RESULT_SCHEMA`` and ``failure_row``."""
     module_name, _, function_name = dotted.partition(":")
     if not function_name:
         raise SystemExit(f"--task must look like module:function, got {dotted!r}")
@@ -65,8 +69,11 @@ def load_task(dotted: str,
     if missing:
         raise SystemExit(f"module {module_name} lacks {missing}")
     task = getattr(module, function_name)
-    if "settings_json" in inspect.signature(task).parameters:
+    parameters = inspect.signature(task).parameters
+    if "settings_json" in parameters:
         task = functools.partial(task, settings_json=settings_json)
+    if library is not None and "library" in parameters:
+        task = functools.partial(task, library=library)
     return task, module.RESULT_SCHEMA, module.failure_row
 
 
@@ -131,13 +138,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--repeats", type=int, default=1, help="timed maps per worker count")
     parser.add_argument("--dask-malloc-trim", action="store_true",
                         help="also measure with Dask's MALLOC_TRIM_THRESHOLD_=65536")
+    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"),
+                        help="the warm-start library, when psv.warm_start_library is set")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
     if min(args.workers) < 1 or args.n < max(args.workers) or args.repeats < 1:
         parser.error("need --workers >= 1, --n >= the largest worker count, --repeats >= 1")
 
-    task, schema, failure_row = load_task(args.task,
-                                          load_params(args.params).psv.model_dump_json())
+    psv = load_params(args.params).psv
+    library = None
+    if psv.warm_start_library is not None:  # the label stage's search: from its library
+        library_for(psv, args.library)
+        library = (str(args.library), file_sha256(args.library))
+    task, schema, failure_row = load_task(args.task, psv.model_dump_json(), library)
     items = load_items(args.items, args.params, args.n, args.seed)
     load_before = os.getloadavg()[0]
     by_workers, with_dask_trim = {}, {}

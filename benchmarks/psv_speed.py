@@ -1,12 +1,16 @@
 """Time the PSV engine on a uniform sample of the pool of ``params.yaml``.
 
-    python benchmarks/psv_speed.py --n 50 --seed 0 --json PATH
+    python benchmarks/psv_speed.py --n 50 --seed 0 [--cold-too] --json PATH
 
 Labels ``n`` conditions drawn uniformly from the pool (grid, filters and step limits of
 ``params.yaml``) sequentially in this process (one core) with the ``psv`` settings: the whole
 certificate search of each condition, re-simulation included. ``mean_iterations`` counts every
 IPOPT iteration of every attempt; ``worst_resim_error_rad`` is the largest re-simulation error
-of a stable outcome's certificate.
+of a stable outcome's certificate. When ``psv.warm_start_library`` is set, the search starts
+from the library file ``--library`` (the library stage's ``data/psv_library.parquet``);
+``--cold-too`` also labels every condition with the cold search (no library), right after its
+warm label in the same process, and reports both side by side (``cold``) with how many labels
+agree.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import os
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -24,9 +29,11 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
+from step_viability.dataset.labelling import library_for  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
+from step_viability.digest import file_sha256  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
-from step_viability.psv.solve import label_state, refined_settings  # noqa: E402
+from step_viability.psv.solve import PSVOutcome, label_state, refined_settings  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 
 
@@ -35,10 +42,15 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"))
+    parser.add_argument("--cold-too", action="store_true",
+                        help="also label each condition without the warm-start library")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
     params = load_params(args.params)
+    library = library_for(params.psv, args.library)
+    cold_settings = params.psv.model_copy(update={"warm_start_library": None})
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
     rng = np.random.default_rng(args.seed)
     conditions = pool_states(pool.take(np.sort(rng.choice(len(pool), size=args.n,
@@ -48,14 +60,43 @@ def main() -> None:
         cached_problem(settings)
     build_s = time.perf_counter() - build_start
 
-    outcomes = [label_state(params.psv, s1) for s1 in tqdm(conditions, desc="PSV", unit="cond")]
+    outcomes, cold = [], []
+    for s1 in tqdm(conditions, desc="PSV", unit="cond"):
+        outcomes.append(label_state(params.psv, s1, library=library))
+        if args.cold_too:
+            cold.append(label_state(cold_settings, s1))
+    result = {"n": args.n, "seed": args.seed, "pool_size": int(len(pool)), "build_s": build_s,
+              **summary(outcomes),
+              "library_sha256": None if library is None else file_sha256(args.library),
+              "psv": params.psv.model_dump(mode="json")}
+    if cold:
+        result["cold"] = summary(cold)
+        result["labels_agree"] = sum(a.status == b.status for a, b in zip(outcomes, cold,
+                                                                          strict=True))
+        result["label_changes"] = dict(Counter(f"{b.status}->{a.status}" for a, b in
+                                               zip(outcomes, cold, strict=True)
+                                               if a.status != b.status))
+    result["load_average_1min"] = os.getloadavg()[0]
+    print(f"{'conditions':>22}: {args.n} from a pool of {len(pool)}")
+    for key in ("mean_iterations", "mean_s", "median_s", "p95_s", "max_s",
+                "worst_resim_error_rad"):
+        cold_figure = f"   (cold: {result['cold'][key]:.4f})" if cold else ""
+        print(f"{key:>22}: {result[key]:.4f}{cold_figure}")
+    print(f"{'labels':>22}: {result['label_counts']}")
+    print(f"{'solver status':>22}: {result['status_counts']}")
+    if cold:
+        print(f"{'labels agree':>22}: {result['labels_agree']} of {args.n} "
+              f"{result['label_changes']}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+
+
+def summary(outcomes: list[PSVOutcome]) -> dict[str, Any]:
+    """Time, iterations, attempts and outcomes of one search over the conditions."""
     resim = [o.plan.resimulation_error for o in outcomes if o.status == "stable"]
     times = np.array([o.wall_time_s for o in outcomes])
-    result = {
-        "n": args.n,
-        "seed": args.seed,
-        "pool_size": int(len(pool)),
-        "build_s": build_s,
+    return {
         "mean_s": float(times.mean()),
         "median_s": float(np.median(times)),
         "p95_s": float(np.percentile(times, 95)),
@@ -64,21 +105,11 @@ def main() -> None:
         "mean_attempts": float(np.mean([o.attempts for o in outcomes])),
         "certificate_attempt_counts": dict(Counter(str(o.certificate_attempt)
                                                    for o in outcomes if o.status == "stable")),
-        "psv": params.psv.model_dump(mode="json"),
         "status_counts": dict(Counter(o.solver_status for o in outcomes)),
         "label_counts": dict(Counter(o.status for o in outcomes)),
-        "failed_fraction": sum(o.status == "failed" for o in outcomes) / args.n,
+        "failed_fraction": sum(o.status == "failed" for o in outcomes) / len(outcomes),
         "worst_resim_error_rad": float(max(resim)) if resim else float("nan"),
-        "load_average_1min": os.getloadavg()[0],
     }
-    print(f"{'conditions':>22}: {args.n} from a pool of {len(pool)}")
-    for key in ("mean_s", "median_s", "p95_s", "max_s", "worst_resim_error_rad"):
-        print(f"{key:>22}: {result[key]:.4f}")
-    print(f"{'labels':>22}: {result['label_counts']}")
-    print(f"{'solver status':>22}: {result['status_counts']}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
     python stages/label.py
 
-reads data/conditions.parquet; labels the profile's subset (with
+reads data/conditions.parquet and data/psv_library.parquet (the warm-start library, when
+psv.warm_start_library is set); labels the profile's subset (with
 dataset.label_sampling.stop_at_n_per_class, in the order of the draw until n_per_class of
 each class); writes the result shards to data/labels/shards (resumable: a
 rerun after an interruption computes only what is missing), data/labels.parquet (one row per
@@ -53,7 +54,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     with stage_run("label", params=tracked, record_path=layout.run_record("label")):
         run = label_pool(pool, ids, params.psv, dataset.grid, params.compute,
                          layout.label_shards, layout.labels, layout.label_timing,
-                         progress=not args.no_progress, stop_at_n_per_class=stop)
+                         progress=not args.no_progress, stop_at_n_per_class=stop,
+                         library_path=layout.plan_library)
         drawn = "whole pool" if profile.n_label is None else sampling.method
         report = label_report(layout.labels, pool, drawn, sampling.variable,
                               sampling.value_range, sampling.bins, run.stopping_class)

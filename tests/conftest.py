@@ -25,7 +25,7 @@ VENV_BIN = Path(sys.executable).parent
 # seconds; labels drawn from the border band of the CoM vertical velocity, where both classes
 # are found among a handful of conditions.
 TINY_OVERRIDES: dict[str, Any] = {
-    "psv": {"intervals_per_step": 6, "refinement_intervals": [12]},
+    "psv": {"intervals_per_step": 6, "refinement_intervals": [12], "warm_start_library": 3},
     "dataset": {"grid": {"max_speed": 6.0}, "label_sampling": {"method": "border",
                                                                "stop_at_n_per_class": False}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},

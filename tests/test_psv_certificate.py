@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
+import yaml
 from pydantic import ValidationError
 
 from step_viability.config import load_params
@@ -257,9 +259,16 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True)
 
 
+def _params_file(tmp_path: Path, warm_start_library: int | None) -> Path:
+    params = yaml.safe_load(Path("params.yaml").read_text())
+    params["psv"]["warm_start_library"] = warm_start_library
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params, sort_keys=False))
+    return path
+
+
 def test_command_line_labels_one_state_with_its_certificate(tmp_path):
-    params = tmp_path / "params.yaml"
-    params.write_text(Path("params.yaml").read_text())
+    params = _params_file(tmp_path, None)
     out = _cli(*map(str, VIABLE), "--json", "--params", str(params))
     assert out.returncode == 0, out.stderr
     record = json.loads(out.stdout)
@@ -269,6 +278,35 @@ def test_command_line_labels_one_state_with_its_certificate(tmp_path):
     assert record["S1"]["dQ5"] == -1.0
     text = _cli(*map(str, VIABLE), "--params", str(params))
     assert "certificate_attempt" in text.stdout and "stable" in text.stdout
+
+
+def test_command_line_searches_from_the_library_as_the_label_stage_does(tmp_path):
+    """With psv.warm_start_library set, the command line needs the library file (exit 2
+    naming it), and with it labels as ``label_state`` does with that library."""
+    from step_viability.dataset.labelling import read_library
+    from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, LIBRARY_SCHEMA
+    from step_viability.digest import file_sha256
+    from step_viability.psv.solve import label_state
+    from step_viability.workspace import write_table
+
+    params = _params_file(tmp_path, 1)
+    missing = _cli(*map(str, VIABLE), "--params", str(params), "--library",
+                   str(tmp_path / "none.parquet"))
+    assert missing.returncode == 2 and "psv.warm_start_library" in missing.stderr
+    settings = load_params(params).psv
+    library_state = VIABLE + np.array([0.0] * 5 + [0.5] * 5)
+    plan = cached_problem(settings).pack(solve_psv(cached_problem(settings),
+                                                   library_state).solution)
+    row = {"condition_id": 1, **dict(zip(INITIAL_STATE_COLUMNS, library_state, strict=True)),
+           "status": "stable", "plan": plan.tolist(), "error": None}
+    path = tmp_path / "library.parquet"
+    write_table(pa.Table.from_pylist([row], LIBRARY_SCHEMA), path)
+    out = _cli(*map(str, VIABLE), "--json", "--params", str(params), "--library", str(path))
+    assert out.returncode == 0, out.stderr
+    expected = label_state(settings, VIABLE, library=read_library(str(path), file_sha256(path)))
+    assert json.loads(out.stdout)["iterations"] == expected.iterations
+    assert expected.iterations != label_state(settings.model_copy(
+        update={"warm_start_library": None}), VIABLE).iterations
 
 
 @pytest.mark.parametrize("args", [("0.1",) * 9, ("0.1",) * 9 + ("nan",), ("0.1",) * 9 + ("x",)])

@@ -104,6 +104,16 @@ class Layout:
         return self.root / "data" / "conditions.parquet"
 
     @property
+    def library_shards(self) -> Path:
+        """The library stage's result shards (a persistent DVC output: resumable)."""
+        return self.root / "data" / "psv_library" / "shards"
+
+    @property
+    def plan_library(self) -> Path:
+        """The warm-start library of certified plans (psv/library.py)."""
+        return self.root / "data" / "psv_library.parquet"
+
+    @property
     def label_shards(self) -> Path:
         """The label stage's result shards (a persistent DVC output: resumable)."""
         return self.root / "data" / "labels" / "shards"

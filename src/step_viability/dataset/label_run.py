@@ -25,11 +25,23 @@ from matplotlib.figure import Figure
 import step_viability
 from step_viability.compute import ComputeParams, MapSummary, fingerprint_of, map_to_parquet
 from step_viability.dataset.grid import GridParams
-from step_viability.dataset.labelling import condition_item, failure_row, label_condition
+from step_viability.dataset.labelling import (
+    condition_item,
+    failure_row,
+    label_condition,
+    library_condition,
+    library_failure_row,
+)
 from step_viability.dataset.pool import pool_states
-from step_viability.dataset.schema import LABELS_SCHEMA, RESULT_SCHEMA, TIMING_SCHEMA
+from step_viability.dataset.schema import (
+    ID_COLUMN,
+    LABELS_SCHEMA,
+    LIBRARY_SCHEMA,
+    RESULT_SCHEMA,
+    TIMING_SCHEMA,
+)
 from step_viability.dataset.selection import border_bins
-from step_viability.digest import files_sha256
+from step_viability.digest import file_sha256, files_sha256
 from step_viability.psv.backend import resolve_backend
 from step_viability.psv.params import PSVParams
 from step_viability.stats import clopper_pearson, inverse_sampling_interval
@@ -66,39 +78,86 @@ def solver_source_digest() -> str:
     return files_sha256((path.relative_to(package).as_posix(), path) for path in files)
 
 
-def label_fingerprint(psv: PSVParams, grid: GridParams, backend: str) -> str:
+def label_fingerprint(psv: PSVParams, grid: GridParams, backend: str,
+                      library_digest: str | None = None) -> str:
     """What gives a label row its meaning: the solver settings and backend (with the C
-    flags), the grid (condition ids index it), the task version and the solver's source.
-    Filters and the subset do not: a row stays valid when they change."""
+    flags), the grid (condition ids index it), the task version, the solver's source and the
+    warm-start library's content (its SHA-256). Filters and the subset do not: a row stays
+    valid when they change."""
     return fingerprint_of(psv, grid, {"label_task_version": LABEL_TASK_VERSION,
                                       "source": solver_source_digest(), "backend": backend,
-                                      "cflags": os.environ.get("STEP_VIABILITY_CFLAGS", "")})
+                                      "cflags": os.environ.get("STEP_VIABILITY_CFLAGS", ""),
+                                      "library": library_digest})
+
+
+def _items(pool: pa.Table, condition_ids: np.ndarray) -> list[dict[str, Any]]:
+    """The tasks' items of the pool rows ``condition_ids``, in that order."""
+    positions = pc.index_in(pa.array(condition_ids, pa.int64()), pool["condition_id"])
+    if positions.null_count:
+        raise ValueError("some condition ids are not in the pool")
+    rows = pool.take(positions)
+    return [condition_item(int(i), s) for i, s in
+            zip(rows["condition_id"].to_numpy(), pool_states(rows), strict=True)]
+
+
+def build_plan_library(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams,
+                       grid: GridParams, compute: ComputeParams, shard_dir: Path,
+                       library_path: Path, progress: bool = True) -> MapSummary:
+    """Label the library states ``condition_ids`` with the cold search (no library) on Dask,
+    resumably, and write every outcome with the plans of the certificates on the default
+    mesh to ``library_path`` (``LIBRARY_SCHEMA``, sorted by condition id; see
+    ``psv/library.py``)."""
+    backend = resolve_backend()
+    consolidated = shard_dir.parent / "consolidated.parquet"
+    cold = psv.model_copy(update={"warm_start_library": None})
+    summary = map_to_parquet(
+        functools.partial(library_condition, settings_json=cold.model_dump_json(),
+                          backend=backend), _items(pool, condition_ids),
+        schema=LIBRARY_SCHEMA, failure_row=library_failure_row, shard_dir=shard_dir,
+        output_path=consolidated, fingerprint=label_fingerprint(cold, grid, backend),
+        settings=compute, progress=progress, description="library")
+    write_table(pq.read_table(consolidated).sort_by(ID_COLUMN), library_path, LIBRARY_SCHEMA)
+    consolidated.unlink()
+    return summary
+
+
+def library_report(library_path: Path) -> dict[str, Any]:
+    """How many library states were drawn, their outcomes, and how many certified plans the
+    library holds (the certificates on the default mesh)."""
+    table = pq.read_table(library_path, columns=["status", "plan"])
+    statuses = Counter(table["status"].to_pylist())
+    return {"n_drawn": len(table), "n_plans": len(table) - table["plan"].null_count,
+            "counts": {name: statuses.get(name, 0) for name in STATUSES}}
 
 
 def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: GridParams,
                compute: ComputeParams, shard_dir: Path, labels_path: Path, timing_path: Path,
-               progress: bool = True, stop_at_n_per_class: int | None = None) -> LabelRun:
+               progress: bool = True, stop_at_n_per_class: int | None = None,
+               library_path: Path | None = None) -> LabelRun:
     """Label the pool rows ``condition_ids`` and write ``labels_path`` (``LABELS_SCHEMA``,
     sorted by condition id) and ``timing_path`` (``TIMING_SCHEMA``).
 
     With ``stop_at_n_per_class`` the conditions are labelled in the given order and only the
     shortest prefix holding that many stable and unstable rows is written (see
     ``map_to_parquet``'s quota): a sequential uniform sample when the order is a uniform
-    draw's (:func:`~step_viability.dataset.selection.label_subset`)."""
-    positions = pc.index_in(pa.array(condition_ids, pa.int64()), pool["condition_id"])
-    if positions.null_count:
-        raise ValueError("some condition ids are not in the pool")
-    rows = pool.take(positions)  # in the order of condition_ids
-    states = pool_states(rows)
-    items = [condition_item(int(i), s) for i, s in
-             zip(rows["condition_id"].to_numpy(), states, strict=True)]
+    draw's (:func:`~step_viability.dataset.selection.label_subset`).
+
+    ``library_path`` (a ``build_plan_library`` file) gives the search its warm-start
+    library; it is required when ``psv.warm_start_library`` is set, and ignored otherwise."""
+    if psv.warm_start_library is not None and library_path is None:
+        raise ValueError("psv.warm_start_library is set: label_pool needs the library file")
+    library = None
+    if psv.warm_start_library is not None:
+        library = (str(library_path), file_sha256(library_path))
     consolidated = shard_dir.parent / "consolidated.parquet"
     backend = resolve_backend()  # decided once here, so every worker uses the same one
     summary = map_to_parquet(
         functools.partial(label_condition, settings_json=psv.model_dump_json(),
-                          backend=backend), items,
+                          backend=backend, library=library), _items(pool, condition_ids),
         schema=RESULT_SCHEMA, failure_row=failure_row, shard_dir=shard_dir,
-        output_path=consolidated, fingerprint=label_fingerprint(psv, grid, backend),
+        output_path=consolidated,
+        fingerprint=label_fingerprint(psv, grid, backend,
+                                      None if library is None else library[1]),
         settings=compute,
         progress=progress, description="label",
         quota=None if stop_at_n_per_class is None else dict.fromkeys(CLASS_STATUSES,

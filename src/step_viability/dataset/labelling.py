@@ -13,13 +13,20 @@ The task honours the test-only fault injection of ``compute.faults``.
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from step_viability.compute.executor import condition_id_of
 from step_viability.compute.faults import inject_fault
-from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, OUTCOME_FIELDS, RESULT_SCHEMA
+from step_viability.dataset.schema import (
+    INITIAL_STATE_COLUMNS,
+    LIBRARY_SCHEMA,
+    OUTCOME_FIELDS,
+    RESULT_SCHEMA,
+)
+from step_viability.psv.library import PlanLibrary, coarse_certificate, library_of
 from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import label_state
 from step_viability.psv.trajectory import planned_channels
@@ -31,27 +38,65 @@ def _settings(settings_json: str) -> PSVParams:
     return PSVParams.model_validate_json(settings_json)
 
 
+@functools.lru_cache(maxsize=2)
+def read_library(path: str, digest: str) -> PlanLibrary:
+    """The warm-start library of a ``LIBRARY_SCHEMA`` file (its certified rows), once per
+    process and file content (``digest``: its SHA-256, part of the label fingerprint)."""
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"the warm-start library {path} is not readable on this worker: give the workers "
+            "the project's data/ directory, or set psv.warm_start_library: null") from None
+    states = np.column_stack([table[name].to_numpy() for name in INITIAL_STATE_COLUMNS])
+    return library_of(states, [None if plan is None else np.asarray(plan)
+                               for plan in table["plan"].to_pylist()])
+
+
+def library_for(settings: PSVParams, path: Path) -> PlanLibrary | None:
+    """The warm-start library the search of ``settings`` uses: the library file ``path``
+    (the library stage's ``data/psv_library.parquet``) when ``psv.warm_start_library`` is
+    set, else None. A missing file is an error naming the setting."""
+    if settings.warm_start_library is None:
+        return None
+    if not path.is_file():
+        raise FileNotFoundError(f"psv.warm_start_library is set but {path} does not exist: "
+                                "run `dvc repro library` first (or pass the library's path)")
+    from step_viability.digest import file_sha256
+
+    return read_library(str(path), file_sha256(path))
+
+
 def condition_item(condition_id: int, state: np.ndarray) -> dict[str, Any]:
     """The item a labelling task receives: its id and S1 as plain floats (picklable)."""
     return {"condition_id": int(condition_id),
             **{name: float(v) for name, v in zip(INITIAL_STATE_COLUMNS, state, strict=True)}}
 
 
-def _base_row(item: dict[str, Any], status: str) -> dict[str, Any]:
-    row: dict[str, Any] = dict.fromkeys(RESULT_SCHEMA.names)
+def _base_row(item: dict[str, Any], status: str,
+              schema: tuple[str, ...] = RESULT_SCHEMA.names) -> dict[str, Any]:
+    row: dict[str, Any] = dict.fromkeys(schema)
     row["condition_id"] = condition_id_of(item)
     row.update({name: float(item[name]) for name in INITIAL_STATE_COLUMNS})
     row["status"] = status
     return row
 
 
+def _state(item: dict[str, Any]) -> np.ndarray:
+    return np.array([item[name] for name in INITIAL_STATE_COLUMNS], dtype=float)
+
+
 def label_condition(item: dict[str, Any], settings_json: str | None = None,
-                    backend: str | None = None) -> dict[str, Any]:
-    """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``)."""
+                    backend: str | None = None,
+                    library: tuple[str, str] | None = None) -> dict[str, Any]:
+    """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``);
+    ``library`` = (path, SHA-256) of the warm-start library file, if the search uses one."""
     inject_fault(condition_id_of(item))
     settings = _settings(settings_json or PSVParams().model_dump_json())
-    s1 = np.array([item[name] for name in INITIAL_STATE_COLUMNS], dtype=float)
-    outcome = label_state(settings, s1, backend)
+    outcome = label_state(settings, _state(item), backend,
+                          None if library is None else read_library(*library))
     row = _base_row(item, outcome.status)
     row["label"] = outcome.label
     record = outcome.record()
@@ -65,8 +110,29 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
     return row
 
 
-def failure_row(item: dict[str, Any], error_text: str) -> dict[str, Any]:
+def library_condition(item: dict[str, Any], settings_json: str,
+                      backend: str | None = None) -> dict[str, Any]:
+    """One library state: its cold-search outcome and, for a certificate on the default
+    mesh, its plan (``LIBRARY_SCHEMA``)."""
+    inject_fault(condition_id_of(item))
+    settings = _settings(settings_json)
+    outcome = label_state(settings, _state(item), backend)
+    row = _base_row(item, outcome.status, LIBRARY_SCHEMA.names)
+    if coarse_certificate(outcome, settings):
+        from step_viability.psv.backend import cached_problem
+
+        row["plan"] = cached_problem(settings, backend).pack(outcome.solution).tolist()
+    return row
+
+
+def failure_row(item: dict[str, Any], error_text: str,
+                schema: tuple[str, ...] = RESULT_SCHEMA.names) -> dict[str, Any]:
     """The row of a task that kept raising: status ``failed``, the error kept."""
-    row = _base_row(item, "failed")
+    row = _base_row(item, "failed", schema)
     row["error"] = error_text
     return row
+
+
+def library_failure_row(item: dict[str, Any], error_text: str) -> dict[str, Any]:
+    """:func:`failure_row` of a library state (``LIBRARY_SCHEMA``)."""
+    return failure_row(item, error_text, LIBRARY_SCHEMA.names)

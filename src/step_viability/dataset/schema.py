@@ -65,6 +65,17 @@ RESULT_SCHEMA = pa.schema(
     ]
 )
 LABELS_SCHEMA = pa.schema([f for f in RESULT_SCHEMA if f.name not in NONDETERMINISTIC_COLUMNS])
+# The warm-start library's rows (psv/library.py): a library state, its cold-search outcome and,
+# for a certificate on the default mesh, its plan (the decision vector); null otherwise.
+LIBRARY_SCHEMA = pa.schema(
+    [
+        pa.field(ID_COLUMN, pa.int64(), nullable=False),
+        *(pa.field(name, pa.float64(), nullable=False) for name in INITIAL_STATE_COLUMNS),
+        pa.field("status", pa.string(), nullable=False),
+        pa.field("plan", pa.list_(pa.float64())),
+        pa.field("error", pa.string()),
+    ]
+)
 TIMING_SCHEMA = pa.schema([pa.field(ID_COLUMN, pa.int64(), nullable=False),
                            pa.field("status", pa.string(), nullable=False),
                            pa.field("wall_time_s", pa.float64())])

@@ -68,6 +68,9 @@ def border_bins(values: np.ndarray, value_range: tuple[float, float], bins: int)
     return np.where(inside, index, -1)
 
 
+LIBRARY_STREAM = 1  # the library's draw: default_rng([seed, 1]), beside the sample's
+
+
 def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str,
                  value_range: tuple[float, float], bins: int, coverage: CoverageGrid,
                  seed: int) -> np.ndarray:
@@ -92,6 +95,15 @@ def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str
     picked = stratified_round_robin([border[inside], coverage.cells(pool.take(inside))],
                                     n_label, seed)
     return np.sort(ids[inside[picked]])
+
+
+def library_subset(pool: pa.Table, n_library: int, seed: int) -> np.ndarray:
+    """The condition ids of the warm-start library (``psv.warm_start_library``): a uniform
+    draw of ``n_library`` pool rows (all of them if the pool is smaller), sorted, from its own
+    random stream of ``seed`` (independent of the label sample's)."""
+    ids = pool["condition_id"].to_numpy()
+    rng = np.random.default_rng([seed, LIBRARY_STREAM])
+    return np.sort(rng.choice(ids, size=min(n_library, len(ids)), replace=False))
 
 
 def label_sample_size(n_per_class: int, counts: Mapping[str, int], margin: float = 1.1,

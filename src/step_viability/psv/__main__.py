@@ -1,11 +1,14 @@
 """Label one initial state with the PSV criterion and print the outcome and its certificate.
 
     python -m step_viability.psv Q1 Q2 Q3 Q4 Q5 dQ1 dQ2 dQ3 dQ4 dQ5 [--json] [--params PATH]
+                                 [--library PATH]
 
 The state is S1 right after a heel strike, in this project's sign convention (docs/robot.md:
 absolute link angles from the upward vertical, counter-clockwise positive, rad and rad/s).
 The solver settings are the ``psv`` section of ``params.yaml`` (``--params``); the exit
-status is 0 for every outcome (stable, unstable or failed) and 2 for bad input.
+status is 0 for every outcome (stable, unstable or failed) and 2 for bad input. When
+``psv.warm_start_library`` is set, the search starts from the library of ``--library``
+(default ``data/psv_library.parquet``, the library stage's output), as the label stage does.
 """
 
 from __future__ import annotations
@@ -37,13 +40,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=" ".join(STATE_COLUMNS))
     parser.add_argument("--json", action="store_true", help="print the outcome as JSON")
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"),
+                        help="the warm-start library (used when psv.warm_start_library is set)")
     args = parser.parse_args(argv)
     settings = load_stage_params(args.params).psv
+    from step_viability.dataset.labelling import library_for
+
+    try:
+        library = library_for(settings, args.library)
+    except FileNotFoundError as error:
+        parser.error(str(error))
 
     from step_viability.psv.backend import resolve_backend
     from step_viability.psv.solve import label_state
 
-    outcome = label_state(settings, np.array(args.state))
+    outcome = label_state(settings, np.array(args.state), library=library)
     record = {"S1": dict(zip(STATE_COLUMNS, args.state, strict=True)),
               "backend": resolve_backend(), "label": outcome.label,
               **outcome.record()}

@@ -60,6 +60,7 @@ def _source_hash(settings: PSVParams, flags: list[str]) -> str:
         "initial_guess_fractions",
         "starts_outside_trunk_range",
         "elastic_restart",
+        "warm_start_library",
         "max_resimulation_error",
         "violation_tolerance",
         "refinement_intervals",

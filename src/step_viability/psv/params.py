@@ -38,6 +38,7 @@ class PSVParams(ParamsSection):
     initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0, 0.3), min_length=1)
     starts_outside_trunk_range: int | None = Field(None, ge=1)
     elastic_restart: bool = True
+    warm_start_library: int | None = Field(None, ge=1)
     max_resimulation_error: float = Field(0.05, gt=0.0)
     refinement_intervals: tuple[int, ...] = (24, 36)
     max_iter: int = Field(400, ge=10)

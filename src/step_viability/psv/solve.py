@@ -44,7 +44,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -54,6 +54,9 @@ from step_viability.psv.trajectory import interpolate_step, resimulate_step
 from step_viability.psv.transcription import ANGLE_BOUND, cp_offset
 from step_viability.robot.impact import relabel
 from step_viability.robot.model import N_Q, N_U
+
+if TYPE_CHECKING:
+    from step_viability.psv.library import PlanLibrary
 
 TRUNK_ANGLE = 2  # Q3, the trunk's absolute angle, in S1 = (q1..q5, dq1..dq5)
 
@@ -378,10 +381,13 @@ def _refine(attempt: _Attempt, solved_on: PSVProblem, s1: np.ndarray,
 
 
 def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray] | None = None,
-              refined: Sequence[PSVProblem] = ()) -> PSVOutcome:
+              refined: Sequence[PSVProblem] = (),
+              library: PlanLibrary | None = None) -> PSVOutcome:
     """Label the post-impact state S1 = (q1..q5, q̇1..q̇5) with the PSV criterion.
 
-    The starts ``guesses`` (default :func:`initial_guesses`) are tried in order until one
+    The starts ``guesses`` (default :func:`initial_guesses`, whose first start is replaced
+    by the nearest certified plan of ``library`` when one is given: see ``library.py``) are
+    tried in order until one
     gives a certificate; if none converged (and not all proved infeasibility), the elastic
     restart from the first start follows (``elastic_restart``). A start whose plan is
     slack-free with a negative margin but fails the re-simulation (a plan the mesh does not
@@ -397,6 +403,8 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     The reason says which. Explicit ``guesses`` are never narrowed."""
     s1 = np.asarray(s1, dtype=float)
     starts = list(guesses) if guesses is not None else initial_guesses(problem, s1)
+    if guesses is None and library is not None:
+        starts[0] = library.start_for(s1)
     if not starts:
         raise ValueError("solve_psv needs at least one start")
     settings = problem.settings
@@ -480,10 +488,13 @@ def refined_settings(settings: PSVParams) -> list[PSVParams]:
             for n in settings.refinement_intervals]
 
 
-def label_state(settings: PSVParams, s1: np.ndarray, backend: str | None = None) -> PSVOutcome:
+def label_state(settings: PSVParams, s1: np.ndarray, backend: str | None = None,
+                library: PlanLibrary | None = None) -> PSVOutcome:
     """:func:`solve_psv` on the process's cached problems of ``settings`` (and of its
-    refinement mesh): how the pipeline, the command line and the benchmarks label a state."""
+    refinement mesh), with the warm-start ``library`` if any: how the pipeline, the command
+    line and the benchmarks label a state."""
     from step_viability.psv.backend import cached_problem
 
     return solve_psv(cached_problem(settings, backend), s1,
-                     refined=[cached_problem(fine, backend) for fine in refined_settings(settings)])
+                     refined=[cached_problem(fine, backend) for fine in refined_settings(settings)],
+                     library=library)

@@ -1,0 +1,92 @@
+"""A fixed library of certified plans whose nearest one is the first start of the PSV search.
+
+The default first start (``initial_guesses``) is a crude motion: a Hermite path from S1 to
+its mirror image with zero torques, from which IPOPT needs about 140 iterations to reach a
+certificate. A certified plan of another state, even several grid steps away, is a much
+better start (``docs/psv.md``: about 40% fewer iterations on the same states, the same
+certificates and more). The library holds the certificates of a fixed set of states,
+labelled with the cold search; the search of any state S1 then replaces its first start by
+the plan of the library state nearest to S1 in the scaled L1 distance
+
+    d(S1, S_j) = Σ_i |S1_i − S_j,i| / σ_i,   σ_i = the standard deviation of coordinate i
+                                              over the library's states (1 where it is 0),
+
+the lowest index winning a tie. The library depends on nothing but its states and the PSV
+settings, so a label is as deterministic as before; re-deriving it needs the library file
+(``data/psv_library.npz``, a DVC output).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from step_viability.psv.params import PSVParams
+from step_viability.psv.solve import PSVOutcome, label_state
+from step_viability.robot.model import N_Q
+
+
+@dataclass(frozen=True)
+class PlanLibrary:
+    """Certified plans (``plans``, one decision vector of the default mesh per row) of the
+    states ``states`` (S1, one per row), and the scale σ of the distance (see the module)."""
+
+    states: np.ndarray
+    plans: np.ndarray
+    scale: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.states.ndim != 2 or self.states.shape[1] != 2 * N_Q:
+            raise ValueError(f"library states must be (k, {2 * N_Q}), got {self.states.shape}")
+        if self.plans.ndim != 2 or len(self.plans) != len(self.states):
+            raise ValueError("a library needs one plan per state")
+        if len(self.states) == 0:
+            raise ValueError("a plan library needs at least one certified plan")
+
+    def nearest(self, s1: np.ndarray) -> int:
+        """Index of the library state nearest to S1 (scaled L1; the lowest index on a tie)."""
+        distance = (np.abs(self.states - np.asarray(s1, dtype=float)) / self.scale).sum(axis=1)
+        return int(np.argmin(distance))
+
+    def start_for(self, s1: np.ndarray) -> np.ndarray:
+        """The plan of the nearest library state: the first start of S1's search."""
+        return self.plans[self.nearest(s1)]
+
+
+def distance_scale(states: np.ndarray) -> np.ndarray:
+    """σ_i: the standard deviation of each coordinate over ``states`` (1 where it is 0)."""
+    sigma = np.asarray(states, dtype=float).std(axis=0)
+    return np.where(sigma > 0, sigma, 1.0)
+
+
+def coarse_certificate(outcome: PSVOutcome, settings: PSVParams) -> bool:
+    """The outcome is a certificate on the default mesh (not on a refined one), so its plan
+    is a decision vector of the default problem."""
+    return (outcome.status == "stable" and outcome.solution is not None
+            and outcome.solution["q1"].shape[1] == settings.intervals_per_step + 1)
+
+
+def library_of(states: np.ndarray, plans: Sequence[np.ndarray | None]) -> PlanLibrary:
+    """The library of the states whose plan is not None (``plans`` in the order of
+    ``states``), scaled over those states."""
+    kept = [i for i, plan in enumerate(plans) if plan is not None]
+    chosen = np.asarray(states, dtype=float)[kept]
+    matrix = np.array([plans[i] for i in kept], dtype=float).reshape(len(kept), -1)
+    return PlanLibrary(states=chosen, plans=matrix, scale=distance_scale(chosen))
+
+
+def build_library(settings: PSVParams, states: np.ndarray, backend: str | None = None,
+                  label: Callable[..., PSVOutcome] = label_state) -> PlanLibrary:
+    """Label ``states`` with the cold search (no library) in this process and keep the
+    certificates found on the default mesh."""
+    from step_viability.psv.backend import cached_problem
+
+    problem = cached_problem(settings, backend)
+    plans = []
+    for s1 in np.asarray(states, dtype=float):
+        outcome = label(settings, s1, backend)
+        plans.append(problem.pack(outcome.solution) if coarse_certificate(outcome, settings)
+                     else None)
+    return library_of(states, plans)

@@ -1,0 +1,56 @@
+"""Stage library: the warm-start library of certified plans for the PSV search, on Dask.
+
+    python stages/library.py
+
+reads data/conditions.parquet; labels a uniform draw of psv.warm_start_library conditions
+with the cold search (resumable shards in data/psv_library/shards) and writes
+data/psv_library.parquet (every outcome, the plans of the certificates on the default mesh;
+psv/library.py) and reports/dataset/library.json. With psv.warm_start_library: null it
+writes an empty library and the label stage's search uses none.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from step_viability.config import load_stage_params
+from step_viability.dataset.label_run import build_plan_library, library_report
+from step_viability.dataset.schema import LIBRARY_SCHEMA
+from step_viability.dataset.selection import library_subset
+from step_viability.tracking import log_json_artifact, log_metrics, stage_run
+from step_viability.workspace import stage_parser, write_json, write_table
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = stage_parser(__doc__, n_jobs_help=None)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+    layout = params.layout(args.root)
+    size = params.psv.warm_start_library
+    pool = pq.read_table(layout.conditions)
+    ids = (library_subset(pool, size, params.dataset.seed) if size is not None
+           else np.array([], dtype=np.int64))
+    tracked = {"psv": params.psv, "dataset": {"seed": params.dataset.seed},
+               "compute": params.compute.model_dump(exclude={"scheduler_address"})}
+    with stage_run("library", params=tracked, record_path=layout.run_record("library")):
+        if size is None:
+            write_table(LIBRARY_SCHEMA.empty_table(), layout.plan_library)
+            layout.library_shards.mkdir(parents=True, exist_ok=True)
+        else:
+            build_plan_library(pool, ids, params.psv, params.dataset.grid, params.compute,
+                               layout.library_shards, layout.plan_library,
+                               progress=not args.no_progress)
+        report = library_report(layout.plan_library)
+        write_json(report, layout.dataset_report("library"))
+        log_json_artifact(report, "library.json")
+        log_metrics({k: v for k, v in report.items() if isinstance(v, int)})
+    print(f"warm-start library: {report['n_plans']} certified plans of {report['n_drawn']} "
+          "drawn conditions")
+
+
+if __name__ == "__main__":
+    main()

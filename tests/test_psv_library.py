@@ -1,0 +1,168 @@
+"""The warm-start library of the PSV search: the nearest plan, its draw, the real solver
+started from it, and the Dask run that builds it and labels with it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import tiny_params
+from step_viability.compute import ComputeParams
+from step_viability.config import Params
+from step_viability.dataset.grid import closure_q5
+from step_viability.dataset.label_run import (
+    build_plan_library,
+    label_fingerprint,
+    label_pool,
+    library_report,
+)
+from step_viability.dataset.labelling import read_library
+from step_viability.dataset.pool import build_pool, pool_states
+from step_viability.dataset.schema import LIBRARY_SCHEMA
+from step_viability.dataset.selection import label_subset, library_subset
+from step_viability.psv.backend import cached_problem
+from step_viability.psv.library import PlanLibrary, build_library, distance_scale
+from step_viability.psv.params import PSVParams
+from step_viability.psv.solve import check_plan, label_state, solve_psv
+from step_viability.robot import RABBIT, build_model
+from step_viability.workspace import write_table
+
+
+def _state(q1: float, q2: float, q3: float, q4: float, speeds: list[float]) -> np.ndarray:
+    return np.array([q1, q2, q3, q4, closure_q5(q1, q2, q4, RABBIT.l), *speeds])
+
+
+VIABLE = _state(0.0, 0.314, 0.0, 0.0, [-1.0] * 5)
+NEIGHBOUR = _state(0.0, 0.314, 0.1, 0.0, [-1.5] * 5)
+
+
+def test_nearest_is_the_scaled_l1_nearest_and_the_lowest_index_on_a_tie() -> None:
+    states = np.zeros((4, 10))
+    states[0, 0] = 0.5    # near in the widely spread coordinate 0 ...
+    states[1, 5] = 0.3    # ... nearer unscaled, but far in the narrow coordinate 5
+    states[2, 0] = 10.0
+    states[3, 0] = 0.5    # a tie with row 0
+    library = PlanLibrary(states=states, plans=np.arange(4.0)[:, None],
+                          scale=distance_scale(states))
+    query = np.zeros(10)
+    assert np.argmin(np.abs(states - query).sum(axis=1)) == 1  # unscaled L1 picks row 1
+    assert np.argmin(((states - query) ** 2).sum(axis=1)) == 1  # so does L2
+    assert library.nearest(query) == 0
+    assert library.start_for(query)[0] == 0.0
+    assert library.nearest(states[2]) == 2
+
+
+def test_distance_scale_is_the_standard_deviation_and_one_for_a_constant_coordinate() -> None:
+    states = np.array([[0.0, 1.0], [2.0, 1.0]])
+    assert distance_scale(states).tolist() == [1.0, 1.0]
+    assert distance_scale(np.array([[0.0, 5.0], [4.0, 5.0]])).tolist() == [2.0, 1.0]
+
+
+def test_an_empty_or_misshapen_library_is_refused() -> None:
+    with pytest.raises(ValueError, match="at least one certified plan"):
+        PlanLibrary(states=np.zeros((0, 10)), plans=np.zeros((0, 3)), scale=np.ones(10))
+    with pytest.raises(ValueError, match="one plan per state"):
+        PlanLibrary(states=np.zeros((2, 10)), plans=np.zeros((1, 3)), scale=np.ones(10))
+
+
+def test_library_draw_is_seeded_sorted_capped_and_not_the_label_sample() -> None:
+    params = Params.model_validate(tiny_params())
+    pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
+    first, again = library_subset(pool, 5, seed=0), library_subset(pool, 5, seed=0)
+    assert first.tolist() == again.tolist() == sorted(first.tolist())
+    assert len(set(first.tolist())) == 5
+    assert library_subset(pool, 5, seed=1).tolist() != first.tolist()
+    sample = label_subset(pool, 5, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2, None, 0)
+    assert sorted(sample.tolist()) != first.tolist()  # its own random stream
+    assert len(library_subset(pool, len(pool) + 10, seed=0)) == len(pool)
+
+
+@pytest.fixture(scope="module")
+def library() -> PlanLibrary:
+    return build_library(PSVParams(), VIABLE[None, :])
+
+
+def test_a_warm_start_certifies_a_neighbour_in_fewer_iterations(library: PlanLibrary) -> None:
+    """The real solver from the library's plan: the neighbour's certificate comes from the
+    first start, checked from the plan alone, in fewer IPOPT iterations than the cold
+    search needs."""
+    problem = cached_problem(PSVParams())
+    assert len(library.states) == 1 and library.plans.shape == (1, problem.n_w)
+    cold = solve_psv(problem, NEIGHBOUR)
+    warm = solve_psv(problem, NEIGHBOUR, library=library)
+    assert cold.status == warm.status == "stable"
+    assert warm.certificate_attempt == 1
+    assert warm.iterations < cold.iterations
+    plan = problem.pack(warm.solution)
+    assert check_plan(problem, NEIGHBOUR, plan).is_certificate(problem.settings)
+
+
+def test_explicit_starts_ignore_the_library(library: PlanLibrary) -> None:
+    problem = cached_problem(PSVParams())
+    guesses = [problem.pack(solve_psv(problem, VIABLE).solution)]
+    with_library = solve_psv(problem, NEIGHBOUR, guesses=guesses, library=library)
+    without = solve_psv(problem, NEIGHBOUR, guesses=guesses)
+    assert with_library.iterations == without.iterations
+
+
+def test_labelling_with_a_library_needs_its_file_and_fingerprints_its_content(
+        tmp_path) -> None:
+    params = Params.model_validate(tiny_params({"psv": {"warm_start_library": 2}}))
+    pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
+    with pytest.raises(ValueError, match="psv.warm_start_library"):
+        label_pool(pool, pool["condition_id"].to_numpy()[:1], params.psv, params.dataset.grid,
+                   params.compute, tmp_path / "shards", tmp_path / "l.parquet",
+                   tmp_path / "t.parquet")
+    grid = params.dataset.grid
+    fingerprints = {label_fingerprint(params.psv, grid, "sx", digest)
+                    for digest in (None, "a" * 64, "b" * 64)}
+    assert len(fingerprints) == 3
+    with pytest.raises(FileNotFoundError, match="psv.warm_start_library: null"):
+        read_library(str(tmp_path / "missing.parquet"), "0" * 64)
+
+
+def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path) -> None:
+    """Build a tiny library on a real LocalCluster (every outcome kept, plans only for the
+    certificates), read it back as the workers do, and label two conditions with it."""
+    params = Params.model_validate(tiny_params({"psv": {"warm_start_library": 4}}))
+    pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
+    compute = ComputeParams(n_workers=2, shard_size=2, retries=0)
+    ids = library_subset(pool, 4, params.dataset.seed)
+    path = tmp_path / "library.parquet"
+    build_plan_library(pool, ids, params.psv, params.dataset.grid, compute,
+                       tmp_path / "library" / "shards", path, progress=False)
+    table = pq.read_table(path)
+    assert table["condition_id"].to_pylist() == ids.tolist()
+    report = library_report(path)
+    n_w = cached_problem(params.psv.model_copy(update={"warm_start_library": None})).n_w
+    plans = [p for p in table["plan"].to_pylist() if p is not None]
+    assert report["n_drawn"] == 4 and report["n_plans"] == len(plans) >= 1
+    assert all(len(p) == n_w for p in plans)
+    assert report["counts"]["stable"] >= report["n_plans"]
+    loaded = read_library(str(path), "test")
+    assert len(loaded.states) == report["n_plans"]
+
+    # two conditions outside the library, labelled by the workers with it
+    others = np.setdiff1d(pool["condition_id"].to_numpy(), ids)[:2]
+    shards = tmp_path / "labels" / "shards"
+
+    def label() -> tuple[pa.Table, int]:
+        run = label_pool(pool, others, params.psv, params.dataset.grid, compute, shards,
+                         tmp_path / "labels.parquet", tmp_path / "timing.parquet",
+                         progress=False, library_path=path)
+        return pq.read_table(run.labels_path), run.summary.n_computed
+
+    rows, computed = label()
+    assert computed == 2
+    states = pool_states(pool.take(pc.index_in(rows["condition_id"], pool["condition_id"])))
+    warm = [label_state(params.psv, s1, library=loaded) for s1 in states]
+    cold = [label_state(params.psv, s1) for s1 in states]
+    assert rows["iterations"].to_pylist() == [o.iterations for o in warm]
+    assert rows["iterations"].to_pylist() != [o.iterations for o in cold]
+    assert label()[1] == 0  # resumed from the shards
+    # another library is another search: the shards are discarded, every row recomputed
+    write_table(table.slice(0, 3), path, LIBRARY_SCHEMA)
+    assert label()[1] == 2
