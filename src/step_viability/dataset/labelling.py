@@ -26,7 +26,7 @@ from step_viability.dataset.schema import (
     OUTCOME_FIELDS,
     RESULT_SCHEMA,
 )
-from step_viability.psv.library import PlanLibrary, coarse_certificate, library_of
+from step_viability.psv.library import PlanLibrary, certified_plan, library_of
 from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import label_state
 from step_viability.psv.trajectory import planned_channels
@@ -115,13 +115,9 @@ def library_condition(item: dict[str, Any], settings_json: str,
     """One library state: its cold-search outcome and, for a certificate on the default
     mesh, its plan (``LIBRARY_SCHEMA``)."""
     inject_fault(condition_id_of(item))
-    settings = _settings(settings_json)
-    outcome = label_state(settings, _state(item), backend)
+    outcome, plan = certified_plan(_settings(settings_json), _state(item), backend)
     row = _base_row(item, outcome.status, LIBRARY_SCHEMA.names)
-    if coarse_certificate(outcome, settings):
-        from step_viability.psv.backend import cached_problem
-
-        row["plan"] = cached_problem(settings, backend).pack(outcome.solution).tolist()
+    row["plan"] = None if plan is None else plan.tolist()
     return row
 
 

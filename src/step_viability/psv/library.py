@@ -18,7 +18,7 @@ settings, so a label is as deterministic as before; re-deriving it needs the lib
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,16 +77,21 @@ def library_of(states: np.ndarray, plans: Sequence[np.ndarray | None]) -> PlanLi
     return PlanLibrary(states=chosen, plans=matrix, scale=distance_scale(chosen))
 
 
-def build_library(settings: PSVParams, states: np.ndarray, backend: str | None = None,
-                  label: Callable[..., PSVOutcome] = label_state) -> PlanLibrary:
-    """Label ``states`` with the cold search (no library) in this process and keep the
-    certificates found on the default mesh."""
+def certified_plan(settings: PSVParams, s1: np.ndarray,
+                   backend: str | None = None) -> tuple[PSVOutcome, np.ndarray | None]:
+    """The cold-search outcome of S1 (no library) and, for a certificate on the default mesh,
+    its plan as a decision vector of the default problem (else None): one library state."""
     from step_viability.psv.backend import cached_problem
 
-    problem = cached_problem(settings, backend)
-    plans = []
-    for s1 in np.asarray(states, dtype=float):
-        outcome = label(settings, s1, backend)
-        plans.append(problem.pack(outcome.solution) if coarse_certificate(outcome, settings)
-                     else None)
-    return library_of(states, plans)
+    outcome = label_state(settings, s1, backend)
+    if not coarse_certificate(outcome, settings):
+        return outcome, None
+    return outcome, cached_problem(settings, backend).pack(outcome.solution)
+
+
+def build_library(settings: PSVParams, states: np.ndarray,
+                  backend: str | None = None) -> PlanLibrary:
+    """The library of ``states`` labelled in this process (:func:`certified_plan`); the
+    pipeline's library stage does the same on Dask."""
+    return library_of(states, [certified_plan(settings, s1, backend)[1]
+                               for s1 in np.asarray(states, dtype=float)])

@@ -34,8 +34,12 @@ problem's inequalities. The search stops at the first certificate. A state S1 th
 violates a bound no slack relaxes (a joint speed above ``max_angular_velocity``) is unstable
 without a search: the NLP has no feasible point.
 
-Starts are deterministic, so the same state gives the same outcome in any process and with
-either backend (the same NLP functions, compiled to C or not, computing the same
+With a warm-start library (``library.py``, ``psv.warm_start_library``), the first start is
+the certified plan of the library state nearest to S1 instead of the first Hermite start; the
+other starts, the elastic restart (from that first start) and the rule are unchanged.
+
+Starts are deterministic (the library is a fixed file), so the same state gives the same
+outcome in any process and with either backend (the same NLP functions, compiled to C or not, computing the same
 floating-point operations with the default C flags: see ``backend.py``).
 """
 
