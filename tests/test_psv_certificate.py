@@ -520,6 +520,59 @@ def test_a_narrowed_search_widens_when_its_first_start_reaches_no_conclusion(mon
     assert solve_psv(problem, S1_ANY, refined=[FINE]).attempts == 3
 
 
+def test_a_library_start_replaces_the_first_and_the_cold_one_follows_a_failure(monkeypatch):
+    """With a library, the first start is the library's plan (the cold first start is not
+    tried when the search concludes); when the search would end failed, the cold first start
+    follows as a last attempt and may conclude, with the reason saying so."""
+    from step_viability.psv import solve
+    from step_viability.psv.library import PlanLibrary
+
+    cold = [np.zeros(3), np.full(3, 2.0), np.full(3, 3.0)]
+    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: list(cold))
+    monkeypatch.setattr(solve, "elastic_guess", lambda problem, s1, w: np.full(3, 9.0))
+    library = PlanLibrary(states=S1_ANY[None, :], plans=np.full((1, 3), 7.0),
+                          scale=np.ones(10))
+    seen: list[float] = []
+
+    def script(entries: list) -> None:
+        """The scripted attempts, recording the first value of every start tried."""
+        _scripted(monkeypatch, entries)
+        fake = solve._attempt
+        monkeypatch.setattr(solve, "_attempt",
+                            lambda problem, s1, w0: seen.append(float(w0[0])) or fake(
+                                problem, s1, w0))
+
+    script([("coarse", {})])
+    outcome = solve_psv(COARSE, S1_ANY, refined=[FINE], library=library)
+    assert seen == [7.0] and outcome.status == "stable" and outcome.certificate_attempt == 1
+    # nothing converges from the library start, starts 2, 3 and the elastic restart: the
+    # cold first start comes last and decides
+    seen.clear()
+    script([("coarse", None)] * 4 + [("coarse", FALLS)])
+    outcome = solve_psv(COARSE, S1_ANY, refined=[FINE], library=library)
+    assert seen == [7.0, 2.0, 3.0, 9.0, 0.0]
+    assert outcome.status == "unstable" and outcome.attempts == 5
+    assert outcome.reason.endswith("(no conclusion from the library's start: the cold first "
+                                   "start and its elastic restart followed)")
+    # nor from the cold first start: its elastic restart (from the cold start) decides
+    seen.clear()
+    restarts: list[float] = []
+    monkeypatch.setattr(solve, "elastic_guess",
+                        lambda problem, s1, w: restarts.append(float(w[0])) or np.full(3, 9.0))
+    script([("coarse", None)] * 5 + [("coarse", FALLS)])
+    outcome = solve_psv(COARSE, S1_ANY, refined=[FINE], library=library)
+    assert seen == [7.0, 2.0, 3.0, 9.0, 0.0, 9.0] and restarts == [7.0, 0.0]
+    assert outcome.status == "unstable" and outcome.attempts == 6
+    # a conclusion without it: the cold first start is never tried
+    seen.clear()
+    script([("coarse", FALLS), ("coarse", FALLS), ("coarse", FALLS)])
+    outcome = solve_psv(COARSE, S1_ANY, refined=[FINE], library=library)
+    assert seen == [7.0, 2.0, 3.0] and outcome.status == "unstable"
+    # and without a library no fallback: failed
+    _scripted(monkeypatch, [("coarse", None)] * 4)
+    assert solve_psv(COARSE, S1_ANY, refined=[FINE]).status == "failed"
+
+
 # leaning 57° back: the trunk row that the fall slack relaxes as q3 − σ ≤ 45° is violated
 LEANING_BACK = _state(-0.314, 0.314, 1.0, 0.0, [-1.0] * 5)
 

@@ -39,8 +39,10 @@ the certified plan of the library state nearest to S1 instead of the first Hermi
 other starts, the elastic restart (from that first start) and the rule are unchanged.
 
 Starts are deterministic (the library is a fixed file), so the same state gives the same
-outcome in any process and with either backend (the same NLP functions, compiled to C or not, computing the same
-floating-point operations with the default C flags: see ``backend.py``).
+outcome in any process and with either backend (the same NLP functions, compiled to C or
+not, computing the same floating-point operations with the default C flags: see
+``backend.py``). When the search from a library start would end failed, the cold first start
+it replaced follows as a last attempt (with its elastic restart).
 """
 
 from __future__ import annotations
@@ -404,11 +406,17 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     ``starts_outside_trunk_range`` default starts (:func:`first_start_count`; and the
     elastic restart); when they reach no conclusion (the outcome would be failed), the
     remaining starts follow, so such a search ends failed exactly when the whole one would.
-    The reason says which. Explicit ``guesses`` are never narrowed."""
+    The reason says which. Explicit ``guesses`` are never narrowed.
+
+    When the search with a ``library`` would end without a conclusion (failed), the cold
+    first start that the library's plan replaced is tried last, and its elastic restart if
+    it does not converge either; the reason says so. Every other outcome is the one of the
+    search without that fallback."""
     s1 = np.asarray(s1, dtype=float)
     starts = list(guesses) if guesses is not None else initial_guesses(problem, s1)
+    cold_first = None  # the cold first start a library start replaces, kept as a fallback
     if guesses is None and library is not None:
-        starts[0] = library.start_for(s1)
+        cold_first, starts[0] = starts[0], library.start_for(s1)
     if not starts:
         raise ValueError("solve_psv needs at least one start")
     settings = problem.settings
@@ -456,6 +464,12 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         else:
             narrowed = (f" ({n_first} of {len(starts)} starts: S1's trunk is outside "
                         "trunk_range)")
+    if cold_first is not None and undecided():  # the outcome would be failed
+        run(cold_first)
+        if best is None and settings.elastic_restart and undecided():
+            run(elastic_guess(problem, s1, cold_first))
+        narrowed += (" (no conclusion from the library's start: the cold first start and its "
+                     "elastic restart followed)")
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
               "wall_time_s": elapsed}
