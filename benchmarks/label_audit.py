@@ -192,12 +192,14 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--records", type=Path, default=None,
                         help="JSON lines of finished conditions (resume)")
-    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"),
-                        help="the default search's warm-start library (psv.warm_start_library)")
+    parser.add_argument("--library", type=Path, default=None,
+                        help="the default search's warm-start library (psv.warm_start_library; "
+                             "default: the library stage's output)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
     params = load_params(args.params)
+    args.library = args.library or params.layout(Path(".")).plan_library
     library_for(params.psv, args.library)  # a missing library stops here, before any work
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
     rows = np.sort(np.random.default_rng(args.seed).choice(len(pool), size=args.n,

@@ -138,14 +138,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--repeats", type=int, default=1, help="timed maps per worker count")
     parser.add_argument("--dask-malloc-trim", action="store_true",
                         help="also measure with Dask's MALLOC_TRIM_THRESHOLD_=65536")
-    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"),
-                        help="the warm-start library, when psv.warm_start_library is set")
+    parser.add_argument("--library", type=Path, default=None,
+                        help="the warm-start library, when psv.warm_start_library is set "
+                             "(default: the library stage's output)")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
     if min(args.workers) < 1 or args.n < max(args.workers) or args.repeats < 1:
         parser.error("need --workers >= 1, --n >= the largest worker count, --repeats >= 1")
 
-    psv = load_params(args.params).psv
+    params = load_params(args.params)
+    psv = params.psv
+    args.library = args.library or params.layout(Path(".")).plan_library
     library = None
     if psv.warm_start_library is not None:  # the label stage's search: from its library
         library_for(psv, args.library)

@@ -99,7 +99,8 @@ def held_out_table(n: int, params_path: Path, seed: int) -> pd.DataFrame:
         fresh, min(fresh.size, int(needed * 1.15) + 1), replace=False))
     out = BENCHMARK_DIR / "held_out.parquet"
     label_pool(pool, ids, params.psv, params.dataset.grid, params.compute,
-               BENCHMARK_DIR / "shards", out, BENCHMARK_DIR / "timing.parquet")
+               BENCHMARK_DIR / "shards", out, BENCHMARK_DIR / "timing.parquet",
+               library_path=params.layout(ROOT).plan_library)
     extra = pq.read_table(out, columns=columns).to_pandas()
     extra = extra[extra["status"] != "failed"]
     return pd.concat([held, extra], ignore_index=True)

@@ -42,13 +42,15 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"))
+    parser.add_argument("--library", type=Path, default=None,
+                        help="the warm-start library (default: the library stage's output)")
     parser.add_argument("--cold-too", action="store_true",
                         help="also label each condition without the warm-start library")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
     params = load_params(args.params)
+    args.library = args.library or params.layout(Path(".")).plan_library
     library = library_for(params.psv, args.library)
     cold_settings = params.psv.model_copy(update={"warm_start_library": None})
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
