@@ -37,9 +37,8 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
-from step_viability.dataset.labelling import library_for  # noqa: E402
+from step_viability.dataset.labelling import library_reference, read_library  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
-from step_viability.digest import file_sha256  # noqa: E402
 from step_viability.psv.params import PSVParams  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 from step_viability.stats import clopper_pearson  # noqa: E402
@@ -65,7 +64,7 @@ def _summary(outcome) -> dict[str, Any]:
 
 
 def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refine: int,
-                    strong_intervals: int, library_path: str) -> dict[str, Any]:
+                    strong_intervals: int, library: tuple[str, str] | None) -> dict[str, Any]:
     """Default label of S1 and its audit (see the module docstring)."""
     from step_viability.psv.backend import cached_problem
     from step_viability.psv.solve import (
@@ -86,7 +85,8 @@ def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refin
     default = cached_problem(settings)
     refined = [cached_problem(fine) for fine in refined_settings(settings)]
     start = time.perf_counter()
-    outcome = label_state(settings, s1, library=library_for(settings, Path(library_path)))
+    outcome = label_state(settings, s1,
+                          library=None if library is None else read_library(*library))
     record: dict[str, Any] = {"condition_id": condition_id, "default": _summary(outcome)}
     if outcome.status == "stable":
         mesh = outcome.solution["q1"].shape[1] - 1
@@ -199,8 +199,9 @@ def main() -> None:
     args = parser.parse_args()
 
     params = load_params(args.params)
-    args.library = args.library or params.layout(Path(".")).plan_library
-    library_for(params.psv, args.library)  # a missing library stops here, before any work
+    # read and checked here, before any work; the workers get its path and digest
+    library = library_reference(params.psv,
+                                args.library or params.layout(Path(".")).plan_library)
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
     rows = np.sort(np.random.default_rng(args.seed).choice(len(pool), size=args.n,
                                                            replace=False))
@@ -211,7 +212,7 @@ def main() -> None:
     settings_json = params.psv.model_dump_json()
     with ProcessPoolExecutor(args.workers) as executor:
         futures = [executor.submit(audit_condition, i, s, settings_json, args.refine,
-                                   args.strong_intervals, str(args.library))
+                                   args.strong_intervals, library)
                    for i, s in todo]
         for future in tqdm(as_completed(futures), total=len(futures), desc="audit",
                            unit="cond"):
@@ -223,8 +224,7 @@ def main() -> None:
     records = [done[int(i)] for i in ids]
     result = report(records, params.psv, args.refine, args.strong_intervals, len(pool),
                     args.seed)
-    result["library_sha256"] = (file_sha256(args.library)
-                                if params.psv.warm_start_library is not None else None)
+    result["library_digest"] = None if library is None else library[1]
     for key in ("n", "stable", "unstable", "failed", "stable_fraction", "false_unstable_rate",
                 "false_unstable_rate_ci95", "false_stable_rate", "false_stable_rate_ci95",
                 "default_mean_iterations", "default_mean_s"):

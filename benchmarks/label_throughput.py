@@ -47,9 +47,8 @@ import pyarrow.parquet as pq
 
 from step_viability.compute import ComputeParams, map_to_parquet, start_local_cluster
 from step_viability.config import load_params
-from step_viability.dataset.labelling import library_for
+from step_viability.dataset.labelling import library_reference
 from step_viability.dataset.pool import build_pool
-from step_viability.digest import file_sha256
 from step_viability.robot.model import build_model
 
 DEFAULT_TASK = "step_viability.dataset.labelling:label_condition"
@@ -148,11 +147,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     params = load_params(args.params)
     psv = params.psv
-    args.library = args.library or params.layout(Path(".")).plan_library
-    library = None
-    if psv.warm_start_library is not None:  # the label stage's search: from its library
-        library_for(psv, args.library)
-        library = (str(args.library), file_sha256(args.library))
+    # the label stage's search: from its library, when psv.warm_start_library is set
+    library = library_reference(psv, args.library or params.layout(Path(".")).plan_library)
     task, schema, failure_row = load_task(args.task, psv.model_dump_json(), library)
     items = load_items(args.items, args.params, args.n, args.seed)
     load_before = os.getloadavg()[0]

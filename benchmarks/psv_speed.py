@@ -31,8 +31,8 @@ from tqdm import tqdm  # noqa: E402
 from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.labelling import library_for  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
-from step_viability.digest import file_sha256  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
+from step_viability.psv.library import library_digest  # noqa: E402
 from step_viability.psv.solve import PSVOutcome, label_state, refined_settings  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 
@@ -69,7 +69,7 @@ def main() -> None:
             cold.append(label_state(cold_settings, s1))
     result = {"n": args.n, "seed": args.seed, "pool_size": int(len(pool)), "build_s": build_s,
               **summary(outcomes),
-              "library_sha256": None if library is None else file_sha256(args.library),
+              "library_digest": None if library is None else library_digest(library),
               "psv": params.psv.model_dump(mode="json")}
     if cold:
         result["cold"] = summary(cold)

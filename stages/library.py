@@ -18,10 +18,9 @@ import pyarrow.parquet as pq
 
 from step_viability.config import load_stage_params
 from step_viability.dataset.label_run import build_plan_library, library_report
-from step_viability.dataset.schema import LIBRARY_SCHEMA
 from step_viability.dataset.selection import library_subset
 from step_viability.tracking import log_json_artifact, log_metrics, stage_run
-from step_viability.workspace import stage_parser, write_json, write_table
+from step_viability.workspace import stage_parser, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -37,13 +36,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     tracked = {"psv": params.psv, "dataset": {"seed": params.dataset.seed},
                "compute": params.compute.model_dump(exclude={"scheduler_address"})}
     with stage_run("library", params=tracked, record_path=layout.run_record("library")):
-        if size is None:
-            write_table(LIBRARY_SCHEMA.empty_table(), layout.plan_library)
-            layout.library_shards.mkdir(parents=True, exist_ok=True)
-        else:
-            build_plan_library(pool, ids, params.psv, params.dataset.grid, params.compute,
-                               layout.library_shards, layout.plan_library,
-                               progress=not args.no_progress)
+        build_plan_library(pool, ids, params.psv, params.dataset.grid, params.compute,
+                           layout.library_shards, layout.plan_library,
+                           progress=not args.no_progress)
         report = library_report(layout.plan_library)
         write_json(report, layout.dataset_report("library"))
         log_json_artifact(report, "library.json")

@@ -283,9 +283,8 @@ def test_command_line_labels_one_state_with_its_certificate(tmp_path):
 def test_command_line_searches_from_the_library_as_the_label_stage_does(tmp_path):
     """With psv.warm_start_library set, the command line needs the library file (exit 2
     naming it), and with it labels as ``label_state`` does with that library."""
-    from step_viability.dataset.labelling import read_library
+    from step_viability.dataset.labelling import library_for
     from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, LIBRARY_SCHEMA
-    from step_viability.digest import file_sha256
     from step_viability.psv.solve import label_state
     from step_viability.workspace import write_table
 
@@ -303,7 +302,7 @@ def test_command_line_searches_from_the_library_as_the_label_stage_does(tmp_path
     write_table(pa.Table.from_pylist([row], LIBRARY_SCHEMA), path)
     out = _cli(*map(str, VIABLE), "--json", "--params", str(params), "--library", str(path))
     assert out.returncode == 0, out.stderr
-    expected = label_state(settings, VIABLE, library=read_library(str(path), file_sha256(path)))
+    expected = label_state(settings, VIABLE, library=library_for(settings, path))
     assert json.loads(out.stdout)["iterations"] == expected.iterations
     assert expected.iterations != label_state(settings.model_copy(
         update={"warm_start_library": None}), VIABLE).iterations
@@ -553,7 +552,7 @@ def test_a_library_start_replaces_the_first_and_the_cold_one_follows_a_failure(m
     assert seen == [7.0, 2.0, 3.0, 9.0, 0.0]
     assert outcome.status == "unstable" and outcome.attempts == 5
     assert outcome.reason.endswith("(no conclusion from the library's start: the cold first "
-                                   "start and its elastic restart followed)")
+                                   "start followed)")
     # nor from the cold first start: its elastic restart (from the cold start) decides
     seen.clear()
     restarts: list[float] = []
@@ -563,6 +562,7 @@ def test_a_library_start_replaces_the_first_and_the_cold_one_follows_a_failure(m
     outcome = solve_psv(COARSE, S1_ANY, refined=[FINE], library=library)
     assert seen == [7.0, 2.0, 3.0, 9.0, 0.0, 9.0] and restarts == [7.0, 0.0]
     assert outcome.status == "unstable" and outcome.attempts == 6
+    assert outcome.reason.endswith("the cold first start and its elastic restart followed)")
     # a conclusion without it: the cold first start is never tried
     seen.clear()
     script([("coarse", FALLS), ("coarse", FALLS), ("coarse", FALLS)])

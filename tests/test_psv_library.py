@@ -11,6 +11,7 @@ import pytest
 
 from conftest import tiny_params
 from step_viability.compute import ComputeParams
+from step_viability.compute.faults import FAULT_DIR_ENV, FAULTS_ENV
 from step_viability.config import Params
 from step_viability.dataset.grid import closure_q5
 from step_viability.dataset.label_run import (
@@ -19,12 +20,12 @@ from step_viability.dataset.label_run import (
     label_pool,
     library_report,
 )
-from step_viability.dataset.labelling import read_library
+from step_viability.dataset.labelling import library_for, library_reference, read_library
 from step_viability.dataset.pool import build_pool, pool_states
-from step_viability.dataset.schema import LIBRARY_SCHEMA
+from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, LIBRARY_SCHEMA
 from step_viability.dataset.selection import label_subset, library_subset
 from step_viability.psv.backend import cached_problem
-from step_viability.psv.library import PlanLibrary, build_library, distance_scale
+from step_viability.psv.library import PlanLibrary, build_library, distance_scale, library_of
 from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import check_plan, label_state, solve_psv
 from step_viability.robot import RABBIT, build_model
@@ -52,7 +53,12 @@ def test_nearest_is_the_scaled_l1_nearest_and_the_lowest_index_on_a_tie() -> Non
     assert np.argmin(((states - query) ** 2).sum(axis=1)) == 1  # so does L2
     assert library.nearest(query) == 0
     assert library.start_for(query)[0] == 0.0
-    assert library.nearest(states[2]) == 2
+    # a library state starts from its nearest other state, never from its own plan
+    own = (np.abs(states - states[2]) / library.scale).sum(axis=1)
+    own[2] = np.inf
+    assert library.nearest(states[2]) == int(np.argmin(own)) != 2
+    alone = PlanLibrary(states=states[:1], plans=np.ones((1, 1)), scale=np.ones(10))
+    assert alone.nearest(states[0]) == 0  # nothing else to start from
 
 
 def test_distance_scale_is_the_standard_deviation_and_one_for_a_constant_coordinate() -> None:
@@ -66,6 +72,37 @@ def test_an_empty_or_misshapen_library_is_refused() -> None:
         PlanLibrary(states=np.zeros((0, 10)), plans=np.zeros((0, 3)), scale=np.ones(10))
     with pytest.raises(ValueError, match="one plan per state"):
         PlanLibrary(states=np.zeros((2, 10)), plans=np.zeros((1, 3)), scale=np.ones(10))
+    with pytest.raises(ValueError, match="no certified plan .*psv.warm_start_library"):
+        library_of(np.zeros((2, 10)), [None, None])
+
+
+def _library_file(path, plans: list[list[float] | None], error: str | None = None) -> None:
+    rows = [{"condition_id": i, **{name: float(i) for name in INITIAL_STATE_COLUMNS},
+             "status": "stable" if plan is not None else "unstable", "plan": plan,
+             "error": error if plan is None else None} for i, plan in enumerate(plans)]
+    write_table(pa.Table.from_pylist(rows, LIBRARY_SCHEMA), path, LIBRARY_SCHEMA)
+
+
+def test_the_library_digest_names_its_plans_not_its_file(tmp_path) -> None:
+    """The label fingerprint's library digest: the same states and plans give the same
+    digest whatever else the file holds; another plan gives another; a file without plans,
+    or none at all, stops before any work; a worker refuses a file with another digest."""
+    settings = PSVParams(warm_start_library=3)
+    first, second, other = tmp_path / "a.parquet", tmp_path / "b.parquet", tmp_path / "c.parquet"
+    _library_file(first, [[1.0, 2.0], None, [3.0, 4.0]])
+    _library_file(second, [[1.0, 2.0], None, [3.0, 4.0]], error="another text")
+    _library_file(other, [[1.0, 2.0], None, [3.0, 4.5]])
+    digests = [library_reference(settings, p)[1] for p in (first, second, other)]
+    assert digests[0] == digests[1] != digests[2]
+    assert library_reference(PSVParams(), first) is None
+    _library_file(tmp_path / "empty.parquet", [None, None])
+    with pytest.raises(ValueError, match="no certified plan"):
+        library_reference(settings, tmp_path / "empty.parquet")
+    with pytest.raises(FileNotFoundError, match="dvc repro library"):
+        library_reference(settings, tmp_path / "missing.parquet")
+    with pytest.raises(ValueError, match="not the one this run was fingerprinted with"):
+        read_library(str(first), digests[2])
+    assert read_library(str(first), digests[0]).plans.tolist() == [[1.0, 2.0], [3.0, 4.0]]
 
 
 def test_library_draw_is_seeded_sorted_capped_and_not_the_label_sample() -> None:
@@ -120,18 +157,25 @@ def test_labelling_with_a_library_needs_its_file_and_fingerprints_its_content(
     fingerprints = {label_fingerprint(params.psv, grid, "sx", digest)
                     for digest in (None, "a" * 64, "b" * 64)}
     assert len(fingerprints) == 3
-    with pytest.raises(FileNotFoundError, match="psv.warm_start_library: null"):
-        read_library(str(tmp_path / "missing.parquet"), "0" * 64)
 
 
-def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path) -> None:
+def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path, monkeypatch) -> None:
     """Build a tiny library on a real LocalCluster (every outcome kept, plans only for the
-    certificates), read it back as the workers do, and label two conditions with it."""
+    certificates; a task that keeps raising stops the stage, and the rerun fills it in),
+    read it back as the workers do, and label two conditions with it."""
     params = Params.model_validate(tiny_params({"psv": {"warm_start_library": 4}}))
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
-    compute = ComputeParams(n_workers=2, shard_size=2, retries=0)
+    compute = ComputeParams(n_workers=2, shard_size=1, retries=0)
     ids = library_subset(pool, 4, params.dataset.seed)
     path = tmp_path / "library.parquet"
+    monkeypatch.setenv(FAULTS_ENV, f"always={ids[1]}")
+    monkeypatch.setenv(FAULT_DIR_ENV, str(tmp_path / "faults"))
+    (tmp_path / "faults").mkdir()
+    with pytest.raises(RuntimeError, match="library tasks kept raising"):
+        build_plan_library(pool, ids, params.psv, params.dataset.grid, compute,
+                           tmp_path / "library" / "shards", path, progress=False)
+    assert not path.exists()
+    monkeypatch.delenv(FAULTS_ENV)
     build_plan_library(pool, ids, params.psv, params.dataset.grid, compute,
                        tmp_path / "library" / "shards", path, progress=False)
     table = pq.read_table(path)
@@ -142,7 +186,7 @@ def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path) -> None:
     assert report["n_drawn"] == 4 and report["n_plans"] == len(plans) >= 1
     assert all(len(p) == n_w for p in plans)
     assert report["counts"]["stable"] >= report["n_plans"]
-    loaded = read_library(str(path), "test")
+    loaded = library_for(params.psv, path)
     assert len(loaded.states) == report["n_plans"]
 
     # two conditions outside the library, labelled by the workers with it
@@ -164,5 +208,8 @@ def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path) -> None:
     assert rows["iterations"].to_pylist() != [o.iterations for o in cold]
     assert label()[1] == 0  # resumed from the shards
     # another library is another search: the shards are discarded, every row recomputed
-    write_table(table.slice(0, 3), path, LIBRARY_SCHEMA)
+    rows_of_library = table.to_pylist()
+    changed = next(row for row in rows_of_library if row["plan"] is not None)
+    changed["plan"][0] += 1e-3
+    write_table(pa.Table.from_pylist(rows_of_library, LIBRARY_SCHEMA), path, LIBRARY_SCHEMA)
     assert label()[1] == 2

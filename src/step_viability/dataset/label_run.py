@@ -31,6 +31,7 @@ from step_viability.dataset.labelling import (
     label_condition,
     library_condition,
     library_failure_row,
+    library_reference,
 )
 from step_viability.dataset.pool import pool_states
 from step_viability.dataset.schema import (
@@ -41,7 +42,7 @@ from step_viability.dataset.schema import (
     TIMING_SCHEMA,
 )
 from step_viability.dataset.selection import border_bins
-from step_viability.digest import file_sha256, files_sha256
+from step_viability.digest import files_sha256
 from step_viability.psv.backend import resolve_backend
 from step_viability.psv.params import PSVParams
 from step_viability.stats import clopper_pearson, inverse_sampling_interval
@@ -102,23 +103,34 @@ def _items(pool: pa.Table, condition_ids: np.ndarray) -> list[dict[str, Any]]:
 
 def build_plan_library(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams,
                        grid: GridParams, compute: ComputeParams, shard_dir: Path,
-                       library_path: Path, progress: bool = True) -> MapSummary:
+                       library_path: Path, progress: bool = True) -> None:
     """Label the library states ``condition_ids`` with the cold search (no library) on Dask,
     resumably, and write every outcome with the plans of the certificates on the default
     mesh to ``library_path`` (``LIBRARY_SCHEMA``, sorted by condition id; see
-    ``psv/library.py``)."""
+    ``psv/library.py``). No ids (``psv.warm_start_library: null``): an empty library. A task
+    that kept raising stops the stage instead of leaving a gap in the library (a rerun
+    retries it; the finished rows resume from the shards)."""
+    if not len(condition_ids):
+        write_table(LIBRARY_SCHEMA.empty_table(), library_path)
+        shard_dir.mkdir(parents=True, exist_ok=True)
+        return
     backend = resolve_backend()
     consolidated = shard_dir.parent / "consolidated.parquet"
     cold = psv.model_copy(update={"warm_start_library": None})
-    summary = map_to_parquet(
+    map_to_parquet(
         functools.partial(library_condition, settings_json=cold.model_dump_json(),
                           backend=backend), _items(pool, condition_ids),
         schema=LIBRARY_SCHEMA, failure_row=library_failure_row, shard_dir=shard_dir,
         output_path=consolidated, fingerprint=label_fingerprint(cold, grid, backend),
         settings=compute, progress=progress, description="library")
-    write_table(pq.read_table(consolidated).sort_by(ID_COLUMN), library_path, LIBRARY_SCHEMA)
+    table = pq.read_table(consolidated)
+    raised = [i for i, e in zip(table[ID_COLUMN].to_pylist(), table["error"].to_pylist(),
+                                strict=True) if e is not None]
+    if raised:
+        raise RuntimeError(f"{len(raised)} library tasks kept raising (condition ids "
+                           f"{raised[:5]}…): run the stage again, it retries them")
+    write_table(table.sort_by(ID_COLUMN), library_path, LIBRARY_SCHEMA)
     consolidated.unlink()
-    return summary
 
 
 def library_report(library_path: Path) -> dict[str, Any]:
@@ -143,12 +155,11 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
     draw's (:func:`~step_viability.dataset.selection.label_subset`).
 
     ``library_path`` (a ``build_plan_library`` file) gives the search its warm-start
-    library; it is required when ``psv.warm_start_library`` is set, and ignored otherwise."""
+    library; it is required when ``psv.warm_start_library`` is set (read and checked here,
+    before any work), and ignored otherwise."""
     if psv.warm_start_library is not None and library_path is None:
         raise ValueError("psv.warm_start_library is set: label_pool needs the library file")
-    library = None
-    if psv.warm_start_library is not None:
-        library = (str(library_path), file_sha256(library_path))
+    library = library_reference(psv, library_path) if library_path is not None else None
     consolidated = shard_dir.parent / "consolidated.parquet"
     backend = resolve_backend()  # decided once here, so every worker uses the same one
     summary = map_to_parquet(

@@ -26,7 +26,7 @@ from step_viability.dataset.schema import (
     OUTCOME_FIELDS,
     RESULT_SCHEMA,
 )
-from step_viability.psv.library import PlanLibrary, certified_plan, library_of
+from step_viability.psv.library import PlanLibrary, certified_plan, library_digest, library_of
 from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import label_state
 from step_viability.psv.trajectory import planned_channels
@@ -38,35 +38,47 @@ def _settings(settings_json: str) -> PSVParams:
     return PSVParams.model_validate_json(settings_json)
 
 
-@functools.lru_cache(maxsize=2)
-def read_library(path: str, digest: str) -> PlanLibrary:
-    """The warm-start library of a ``LIBRARY_SCHEMA`` file (its certified rows), once per
-    process and file content (``digest``: its SHA-256, part of the label fingerprint)."""
+def load_library(path: Path) -> PlanLibrary:
+    """The warm-start library of a ``LIBRARY_SCHEMA`` file: its rows with a plan."""
     import pyarrow.parquet as pq
 
     try:
         table = pq.read_table(path)
     except FileNotFoundError:
         raise FileNotFoundError(
-            f"the warm-start library {path} is not readable on this worker: give the workers "
-            "the project's data/ directory, or set psv.warm_start_library: null") from None
+            f"psv.warm_start_library is set but the library {path} does not exist here: run "
+            "`dvc repro library` first (on a cluster, give the workers the project directory), "
+            "or set psv.warm_start_library: null") from None
     states = np.column_stack([table[name].to_numpy() for name in INITIAL_STATE_COLUMNS])
     return library_of(states, [None if plan is None else np.asarray(plan)
                                for plan in table["plan"].to_pylist()])
 
 
-def library_for(settings: PSVParams, path: Path) -> PlanLibrary | None:
-    """The warm-start library the search of ``settings`` uses: the library file ``path``
-    (the library stage's ``data/psv_library.parquet``) when ``psv.warm_start_library`` is
-    set, else None. A missing file is an error naming the setting."""
+def library_reference(settings: PSVParams, path: Path) -> tuple[str, str] | None:
+    """What the label tasks get to find the library: (path, :func:`library_digest` of its
+    content), read and checked here, before any work; None when ``psv.warm_start_library``
+    is not set."""
     if settings.warm_start_library is None:
         return None
-    if not path.is_file():
-        raise FileNotFoundError(f"psv.warm_start_library is set but {path} does not exist: "
-                                "run `dvc repro library` first (or pass the library's path)")
-    from step_viability.digest import file_sha256
+    return str(path), library_digest(load_library(path))
 
-    return read_library(str(path), file_sha256(path))
+
+@functools.lru_cache(maxsize=2)
+def read_library(path: str, digest: str) -> PlanLibrary:
+    """The library at ``path``, once per process, checked against the ``digest`` that the
+    label fingerprint names (a worker that sees another file there stops)."""
+    library = load_library(Path(path))
+    if library_digest(library) != digest:
+        raise ValueError(f"the warm-start library {path} is not the one this run was "
+                         "fingerprinted with: the workers must see the driver's file")
+    return library
+
+
+def library_for(settings: PSVParams, path: Path) -> PlanLibrary | None:
+    """The warm-start library the search of ``settings`` uses (:func:`library_reference`),
+    or None."""
+    reference = library_reference(settings, path)
+    return None if reference is None else read_library(*reference)
 
 
 def condition_item(condition_id: int, state: np.ndarray) -> dict[str, Any]:
@@ -92,7 +104,8 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
                     backend: str | None = None,
                     library: tuple[str, str] | None = None) -> dict[str, Any]:
     """Solve PSV for one condition and return its step-table row (``RESULT_SCHEMA``);
-    ``library`` = (path, SHA-256) of the warm-start library file, if the search uses one."""
+    ``library`` = :func:`library_reference` of the warm-start library, if the search uses
+    one."""
     inject_fault(condition_id_of(item))
     settings = _settings(settings_json or PSVParams().model_dump_json())
     outcome = label_state(settings, _state(item), backend,

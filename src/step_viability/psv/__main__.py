@@ -40,15 +40,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=" ".join(STATE_COLUMNS))
     parser.add_argument("--json", action="store_true", help="print the outcome as JSON")
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
-    parser.add_argument("--library", type=Path, default=Path("data/psv_library.parquet"),
-                        help="the warm-start library (used when psv.warm_start_library is set)")
+    parser.add_argument("--library", type=Path, default=None,
+                        help="the warm-start library (used when psv.warm_start_library is set; "
+                             "default: the library stage's output)")
     args = parser.parse_args(argv)
-    settings = load_stage_params(args.params).psv
+    params = load_stage_params(args.params)
+    settings = params.psv
     from step_viability.dataset.labelling import library_for
 
     try:
-        library = library_for(settings, args.library)
-    except FileNotFoundError as error:
+        library = library_for(settings, args.library or params.layout(Path(".")).plan_library)
+    except (FileNotFoundError, ValueError) as error:
         parser.error(str(error))
 
     from step_viability.psv.backend import resolve_backend

@@ -466,10 +466,11 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
                         "trunk_range)")
     if cold_first is not None and undecided():  # the outcome would be failed
         run(cold_first)
+        followed = "the cold first start"
         if best is None and settings.elastic_restart and undecided():
             run(elastic_guess(problem, s1, cold_first))
-        narrowed += (" (no conclusion from the library's start: the cold first start and its "
-                     "elastic restart followed)")
+            followed += " and its elastic restart"
+        narrowed += f" (no conclusion from the library's start: {followed} followed)"
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
               "wall_time_s": elapsed}
