@@ -25,9 +25,9 @@ from step_viability.dataset.pool import build_pool, pool_states
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, LIBRARY_SCHEMA
 from step_viability.dataset.selection import label_subset, library_subset
 from step_viability.psv.backend import cached_problem
-from step_viability.psv.library import PlanLibrary, build_library, distance_scale, library_of
+from step_viability.psv.library import PlanLibrary, distance_scale, library_of
 from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import check_plan, label_state, solve_psv
+from step_viability.psv.solve import build_library, check_plan, label_state, solve_psv
 from step_viability.robot import RABBIT, build_model
 from step_viability.workspace import write_table
 

@@ -26,9 +26,9 @@ from step_viability.dataset.schema import (
     OUTCOME_FIELDS,
     RESULT_SCHEMA,
 )
-from step_viability.psv.library import PlanLibrary, certified_plan, library_digest, library_of
+from step_viability.psv.library import PlanLibrary, library_digest, library_of
 from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import label_state
+from step_viability.psv.solve import certified_plan, label_state
 from step_viability.psv.trajectory import planned_channels
 from step_viability.robot.model import build_model
 

@@ -26,8 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import PSVOutcome, label_state
 from step_viability.robot.model import N_Q
 
 
@@ -66,13 +64,6 @@ def distance_scale(states: np.ndarray) -> np.ndarray:
     return np.where(sigma > 0, sigma, 1.0)
 
 
-def coarse_certificate(outcome: PSVOutcome, settings: PSVParams) -> bool:
-    """The outcome is a certificate on the default mesh (not on a refined one), so its plan
-    is a decision vector of the default problem."""
-    return (outcome.status == "stable" and outcome.solution is not None
-            and outcome.solution["q1"].shape[1] == settings.intervals_per_step + 1)
-
-
 def library_of(states: np.ndarray, plans: Sequence[np.ndarray | None]) -> PlanLibrary:
     """The library of the states whose plan is not None (``plans`` in the order of
     ``states``), scaled over those states; an error when there is none."""
@@ -93,23 +84,3 @@ def library_digest(library: PlanLibrary) -> str:
         digest.update(repr(array.shape).encode())
         digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
     return digest.hexdigest()
-
-
-def certified_plan(settings: PSVParams, s1: np.ndarray,
-                   backend: str | None = None) -> tuple[PSVOutcome, np.ndarray | None]:
-    """The cold-search outcome of S1 (no library) and, for a certificate on the default mesh,
-    its plan as a decision vector of the default problem (else None): one library state."""
-    from step_viability.psv.backend import cached_problem
-
-    outcome = label_state(settings, s1, backend)
-    if not coarse_certificate(outcome, settings):
-        return outcome, None
-    return outcome, cached_problem(settings, backend).pack(outcome.solution)
-
-
-def build_library(settings: PSVParams, states: np.ndarray,
-                  backend: str | None = None) -> PlanLibrary:
-    """The library of ``states`` labelled in this process (:func:`certified_plan`); the
-    pipeline's library stage does the same on Dask."""
-    return library_of(states, [certified_plan(settings, s1, backend)[1]
-                               for s1 in np.asarray(states, dtype=float)])

@@ -50,19 +50,17 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from step_viability.psv.library import PlanLibrary, library_of
 from step_viability.psv.params import PSVParams, outside_trunk_range
 from step_viability.psv.problem import PSVProblem
 from step_viability.psv.trajectory import interpolate_step, resimulate_step
 from step_viability.psv.transcription import ANGLE_BOUND, cp_offset
 from step_viability.robot.impact import relabel
 from step_viability.robot.model import N_Q, N_U
-
-if TYPE_CHECKING:
-    from step_viability.psv.library import PlanLibrary
 
 TRUNK_ANGLE = 2  # Q3, the trunk's absolute angle, in S1 = (q1..q5, dq1..dq5)
 
@@ -517,3 +515,32 @@ def label_state(settings: PSVParams, s1: np.ndarray, backend: str | None = None,
     return solve_psv(cached_problem(settings, backend), s1,
                      refined=[cached_problem(fine, backend) for fine in refined_settings(settings)],
                      library=library)
+
+
+# --- the warm-start library's states (library.py): certified plans of the cold search ----
+
+def coarse_certificate(outcome: PSVOutcome, settings: PSVParams) -> bool:
+    """The outcome is a certificate on the default mesh (not on a refined one), so its plan
+    is a decision vector of the default problem."""
+    return (outcome.status == "stable" and outcome.solution is not None
+            and outcome.solution["q1"].shape[1] == settings.intervals_per_step + 1)
+
+
+def certified_plan(settings: PSVParams, s1: np.ndarray,
+                   backend: str | None = None) -> tuple[PSVOutcome, np.ndarray | None]:
+    """The cold-search outcome of S1 (no library) and, for a certificate on the default mesh,
+    its plan as a decision vector of the default problem (else None): one library state."""
+    from step_viability.psv.backend import cached_problem
+
+    outcome = label_state(settings, s1, backend)
+    if not coarse_certificate(outcome, settings):
+        return outcome, None
+    return outcome, cached_problem(settings, backend).pack(outcome.solution)
+
+
+def build_library(settings: PSVParams, states: np.ndarray,
+                  backend: str | None = None) -> PlanLibrary:
+    """The warm-start library (``library.py``) of ``states`` labelled in this process
+    (:func:`certified_plan`); the pipeline's library stage does the same on Dask."""
+    return library_of(states, [certified_plan(settings, s1, backend)[1]
+                               for s1 in np.asarray(states, dtype=float)])
