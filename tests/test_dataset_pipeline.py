@@ -145,6 +145,7 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_file(reference: tuple[Path, 
     reference_dir, _ = reference
     workspace = make_workspace(tmp_path, tiny_params())
     run([sys.executable, "stages/conditions.py"], workspace)
+    run([sys.executable, "stages/library.py", "--no-progress"], workspace)
     shards = workspace / "data" / "labels" / "shards"
     log = open(workspace / "label.log", "w")  # noqa: SIM115 (closed below)
     stage = subprocess.Popen([sys.executable, "stages/label.py", "--no-progress"], cwd=workspace,
@@ -183,7 +184,8 @@ def test_labels_through_a_scheduler_address_equal_the_local_ones(
     remote = label_pool(pool, ids, params.psv, params.dataset.grid,
                         ComputeParams(scheduler_address=dask_address, shard_size=3),
                         tmp_path / "shards", tmp_path / "labels.parquet",
-                        tmp_path / "timing.parquet", progress=False)
+                        tmp_path / "timing.parquet", progress=False,
+                        library_path=workspace / "data" / "psv_library.parquet")
     assert remote.summary.n_computed == 4
     write_table(local.filter(pc.is_in(local["condition_id"], pa.array(ids))),
                 tmp_path / "local.parquet", LABELS_SCHEMA)
@@ -214,7 +216,8 @@ def test_a_stopped_label_run_writes_the_prefix_and_names_the_class_that_stopped_
     run = label_pool(pool, np.array(order), params.psv, params.dataset.grid,
                      ComputeParams(scheduler_address="tcp://127.0.0.1:9"), tmp_path / "shards",
                      tmp_path / "labels.parquet", tmp_path / "timing.parquet", progress=False,
-                     stop_at_n_per_class=1)
+                     stop_at_n_per_class=1,
+                     library_path=workspace / "data" / "psv_library.parquet")
     assert (run.summary.n_computed, run.stopping_class) == (0, seen[-1])
     assert pq.read_table(tmp_path / "labels.parquet")["condition_id"].to_pylist() == \
         sorted(prefix)
@@ -244,7 +247,8 @@ def test_a_retried_fault_heals_and_a_permanent_one_is_a_failed_row_balance_drops
     labels_path = tmp_path / "labels.parquet"
     label_pool(pool, ids, params.psv, params.dataset.grid,
                ComputeParams(n_workers=2, retries=2, shard_size=1), tmp_path / "shards",
-               labels_path, tmp_path / "timing.parquet", progress=False)
+               labels_path, tmp_path / "timing.parquet", progress=False,
+               library_path=workspace / "data" / "psv_library.parquet")
 
     def attempts_of(condition_id: int) -> int:
         return len(list(attempts.glob(f"{condition_id}-*")))
