@@ -10,7 +10,9 @@ of a stable outcome's certificate. When ``psv.warm_start_library`` is set, the s
 from the library file ``--library`` (the library stage's ``data/psv_library.parquet``);
 ``--cold-too`` also labels every condition with the cold search (no library), right after its
 warm label in the same process, and reports both side by side (``cold``) with how many labels
-agree.
+agree. ``--outside-trunk`` draws the conditions uniformly from the pool states whose trunk
+angle S1_Q3 lies outside ``psv.trunk_range`` instead (the states the library's plans, all of
+stable states, are least like).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from step_viability.dataset.labelling import library_for  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
 from step_viability.psv.library import library_digest  # noqa: E402
+from step_viability.psv.params import outside_trunk_range  # noqa: E402
 from step_viability.psv.solve import PSVOutcome, label_state, refined_settings  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 
@@ -46,6 +49,8 @@ def main() -> None:
                         help="the warm-start library (default: the library stage's output)")
     parser.add_argument("--cold-too", action="store_true",
                         help="also label each condition without the warm-start library")
+    parser.add_argument("--outside-trunk", action="store_true",
+                        help="draw from the pool states whose S1_Q3 is outside psv.trunk_range")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
@@ -54,6 +59,9 @@ def main() -> None:
     library = library_for(params.psv, args.library)
     cold_settings = params.psv.model_copy(update={"warm_start_library": None})
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
+    if args.outside_trunk:
+        pool = pool.filter(outside_trunk_range(pool["S1_Q3"].to_numpy(),
+                                               params.psv.trunk_range))
     rng = np.random.default_rng(args.seed)
     conditions = pool_states(pool.take(np.sort(rng.choice(len(pool), size=args.n,
                                                           replace=False))))
@@ -67,7 +75,8 @@ def main() -> None:
         outcomes.append(label_state(params.psv, s1, library=library))
         if args.cold_too:
             cold.append(label_state(cold_settings, s1))
-    result = {"n": args.n, "seed": args.seed, "pool_size": int(len(pool)), "build_s": build_s,
+    result = {"n": args.n, "seed": args.seed, "outside_trunk": args.outside_trunk,
+              "pool_size": int(len(pool)), "build_s": build_s,
               **summary(outcomes),
               "library_digest": None if library is None else library_digest(library),
               "psv": params.psv.model_dump(mode="json")}
@@ -79,7 +88,8 @@ def main() -> None:
                                                zip(outcomes, cold, strict=True)
                                                if a.status != b.status))
     result["load_average_1min"] = os.getloadavg()[0]
-    print(f"{'conditions':>22}: {args.n} from a pool of {len(pool)}")
+    drawn_from = "states outside the trunk range" if args.outside_trunk else "a pool"
+    print(f"{'conditions':>22}: {args.n} from {drawn_from} of {len(pool)}")
     for key in ("mean_iterations", "mean_s", "median_s", "p95_s", "max_s",
                 "worst_resim_error_rad"):
         cold_figure = f"   (cold: {result['cold'][key]:.4f})" if cold else ""
