@@ -629,9 +629,11 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
 @pytest.mark.slow
 def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> None:
     """``dvc repro`` of this issue's stages (the dataset and feature stages dropped from
-    dvc.yaml, their outputs written synthetically): every stage runs and a second repro has
-    nothing to do."""
-    root = make_workspace(tmp_path / "repo", yaml.safe_load((REPO / "params.yaml").read_text()))
+    dvc.yaml, their outputs written synthetically) on one feature family: every stage runs
+    and a second repro has nothing to do. (More families are more branches of the same
+    stages: tests/test_serving.py adds one under DVC.)"""
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    root = make_workspace(tmp_path / "repo", params)
     pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
     mine = ("baseline", "train", *PER_FAMILY_STAGES, "report")
     pipeline["stages"] = {name: pipeline["stages"][name] for name in mine}
@@ -641,11 +643,15 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     pipeline["stages"]["report"]["deps"].remove("reports/benchmarks/label_audit.json")
     pipeline["stages"]["report"]["deps"].remove("${reports}/baseline")
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
-    layout = synthetic_workspace(root, MODELING_OVERRIDES)
+    family = FAMILIES[0]
+    layout = synthetic_workspace(root, {**MODELING_OVERRIDES, "features": {
+        "families": {family: params["features"]["families"][family]}}})
     (layout.dataset_dir).mkdir(parents=True)
     write_json({"pool_size": 91_502, "grid": {"max_speed": 15.0},
                 "step_limits": {"min_step_time": 0.15}}, layout.dataset_dir / "conditions.json")
-    run_dvc(root, "repro")
+    ran = set(re.findall(r"Running stage '([^']+)'", run_dvc(root, "repro").stdout))
+    assert ran == {"baseline", "report",
+                   *(f"{stage}@{family}" for stage in ("train", *PER_FAMILY_STAGES))}
     assert "| pool (conditions passing the filters) | 91,502 |" in layout.report.read_text()
     assert "Running stage" not in run_dvc(root, "repro").stdout
     assert "roc_auc" in run_dvc(root, "metrics", "show", "--json").stdout

@@ -13,6 +13,7 @@ import pytest
 import yaml
 from pydantic import ValidationError
 
+from conftest import TINY_OVERRIDES
 from step_viability.config import load_params
 from step_viability.dataset.filters import FilterParams, capture_ratio
 from step_viability.dataset.grid import closure_q5
@@ -259,9 +260,13 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True)
 
 
-def _params_file(tmp_path: Path, warm_start_library: int | None) -> Path:
+def _params_file(tmp_path: Path, warm_start_library: int | None, coarse: bool = False) -> Path:
+    """params.yaml with ``warm_start_library``; ``coarse``: with the tests' meshes (6
+    intervals, refined to 12: tests/conftest.py), so that a command-line process builds two
+    small problems instead of the three default ones (≈ 19 s)."""
     params = yaml.safe_load(Path("params.yaml").read_text())
-    params["psv"]["warm_start_library"] = warm_start_library
+    params["psv"] |= {**(TINY_OVERRIDES["psv"] if coarse else {}),
+                      "warm_start_library": warm_start_library}
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params, sort_keys=False))
     return path
@@ -288,7 +293,7 @@ def test_command_line_searches_from_the_library_as_the_label_stage_does(tmp_path
     from step_viability.psv.solve import label_state
     from step_viability.workspace import write_table
 
-    params = _params_file(tmp_path, 1)
+    params = _params_file(tmp_path, 1, coarse=True)
     missing = _cli(*map(str, VIABLE), "--params", str(params), "--library",
                    str(tmp_path / "none.parquet"))
     assert missing.returncode == 2 and "psv.warm_start_library" in missing.stderr
