@@ -5,6 +5,7 @@ tiny, fast parameter set for end-to-end runs of the dataset stages."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -92,6 +93,11 @@ def run_dvc(root: Path, *args: str) -> subprocess.CompletedProcess[str]:
                             text=True)
     assert result.returncode == 0, result.stdout + result.stderr
     return result
+
+
+def ran_stages(result: subprocess.CompletedProcess[str]) -> set[str]:
+    """The stages ``dvc repro`` ran (not the ones it restored or skipped)."""
+    return set(re.findall(r"Running stage '([^']+)'", result.stdout))
 
 
 @pytest.fixture(scope="session")

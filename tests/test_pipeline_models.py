@@ -38,7 +38,7 @@ from sklearn.metrics import (
     roc_auc_score,
 )
 
-from conftest import VENV_BIN, make_workspace, run_dvc
+from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
 from step_viability.modeling.params import ForestParams, SearchSpace
@@ -649,11 +649,10 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     (layout.dataset_dir).mkdir(parents=True)
     write_json({"pool_size": 91_502, "grid": {"max_speed": 15.0},
                 "step_limits": {"min_step_time": 0.15}}, layout.dataset_dir / "conditions.json")
-    ran = set(re.findall(r"Running stage '([^']+)'", run_dvc(root, "repro").stdout))
-    assert ran == {"baseline", "report",
-                   *(f"{stage}@{family}" for stage in ("train", *PER_FAMILY_STAGES))}
+    assert ran_stages(run_dvc(root, "repro")) == {"baseline", "report",
+        *(f"{stage}@{family}" for stage in ("train", *PER_FAMILY_STAGES))}
     assert "| pool (conditions passing the filters) | 91,502 |" in layout.report.read_text()
-    assert "Running stage" not in run_dvc(root, "repro").stdout
+    assert not ran_stages(run_dvc(root, "repro"))
     assert "roc_auc" in run_dvc(root, "metrics", "show", "--json").stdout
 
 

@@ -35,7 +35,7 @@ from mlflow import MlflowClient
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.metrics import roc_auc_score
 
-from conftest import VENV_BIN, make_workspace, merge, run_dvc, stage_environment
+from conftest import VENV_BIN, make_workspace, merge, ran_stages, run_dvc, stage_environment
 from step_viability.config import ParamsError, parse_params
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.features.synthetic import synthetic_step
@@ -965,11 +965,6 @@ def test_request_guard_in_process() -> None:
 
 
 # --- the pipeline under DVC ------------------------------------------------------------------
-
-
-def ran_stages(result: subprocess.CompletedProcess[str]) -> set[str]:
-    """The stages ``dvc repro`` ran (not the ones it restored or skipped)."""
-    return set(re.findall(r"Running stage '([^']+)'", result.stdout))
 
 
 @pytest.mark.slow
