@@ -36,7 +36,7 @@ stages:
       - ${reports}/dataset/conditions.json:
           cache: false
 
-  # The warm-start library of the PSV search (psv.warm_start_library; null: an empty one).
+  # The warm-start library of the PSV search (psv.warm_start_library, psv.outside_start_library; both null: an empty one).
   library:
     cmd: python stages/library.py
     deps:

@@ -86,7 +86,8 @@ def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refin
     refined = [cached_problem(fine) for fine in refined_settings(settings)]
     start = time.perf_counter()
     outcome = label_state(settings, s1,
-                          library=None if library is None else read_library(*library))
+                          library=None if library is None else read_library(*library,
+                                                                            settings))
     record: dict[str, Any] = {"condition_id": condition_id, "default": _summary(outcome)}
     if outcome.status == "stable":
         mesh = outcome.solution["q1"].shape[1] - 1

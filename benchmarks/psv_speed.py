@@ -10,9 +10,11 @@ of a stable outcome's certificate. When ``psv.warm_start_library`` is set, the s
 from the library file ``--library`` (the library stage's ``data/psv_library.parquet``);
 ``--cold-too`` also labels every condition with the cold search (no library), right after its
 warm label in the same process, and reports both side by side (``cold``) with how many labels
-agree. ``--outside-trunk`` draws the conditions uniformly from the pool states whose trunk
-angle S1_Q3 lies outside ``psv.trunk_range`` instead (the states the library's plans, all of
-stable states, are least like).
+agree. ``--versus KEY=VALUE ...`` does the same with a second search, the ``psv`` settings
+with these values (YAML, e.g. ``outside_start_library=null warm_start_max_iter=null``; same
+library file), reported as ``versus``: the side-by-side measure of a change to the search.
+``--outside-trunk`` draws the conditions uniformly from the pool states whose trunk angle
+S1_Q3 lies outside ``psv.trunk_range`` instead.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
@@ -35,7 +38,7 @@ from step_viability.dataset.labelling import library_for  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
 from step_viability.psv.library import library_digest  # noqa: E402
-from step_viability.psv.params import outside_trunk_range  # noqa: E402
+from step_viability.psv.params import cold_search, outside_trunk_range  # noqa: E402
 from step_viability.psv.solve import PSVOutcome, label_state, refined_settings  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 
@@ -49,6 +52,8 @@ def main() -> None:
                         help="the warm-start library (default: the library stage's output)")
     parser.add_argument("--cold-too", action="store_true",
                         help="also label each condition without the warm-start library")
+    parser.add_argument("--versus", nargs="+", default=None, metavar="KEY=VALUE",
+                        help="also label each condition with these psv settings changed")
     parser.add_argument("--outside-trunk", action="store_true",
                         help="draw from the pool states whose S1_Q3 is outside psv.trunk_range")
     parser.add_argument("--json", type=Path, default=None)
@@ -57,7 +62,18 @@ def main() -> None:
     params = load_params(args.params)
     args.library = args.library or params.layout(Path(".")).plan_library
     library = library_for(params.psv, args.library)
-    cold_settings = params.psv.model_copy(update={"warm_start_library": None})
+    arms = {}
+    if args.versus:
+        changes = {}
+        for pair in args.versus:
+            key, sep, value = pair.partition("=")
+            if not sep:
+                parser.error(f"--versus takes KEY=VALUE pairs, got {pair!r}")
+            changes[key] = yaml.safe_load(value)
+        versus = params.psv.model_validate(params.psv.model_dump() | changes)
+        arms["versus"] = (versus, library_for(versus, args.library))
+    if args.cold_too:
+        arms["cold"] = (cold_search(params.psv), None)
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
     if args.outside_trunk:
         pool = pool.filter(outside_trunk_range(pool["S1_Q3"].to_numpy(),
@@ -70,35 +86,37 @@ def main() -> None:
         cached_problem(settings)
     build_s = time.perf_counter() - build_start
 
-    outcomes, cold = [], []
+    outcomes, others = [], {name: [] for name in arms}
     for s1 in tqdm(conditions, desc="PSV", unit="cond"):
         outcomes.append(label_state(params.psv, s1, library=library))
-        if args.cold_too:
-            cold.append(label_state(cold_settings, s1))
+        for name, (settings, arm_library) in arms.items():
+            others[name].append(label_state(settings, s1, library=arm_library))
     result = {"n": args.n, "seed": args.seed, "outside_trunk": args.outside_trunk,
               "pool_size": int(len(pool)), "build_s": build_s,
               **summary(outcomes),
               "library_digest": None if library is None else library_digest(library),
               "psv": params.psv.model_dump(mode="json")}
-    if cold:
-        result["cold"] = summary(cold)
-        result["labels_agree"] = sum(a.status == b.status for a, b in zip(outcomes, cold,
-                                                                          strict=True))
-        result["label_changes"] = dict(Counter(f"{b.status}->{a.status}" for a, b in
-                                               zip(outcomes, cold, strict=True)
-                                               if a.status != b.status))
+    for name, arm in others.items():
+        result[name] = summary(arm) | {
+            "labels_agree": sum(a.status == b.status for a, b in zip(outcomes, arm,
+                                                                     strict=True)),
+            "label_changes": dict(Counter(f"{b.status}->{a.status}" for a, b in
+                                          zip(outcomes, arm, strict=True)
+                                          if a.status != b.status))}
+    if args.versus:
+        result["versus"]["psv_changes"] = dict(changes)
     result["load_average_1min"] = os.getloadavg()[0]
     drawn_from = "states outside the trunk range" if args.outside_trunk else "a pool"
     print(f"{'conditions':>22}: {args.n} from {drawn_from} of {len(pool)}")
     for key in ("mean_iterations", "mean_s", "median_s", "p95_s", "max_s",
                 "worst_resim_error_rad"):
-        cold_figure = f"   (cold: {result['cold'][key]:.4f})" if cold else ""
-        print(f"{key:>22}: {result[key]:.4f}{cold_figure}")
+        beside = "".join(f"   ({name}: {result[name][key]:.4f})" for name in others)
+        print(f"{key:>22}: {result[key]:.4f}{beside}")
     print(f"{'labels':>22}: {result['label_counts']}")
     print(f"{'solver status':>22}: {result['status_counts']}")
-    if cold:
-        print(f"{'labels agree':>22}: {result['labels_agree']} of {args.n} "
-              f"{result['label_changes']}")
+    for name in others:
+        print(f"{'labels agree, ' + name:>22}: {result[name]['labels_agree']} of {args.n} "
+              f"{result[name]['label_changes']}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")
@@ -121,6 +139,8 @@ def summary(outcomes: list[PSVOutcome]) -> dict[str, Any]:
         "label_counts": dict(Counter(o.status for o in outcomes)),
         "failed_fraction": sum(o.status == "failed" for o in outcomes) / len(outcomes),
         "worst_resim_error_rad": float(max(resim)) if resim else float("nan"),
+        "per_condition": [{"status": o.status, "iterations": o.iterations,
+                           "attempts": o.attempts} for o in outcomes],
     }
 
 

@@ -1,19 +1,20 @@
-"""Stage library: the warm-start library of certified plans for the PSV search, on Dask.
+"""Stage library: the warm-start library of plans for the PSV search, on Dask.
 
     python stages/library.py
 
 reads data/conditions.parquet; labels a uniform draw of psv.warm_start_library conditions
+and one of psv.outside_start_library conditions whose trunk starts outside psv.trunk_range
 with the cold search (resumable shards in data/psv_library/shards) and writes
-data/psv_library.parquet (every outcome, the plans of the certificates on the default mesh;
-psv/library.py) and reports/dataset/library.json. With psv.warm_start_library: null it
-writes an empty library and the label stage's search uses none.
+data/psv_library.parquet (every outcome, the plans of the certificates on the default mesh
+and the min-slack plans of the unstable states outside the trunk range; psv/library.py) and
+reports/dataset/library.json. With both null it writes an empty library and the label
+stage's search uses none.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
 import pyarrow.parquet as pq
 
 from step_viability.config import load_stage_params
@@ -29,10 +30,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     params = load_stage_params(args.params)
     layout = params.layout(args.root)
-    size = params.psv.warm_start_library
+    psv = params.psv
     pool = pq.read_table(layout.conditions)
-    ids = (library_subset(pool, size, params.dataset.seed) if size is not None
-           else np.array([], dtype=np.int64))
+    ids = library_subset(pool, psv.warm_start_library, params.dataset.seed,
+                         psv.outside_start_library, psv.trunk_range)
     tracked = {"psv": params.psv, "dataset": {"seed": params.dataset.seed},
                "compute": params.compute.model_dump(exclude={"scheduler_address"})}
     with stage_run("library", params=tracked, record_path=layout.run_record("library")):
@@ -43,8 +44,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json(report, layout.dataset_report("library"))
         log_json_artifact(report, "library.json")
         log_metrics({k: v for k, v in report.items() if isinstance(v, int)})
-    print(f"warm-start library: {report['n_plans']} certified plans of {report['n_drawn']} "
-          "drawn conditions")
+    print(f"warm-start library: {report['n_plans']} certified and "
+          f"{report['n_min_slack_plans']} min-slack plans of {report['n_drawn']} drawn "
+          "conditions")
 
 
 if __name__ == "__main__":

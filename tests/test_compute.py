@@ -30,7 +30,12 @@ from distributed import Client, LocalCluster
 from pydantic import ValidationError
 
 from step_viability.compute import ComputeParams, map_to_parquet, resolve_scheduler_address
-from step_viability.compute.executor import WORKER_ENVIRONMENT, _Prefix, start_local_cluster
+from step_viability.compute.executor import (
+    QUIET_HOUSEKEEPING,
+    WORKER_ENVIRONMENT,
+    _Prefix,
+    start_local_cluster,
+)
 from step_viability.compute.shards import open_shard_directory
 from step_viability.compute.synthetic import RESULT_SCHEMA as SYNTHETIC_SCHEMA
 from step_viability.compute.synthetic import cpu_bound_task
@@ -353,6 +358,21 @@ def test_local_workers_keep_glibc_malloc_trimming_and_one_thread(
     # the driver's configuration is left as it was
     assert dask.config.get("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_") == 65536
 
+
+
+def test_local_workers_run_dask_housekeeping_at_the_quiet_rates() -> None:
+    """The LocalCluster's workers sample no task stacks and check memory and the event loop
+    at the slower rates (their CPU goes to the tasks); the driver's configuration keeps
+    Dask's defaults."""
+    with start_local_cluster(1) as cluster, Client(cluster) as client:
+        seen = next(iter(client.run(lambda dask_worker: (
+            sorted(dask_worker.periodic_callbacks),
+            {key: dask.config.get(key) for key in QUIET_HOUSEKEEPING})).values()))
+    callbacks, config = seen
+    assert "profile" not in callbacks and "heartbeat" in callbacks
+    assert config == QUIET_HOUSEKEEPING
+    assert dask.config.get("distributed.worker.profile.enabled") is True
+    assert dask.config.get("distributed.admin.tick.interval") == "20ms"
 
 def test_multithreaded_workers_are_rejected(tmp_path: Path) -> None:
     with (

@@ -52,6 +52,8 @@ def test_the_repository_params_load_with_quick_as_default() -> None:
          "dataset.label_sampling: .*stop_at_n_per_class needs method: uniform"),
         ({"psv": {"starts_outside_trunk_range": 4}},
          "psv: .*starts_outside_trunk_range must be at most"),
+        ({"psv": {"warm_start_max_iter": 500}}, "psv: .*warm_start_max_iter must be at most"),
+        ({"psv": {"outside_start_library": 0}}, "psv.outside_start_library: must be >= 1"),
         ({"compute": {"retries": -1}}, "compute.retries: must be >= 0"),
         ({"dataset": {"seeds": 3}}, "dataset.seeds: unknown parameter"),
         ({"psv": {"tol": 0}}, "psv.tol: must be > 0"),

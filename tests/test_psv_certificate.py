@@ -261,12 +261,13 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def _params_file(tmp_path: Path, warm_start_library: int | None, coarse: bool = False) -> Path:
-    """params.yaml with ``warm_start_library``; ``coarse``: with the tests' meshes (6
-    intervals, refined to 12: tests/conftest.py), so that a command-line process builds two
-    small problems instead of the three default ones (≈ 19 s)."""
+    """params.yaml with ``warm_start_library`` (and no min-slack starts); ``coarse``: with
+    the tests' meshes (6 intervals, refined to 12: tests/conftest.py), so that a
+    command-line process builds two small problems instead of the three default ones
+    (≈ 19 s)."""
     params = yaml.safe_load(Path("params.yaml").read_text())
     params["psv"] |= {**(TINY_OVERRIDES["psv"] if coarse else {}),
-                      "warm_start_library": warm_start_library}
+                      "warm_start_library": warm_start_library, "outside_start_library": None}
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params, sort_keys=False))
     return path
@@ -529,13 +530,13 @@ def test_a_library_start_replaces_the_first_and_the_cold_one_follows_a_failure(m
     tried when the search concludes); when the search would end failed, the cold first start
     follows as a last attempt and may conclude, with the reason saying so."""
     from step_viability.psv import solve
-    from step_viability.psv.library import PlanLibrary
+    from step_viability.psv.library import PlanLibrary, WarmStarts
 
     cold = [np.zeros(3), np.full(3, 2.0), np.full(3, 3.0)]
     monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: list(cold))
     monkeypatch.setattr(solve, "elastic_guess", lambda problem, s1, w: np.full(3, 9.0))
-    library = PlanLibrary(states=S1_ANY[None, :], plans=np.full((1, 3), 7.0),
-                          scale=np.ones(10))
+    library = WarmStarts(certified=PlanLibrary(states=S1_ANY[None, :],
+                                               plans=np.full((1, 3), 7.0), scale=np.ones(10)))
     seen: list[float] = []
 
     def script(entries: list) -> None:
@@ -577,6 +578,77 @@ def test_a_library_start_replaces_the_first_and_the_cold_one_follows_a_failure(m
     _scripted(monkeypatch, [("coarse", None)] * 4)
     assert solve_psv(COARSE, S1_ANY, refined=[FINE]).status == "failed"
 
+
+def test_the_library_start_alone_is_solved_with_the_warm_start_limit(monkeypatch):
+    """``warm`` (the NLP with IPOPT's limit at ``warm_start_max_iter``) solves the library's
+    start and nothing else: not the other starts, the elastic restarts, the cold first start
+    that follows a failure or the refinements; a certificate from it is on the default
+    mesh; without a library start it is never used."""
+    from step_viability.psv import solve
+    from step_viability.psv.library import PlanLibrary, WarmStarts
+
+    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: [np.zeros(3)] * 3)
+    monkeypatch.setattr(solve, "elastic_guess", lambda problem, s1, w: np.full(3, 9.0))
+    library = WarmStarts(certified=PlanLibrary(states=S1_ANY[None, :],
+                                               plans=np.full((1, 3), 7.0), scale=np.ones(10)))
+    warm = _Problem("warm", 12)
+
+    def search(entries: list, with_library: bool = True) -> tuple[list[str], object]:
+        calls = _scripted(monkeypatch, entries)
+        return calls, solve_psv(COARSE, S1_ANY, refined=[FINE], warm=warm,
+                                library=library if with_library else None)
+
+    calls, outcome = search([("", {})])
+    assert calls == ["warm"] and outcome.reason == "certificate"
+    calls, outcome = search([("", None)] * 5 + [("", FALLS)])
+    assert calls == ["warm"] + ["coarse"] * 5 and outcome.status == "unstable"
+    calls, outcome = search([("", UNRESOLVED), ("", {})])
+    assert calls == ["warm", "fine"]
+    assert outcome.reason == "certificate on the refined mesh of 24 intervals"
+    calls, outcome = search([("", {})], with_library=False)
+    assert calls == ["coarse"]
+
+def test_a_min_slack_start_falls_back_to_the_certified_plan_then_the_cold_start(monkeypatch):
+    """A state outside the trunk range starts from the nearest min-slack plan, on the
+    problem's own iteration limit (never ``warm``); when the search would end failed, the
+    nearest certified plan follows, then the cold first start, each with its elastic
+    restart when nothing converged, and the reason names them in that order."""
+    from step_viability.psv import solve
+    from step_viability.psv.library import PlanLibrary, WarmStarts
+
+    outside = S1_ANY.copy()
+    outside[2] = 1.0  # the trunk 57° back, outside ±45°
+    cold = [np.zeros(3), np.full(3, 2.0), np.full(3, 3.0)]
+    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: list(cold))
+    restarts: list[float] = []
+    monkeypatch.setattr(solve, "elastic_guess",
+                        lambda problem, s1, w: restarts.append(float(w[0])) or np.full(3, 9.0))
+    library = WarmStarts(
+        certified=PlanLibrary(states=S1_ANY[None, :], plans=np.full((1, 3), 7.0),
+                              scale=np.ones(10)),
+        min_slack=PlanLibrary(states=outside[None, :] + 0.1, plans=np.full((1, 3), 5.0),
+                              scale=np.ones(10)))
+    seen: list[float] = []
+
+    def search(entries: list) -> tuple[list[str], object]:
+        calls = _scripted(monkeypatch, entries)
+        fake = solve._attempt
+        monkeypatch.setattr(solve, "_attempt", lambda problem, s1, w0: seen.append(
+            float(w0[0])) or fake(problem, s1, w0))
+        return calls, solve_psv(COARSE, outside, refined=[FINE], library=library,
+                                warm=_Problem("warm", 12))
+
+    calls, outcome = search([("", None)] * 4 + [("", FALLS)])
+    assert seen == [5.0, 2.0, 3.0, 9.0, 7.0] and set(calls) == {"coarse"}
+    assert outcome.status == "unstable"
+    assert outcome.reason.endswith("(no conclusion from the library's start: the nearest "
+                                   "certified plan followed)")
+    seen.clear()
+    restarts.clear()
+    calls, outcome = search([("", None)] * 7 + [("", FALLS)])
+    assert seen == [5.0, 2.0, 3.0, 9.0, 7.0, 9.0, 0.0, 9.0] and restarts == [5.0, 7.0, 0.0]
+    assert outcome.reason.endswith("the nearest certified plan and its elastic restart, then "
+                                   "the cold first start and its elastic restart followed)")
 
 # leaning 57° back: the trunk row that the fall slack relaxes as q3 − σ ≤ 45° is violated
 LEANING_BACK = _state(-0.314, 0.314, 1.0, 0.0, [-1.0] * 5)

@@ -64,6 +64,16 @@ WORKER_ENVIRONMENT = {
 # returns freed memory to the kernel at once and IPOPT/MUMPS fault it in again: 3.7x the page
 # faults and 1.21-1.26x the time per label on 1-2 workers (docs/compute.md). None unsets it.
 NANNY_PRE_SPAWN_ENVIRONMENT = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+# Dask's housekeeping at its default rates (an event-loop tick every 20 ms, a system monitor
+# every 500 ms, the nanny's memory check every 100 ms, a stack sample of every task every
+# 10 ms) took 7.6% of the workers' CPU and 4% of a core in the driver while two workers
+# labelled; at these rates 4.0% and 1.2% (docs/compute.md). Tasks and results are unchanged.
+QUIET_HOUSEKEEPING = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "10s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.worker.profile.enabled": False,
+}
 WORKER_WAIT_TIMEOUT_S = 120.0
 # Tasks in flight per worker thread: enough to keep a worker busy, few to run past a quota.
 IN_FLIGHT_PER_THREAD = 2
@@ -111,10 +121,11 @@ def start_local_cluster(n_workers: int) -> LocalCluster:
     """A LocalCluster of ``n_workers`` single-threaded worker processes on 127.0.0.1, with
     one thread for OpenMP/BLAS and glibc's own malloc trimming (not Dask's
     ``MALLOC_TRIM_THRESHOLD_=65536``, see ``NANNY_PRE_SPAWN_ENVIRONMENT``). Its HTTP server
-    (the dashboard, if bokeh is installed) takes a free port, logged at INFO. Callers close
-    it (it is a context manager). Scripts that start one need an
-    ``if __name__ == "__main__":`` guard: workers are spawned."""
-    with dask.config.set(NANNY_PRE_SPAWN_ENVIRONMENT):
+    (the dashboard, if bokeh is installed) takes a free port, logged at INFO. Dask's
+    housekeeping runs at the slower rates of ``QUIET_HOUSEKEEPING``. Callers close it (it is
+    a context manager). Scripts that start one need an ``if __name__ == "__main__":`` guard:
+    workers are spawned."""
+    with dask.config.set(NANNY_PRE_SPAWN_ENVIRONMENT | QUIET_HOUSEKEEPING):
         cluster = LocalCluster(
             n_workers=n_workers,
             threads_per_worker=1,

@@ -26,9 +26,9 @@ from step_viability.dataset.schema import (
     OUTCOME_FIELDS,
     RESULT_SCHEMA,
 )
-from step_viability.psv.library import PlanLibrary, library_digest, library_of
+from step_viability.psv.library import WarmStarts, library_digest, warm_starts_of
 from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import certified_plan, label_state
+from step_viability.psv.solve import label_state, library_plan
 from step_viability.psv.trajectory import planned_channels
 from step_viability.robot.model import build_model
 
@@ -38,47 +38,49 @@ def _settings(settings_json: str) -> PSVParams:
     return PSVParams.model_validate_json(settings_json)
 
 
-def load_library(path: Path) -> PlanLibrary:
-    """The warm-start library of a ``LIBRARY_SCHEMA`` file: its rows with a plan."""
+def load_library(settings: PSVParams, path: Path) -> WarmStarts | None:
+    """The warm starts of the search of ``settings`` from a ``LIBRARY_SCHEMA`` file
+    (:func:`~step_viability.psv.library.warm_starts_of` of its rows)."""
     import pyarrow.parquet as pq
 
     try:
         table = pq.read_table(path)
     except FileNotFoundError:
         raise FileNotFoundError(
-            f"psv.warm_start_library is set but the library {path} does not exist here: run "
-            "`dvc repro library` first (on a cluster, give the workers the project directory), "
-            "or set psv.warm_start_library: null") from None
+            f"psv.warm_start_library or psv.outside_start_library is set but the library "
+            f"{path} does not exist here: run `dvc repro library` first (on a cluster, give "
+            "the workers the project directory), or set both to null") from None
     states = np.column_stack([table[name].to_numpy() for name in INITIAL_STATE_COLUMNS])
-    return library_of(states, [None if plan is None else np.asarray(plan)
-                               for plan in table["plan"].to_pylist()])
+    return warm_starts_of(settings, states, table["status"].to_pylist(),
+                          [None if plan is None else np.asarray(plan)
+                           for plan in table["plan"].to_pylist()])
 
 
 def library_reference(settings: PSVParams, path: Path) -> tuple[str, str] | None:
     """What the label tasks get to find the library: (path, :func:`library_digest` of its
-    content), read and checked here, before any work; None when ``psv.warm_start_library``
-    is not set."""
-    if settings.warm_start_library is None:
-        return None
-    return str(path), library_digest(load_library(path))
+    content), read and checked here, before any work; None when neither
+    ``psv.warm_start_library`` nor ``psv.outside_start_library`` is set."""
+    starts = load_library(settings, path) if settings.uses_library else None
+    return None if starts is None else (str(path), library_digest(starts))
 
 
 @functools.lru_cache(maxsize=2)
-def read_library(path: str, digest: str) -> PlanLibrary:
-    """The library at ``path``, once per process, checked against the ``digest`` that the
-    label fingerprint names (a worker that sees another file there stops)."""
-    library = load_library(Path(path))
-    if library_digest(library) != digest:
+def read_library(path: str, digest: str, settings: PSVParams) -> WarmStarts:
+    """The warm starts of ``settings`` from the library at ``path``, once per process,
+    checked against the ``digest`` that the label fingerprint names (a worker that sees
+    another file there stops)."""
+    library = load_library(settings, Path(path))
+    if library is None or library_digest(library) != digest:
         raise ValueError(f"the warm-start library {path} is not the one this run was "
                          "fingerprinted with: the workers must see the driver's file")
     return library
 
 
-def library_for(settings: PSVParams, path: Path) -> PlanLibrary | None:
-    """The warm-start library the search of ``settings`` uses (:func:`library_reference`),
-    or None."""
+def library_for(settings: PSVParams, path: Path) -> WarmStarts | None:
+    """The warm starts the search of ``settings`` uses (:func:`library_reference`), or
+    None."""
     reference = library_reference(settings, path)
-    return None if reference is None else read_library(*reference)
+    return None if reference is None else read_library(*reference, settings)
 
 
 def condition_item(condition_id: int, state: np.ndarray) -> dict[str, Any]:
@@ -109,7 +111,7 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
     inject_fault(condition_id_of(item))
     settings = _settings(settings_json or PSVParams().model_dump_json())
     outcome = label_state(settings, _state(item), backend,
-                          None if library is None else read_library(*library))
+                          None if library is None else read_library(*library, settings))
     row = _base_row(item, outcome.status)
     row["label"] = outcome.label
     record = outcome.record()
@@ -125,10 +127,10 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
 
 def library_condition(item: dict[str, Any], settings_json: str,
                       backend: str | None = None) -> dict[str, Any]:
-    """One library state: its cold-search outcome and, for a certificate on the default
-    mesh, its plan (``LIBRARY_SCHEMA``)."""
+    """One library state: its cold-search outcome and the plan a library keeps of it
+    (:func:`~step_viability.psv.solve.library_plan`; ``LIBRARY_SCHEMA``)."""
     inject_fault(condition_id_of(item))
-    outcome, plan = certified_plan(_settings(settings_json), _state(item), backend)
+    outcome, plan = library_plan(_settings(settings_json), _state(item), backend)
     row = _base_row(item, outcome.status, LIBRARY_SCHEMA.names)
     row["plan"] = None if plan is None else plan.tolist()
     return row

@@ -61,6 +61,8 @@ def _source_hash(settings: PSVParams, flags: list[str]) -> str:
         "starts_outside_trunk_range",
         "elastic_restart",
         "warm_start_library",
+        "outside_start_library",
+        "warm_start_max_iter",
         "max_resimulation_error",
         "violation_tolerance",
         "refinement_intervals",

@@ -39,12 +39,20 @@ class PSVParams(ParamsSection):
     starts_outside_trunk_range: int | None = Field(None, ge=1)
     elastic_restart: bool = True
     warm_start_library: int | None = Field(None, ge=1)
+    outside_start_library: int | None = Field(None, ge=1)
+    warm_start_max_iter: int | None = Field(None, ge=10)
     max_resimulation_error: float = Field(0.05, gt=0.0)
     refinement_intervals: tuple[int, ...] = (24, 36)
     max_iter: int = Field(400, ge=10)
     tol: float = Field(1e-3, gt=0.0)
     constraint_tolerance: float = Field(1e-4, gt=0.0)
     mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
+
+    @property
+    def uses_library(self) -> bool:
+        """The search starts from the warm-start library's plans (certified, min-slack or
+        both), so labelling needs the library file."""
+        return self.warm_start_library is not None or self.outside_start_library is not None
 
     @model_validator(mode="after")
     def _ordered_ranges(self) -> PSVParams:
@@ -65,10 +73,24 @@ class PSVParams(ParamsSection):
         if n_starts is not None and n_starts > len(self.initial_guess_fractions):
             raise ValueError("psv.starts_outside_trunk_range must be at most the number of "
                              "psv.initial_guess_fractions (null: all of them)")
+        if self.warm_start_max_iter is not None and self.warm_start_max_iter > self.max_iter:
+            raise ValueError("psv.warm_start_max_iter must be at most psv.max_iter (null: "
+                             "psv.max_iter)")
         lo, hi = self.trunk_range
         if not lo < hi:
             raise ValueError(f"psv.trunk_range must satisfy min < max, got {self.trunk_range}")
         return self
+
+
+def cold_search(settings: PSVParams) -> PSVParams:
+    """The same search without warm starts (no library, no warm-start iteration limit): how
+    the library's own states are labelled."""
+    return settings.model_copy(update={"warm_start_library": None,
+                                       "outside_start_library": None,
+                                       "warm_start_max_iter": None})
+
+
+TRUNK_ANGLE = 2  # Q3, the trunk's absolute angle, in S1 = (q1..q5, dq1..dq5)
 
 
 def outside_trunk_range(start_trunk: float | np.ndarray,

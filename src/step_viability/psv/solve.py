@@ -35,8 +35,12 @@ violates a bound no slack relaxes (a joint speed above ``max_angular_velocity``)
 without a search: the NLP has no feasible point.
 
 With a warm-start library (``library.py``, ``psv.warm_start_library``), the first start is
-the certified plan of the library state nearest to S1 instead of the first Hermite start; the
-other starts, the elastic restart (from that first start) and the rule are unchanged.
+the certified plan of the library state nearest to S1 instead of the first Hermite start;
+with ``psv.outside_start_library``, a state whose trunk starts outside ``trunk_range``
+starts from the nearest min-slack plan of the library's states outside the range instead.
+With ``psv.warm_start_max_iter``, IPOPT stops that start at this many iterations instead of
+``max_iter`` (a start that converges at all does so well before; docs/psv.md). The other
+starts, the elastic restart (from that first start) and the rule are unchanged.
 
 Starts are deterministic (the library is a fixed file), so the same state gives the same
 outcome in any process and with either backend (the same NLP functions, compiled to C or
@@ -54,15 +58,18 @@ from typing import Any
 
 import numpy as np
 
-from step_viability.psv.library import PlanLibrary, library_of
-from step_viability.psv.params import PSVParams, outside_trunk_range
+from step_viability.psv.library import WarmStarts, warm_starts_of
+from step_viability.psv.params import (
+    TRUNK_ANGLE,
+    PSVParams,
+    cold_search,
+    outside_trunk_range,
+)
 from step_viability.psv.problem import PSVProblem
 from step_viability.psv.trajectory import interpolate_step, resimulate_step
 from step_viability.psv.transcription import ANGLE_BOUND, cp_offset
 from step_viability.robot.impact import relabel
 from step_viability.robot.model import N_Q, N_U
-
-TRUNK_ANGLE = 2  # Q3, the trunk's absolute angle, in S1 = (q1..q5, dq1..dq5)
 
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 INFEASIBLE = "Infeasible_Problem_Detected"
@@ -385,15 +392,16 @@ def _refine(attempt: _Attempt, solved_on: PSVProblem, s1: np.ndarray,
 
 
 def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray] | None = None,
-              refined: Sequence[PSVProblem] = (),
-              library: PlanLibrary | None = None) -> PSVOutcome:
+              refined: Sequence[PSVProblem] = (), library: WarmStarts | None = None,
+              warm: PSVProblem | None = None) -> PSVOutcome:
     """Label the post-impact state S1 = (q1..q5, q̇1..q̇5) with the PSV criterion.
 
     The starts ``guesses`` (default :func:`initial_guesses`, whose first start is replaced
-    by the nearest certified plan of ``library`` when one is given: see ``library.py``) are
-    tried in order until one
-    gives a certificate; if none converged (and not all proved infeasibility), the elastic
-    restart from the first start follows (``elastic_restart``). A start whose plan is
+    by the library's plan for S1 when a ``library`` is given and has one: the nearest
+    certified plan, or the nearest min-slack plan for a state outside ``trunk_range``; see
+    ``library.py``) are tried in order until one gives a certificate; if none converged (and
+    not all proved infeasibility), the elastic restart from the first start follows
+    (``elastic_restart``). A start whose plan is
     slack-free with a negative margin but fails the re-simulation (a plan the mesh does not
     resolve) is followed through the finer meshes of ``refined`` (:func:`_refine`) before
     the next start; the refined plan then stands for it. The outcome is that of the best
@@ -408,16 +416,28 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
 
     When the search with a ``library`` would end without a conclusion (failed), the cold
     first start that the library's plan replaced is tried last, and its elastic restart if
-    it does not converge either; the reason says so. Every other outcome is the one of the
-    search without that fallback."""
+    it does not converge either; after a min-slack start, the nearest certified plan (and
+    its elastic restart) comes before it. The reason says which followed. Every other
+    outcome is the one of the search without these fallbacks. ``warm`` (the same NLP with
+    another iteration limit: ``warm_start_max_iter``, see :func:`label_state`) solves the
+    library's start when it is a certified plan, and nothing else: its refinements, the
+    elastic restarts, the other starts and a min-slack start keep ``problem``'s."""
     s1 = np.asarray(s1, dtype=float)
+    settings = problem.settings
     starts = list(guesses) if guesses is not None else initial_guesses(problem, s1)
-    cold_first = None  # the cold first start a library start replaces, kept as a fallback
-    if guesses is None and library is not None:
-        cold_first, starts[0] = starts[0], library.start_for(s1)
+    library_start = (library.start_for(s1, settings.trunk_range)
+                     if guesses is None and library is not None else None)
+    fallbacks: list[tuple[str, np.ndarray]] = []  # tried in order if the outcome would fail
+    first_on = problem
+    if library_start is not None:
+        if not library.min_slack_for(s1, settings.trunk_range):
+            first_on = warm or problem
+        elif library.certified is not None:
+            fallbacks.append(("the nearest certified plan", library.certified.start_for(s1)))
+        fallbacks.append(("the cold first start", starts[0]))
+        starts[0] = library_start
     if not starts:
         raise ValueError("solve_psv needs at least one start")
-    settings = problem.settings
     start = time.perf_counter()
     outside = bound_violated_by_s1(settings, s1)
     if outside is not None:
@@ -427,14 +447,15 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     attempts: list[_Attempt] = []
     best: tuple | None = None
 
-    def run(w0: np.ndarray) -> bool:
-        """One start (and its refinement); True when it gave a certificate."""
+    def run(w0: np.ndarray, on: PSVProblem = problem) -> bool:
+        """One start solved on ``on`` (and its refinement); True when it gave a
+        certificate."""
         nonlocal best
-        attempt = _attempt(problem, s1, w0)
+        attempt = _attempt(on, s1, w0)
         attempts.append(attempt)
         if attempt.check is None:
             return False
-        attempt, solved_on = _refine(attempt, problem, s1, refined, attempts)
+        attempt, solved_on = _refine(attempt, on, s1, refined, attempts)
         rank = _rank(attempt.check, solved_on.settings)
         if best is None or rank < best[0]:
             best = (rank, attempt, solved_on, len(attempts))
@@ -449,7 +470,8 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
 
     n_first = len(starts) if guesses is not None else first_start_count(settings, s1,
                                                                           len(starts))
-    certified = any(run(w0) for w0 in starts[:n_first])  # any() stops at the first
+    certified = any(run(w0, first_on if i == 0 else problem)  # any() stops at the first
+                    for i, w0 in enumerate(starts[:n_first]))
     # no start converged (so none gave a certificate), and not all proved infeasibility
     if best is None and settings.elastic_restart and undecided():
         run(elastic_guess(problem, s1, starts[0]))
@@ -462,13 +484,18 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         else:
             narrowed = (f" ({n_first} of {len(starts)} starts: S1's trunk is outside "
                         "trunk_range)")
-    if cold_first is not None and undecided():  # the outcome would be failed
-        run(cold_first)
-        followed = "the cold first start"
+    followed = []
+    for name, w0 in fallbacks:
+        if not undecided():  # the outcome would no longer be failed
+            break
+        run(w0)
         if best is None and settings.elastic_restart and undecided():
-            run(elastic_guess(problem, s1, cold_first))
-            followed += " and its elastic restart"
-        narrowed += f" (no conclusion from the library's start: {followed} followed)"
+            run(elastic_guess(problem, s1, w0))
+            name += " and its elastic restart"
+        followed.append(name)
+    if followed:
+        narrowed += (" (no conclusion from the library's start: "
+                     f"{', then '.join(followed)} followed)")
     elapsed = time.perf_counter() - start
     common = {"iterations": sum(a.iterations for a in attempts), "attempts": len(attempts),
               "wall_time_s": elapsed}
@@ -482,8 +509,9 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
             plan=NO_PLAN, solver_status=statuses[-1], certificate_attempt=None, **common)
     _, attempt, solved_on, number = best
     check = attempt.check
-    mesh = "" if solved_on is problem else (
-        f" on the refined mesh of {solved_on.settings.intervals_per_step} intervals")
+    intervals = solved_on.settings.intervals_per_step
+    mesh = "" if intervals == settings.intervals_per_step else (
+        f" on the refined mesh of {intervals} intervals")
     mesh += narrowed
     if check.is_certificate(solved_on.settings):
         status, reason = "stable", "certificate" + mesh
@@ -506,41 +534,49 @@ def refined_settings(settings: PSVParams) -> list[PSVParams]:
 
 
 def label_state(settings: PSVParams, s1: np.ndarray, backend: str | None = None,
-                library: PlanLibrary | None = None) -> PSVOutcome:
+                library: WarmStarts | None = None) -> PSVOutcome:
     """:func:`solve_psv` on the process's cached problems of ``settings`` (and of its
-    refinement mesh), with the warm-start ``library`` if any: how the pipeline, the command
-    line and the benchmarks label a state."""
+    refinement meshes), with the warm starts of ``library`` if any, the library's start
+    solved with IPOPT's limit at ``warm_start_max_iter`` when that is set: how the pipeline,
+    the command line and the benchmarks label a state."""
     from step_viability.psv.backend import cached_problem
 
+    limit = settings.warm_start_max_iter
+    warm = (cached_problem(settings.model_copy(update={"max_iter": limit}), backend)
+            if library is not None and limit is not None and limit != settings.max_iter
+            else None)
     return solve_psv(cached_problem(settings, backend), s1,
                      refined=[cached_problem(fine, backend) for fine in refined_settings(settings)],
-                     library=library)
+                     library=library, warm=warm)
 
 
-# --- the warm-start library's states (library.py): certified plans of the cold search ----
+# --- the warm-start library's states (library.py): plans of the cold search --------------
 
-def coarse_certificate(outcome: PSVOutcome, settings: PSVParams) -> bool:
-    """The outcome is a certificate on the default mesh (not on a refined one), so its plan
-    is a decision vector of the default problem."""
-    return (outcome.status == "stable" and outcome.solution is not None
-            and outcome.solution["q1"].shape[1] == settings.intervals_per_step + 1)
-
-
-def certified_plan(settings: PSVParams, s1: np.ndarray,
-                   backend: str | None = None) -> tuple[PSVOutcome, np.ndarray | None]:
-    """The cold-search outcome of S1 (no library) and, for a certificate on the default mesh,
-    its plan as a decision vector of the default problem (else None): one library state."""
+def library_plan(settings: PSVParams, s1: np.ndarray,
+                 backend: str | None = None) -> tuple[PSVOutcome, np.ndarray | None]:
+    """The cold-search outcome of S1 (:func:`label_state` without a library) and the plan a
+    library keeps of it, as a decision vector of the default problem: a certificate on the
+    default mesh, or, for a state whose trunk starts outside ``trunk_range``, an unstable
+    outcome's plan on the default mesh (its min-slack plan); else None."""
     from step_viability.psv.backend import cached_problem
 
     outcome = label_state(settings, s1, backend)
-    if not coarse_certificate(outcome, settings):
+    on_default_mesh = (outcome.solution is not None and
+                       outcome.solution["q1"].shape[1] == settings.intervals_per_step + 1)
+    kept = outcome.status == "stable" or (
+        outcome.status == "unstable"
+        and outside_trunk_range(float(s1[TRUNK_ANGLE]), settings.trunk_range))
+    if not (on_default_mesh and kept):
         return outcome, None
     return outcome, cached_problem(settings, backend).pack(outcome.solution)
 
 
 def build_library(settings: PSVParams, states: np.ndarray,
-                  backend: str | None = None) -> PlanLibrary:
-    """The warm-start library (``library.py``) of ``states`` labelled in this process
-    (:func:`certified_plan`); the pipeline's library stage does the same on Dask."""
-    return library_of(states, [certified_plan(settings, s1, backend)[1]
-                               for s1 in np.asarray(states, dtype=float)])
+                  backend: str | None = None) -> WarmStarts | None:
+    """The warm starts (``library.py``) of the search of ``settings`` from the library
+    ``states`` labelled in this process with the cold search (:func:`library_plan`); the
+    pipeline's library stage does the same on Dask."""
+    cold = cold_search(settings)
+    labelled = [library_plan(cold, s1, backend) for s1 in np.asarray(states, dtype=float)]
+    return warm_starts_of(settings, states, [outcome.status for outcome, _ in labelled],
+                          [plan for _, plan in labelled])
