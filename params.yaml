@@ -22,7 +22,7 @@ psv:
   elastic_restart: true         # when no start converged: the first start again, slacks raised to make it elastic-feasible
   warm_start_library: 200       # the first start is the nearest certified plan of a library drawn from this many pool states; null: cold (docs/psv.md)
   outside_start_library: 80     # ... and a state whose trunk starts outside trunk_range starts from the nearest min-slack plan of this many such states; null: as the others (docs/psv.md)
-  warm_start_max_iter: 300      # IPOPT's iteration limit for the library's start (the other starts keep max_iter); null: max_iter
+  warm_start_max_iter: 300      # IPOPT's iteration limit for a state's certified-plan first start (every other attempt keeps max_iter); null: max_iter
   max_resimulation_error: 0.05  # a certificate's plan re-simulates open loop within this [rad]
   refinement_intervals: [24, 36]  # finer meshes for plans the coarse mesh does not resolve (see docs/psv.md)
   max_iter: 400

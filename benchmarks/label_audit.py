@@ -194,8 +194,8 @@ def main() -> None:
     parser.add_argument("--records", type=Path, default=None,
                         help="JSON lines of finished conditions (resume)")
     parser.add_argument("--library", type=Path, default=None,
-                        help="the default search's warm-start library (psv.warm_start_library; "
-                             "default: the library stage's output)")
+                        help="the default search's warm-start library (psv.warm_start_library, "
+                             "psv.outside_start_library; default: the library stage's output)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 

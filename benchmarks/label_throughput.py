@@ -21,8 +21,8 @@ real PSV labelling task, given the ``psv:`` settings of ``--params`` when it tak
 ``settings_json`` argument. Items are ``--n`` conditions drawn (seeded by ``--seed``) from
 the pool ``--items`` (``data/conditions.parquet``, the conditions stage's output); when that
 file is missing the pool is built in memory from the ``dataset:`` section of ``--params``.
-With ``psv.warm_start_library`` set, the task also gets the library file ``--library``, as the
-label stage gives it.
+With ``psv.warm_start_library`` or ``psv.outside_start_library`` set, the task also gets the
+library file ``--library``, as the label stage gives it.
 """
 
 from __future__ import annotations
@@ -138,8 +138,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--dask-malloc-trim", action="store_true",
                         help="also measure with Dask's MALLOC_TRIM_THRESHOLD_=65536")
     parser.add_argument("--library", type=Path, default=None,
-                        help="the warm-start library, when psv.warm_start_library is set "
-                             "(default: the library stage's output)")
+                        help="the warm-start library, when psv.warm_start_library or "
+                             "psv.outside_start_library is set (default: the library stage's "
+                             "output)")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
     if min(args.workers) < 1 or args.n < max(args.workers) or args.repeats < 1:
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     params = load_params(args.params)
     psv = params.psv
-    # the label stage's search: from its library, when psv.warm_start_library is set
+    # the label stage's search: from its library, when it uses one
     library = library_reference(psv, args.library or params.layout(Path(".")).plan_library)
     task, schema, failure_row = load_task(args.task, psv.model_dump_json(), library)
     items = load_items(args.items, args.params, args.n, args.seed)

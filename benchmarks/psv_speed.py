@@ -14,7 +14,13 @@ agree. ``--versus KEY=VALUE ...`` does the same with a second search, the ``psv`
 with these values (YAML, e.g. ``outside_start_library=null warm_start_max_iter=null``; same
 library file), reported as ``versus``: the side-by-side measure of a change to the search.
 ``--outside-trunk`` draws the conditions uniformly from the pool states whose trunk angle
-S1_Q3 lies outside ``psv.trunk_range`` instead.
+S1_Q3 lies outside ``psv.trunk_range`` instead. The JSON holds the summary of the default
+search at its top level and that of each other arm under ``cold`` and ``versus``, each with
+its ``labels_agree`` and ``label_changes`` against the default search and its
+``per_condition`` outcomes (files written before 2026-12-23 night keep ``labels_agree`` at
+the top level and have no ``per_condition``). ``--versus`` with ``--cold-too`` needs 10
+problems, more than ``cached_problem`` keeps (8), so every condition rebuilds them: run
+them separately.
 """
 
 from __future__ import annotations

@@ -359,7 +359,6 @@ def test_local_workers_keep_glibc_malloc_trimming_and_one_thread(
     assert dask.config.get("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_") == 65536
 
 
-
 def test_local_workers_run_dask_housekeeping_at_the_quiet_rates() -> None:
     """The LocalCluster's workers sample no task stacks and check memory and the event loop
     at the slower rates (their CPU goes to the tasks); the driver's configuration keeps
@@ -373,6 +372,7 @@ def test_local_workers_run_dask_housekeeping_at_the_quiet_rates() -> None:
     assert config == QUIET_HOUSEKEEPING
     assert dask.config.get("distributed.worker.profile.enabled") is True
     assert dask.config.get("distributed.admin.tick.interval") == "20ms"
+
 
 def test_multithreaded_workers_are_rejected(tmp_path: Path) -> None:
     with (

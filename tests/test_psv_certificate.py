@@ -608,6 +608,7 @@ def test_the_library_start_alone_is_solved_with_the_warm_start_limit(monkeypatch
     calls, outcome = search([("", {})], with_library=False)
     assert calls == ["coarse"]
 
+
 def test_a_min_slack_start_falls_back_to_the_certified_plan_then_the_cold_start(monkeypatch):
     """A state outside the trunk range starts from the nearest min-slack plan, on the
     problem's own iteration limit (never ``warm``); when the search would end failed, the

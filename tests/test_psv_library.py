@@ -33,7 +33,7 @@ from step_viability.psv.library import (
     library_of,
     warm_starts_of,
 )
-from step_viability.psv.params import PSVParams, outside_trunk_range
+from step_viability.psv.params import PSVParams, cold_search, outside_trunk_range
 from step_viability.psv.solve import (
     build_library,
     check_plan,
@@ -118,6 +118,43 @@ def test_the_library_digest_names_its_plans_not_its_file(tmp_path) -> None:
     loaded = read_library(str(first), digests[0], settings)
     assert loaded.certified.plans.tolist() == [[1.0, 2.0], [3.0, 4.0]]
     assert loaded.min_slack is None
+
+
+def test_a_library_file_gives_min_slack_plans_when_asked_and_counts_them(tmp_path) -> None:
+    """The file's unstable rows with a plan are the min-slack set with
+    ``outside_start_library``, and ignored without it (the certified set and its digest
+    unchanged); the report counts both kinds."""
+    path = tmp_path / "library.parquet"
+    rows = [{"condition_id": i, **{name: float(i) for name in INITIAL_STATE_COLUMNS},
+             "status": status, "plan": plan, "error": None}
+            for i, (status, plan) in enumerate([("stable", [1.0, 2.0]), ("unstable", [5.0, 6.0]),
+                                                ("unstable", None), ("failed", None)])]
+    write_table(pa.Table.from_pylist(rows, LIBRARY_SCHEMA), path, LIBRARY_SCHEMA)
+    certified_only = PSVParams(warm_start_library=4)
+    both = PSVParams(warm_start_library=4, outside_start_library=4)
+    starts = read_library(*library_reference(both, path), both)
+    assert starts.certified.plans.tolist() == [[1.0, 2.0]]
+    assert starts.min_slack.plans.tolist() == [[5.0, 6.0]]
+    assert starts.min_slack.states[:, 0].tolist() == [1.0]
+    without = library_for(certified_only, path)
+    assert without.min_slack is None
+    assert library_reference(certified_only, path)[1] != library_reference(both, path)[1]
+    report = library_report(path)
+    assert (report["n_plans"], report["n_min_slack_plans"], report["n_drawn"]) == (1, 1, 4)
+
+
+def test_the_library_shards_keep_their_fingerprint_whatever_the_warm_starts() -> None:
+    """The library states are labelled with the cold search, so the sizes of the draws and
+    the warm-start limit do not discard their shards; another search setting does."""
+    grid = Params.model_validate(tiny_params()).dataset.grid
+    base = PSVParams()
+    changed = [base.model_copy(update=update) for update in (
+        {"warm_start_library": 200}, {"outside_start_library": 80},
+        {"warm_start_max_iter": 300})]
+    fingerprints = {label_fingerprint(cold_search(psv), grid, "sx") for psv in [base, *changed]}
+    assert len(fingerprints) == 1
+    assert label_fingerprint(cold_search(base.model_copy(update={"max_iter": 300})), grid,
+                             "sx") not in fingerprints
 
 
 def test_library_draw_is_seeded_sorted_capped_and_not_the_label_sample() -> None:
@@ -231,6 +268,7 @@ def test_the_outside_draw_is_outside_the_trunk_range_seeded_and_its_own_stream()
     n_outside = int(outside_trunk_range(pool["S1_Q3"].to_numpy(), trunk_range).sum())
     assert len(library_subset(pool, None, 0, n_outside + 5, trunk_range)) == n_outside
 
+
 @pytest.fixture(scope="module")
 def library() -> WarmStarts:
     return build_library(PSVParams(warm_start_library=1), VIABLE[None, :])
@@ -277,7 +315,8 @@ def test_labelling_with_a_library_needs_its_file_and_fingerprints_its_content(
 
 def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path, monkeypatch) -> None:
     """Build a tiny library on a real LocalCluster (every outcome kept, plans only for the
-    certificates; a task that keeps raising stops the stage, and the rerun fills it in),
+    certificates and the min-slack plans of unstable states outside the trunk range; a task
+    that keeps raising stops the stage, and the rerun fills it in),
     read it back as the workers do, and label two conditions with it."""
     params = Params.model_validate(tiny_params({"psv": {"warm_start_library": 4}}))
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
@@ -299,7 +338,8 @@ def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path, monkeypa
     report = library_report(path)
     n_w = cached_problem(params.psv.model_copy(update={"warm_start_library": None})).n_w
     plans = [p for p in table["plan"].to_pylist() if p is not None]
-    assert report["n_drawn"] == 4 and report["n_plans"] == len(plans) >= 1
+    assert report["n_drawn"] == 4 and report["n_plans"] >= 1
+    assert report["n_plans"] + report["n_min_slack_plans"] == len(plans)
     assert all(len(p) == n_w for p in plans)
     assert report["counts"]["stable"] >= report["n_plans"]
     loaded = library_for(params.psv, path)
