@@ -15,7 +15,6 @@ of the shared host hits both. The IPOPT iterations are the same in every run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -33,6 +32,7 @@ from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.labelling import condition_item, label_condition, library_reference  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
+from step_viability.workspace import write_json  # noqa: E402
 
 
 def timed_label(item: dict[str, Any], settings_json: str,
@@ -91,9 +91,7 @@ def main() -> None:
               f"{run['driver_cpu_per_s']:.2%} of a core, {run['wall_s']:.1f} s, "
               f"{run['iterations']} iterations, load {run['load_average_1min']:.2f}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"n": args.n, "seed": args.seed, "runs": runs},
-                                        indent=2) + "\n")
+        write_json({"n": args.n, "seed": args.seed, "runs": runs}, args.json, sort_keys=False)
 
 
 if __name__ == "__main__":
