@@ -117,7 +117,7 @@ profiles:
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
-    n_label: 23800                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
+    n_label: 23700                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
     reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick
