@@ -314,11 +314,39 @@ def test_command_line_searches_from_the_library_as_the_label_stage_does(tmp_path
         update={"warm_start_library": None}), VIABLE).iterations
 
 
-@pytest.mark.parametrize("args", [("0.1",) * 9, ("0.1",) * 9 + ("nan",), ("0.1",) * 9 + ("x",)])
-def test_command_line_rejects_bad_states(args):
+def test_command_line_cold_labels_without_a_library_file(tmp_path):
+    """``--cold`` labels from a directory with no data/ (a fresh clone), with the cold
+    search, even when params.yaml asks for a library; as ``label_state`` does with
+    ``cold_search`` of the settings (on the tests' coarse mesh this state's cold search
+    ends ``failed``: the outcome, whatever it is, must be the same)."""
+    from step_viability.psv.params import cold_search
+    from step_viability.psv.solve import label_state
+
+    params = _params_file(tmp_path, 1, coarse=True)
+    out = subprocess.run([sys.executable, "-m", "step_viability.psv", *map(str, VIABLE),
+                          "--json", "--cold", "--params", str(params)],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    record = json.loads(out.stdout)
+    expected = label_state(cold_search(load_params(params).psv), VIABLE)
+    assert record["search"] == "cold" and not (tmp_path / "data").exists()
+    assert (record["status"], record["iterations"]) == (expected.status, expected.iterations)
+    both = _cli(*map(str, VIABLE), "--cold", "--library", "x.parquet", "--params", str(params))
+    assert both.returncode == 2 and "--cold" in both.stderr
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (("0.1",) * 9, "expects 10 numbers: Q1 Q2 Q3 Q4 Q5 dQ1 dQ2 dQ3 dQ4 dQ5; got 9"),
+    (("0.1",) * 11, "expects 10 numbers: Q1 Q2 Q3 Q4 Q5 dQ1 dQ2 dQ3 dQ4 dQ5; got 11"),
+    ((), "expects 10 numbers"),
+    (("0.1",) * 9 + ("nan",), "dQ5: not a finite number: 'nan'"),
+    (("a",) + ("0.1",) * 9, "Q1: not a number: 'a'"),
+])
+def test_command_line_rejects_bad_states(args, message):
     out = _cli(*args)
     assert out.returncode == 2
-    assert "error" in out.stderr
+    assert message in out.stderr and "required" not in out.stderr
+    assert "Traceback" not in out.stderr
 
 
 # --- the search's control flow, with the solver replaced by a script of attempts -------------

@@ -21,6 +21,7 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -88,6 +89,8 @@ def _compiled(fns: dict, settings: PSVParams, flags: list[str]) -> dict:
     with open(so.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not so.exists():
+            print("building the compiled PSV problem, once per machine: ~1 min",
+                  file=sys.stderr, flush=True)
             _compile(fns, so, flags)
     return {name: ca.external(name, str(so), {"enable_fd": True}) for name in fns}
 
