@@ -1048,3 +1048,46 @@ def test_registry_uris_and_profile_aliases():
     for both_or_neither in ({"alias": "champion", "version": 8}, {}):
         with pytest.raises(ValueError, match="exactly one"):
             model_uri("step-viability", **both_or_neither)
+
+
+def _without_mlflow_log(err: str) -> str:
+    """``err`` less MLflow's own log lines (a new store logs the creation of its tables)."""
+    return "\n".join(line for line in err.splitlines() if " INFO mlflow." not in line)
+
+
+def test_a_missing_alias_is_one_line_naming_the_stores_aliases(tmp_path: Path, monkeypatch,
+                                                               capsys) -> None:
+    """A tiny run registers ``@champion-tiny``: serving or promoting what the store does not
+    have exits with 2 and one line that names the aliases and versions it does have (no
+    MLflow traceback); a new store says it has no model."""
+    from step_viability.serving import promote, serve
+    from step_viability.serving.registry import missing_model
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    client = MlflowClient(uri)
+    assert "no registered model 'step-viability'" in missing_model(
+        client, "models:/step-viability@champion")
+    client.create_registered_model("step-viability")
+    source = tmp_path / "model"
+    source.mkdir()
+    version = client.create_model_version("step-viability", str(source))
+    client.set_registered_model_alias("step-viability", "champion-tiny", version.version)
+    assert missing_model(client, "models:/step-viability@champion-tiny") is None
+    assert missing_model(client, "models:/step-viability/1") is None
+    assert missing_model(client, "runs:/abc/model") is None
+    for argv in (["-m", "models:/step-viability@champion", "-p", "1"],
+                 ["-m", "models:/step-viability/7", "-p", "1"]):
+        with pytest.raises(SystemExit) as stopped:
+            serve.main(argv)
+        assert stopped.value.code == 2
+        err = _without_mlflow_log(capsys.readouterr().err)
+        assert len(err.strip().splitlines()) == 1, err
+        assert "@champion-tiny (version 1)" in err and "versions: 1" in err
+        assert "Traceback" not in err
+    (tmp_path / "params.yaml").write_text(Path("params.yaml").read_text())
+    with pytest.raises(SystemExit) as stopped:
+        promote.main(["7", "--params", str(tmp_path / "params.yaml"), "--root", str(tmp_path)])
+    assert stopped.value.code == 2
+    err = _without_mlflow_log(capsys.readouterr().err)
+    assert len(err.strip().splitlines()) == 1 and "@champion-tiny (version 1)" in err, err

@@ -22,7 +22,12 @@ from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 
 from step_viability.config import DEFAULT_PROFILE, load_stage_params
-from step_viability.serving.registry import PROFILE_TAG, model_uri, profile_alias
+from step_viability.serving.registry import (
+    PROFILE_TAG,
+    describe_registry,
+    model_uri,
+    profile_alias,
+)
 from step_viability.tracking.runs import EXPERIMENT_NAME_TAG
 from step_viability.tracking.store import tracking_uri
 
@@ -49,8 +54,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     try:
         version, alias = promote(client, settings.model_name, settings.alias, args.version)
     except MlflowException as error:
+        first = error.message.strip().splitlines()[0] if error.message.strip() else "failed"
         parser.exit(2, f"error: cannot promote version {args.version} of "
-                       f"{settings.model_name}: {error.message}\n")
+                       f"{settings.model_name}: {first.rstrip('.')}; "
+                       f"{describe_registry(client, settings.model_name)}\n")
     print(f"{model_uri(version.name, alias=alias)} = version {version.version} "
           f"(experiment {version.tags.get(EXPERIMENT_NAME_TAG, 'none')}, params changed: "
           f"{version.tags.get('params_changed') or 'none'})")

@@ -18,6 +18,7 @@ metrics are empty with a SQLite store, so the latency profile lives in the versi
 
 from __future__ import annotations
 
+import re
 import shutil
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -29,6 +30,7 @@ import mlflow
 import pandas as pd
 from mlflow import MlflowClient
 from mlflow.entities.model_registry import ModelVersion
+from mlflow.exceptions import MlflowException
 from mlflow.models import ModelSignature
 from mlflow.types import DataType
 from mlflow.types.schema import ColSpec, ParamSchema, ParamSpec, Schema
@@ -57,6 +59,46 @@ def model_uri(name: str, *, alias: str | None = None, version: int | str | None 
     if (alias is None) == (version is None):
         raise ValueError("model_uri needs exactly one of alias and version")
     return f"models:/{name}@{alias}" if alias is not None else f"models:/{name}/{version}"
+
+
+def describe_registry(client: MlflowClient, name: str) -> str:
+    """One sentence on what the store holds of ``name``: its aliases and versions (for an
+    error about a missing alias or version), or that it has no such model."""
+    try:
+        found = client.get_registered_model(name)
+    except MlflowException:
+        return (f"this store has no registered model {name!r} (dvc repro registers one, "
+                f"dvc repro -f register into a new store)")
+    aliases = ", ".join(f"@{alias} (version {version})"
+                        for alias, version in sorted(found.aliases.items())) or "none"
+    versions = sorted(int(v.version) for v in client.search_model_versions(f"name = '{name}'"))
+    shown = ", ".join(map(str, versions)) or "none"
+    return (f"this store's aliases of {name}: {aliases}; versions: {shown} (each profile has "
+            f"its own alias: @champion for quick, @champion-<profile> for the others)")
+
+
+_MODEL_URI = re.compile(r"^models:/(?P<name>[^/@]+)(?:@(?P<alias>[^/]+)|/(?P<version>[^/]+))/?$")
+
+
+def missing_model(client: MlflowClient, uri: str) -> str | None:
+    """For a registry URI (``models:/<name>@<alias>`` or ``models:/<name>/<version>``) that
+    this store cannot resolve, one line saying so and naming what the store has
+    (:func:`describe_registry`); None for a URI it resolves, or any other URI."""
+    match = _MODEL_URI.match(uri)
+    if match is None:
+        return None
+    name, alias, version = match["name"], match["alias"], match["version"]
+    try:
+        if alias is not None:
+            client.get_model_version_by_alias(name, alias)
+        elif version != "latest":
+            client.get_model_version(name, version)
+        elif not client.search_model_versions(f"name = '{name}'"):
+            raise MlflowException(f"no version of {name}")
+    except MlflowException:
+        what = f"alias @{alias}" if alias is not None else f"version {version}"
+        return f"{uri}: no {what} in this store; {describe_registry(client, name)}"
+    return None
 
 
 def signature() -> ModelSignature:

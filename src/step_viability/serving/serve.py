@@ -351,10 +351,23 @@ def main(argv: Sequence[str] | None = None) -> None:
     except ValueError as error:
         parser.error(str(error))
 
+    from mlflow import MlflowClient
+    from mlflow.exceptions import MlflowException
+
+    from step_viability.serving.registry import missing_model
+
+    problem = missing_model(MlflowClient(), args.model_uri)
+    if problem is not None:  # one line naming the store's aliases, not MLflow's traceback
+        parser.exit(2, f"error: cannot serve {problem}\n")
+
     import uvicorn
 
     with tempfile.TemporaryDirectory(prefix="step-viability-serve-") as directory:
-        local = download_artifacts(artifact_uri=args.model_uri, dst_path=directory)
+        try:
+            local = download_artifacts(artifact_uri=args.model_uri, dst_path=directory)
+        except MlflowException as error:
+            first = error.message.strip().splitlines()[0] if error.message.strip() else ""
+            parser.exit(2, f"error: cannot serve {args.model_uri}: {first}\n")
         os.environ[MODEL_ENV] = local
         os.environ[LIMITS_ENV] = json.dumps(asdict(limits))
         os.environ[MLFLOW_SCORING_SERVER_REQUEST_TIMEOUT.name] = str(args.timeout)
