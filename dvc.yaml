@@ -151,6 +151,8 @@ stages:
       - src/step_viability/dataset/schema.py   # the initial-state columns
       - src/step_viability/workspace.py
     params:
+      - dataset.grid.angle_step   # the lattice of cv.groups
+      - dataset.grid.speed_step
       - model
       - cv
       - metrics
@@ -176,11 +178,14 @@ stages:
       cmd: python stages/train.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/train.py
         - src/step_viability/modeling
         - src/step_viability/persistence.py
         - src/step_viability/workspace.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         - model
         - cv
         - metrics
@@ -203,11 +208,14 @@ stages:
       cmd: python stages/importance.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/importance.py
         - src/step_viability/modeling
         - src/step_viability/workspace.py
         - src/step_viability/report/figures.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         - model
         - cv
         - metrics
@@ -223,10 +231,13 @@ stages:
       cmd: python stages/ablate.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/ablate.py
         - src/step_viability/modeling
         - src/step_viability/workspace.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         - model
         - cv
         - metrics
@@ -250,10 +261,13 @@ stages:
       cmd: python stages/tune.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/tune.py
         - src/step_viability/modeling
         - src/step_viability/workspace.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         # the model keys tuning does not search (tuning.search_space sets all the others)
         - model.criterion
         - model.random_state
@@ -362,3 +376,4 @@ stages:
       - ${reports}/runs/export.json
       - ${reports}/serving/embedded.json:
           cache: false
+

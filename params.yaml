@@ -136,6 +136,8 @@ model:
 cv:
   n_splits: 5
   seed: 0
+  groups: none                  # none | posture | block: grid states a fold keeps together (docs/holdout.md)
+  block_size: 2                 # lattice steps a side of a block (groups: block)
 metrics:
   threshold: 0.5                # predicted stable iff p_stable > threshold
 importance:
@@ -163,6 +165,13 @@ tuning:
     min_samples_leaf: [1, 20]
     max_features: [0.1, 1.0]
     class_weight: [null, balanced]
+
+# The held-out set of continuous states (docs/holdout.md; its size is the profile's
+# n_holdout, its draw seeded by dataset.seed) and the grouped against random CV: how they are
+# scored.
+holdout:
+  bootstrap: 2000               # replicates of every bootstrap 95% interval
+  seed: 0                       # seeds the bootstrap and the class-balanced resample
 
 # The champion, picked and registered by the register stage (docs/serving.md; schema
 # step_viability.serving.params): which trained forest is served, its operating point, what the

@@ -20,6 +20,7 @@ import pandas as pd
 from step_viability.config import load_stage_params
 from step_viability.modeling import ablate, evaluation_record
 from step_viability.modeling.design import load_design
+from step_viability.modeling.groups import design_groups
 from step_viability.tracking import child_run, log_metrics, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
@@ -39,7 +40,10 @@ def main(argv: Sequence[str] | None = None) -> None:
                "metrics": modeling.metrics, "importance": modeling.importance,
                "ablation": settings}
     with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
-        result = ablate(design.X, design.y, modeling, args.n_jobs)
+        grid = params.dataset.grid
+        groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
+                               grid.angle_step, grid.speed_step)
+        result = ablate(design.X, design.y, modeling, args.n_jobs, groups)
         metrics = {arm: value.evaluation.metrics for arm, value in result.arms.items()}
         details = {
             "pca_explained_variance": list(result.pca_explained_variance),

@@ -32,6 +32,7 @@ from step_viability.modeling import (
     top_k,
 )
 from step_viability.modeling.design import load_design
+from step_viability.modeling.groups import design_groups
 from step_viability.report.figures import series_importance_figure, top_features_figure
 from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
@@ -49,7 +50,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     tracked = {"family": family, "model": modeling.model, "cv": modeling.cv,
                "metrics": modeling.metrics, "importance": modeling.importance}
     with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
-        folds = assign_folds(design.y, modeling.cv)
+        grid = params.dataset.grid
+        groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
+                               grid.angle_step, grid.speed_step)
+        folds = assign_folds(design.y, modeling.cv, groups)
         cv_result = cross_validate(design.X, design.y, make_forest(modeling.model, args.n_jobs),
                                    folds)
         result = compute_importances(design.X, design.y, cv_result, modeling, args.n_jobs)

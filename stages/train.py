@@ -29,6 +29,7 @@ from step_viability.modeling import (
     make_forest,
 )
 from step_viability.modeling.design import load_design
+from step_viability.modeling.groups import design_groups
 from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
 from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
@@ -48,7 +49,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     tracked = {"family": name, "model": modeling.model, "cv": modeling.cv,
                "metrics": modeling.metrics}
     with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
-        folds = assign_folds(design.y, modeling.cv)
+        grid = params.dataset.grid
+        groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
+                               grid.angle_step, grid.speed_step)
+        folds = assign_folds(design.y, modeling.cv, groups)
         cv_result = cross_validate(design.X, design.y, make_forest(modeling.model, args.n_jobs),
                                    folds)
         evaluation = evaluate(cv_result.oof, modeling.metrics.threshold)

@@ -25,6 +25,7 @@ import pandas as pd
 from step_viability.config import load_stage_params
 from step_viability.modeling import TrialCallback, evaluation_record, tune, tuned_forest_params
 from step_viability.modeling.design import load_design
+from step_viability.modeling.groups import design_groups
 from step_viability.tracking import log_metrics, log_params, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_json
 
@@ -75,7 +76,11 @@ def main(argv: Sequence[str] | None = None) -> None:
             return
         design = load_design(layout, family)
         mlflow.log_params({"n_rows": len(design.X), "n_features": design.X.shape[1]})
-        result = tune(design.X, design.y, modeling, args.n_jobs, on_trial=trial_logger())
+        grid = params.dataset.grid
+        groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
+                               grid.angle_step, grid.speed_step)
+        result = tune(design.X, design.y, modeling, args.n_jobs, on_trial=trial_logger(),
+                      groups=groups)
         log_params({"model": tuned_forest_params(modeling, result.best_params)})
         log_metrics({**result.evaluation.metrics, "best_inner_score": result.best_inner_score})
         trials = result.trials.assign(study=result.trials["outer_fold"].map(

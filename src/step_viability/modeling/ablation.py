@@ -87,31 +87,37 @@ class AblationResult:
 
 
 def _rank(
-    X: pd.DataFrame, labels: np.ndarray, params: ModelingParams, n_jobs: int
+    X: pd.DataFrame, labels: np.ndarray, params: ModelingParams, n_jobs: int,
+    groups: np.ndarray | None = None,
 ) -> ImportanceResult:
-    folds = assign_folds(labels, params.cv)
+    folds = assign_folds(labels, params.cv, groups)
     cv_result = cross_validate(X, labels, make_forest(params.model, n_jobs), folds)
     return compute_importances(X, labels, cv_result, params, n_jobs, params.ablation.methods)
 
 
 def ablate(
-    X: pd.DataFrame, y: pd.Series | np.ndarray, params: ModelingParams, n_jobs: int = 1
+    X: pd.DataFrame, y: pd.Series | np.ndarray, params: ModelingParams, n_jobs: int = 1,
+    groups: np.ndarray | None = None,
 ) -> AblationResult:
-    """Top-k forests per importance method and the PCA-k reference (module docstring)."""
+    """Top-k forests per importance method and the PCA-k reference (module docstring);
+    ``groups`` (one per row) when ``cv.groups`` is set, for the outer folds and each nested
+    ranking's inner folds alike."""
     labels = as_labels(y)
     k, selection = params.ablation.k, params.ablation.selection
     if k > X.shape[1]:
         raise ValueError(f"ablation.k = {k} exceeds the {X.shape[1]} feature columns")
-    folds = assign_folds(labels, params.cv)
+    folds = assign_folds(labels, params.cv, groups)
     n_folds = params.cv.n_splits
     if selection == "nested":
         # One single-threaded ranking per worker process: permutation and SHAP run on one core,
         # so spreading the K rankings over n_jobs processes is what keeps every core busy.
         rankings = Parallel(n_jobs=n_jobs)(
-            delayed(_rank)(X[folds != f], labels[folds != f], params, 1) for f in range(n_folds)
+            delayed(_rank)(X[folds != f], labels[folds != f], params, 1,
+                           None if groups is None else groups[folds != f])
+            for f in range(n_folds)
         )
     else:
-        rankings = [_rank(X, labels, params, n_jobs)] * n_folds
+        rankings = [_rank(X, labels, params, n_jobs, groups)] * n_folds
 
     def scored(estimator: ClassifierMixin, features: tuple[tuple[str, ...], ...]) -> AblationArm:
         cv_result = cross_validate(X, labels, estimator, folds, features)

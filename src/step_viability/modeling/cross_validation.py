@@ -2,9 +2,9 @@
 
 Labels: 1 = stable (the positive class), 0 = unstable. Every row is held out exactly once;
 its ``p_stable`` comes from the estimator fitted on the other K − 1 folds. The fold of each
-row depends only on the labels, ``cv.n_splits`` and ``cv.seed``, so two calls with the same
-parameters split identically and every arm of an experiment (full set, top-k, PCA, tuned) is
-scored on the same folds.
+row depends only on the labels, ``cv.n_splits`` and ``cv.seed`` (and, with ``cv.groups``,
+the groups of ``modeling.groups``), so two calls with the same parameters split identically
+and every arm of an experiment (full set, top-k, PCA, tuned) is scored on the same folds.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from joblib import Parallel, delayed
 from sklearn.base import ClassifierMixin, clone
-from sklearn.model_selection import StratifiedKFold
+from sklearn.model_selection import StratifiedGroupKFold, StratifiedKFold
 
 from step_viability.modeling.params import CrossValidationParams
 
@@ -65,13 +65,36 @@ def check_feature_table(X: pd.DataFrame, n_labels: int) -> None:
         raise ValueError(f"feature columns with NaN or infinite values: {not_finite}")
 
 
-def assign_folds(y: pd.Series | np.ndarray, cv: CrossValidationParams) -> np.ndarray:
+def assign_folds(y: pd.Series | np.ndarray, cv: CrossValidationParams,
+                 groups: np.ndarray | None = None) -> np.ndarray:
     """Fold index (0..K−1) of every row: shuffled stratified K-fold seeded by ``cv.seed``, so
-    each fold keeps the stable fraction of the whole table (to within one row)."""
+    each fold keeps the stable fraction of the whole table (to within one row).
+
+    With ``cv.groups`` other than ``none``, ``groups`` (one integer per row,
+    ``modeling.groups.state_groups``) is required and the split is scikit-learn's
+    ``StratifiedGroupKFold`` (shuffled, seeded by ``cv.seed``): every group lies in one fold,
+    and the folds' stable fractions are kept as close to the table's as whole groups allow.
+    """
     labels = as_labels(y)
-    splitter = StratifiedKFold(n_splits=cv.n_splits, shuffle=True, random_state=cv.seed)
+    if (cv.groups == "none") != (groups is None):
+        raise ValueError(f"cv.groups is {cv.groups!r}: "
+                         + ("pass no groups" if cv.groups == "none"
+                            else "pass the group of every row (modeling.groups)"))
     folds = np.empty(labels.size, dtype=int)
-    for fold, (_, held_out) in enumerate(splitter.split(np.zeros(labels.size), labels)):
+    if groups is None:
+        splits = StratifiedKFold(n_splits=cv.n_splits, shuffle=True, random_state=cv.seed
+                                 ).split(np.zeros(labels.size), labels)
+    else:
+        groups = np.asarray(groups)
+        if groups.shape != labels.shape:
+            raise ValueError(f"{groups.size} groups for {labels.size} rows")
+        n_groups = len(np.unique(groups))
+        if n_groups < cv.n_splits:
+            raise ValueError(f"cv.groups {cv.groups!r} gives {n_groups} groups, fewer than "
+                             f"cv.n_splits ({cv.n_splits})")
+        splits = StratifiedGroupKFold(n_splits=cv.n_splits, shuffle=True, random_state=cv.seed
+                                      ).split(np.zeros(labels.size), labels, groups)
+    for fold, (_, held_out) in enumerate(splits):
         folds[held_out] = fold
     return folds
 

@@ -20,6 +20,8 @@ ImportanceMethod = Literal["mdi", "extra_trees", "permutation", "shap"]
 IMPORTANCE_METHODS: tuple[ImportanceMethod, ...] = ("mdi", "extra_trees", "permutation", "shap")
 
 ClassWeight = Literal["balanced", "balanced_subsample"] | None
+# cv.groups: what grouped K-fold keeps together (``modeling.groups``); none: stratified only.
+GroupScheme = Literal["none", "posture", "block"]
 FeatureFraction = Annotated[float, Field(gt=0.0, le=1.0)]
 
 
@@ -39,10 +41,16 @@ class ForestParams(ParamsSection):
 
 
 class CrossValidationParams(ParamsSection):
-    """``cv:`` stratified K-fold; the shuffle seed fixes the fold of every row."""
+    """``cv:`` stratified K-fold; the shuffle seed fixes the fold of every row. ``groups``
+    other than ``none`` keeps every group of grid states in one fold (stratified group
+    K-fold; ``modeling.groups``: ``posture``, or ``block`` of ``block_size`` lattice steps a
+    side)."""
 
     n_splits: int = Field(5, ge=2)
     seed: int = 0
+    groups: GroupScheme = Field(
+        "none", description="none | posture | block: grid states a fold keeps together")
+    block_size: int = Field(2, ge=1, description="lattice steps a side of a block (groups: block)")
 
 
 class MetricsParams(ParamsSection):
@@ -125,6 +133,14 @@ class TuningParams(ParamsSection):
     search_space: SearchSpace = SearchSpace()
 
 
+class HoldoutParams(ParamsSection):
+    """``holdout:`` how the held-out set of continuous states is scored (docs/holdout.md; its
+    size is the profile's ``n_holdout``) and how grouped and random CV are compared."""
+
+    bootstrap: int = Field(2000, ge=100, description="replicates of every bootstrap interval")
+    seed: int = Field(0, ge=0, description="seeds the bootstrap and the class-balanced resample")
+
+
 class ModelingParams(ParamsSection):
     """All sections the modeling library reads, as they appear at the top of params.yaml."""
 
@@ -134,3 +150,4 @@ class ModelingParams(ParamsSection):
     importance: ImportanceParams = ImportanceParams()
     ablation: AblationParams = AblationParams()
     tuning: TuningParams = TuningParams()
+    holdout: HoldoutParams = HoldoutParams()

@@ -91,11 +91,12 @@ def _run_study(
     study_index: int,
     outer_fold: int | None,
     on_trial: TrialCallback | None,
+    groups: np.ndarray | None = None,
 ) -> optuna.Study:
     tuning = params.tuning
-    inner_folds = assign_folds(
-        labels, CrossValidationParams(n_splits=tuning.inner_splits, seed=tuning.seed)
-    )
+    inner_cv = CrossValidationParams(n_splits=tuning.inner_splits, seed=tuning.seed,
+                                     groups=params.cv.groups, block_size=params.cv.block_size)
+    inner_folds = assign_folds(labels, inner_cv, groups)
 
     def objective(trial: optuna.Trial) -> float:
         forest = make_forest(tuned_forest_params(params, _suggest(trial, params)), n_jobs)
@@ -138,19 +139,23 @@ def tune(
     params: ModelingParams,
     n_jobs: int = 1,
     on_trial: TrialCallback | None = None,
+    groups: np.ndarray | None = None,
 ) -> TuningResult | None:
-    """Nested-CV tuning (module docstring); ``None`` when ``tuning.n_trials`` is 0."""
+    """Nested-CV tuning (module docstring); ``None`` when ``tuning.n_trials`` is 0.
+    ``groups`` (one per row) when ``cv.groups`` is set: the outer and the inner folds then
+    keep every group whole."""
     if params.tuning.n_trials == 0:
         return None
     labels = as_labels(y)
     check_feature_table(X, labels.size)
     scoring, threshold = params.tuning.scoring, params.metrics.threshold
-    folds = assign_folds(labels, params.cv)
+    folds = assign_folds(labels, params.cv, groups)
     p_stable = np.empty(labels.size)
     outer_rows, trial_rows = [], []
     for fold in range(params.cv.n_splits):
         train, held_out = folds != fold, folds == fold
-        study = _run_study(X[train], labels[train], params, n_jobs, fold, fold, on_trial)
+        study = _run_study(X[train], labels[train], params, n_jobs, fold, fold, on_trial,
+                           None if groups is None else groups[train])
         forest = make_forest(tuned_forest_params(params, study.best_params), n_jobs)
         forest.fit(X[train], labels[train])
         p_stable[held_out] = stable_probability(forest, X[held_out])
@@ -167,7 +172,7 @@ def tune(
         )
         trial_rows += _trial_rows(study, fold)
 
-    final = _run_study(X, labels, params, n_jobs, params.cv.n_splits, None, on_trial)
+    final = _run_study(X, labels, params, n_jobs, params.cv.n_splits, None, on_trial, groups)
     trial_rows += _trial_rows(final, None)
     trials = pd.DataFrame(trial_rows).astype({"outer_fold": "Int64"})
 
