@@ -377,3 +377,40 @@ stages:
       - ${reports}/serving/embedded.json:
           cache: false
 
+  # The held-out set (docs/holdout.md): continuous states between the grid points, drawn
+  # uniformly inside the grid's hull through the pool's filters, labelled by the label
+  # stage's executor (shards: resumable) until the profile's n_holdout have a label.
+  holdout:
+    cmd: python stages/holdout.py
+    deps:
+      - stages/holdout.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset
+      - src/step_viability/psv
+      - src/step_viability/robot
+      - src/step_viability/compute
+      - src/step_viability/digest.py
+      - src/step_viability/workspace.py
+      - data/conditions.parquet
+      - data/psv_library.parquet
+    params:
+      - psv
+      - profile
+      - profiles.${profile}
+      - dataset.grid
+      - dataset.filters
+      - dataset.seed
+    outs:
+      - data/holdout/shards:
+          persist: true
+          cache: false
+      - data/holdout/sampler.json:
+          persist: true
+          cache: false
+      - data/holdout/timing.parquet:   # wall times: not deterministic, so not cached
+          cache: false
+      - data/holdout.parquet
+      - ${reports}/runs/holdout.json
+    metrics:
+      - ${reports}/dataset/holdout.json:
+          cache: false

@@ -113,12 +113,15 @@ profiles:
   tiny:                           # a smoke run of the whole pipeline (5-fold CV needs >= 5 per class)
     n_label: 60
     n_per_class: 10
+    n_holdout: 8                  # labelled held-out continuous states (docs/holdout.md)
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250
+    n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
     n_label: 23700                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
+    n_holdout: 1000               # labelled held-out continuous states (docs/holdout.md)
     reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick
 reports: reports                  # the active profile's results directory (dvc.yaml paths)

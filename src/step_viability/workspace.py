@@ -131,6 +131,21 @@ class Layout:
     def steps(self) -> Path:
         return self.root / "data" / "steps.parquet"
 
+    @property
+    def holdout(self) -> Path:
+        """The held-out set of continuous states (docs/holdout.md), keyed by holdout_id."""
+        return self.root / "data" / "holdout.parquet"
+
+    @property
+    def holdout_dir(self) -> Path:
+        """The holdout stage's shards (persistent), wall times and sampler record."""
+        return self.root / "data" / "holdout"
+
+    def holdout_result(self, name: str) -> Path:
+        """``scores``, ``metrics`` or ``latency`` of the holdout_score stage, or
+        ``cv_groups``: the grouped against random CV."""
+        return self.reports_dir / "holdout" / f"{name}.json"
+
     def features(self, family: str) -> Path:
         return self.root / "data" / "features" / f"{family}.parquet"
 
