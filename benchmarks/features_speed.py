@@ -27,8 +27,7 @@ import numpy as np
 from tsfresh.feature_extraction import feature_calculators as fc
 
 from step_viability.config import load_params
-from step_viability.features import extract, plan_family
-from step_viability.features.extract import ExtractionPlan, FeatureTask
+from step_viability.features.extract import ExtractionPlan, FeatureTask, extract, plan_family
 from step_viability.features.synthetic import synthetic_steps
 
 FAMILIES = ("statistical", "temporal", "advanced")

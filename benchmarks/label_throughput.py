@@ -45,7 +45,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from step_viability.compute import ComputeParams, map_to_parquet, start_local_cluster
+from step_viability.compute.executor import map_to_parquet, start_local_cluster
+from step_viability.compute.params import ComputeParams
 from step_viability.config import load_params
 from step_viability.dataset.labelling import library_reference
 from step_viability.dataset.pool import build_pool

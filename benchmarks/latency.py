@@ -61,7 +61,7 @@ import pyarrow.parquet as pq
 from step_viability.config import load_params
 from step_viability.dataset.label_run import label_pool
 from step_viability.dataset.selection import CoverageGrid, label_subset
-from step_viability.modeling import classification_metrics
+from step_viability.modeling.metrics import classification_metrics
 from step_viability.serving.artifact import load_champion
 from step_viability.serving.c_export import harness
 from step_viability.serving.c_export.sources import write_c_sources
@@ -69,7 +69,7 @@ from step_viability.serving.latency import quantiles_ms, sklearn_step_predictor,
 from step_viability.serving.registry import model_uri as registry_uri
 from step_viability.serving.registry import profile_alias
 from step_viability.serving.serve import forget_package_modules
-from step_viability.tracking import tracking_uri
+from step_viability.tracking.store import tracking_uri
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCHMARK_DIR = ROOT / "data" / "benchmark"

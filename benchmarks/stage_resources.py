@@ -51,8 +51,8 @@ import pyarrow.parquet as pq
 from mlflow import MlflowClient
 from mlflow.entities import Run
 
-from step_viability.tracking import EXPERIMENT_NAME, tracking_uri
 from step_viability.tracking.runs import EXPERIMENT_NAME_TAG, RUN_KIND_TAG, STAGE_TAG
+from step_viability.tracking.store import EXPERIMENT_NAME, tracking_uri
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,17 +23,12 @@ import numpy as np
 import pandas as pd
 from joblib.externals.loky import get_reusable_executor
 
-from step_viability.modeling import (
-    IMPORTANCE_METHODS,
-    ModelingParams,
-    ablate,
-    assign_folds,
-    by_series,
-    compute_importances,
-    cross_validate,
-    evaluate,
-    make_forest,
-)
+from step_viability.modeling.ablation import ablate
+from step_viability.modeling.cross_validation import assign_folds, cross_validate
+from step_viability.modeling.estimators import make_forest
+from step_viability.modeling.importance import by_series, compute_importances
+from step_viability.modeling.metrics import evaluate
+from step_viability.modeling.params import IMPORTANCE_METHODS, ModelingParams
 
 SERIES = ("Q3", "CoM_y", "PSW_x", "PSW_y")
 STATISTICS = ("mean", "variance", "skewness", "kurtosis", "minimum", "maximum", "quantile_10")

@@ -18,9 +18,10 @@ import mlflow
 import pandas as pd
 
 from step_viability.config import load_stage_params
-from step_viability.modeling import ablate, evaluation_record
+from step_viability.modeling.ablation import ablate
 from step_viability.modeling.design import load_design
-from step_viability.tracking import child_run, log_metrics, stage_run
+from step_viability.modeling.metrics import evaluation_record
+from step_viability.tracking.runs import child_run, log_metrics, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
 

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from step_viability.config import load_stage_params
 from step_viability.dataset.pool import build_pool
 from step_viability.robot.model import build_model
-from step_viability.tracking import log_metrics, stage_run
+from step_viability.tracking.runs import log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_json, write_table
 
 

@@ -31,7 +31,7 @@ from step_viability.serving.c_export.harness import (
 )
 from step_viability.serving.c_export.sources import write_c_sources
 from step_viability.serving.champion import raw_steps
-from step_viability.tracking import log_metrics, stage_run
+from step_viability.tracking.runs import log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_json
 
 TOLERANCE = 1e-6

@@ -24,7 +24,7 @@ from step_viability.features.table import (
     read_step_table,
     write_feature_table,
 )
-from step_viability.tracking import log_metrics, stage_run
+from step_viability.tracking.runs import log_metrics, stage_run
 from step_viability.workspace import stage_parser
 
 

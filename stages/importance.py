@@ -21,19 +21,13 @@ from collections.abc import Sequence
 import mlflow
 
 from step_viability.config import load_stage_params
-from step_viability.modeling import (
-    assign_folds,
-    by_series,
-    compute_importances,
-    cross_validate,
-    evaluate,
-    make_forest,
-    shap_table,
-    top_k,
-)
+from step_viability.modeling.cross_validation import assign_folds, cross_validate
 from step_viability.modeling.design import load_design
+from step_viability.modeling.estimators import make_forest
+from step_viability.modeling.importance import by_series, compute_importances, shap_table, top_k
+from step_viability.modeling.metrics import evaluate
 from step_viability.report.figures import series_importance_figure, top_features_figure
-from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import log_figure_artifact, log_metrics, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
 

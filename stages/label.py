@@ -28,7 +28,12 @@ from step_viability.dataset.label_run import (
 )
 from step_viability.dataset.params import sequential_stop
 from step_viability.dataset.selection import CoverageGrid, label_subset
-from step_viability.tracking import log_figure_artifact, log_json_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import (
+    log_figure_artifact,
+    log_json_artifact,
+    log_metrics,
+    stage_run,
+)
 from step_viability.workspace import stage_parser, write_figure, write_json
 
 

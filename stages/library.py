@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from step_viability.config import load_stage_params
 from step_viability.dataset.label_run import build_plan_library, library_report
 from step_viability.dataset.selection import library_subset
-from step_viability.tracking import log_json_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_json
 
 

@@ -31,7 +31,7 @@ import pandas as pd
 from mlflow import MlflowClient
 
 from step_viability.config import load_stage_params
-from step_viability.modeling import roc_points
+from step_viability.modeling.metrics import roc_points
 from step_viability.report.figures import champion_figure, save_png
 from step_viability.serving.artifact import (
     FOREST_FILE,
@@ -67,12 +67,13 @@ from step_viability.serving.registry import (
     version_with_digest,
 )
 from step_viability.serving.selection import operating_point, select_champion
-from step_viability.tracking import log_metrics, stage_run
 from step_viability.tracking.runs import (
     DVC_EXP_NAME_ENV,
     EXPERIMENT_NAME_TAG,
     git_commit,
+    log_metrics,
     params_changed_since_commit,
+    stage_run,
 )
 from step_viability.workspace import stage_parser, write_json
 

@@ -22,7 +22,7 @@ from step_viability.config import load_stage_params
 from step_viability.report.document import write_report
 from step_viability.robot.model import build_model
 from step_viability.serving.registry import model_uri, profile_alias
-from step_viability.tracking import log_metrics, stage_run
+from step_viability.tracking.runs import log_metrics, stage_run
 from step_viability.workspace import stage_parser
 
 

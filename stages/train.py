@@ -21,17 +21,13 @@ from mlflow.models import infer_signature
 
 from step_viability.config import load_stage_params
 from step_viability.features.params import INITIAL
-from step_viability.modeling import (
-    assign_folds,
-    cross_validate,
-    evaluate,
-    evaluation_record,
-    make_forest,
-)
+from step_viability.modeling.cross_validation import assign_folds, cross_validate
 from step_viability.modeling.design import load_design
+from step_viability.modeling.estimators import make_forest
+from step_viability.modeling.metrics import evaluate, evaluation_record
 from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
-from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import log_figure_artifact, log_metrics, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
 

@@ -23,9 +23,10 @@ import optuna
 import pandas as pd
 
 from step_viability.config import load_stage_params
-from step_viability.modeling import TrialCallback, evaluation_record, tune, tuned_forest_params
 from step_viability.modeling.design import load_design
-from step_viability.tracking import log_metrics, log_params, stage_run
+from step_viability.modeling.metrics import evaluation_record
+from step_viability.modeling.tuning import TrialCallback, tune, tuned_forest_params
+from step_viability.tracking.runs import log_metrics, log_params, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_json
 
 ALL_ROWS_STUDY = "all rows"

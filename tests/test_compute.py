@@ -29,13 +29,15 @@ import pytest
 from distributed import Client, LocalCluster
 from pydantic import ValidationError
 
-from step_viability.compute import ComputeParams, map_to_parquet, resolve_scheduler_address
 from step_viability.compute.executor import (
     QUIET_HOUSEKEEPING,
     WORKER_ENVIRONMENT,
     _Prefix,
+    map_to_parquet,
+    resolve_scheduler_address,
     start_local_cluster,
 )
+from step_viability.compute.params import ComputeParams
 from step_viability.compute.shards import open_shard_directory
 from step_viability.compute.synthetic import RESULT_SCHEMA as SYNTHETIC_SCHEMA
 from step_viability.compute.synthetic import cpu_bound_task

@@ -27,15 +27,15 @@ import yaml
 from mlflow import MlflowClient
 
 from conftest import make_workspace, stage_environment, tiny_params
-from step_viability.compute import ComputeParams
 from step_viability.compute.faults import FAULT_DIR_ENV, FAULTS_ENV
+from step_viability.compute.params import ComputeParams
 from step_viability.config import load_params
 from step_viability.dataset.label_run import label_pool, label_report
 from step_viability.dataset.schema import LABELS_SCHEMA, STEPS_SCHEMA
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import select_steps, write_steps
 from step_viability.stats import inverse_sampling_interval
-from step_viability.tracking import tracking_uri
+from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import write_table
 
 DVC = str(Path(sys.executable).with_name("dvc"))

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from tsfresh.feature_extraction import feature_calculators as fc
 
-from step_viability.features import bind_feature
 from step_viability.features.advanced import LogSpacedRadii, LogSpacedWindows
+from step_viability.features.registry import bind_feature
 from step_viability.features.synthetic import synthetic_step
 
 TSFRESH_RTOL = 1e-9

@@ -17,20 +17,19 @@ from mlflow import MlflowClient
 from pydantic import ValidationError
 
 from step_viability.config import load_params
-from step_viability.features import (
-    FeatureConfigError,
-    FeaturesParams,
+from step_viability.features.extract import (
     RaggedSeries,
-    available_features,
     extract,
     extract_ragged,
     not_computed,
     plan_family,
 )
-from step_viability.features.params import FeatureEntry, feature_labels
+from step_viability.features.params import FeatureEntry, FeaturesParams, feature_labels
+from step_viability.features.registry import FeatureConfigError, available_features
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.features.table import METADATA_KEY
-from step_viability.tracking import RunRecord, tracking_uri
+from step_viability.tracking.runs import RunRecord
+from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import Layout
 
 REPO = Path(__file__).resolve().parents[1]

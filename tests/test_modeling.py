@@ -24,25 +24,22 @@ from sklearn.metrics import (
     roc_curve,
 )
 
-from step_viability.modeling import (
-    IMPORTANCE_METHODS,
-    METRIC_NAMES,
-    PCA_ARM,
-    ModelingParams,
-    ablate,
+from step_viability.modeling.ablation import PCA_ARM, ablate
+from step_viability.modeling.cross_validation import (
     assign_folds,
-    by_series,
-    classification_metrics,
-    compute_importances,
     cross_validate,
-    evaluate,
-    make_forest,
-    roc_points,
-    top_features,
-    top_k,
-    tune,
+    stable_probability,
 )
-from step_viability.modeling.cross_validation import stable_probability
+from step_viability.modeling.estimators import make_forest
+from step_viability.modeling.importance import by_series, compute_importances, top_features, top_k
+from step_viability.modeling.metrics import (
+    METRIC_NAMES,
+    classification_metrics,
+    evaluate,
+    roc_points,
+)
+from step_viability.modeling.params import IMPORTANCE_METHODS, ModelingParams
+from step_viability.modeling.tuning import tune
 
 # shap's import trips a matplotlib PendingDeprecationWarning (shap 0.51's colour maps): not ours.
 pytestmark = pytest.mark.filterwarnings("ignore::PendingDeprecationWarning:shap.*")

@@ -40,17 +40,18 @@ from sklearn.metrics import (
 
 from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
-from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
-from step_viability.modeling.params import ForestParams, SearchSpace
+from step_viability.modeling.metrics import METRIC_NAMES
+from step_viability.modeling.params import IMPORTANCE_METHODS, ForestParams, SearchSpace
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
-from step_viability.report.shortcuts import (
+from step_viability.report.leakage import (
     plan_exceedance,
     plan_exceedance_summary,
     trunk_start_summary,
 )
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
-from step_viability.tracking import RunRecord, tracking_uri
+from step_viability.tracking.runs import RunRecord
+from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import Layout, write_json
 
 REPO = Path(__file__).resolve().parents[1]
@@ -660,7 +661,7 @@ def test_the_report_and_the_solver_agree_on_which_starts_are_outside_the_trunk_r
     """The layers keep one rule in two places (report may not import psv): equal everywhere,
     edges of the closed range included."""
     from step_viability.psv.params import outside_trunk_range
-    from step_viability.report.shortcuts import starts_outside_trunk_range
+    from step_viability.report.leakage import starts_outside_trunk_range
 
     trunk_range = (-0.7853982, 0.7853982)
     values = np.array([-1.57, -0.942, -0.7853982, -0.785398, 0.0, 0.7853982, 0.79, np.inf])

@@ -10,8 +10,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import tiny_params
-from step_viability.compute import ComputeParams
 from step_viability.compute.faults import FAULT_DIR_ENV, FAULTS_ENV
+from step_viability.compute.params import ComputeParams
 from step_viability.config import Params
 from step_viability.dataset.grid import closure_q5
 from step_viability.dataset.label_run import (

@@ -18,26 +18,23 @@ import pytest
 from mlflow import MlflowClient
 from mlflow.entities import Run
 
-from step_viability.compute import ComputeParams
-from step_viability.tracking import (
-    RunRecord,
-    child_run,
-    log_json_artifact,
-    log_metrics,
-    pipeline_key,
-    repository_root,
-    run_record_path,
-    stage_run,
-    tracking_uri,
-)
+from step_viability.compute.params import ComputeParams
 from step_viability.tracking.runs import (
     EXPERIMENT_NAME_TAG,
     RUN_KIND_TAG,
     STAGE_TAG,
     PipelineExecution,
+    RunRecord,
+    child_run,
+    log_json_artifact,
+    log_metrics,
+    pipeline_key,
     process_resources,
+    run_record_path,
     source_is_dirty,
+    stage_run,
 )
+from step_viability.tracking.store import repository_root, tracking_uri
 
 TESTS_DIR = Path(__file__).resolve().parent
 FAMILIES = ("initial", "tsfresh")

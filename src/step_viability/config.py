@@ -5,7 +5,7 @@ Top-level sections (unknown keys are rejected at every level):
 
 * ``psv`` — :class:`~step_viability.psv.params.PSVParams`, the labelling solver;
 * ``features`` — :class:`~step_viability.features.params.FeaturesParams`;
-* ``compute`` — :class:`~step_viability.compute.ComputeParams`, the Dask executor;
+* ``compute`` — :class:`~step_viability.compute.params.ComputeParams`, the Dask executor;
 * ``dataset`` — :class:`~step_viability.dataset.params.DatasetParams`: the grid, the
   filters, where to label and how to balance (docs/dataset.md);
 * ``profile`` and ``profiles`` — the scale of a run:
@@ -36,7 +36,7 @@ from pydantic import (
     model_validator,
 )
 
-from step_viability.compute import ComputeParams
+from step_viability.compute.params import ComputeParams
 from step_viability.dataset.params import DatasetParams, ProfileParams
 from step_viability.features.params import FeaturesParams
 from step_viability.modeling.params import ModelingParams

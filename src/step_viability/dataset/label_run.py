@@ -1,7 +1,7 @@
 """Labelling a subset of the pool with the PSV engine on Dask, and what the run reports.
 
 :func:`label_pool` runs :func:`~step_viability.dataset.labelling.label_condition` through
-:func:`~step_viability.compute.map_to_parquet` (shards, resume, retries, failure rows,
+:func:`~step_viability.compute.executor.map_to_parquet` (shards, resume, retries, failure rows,
 progress bar), then splits the consolidated rows in two files: the labels without
 ``wall_time_s`` (deterministic, byte-identical across reruns and interruptions) and the
 timing (``condition_id``, ``wall_time_s``), which is not.
@@ -23,7 +23,9 @@ import pyarrow.parquet as pq
 from matplotlib.figure import Figure
 
 import step_viability
-from step_viability.compute import ComputeParams, MapSummary, fingerprint_of, map_to_parquet
+from step_viability.compute.executor import MapSummary, map_to_parquet
+from step_viability.compute.params import ComputeParams
+from step_viability.compute.shards import fingerprint_of
 from step_viability.dataset.grid import GridParams
 from step_viability.dataset.labelling import (
     condition_item,

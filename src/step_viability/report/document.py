@@ -24,7 +24,8 @@ import pyarrow.parquet as pq
 
 from step_viability.dataset.schema import ID_COLUMN, LABEL_COLUMN
 from step_viability.features.params import INITIAL
-from step_viability.modeling import METRIC_NAMES, PCA_ARM
+from step_viability.modeling.ablation import PCA_ARM
+from step_viability.modeling.metrics import METRIC_NAMES
 from step_viability.modeling.results import load_ablation, load_importance, load_tuning
 from step_viability.report import findings, paper
 from step_viability.report.figures import (
@@ -36,7 +37,7 @@ from step_viability.report.figures import (
     top_features_figure,
     tuning_figure,
 )
-from step_viability.report.shortcuts import (
+from step_viability.report.leakage import (
     PLAN_SERIES,
     START_TRUNK,
     plan_exceedance_summary,
@@ -261,7 +262,7 @@ def differences_section(inputs: ReportInputs) -> str:
 
 def shortcuts_section(trunk_start: Mapping[str, Any], exceedance: Mapping[str, Any],
                       names: Sequence[str]) -> str:
-    """Two shortcuts to the label (:mod:`step_viability.report.shortcuts`): the steps that
+    """Two shortcuts to the label (:mod:`step_viability.report.leakage`): the steps that
     start with the trunk outside ``psv.trunk_range``, with every model's ROC AUC on all
     steps and on the steps that start inside; and the planned series that cross the trunk
     and CoM-height bounds, scored as an untrained classifier."""
@@ -662,7 +663,7 @@ def write_report(layout: Layout, families: Sequence[str], profile: str, robot: A
                  served_uri: str) -> dict[str, Any]:
     """Write ``reports/report.md``, its figures in ``reports/figures/`` and
     ``reports/findings.json``; returns the findings: the three checked conclusions and the
-    two shortcuts of :mod:`step_viability.report.shortcuts` (PSV bounds ``trunk_range``,
+    two shortcuts of :mod:`step_viability.report.leakage` (PSV bounds ``trunk_range``,
     ``min_com_height``). ``served_uri`` is the registry URI of the profile's champion
     (``models:/<name>@<alias>``)."""
     inputs = load_inputs(layout, families, profile)

@@ -20,8 +20,8 @@ from sklearn.ensemble import RandomForestClassifier
 from step_viability.digest import file_sha256
 from step_viability.features.extract import ExtractionPlan, extract
 from step_viability.features.params import FeaturesParams
-from step_viability.modeling import make_forest
 from step_viability.modeling.design import load_design
+from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.params import ModelingParams
 from step_viability.modeling.results import load_ablation, load_importance
 from step_viability.robot.parameters import RABBIT, RobotParameters
