@@ -17,7 +17,7 @@ import mlflow
 
 from step_viability.config import load_stage_params
 from step_viability.features.extract import plan_family
-from step_viability.features.registry import FeatureConfigError
+from step_viability.features.params import FeatureConfigError
 from step_viability.features.table import (
     describe,
     feature_table,

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 from tsfresh.feature_extraction import feature_calculators as fc
 
-from step_viability.features.advanced import LogSpacedRadii, LogSpacedWindows
 from step_viability.features.registry import bind_feature
 from step_viability.features.synthetic import synthetic_step
+from step_viability.features.windows import LogSpacedRadii, LogSpacedWindows
 
 TSFRESH_RTOL = 1e-9
 NOLDS_RTOL = 1e-8

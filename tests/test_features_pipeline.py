@@ -6,7 +6,10 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -14,9 +17,10 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 from mlflow import MlflowClient
-from pydantic import ValidationError
+from pydantic import Field, ValidationError
 
 from step_viability.config import load_params
+from step_viability.features import statistical
 from step_viability.features.extract import (
     RaggedSeries,
     extract,
@@ -24,8 +28,15 @@ from step_viability.features.extract import (
     not_computed,
     plan_family,
 )
-from step_viability.features.params import FeatureEntry, FeaturesParams, feature_labels
-from step_viability.features.registry import FeatureConfigError, available_features
+from step_viability.features.params import (
+    FEATURE_PARAMETERS,
+    FeatureConfigError,
+    FeatureEntry,
+    FeaturesParams,
+    available_features,
+    feature_labels,
+)
+from step_viability.features.registry import FEATURES, feature_of
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.features.table import METADATA_KEY
 from step_viability.tracking.runs import RunRecord
@@ -61,6 +72,47 @@ def test_params_yaml_defines_the_three_paper_families_of_28_columns(feat_paper_c
     assert plans["advanced"].columns[:2] == ("Q3__tra_lag1", "Q3__tra_lag5")
     assert plans["statistical"].columns[7] == "CoM_y__mean"  # series-major
     assert len({c for plan in plans.values() for c in plan.columns}) == 84
+
+
+def test_every_function_declares_the_parameters_its_name_has_in_feature_parameters():
+    assert sorted(FEATURES) == sorted(FEATURE_PARAMETERS)
+    assert all(FEATURES[name].params_model is FEATURE_PARAMETERS[name] for name in FEATURES)
+    assert feature_of(statistical.quantile).params_model is FEATURE_PARAMETERS["quantile"]
+
+
+def skewness(x, bias_corrected: bool = True):  # another default than the declared one
+    return x
+
+
+def quantile(x, q: Annotated[float, Field(ge=0.0, le=0.5)] = 0.1,  # another constraint
+             method: Literal["higher", "linear"] = "higher"):
+    return x
+
+
+def kurtosis(x, excess: bool = True):  # a parameter less
+    return x
+
+
+def median(x):  # no declared parameters at all
+    return x
+
+
+@pytest.mark.parametrize("function", [skewness, quantile, kurtosis, median])
+def test_a_function_whose_signature_is_not_its_declared_parameters_is_refused(function):
+    with pytest.raises(FeatureConfigError, match=function.__name__):
+        feature_of(function)
+
+
+def test_the_features_section_validates_without_the_numba_kernels():
+    code = ("import sys\n"
+            "from step_viability.features.params import FeaturesParams\n"
+            "FeaturesParams.model_validate({'series': ['Q3'], 'families': {'f': [\n"
+            "    {'name': 'dfa', 'params': {'order': 2}}, {'name': 'quantile'}]}})\n"
+            "print(','.join(m for m in ('numba', 'step_viability.features.advanced')\n"
+            "               if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            check=True)
+    assert result.stdout.strip() == ""
 
 
 def test_an_unknown_feature_fails_listing_the_available_ones():

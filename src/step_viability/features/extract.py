@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from step_viability.features.params import FeaturesParams, feature_labels
-from step_viability.features.registry import BoundFeature, FeatureConfigError
+from step_viability.features.params import FeatureConfigError, FeaturesParams, feature_labels
+from step_viability.features.registry import BoundFeature, bind_feature
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -75,7 +75,8 @@ def plan_family(config: FeaturesParams, family: str) -> ExtractionPlan:
     entries = config.family(family)
     labels = feature_labels(entries, family)
     tasks = tuple(
-        FeatureTask(label, entry.bind()) for label, entry in zip(labels, entries, strict=True)
+        FeatureTask(label, bind_feature(entry.name, entry.params))
+        for label, entry in zip(labels, entries, strict=True)
     )
     columns = tuple(column_name(s, label) for s in config.series for label in labels)
     return ExtractionPlan(tuple(config.series), tasks, columns)

@@ -1,8 +1,9 @@
-"""The features by name, each with the parameters its function accepts.
+"""The features by name, each bound to its function.
 
-A feature's parameters are the keyword parameters of its function after the batch ``x``: their
-annotations (with pydantic constraints) and defaults are the single source of truth, turned into
-a strict pydantic model that rejects unknown names, wrong types and out-of-range values.
+The parameters of a feature are declared in ``features.params.FEATURE_PARAMETERS`` (light:
+params.yaml validates without numba) and are the keyword parameters of its function after
+the batch ``x``. Importing this module checks that both say the same (names, types,
+constraints and defaults, compared as JSON schemas), so they cannot drift apart.
 """
 
 from __future__ import annotations
@@ -13,16 +14,19 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, ValidationError, create_model
+from pydantic import BaseModel
 
 from step_viability.features import advanced, statistical, temporal
 from step_viability.features._common import Batch, Values
+from step_viability.features.params import (
+    FEATURE_PARAMETERS,
+    FeatureConfigError,
+    available_features,
+    parameters_model,
+    validated_params,
+)
 
 FeatureFunction = Callable[..., Values]
-
-
-class FeatureConfigError(ValueError):
-    """An unknown feature, family or series, or a bad feature parameter."""
 
 
 @dataclass(frozen=True)
@@ -44,25 +48,34 @@ class BoundFeature:
         return self.function(x, **self.params)
 
 
-def _params_model(function: FeatureFunction) -> type[BaseModel]:
+def signature_model(function: FeatureFunction) -> type[BaseModel]:
+    """The parameters model that ``function``'s signature declares (its keyword parameters
+    after the batch, with their annotations and defaults)."""
     hints = typing.get_type_hints(function, include_extras=True)
     parameters = list(inspect.signature(function).parameters.values())[1:]
-    fields: dict[str, Any] = {p.name: (hints[p.name], p.default) for p in parameters}
-    return create_model(
-        f"{function.__name__}_params",
-        __config__=ConfigDict(extra="forbid", strict=True, frozen=True),
-        **fields,
-    )
+    return parameters_model(function.__name__,
+                            {p.name: (hints[p.name], p.default) for p in parameters})
 
 
-def _feature(function: FeatureFunction) -> Feature:
-    return Feature(function.__name__, function, _params_model(function))
+def feature_of(function: FeatureFunction) -> Feature:
+    """The feature of ``function``, with the parameters model that ``FEATURE_PARAMETERS``
+    declares for its name; ``FeatureConfigError`` when there is none or when the function's
+    signature declares other parameters."""
+    name = function.__name__
+    declared = FEATURE_PARAMETERS.get(name)
+    if declared is None:
+        raise FeatureConfigError(f"feature {name!r} has no entry in FEATURE_PARAMETERS")
+    if signature_model(function).model_json_schema() != declared.model_json_schema():
+        raise FeatureConfigError(
+            f"feature {name!r}: the parameters of {function.__module__}.{name} are not the "
+            "ones FEATURE_PARAMETERS declares (names, types, constraints, defaults)")
+    return Feature(name, function, declared)
 
 
 FEATURES: dict[str, Feature] = {
     feature.name: feature
     for feature in map(
-        _feature,
+        feature_of,
         (
             statistical.mean,
             statistical.variance,
@@ -86,30 +99,17 @@ FEATURES: dict[str, Feature] = {
         ),
     )
 }
-
-
-def available_features() -> list[str]:
-    return sorted(FEATURES)
+if sorted(FEATURES) != available_features():
+    raise FeatureConfigError("FEATURE_PARAMETERS declares features without a function: "
+                             f"{sorted(set(FEATURE_PARAMETERS) - set(FEATURES))}")
 
 
 def bind_feature(name: str, params: Mapping[str, Any] | None = None) -> BoundFeature:
-    """The feature ``name`` with ``params`` validated; raises ``FeatureConfigError`` naming the
-    available features for an unknown name, or the offending parameter for a bad value."""
-    feature = FEATURES.get(name)
-    if feature is None:
-        raise FeatureConfigError(
-            f"unknown feature {name!r}; available features: {', '.join(available_features())}"
-        )
-    try:
-        validated = feature.params_model.model_validate(dict(params or {}))
-    except ValidationError as error:
-        problems = "; ".join(
-            f"parameter {'.'.join(str(part) for part in problem['loc'])!r}: {problem['msg']}"
-            for problem in error.errors()
-        )
-        raise FeatureConfigError(f"feature {name!r}: {problems}") from None
-    values = {field: getattr(validated, field) for field in type(validated).model_fields}
-    return BoundFeature(name, values, feature.function)
+    """The feature ``name`` with ``params`` validated (``features.params.validated_params``:
+    ``FeatureConfigError`` naming the available features for an unknown name, or the
+    offending parameter for a bad value)."""
+    values = validated_params(name, params)
+    return BoundFeature(name, values, FEATURES[name].function)
 
 
 def registered(feature: BoundFeature) -> BoundFeature:

@@ -29,7 +29,7 @@ from step_viability.features.extract import (
     extract_ragged,
     not_computed,
 )
-from step_viability.features.registry import FeatureConfigError
+from step_viability.features.params import FeatureConfigError
 from step_viability.workspace import write_json, write_parquet
 
 METADATA_KEY = b"step_viability.features"

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from step_viability.features import advanced
-from step_viability.features.registry import BoundFeature, available_features, registered
+from step_viability.features.params import available_features
+from step_viability.features.registry import BoundFeature, registered
 from step_viability.serving.c_export.text import c_array, c_double, describe, template
 
 INT_MAX = 2**31 - 1
