@@ -14,9 +14,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from step_viability.config import load_params
-from step_viability.dataset.filters import FilterParams, com_states, filter_masks
+from step_viability.dataset.filters import com_states, filter_masks
 from step_viability.dataset.grid import GridParams, initial_conditions
 from step_viability.dataset.label_run import label_report
+from step_viability.dataset.params import FilterParams
 from step_viability.dataset.pool import build_pool
 from step_viability.dataset.sampling import stratified_round_robin
 from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_COLUMNS, POOL_SCHEMA

@@ -15,8 +15,9 @@ from pydantic import ValidationError
 
 from conftest import TINY_OVERRIDES
 from step_viability.config import load_params
-from step_viability.dataset.filters import FilterParams, capture_ratio
+from step_viability.dataset.filters import capture_ratio
 from step_viability.dataset.grid import closure_q5
+from step_viability.dataset.params import FilterParams
 from step_viability.psv.backend import cached_problem
 from step_viability.psv.params import PSVParams
 from step_viability.psv.solve import (

@@ -23,22 +23,13 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-from pydantic import Field
 
+from step_viability.dataset.params import FilterParams
 from step_viability.psv.capture_point import capturability_bound, capture_point_offset
 from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q, RobotModel
-from step_viability.section import ParamsSection
 
 FILTER_NAMES = ("com_height", "com_vertical_velocity", "capturability")
-
-
-class FilterParams(ParamsSection):
-    """Thresholds of the filters that are not step limits: the ``dataset.filters`` section of
-    params.yaml (the CoM height floor, ℓ_max and Δt_min come from ``psv``)."""
-
-    min_com_vertical_velocity: float = Field(-0.6, description="[m/s]")
-    max_capture_steps: int = Field(3, ge=1, description="N of the N-step capturability filter")
 
 
 def com_states(model: RobotModel, states: np.ndarray) -> np.ndarray:
@@ -67,30 +58,30 @@ def com_states(model: RobotModel, states: np.ndarray) -> np.ndarray:
     return np.hstack([position[posture_of_row], velocity])
 
 
-def capture_ratio(com: np.ndarray, filters: FilterParams, limits: PSVParams,
+def capture_ratio(com: np.ndarray, filters: FilterParams, psv: PSVParams,
                   g: float) -> np.ndarray:
     """|x_cp − x_foot| / d_N of CoM states (n, 4): ≤ 1 exactly when the state passes the
     capturability filter; near 1 means near the N-step capturability border."""
     height = np.maximum(com[:, 1], 1e-9)
     cp = np.abs(capture_point_offset(com[:, 0], height, com[:, 2], 0.0, g))
-    bound = capturability_bound(filters.max_capture_steps, height, limits.max_step_length,
-                                limits.step_duration[0], g)
+    bound = capturability_bound(filters.max_capture_steps, height, psv.max_step_length,
+                                psv.step_duration[0], g)
     with np.errstate(divide="ignore"):  # a CoM at the ground: d_N = 0, ratio inf
         return cp / bound
 
 
 def masks_of_com(model: RobotModel, com: np.ndarray, filters: FilterParams,
-                 limits: PSVParams) -> dict[str, np.ndarray]:
+                 psv: PSVParams) -> dict[str, np.ndarray]:
     """Boolean mask of each filter (``FILTER_NAMES`` order, each independent) from CoM states;
-    ``limits`` gives the step limits (CoM height floor, ℓ_max, Δt_min)."""
+    ``psv`` gives the step limits (CoM height floor, ℓ_max, Δt_min)."""
     return {
-        "com_height": com[:, 1] > limits.min_com_height,
+        "com_height": com[:, 1] > psv.min_com_height,
         "com_vertical_velocity": com[:, 3] > filters.min_com_vertical_velocity,
-        "capturability": capture_ratio(com, filters, limits, model.params.g) <= 1.0,
+        "capturability": capture_ratio(com, filters, psv, model.params.g) <= 1.0,
     }
 
 
 def filter_masks(model: RobotModel, states: np.ndarray, filters: FilterParams,
-                 limits: PSVParams) -> dict[str, np.ndarray]:
+                 psv: PSVParams) -> dict[str, np.ndarray]:
     """Boolean mask of each filter, in the order they are applied (each independent)."""
-    return masks_of_com(model, com_states(model, states), filters, limits)
+    return masks_of_com(model, com_states(model, states), filters, psv)

@@ -1,8 +1,7 @@
 """The ``dataset`` section of params.yaml and the profiles: the grid and filters of section
-2.3 (:class:`~step_viability.dataset.grid.GridParams`,
-:class:`~step_viability.dataset.filters.FilterParams`), where in the pool to label, the
-coverage cells and the seed of every random choice of the conditions, label and balance
-stages; and :class:`ProfileParams`, the scale of a run (docs/dataset.md)."""
+2.3 (:class:`~step_viability.dataset.grid.GridParams`, :class:`FilterParams`), where in the
+pool to label, the coverage cells and the seed of every random choice of the conditions,
+label and balance stages; and :class:`ProfileParams`, the scale of a run (docs/dataset.md)."""
 
 from __future__ import annotations
 
@@ -11,11 +10,19 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from step_viability.dataset.filters import FilterParams
 from step_viability.dataset.grid import GridParams
 from step_viability.dataset.schema import POOL_SCHEMA
 from step_viability.section import ParamsSection
 from step_viability.workspace import DEFAULT_REPORTS
+
+
+class FilterParams(ParamsSection):
+    """Thresholds of the filters that are not step limits: the ``dataset.filters`` section of
+    params.yaml (the CoM height floor, ℓ_max and Δt_min come from ``psv``)."""
+
+    min_com_vertical_velocity: float = Field(-0.6, description="[m/s]")
+    max_capture_steps: int = Field(3, ge=1, description="N of the N-step capturability filter")
+
 
 POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
 

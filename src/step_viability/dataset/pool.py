@@ -15,12 +15,12 @@ import pyarrow as pa
 
 from step_viability.dataset.filters import (
     FILTER_NAMES,
-    FilterParams,
     capture_ratio,
     com_states,
     masks_of_com,
 )
 from step_viability.dataset.grid import GridParams, grid_postures, initial_conditions
+from step_viability.dataset.params import FilterParams
 from step_viability.dataset.schema import (
     CAPTURE_RATIO_COLUMN,
     COM_COLUMNS,
@@ -33,15 +33,15 @@ from step_viability.robot.model import RobotModel
 PAPER_POOL_SIZE = 74_618
 
 
-def build_pool(grid: GridParams, filters: FilterParams, limits: PSVParams,
+def build_pool(grid: GridParams, filters: FilterParams, psv: PSVParams,
                model: RobotModel) -> tuple[pa.Table, dict[str, Any]]:
     """The filtered pool (``POOL_SCHEMA``, sorted by ``condition_id``) of the grid under the
-    filters and the step limits of ``limits`` (``psv``), and its report: the
+    filters and the step limits of ``psv``, and its report: the
     number of states after the grid and after each filter in turn (``filter_order``), how
     many pass each filter alone, and the pool size against the paper's 74,618."""
     states = initial_conditions(grid, model)
     com = com_states(model, states)
-    masks = masks_of_com(model, com, filters, limits)
+    masks = masks_of_com(model, com, filters, psv)
     keep = np.ones(len(states), dtype=bool)
     after_each: dict[str, int] = {}
     for name in FILTER_NAMES:
@@ -52,14 +52,14 @@ def build_pool(grid: GridParams, filters: FilterParams, limits: PSVParams,
     columns = {"condition_id": ids.astype(np.int64)}
     columns |= {name: states[ids, j] for j, name in enumerate(INITIAL_STATE_COLUMNS)}
     columns |= {name: pool_com[:, j] for j, name in enumerate(COM_COLUMNS)}
-    columns[CAPTURE_RATIO_COLUMN] = capture_ratio(pool_com, filters, limits, model.params.g)
+    columns[CAPTURE_RATIO_COLUMN] = capture_ratio(pool_com, filters, psv, model.params.g)
     table = pa.table(columns, schema=POOL_SCHEMA)
     report = {
         "grid": grid.model_dump(),
         "filters": filters.model_dump(),
-        "step_limits": {"min_com_height": limits.min_com_height,
-                        "max_step_length": limits.max_step_length,
-                        "min_step_time": limits.step_duration[0]},
+        "step_limits": {"min_com_height": psv.min_com_height,
+                        "max_step_length": psv.max_step_length,
+                        "min_step_time": psv.step_duration[0]},
         "n_postures": int(len(grid_postures(grid, model.params.l))),
         "n_grid_states": int(len(states)),
         "filter_order": list(FILTER_NAMES),
