@@ -43,7 +43,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from scipy.spatial import cKDTree
 
-from step_viability.compute import ComputeParams, fingerprint_of
+from step_viability.compute.params import ComputeParams
+from step_viability.compute.shards import fingerprint_of
 from step_viability.dataset.filters import FILTER_NAMES, FilterParams, filter_masks
 from step_viability.dataset.grid import GridParams, grid_postures, speed_values
 from step_viability.dataset.label_run import label_pool
