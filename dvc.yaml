@@ -151,6 +151,8 @@ stages:
       - src/step_viability/dataset/schema.py   # the initial-state columns
       - src/step_viability/workspace.py
     params:
+      - dataset.grid.angle_step   # the lattice of cv.groups
+      - dataset.grid.speed_step
       - model
       - cv
       - metrics
@@ -176,11 +178,14 @@ stages:
       cmd: python stages/train.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/train.py
         - src/step_viability/modeling
         - src/step_viability/persistence.py
         - src/step_viability/workspace.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         - model
         - cv
         - metrics
@@ -203,11 +208,14 @@ stages:
       cmd: python stages/importance.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/importance.py
         - src/step_viability/modeling
         - src/step_viability/workspace.py
         - src/step_viability/report/figures.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         - model
         - cv
         - metrics
@@ -223,10 +231,13 @@ stages:
       cmd: python stages/ablate.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/ablate.py
         - src/step_viability/modeling
         - src/step_viability/workspace.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         - model
         - cv
         - metrics
@@ -250,10 +261,13 @@ stages:
       cmd: python stages/tune.py --family ${key} --n-jobs 2
       deps:
         - data/features/${key}.parquet
+        - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/tune.py
         - src/step_viability/modeling
         - src/step_viability/workspace.py
       params:
+        - dataset.grid.angle_step   # the lattice of cv.groups
+        - dataset.grid.speed_step
         # the model keys tuning does not search (tuning.search_space sets all the others)
         - model.criterion
         - model.random_state
@@ -361,4 +375,42 @@ stages:
       - models/embedded
       - ${reports}/runs/export.json
       - ${reports}/serving/embedded.json:
+          cache: false
+
+  # The held-out set (docs/holdout.md): continuous states between the grid points, drawn
+  # uniformly inside the grid's hull through the pool's filters, labelled by the label
+  # stage's executor (shards: resumable) until the profile's n_holdout have a label.
+  holdout:
+    cmd: python stages/holdout.py
+    deps:
+      - stages/holdout.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset
+      - src/step_viability/psv
+      - src/step_viability/robot
+      - src/step_viability/compute
+      - src/step_viability/digest.py
+      - src/step_viability/workspace.py
+      - data/conditions.parquet
+      - data/psv_library.parquet
+    params:
+      - psv
+      - profile
+      - profiles.${profile}
+      - dataset.grid
+      - dataset.filters
+      - dataset.seed
+    outs:
+      - data/holdout/shards:
+          persist: true
+          cache: false
+      - data/holdout/sampler.json:
+          persist: true
+          cache: false
+      - data/holdout/timing.parquet:   # wall times: not deterministic, so not cached
+          cache: false
+      - data/holdout.parquet
+      - ${reports}/runs/holdout.json
+    metrics:
+      - ${reports}/dataset/holdout.json:
           cache: false

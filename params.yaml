@@ -113,12 +113,15 @@ profiles:
   tiny:                           # a smoke run of the whole pipeline (5-fold CV needs >= 5 per class)
     n_label: 60
     n_per_class: 10
+    n_holdout: 8                  # labelled held-out continuous states (docs/holdout.md)
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250
+    n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
     n_label: 23700                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
+    n_holdout: 1000               # labelled held-out continuous states (docs/holdout.md)
     reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick
 reports: reports                  # the active profile's results directory (dvc.yaml paths)
@@ -136,6 +139,8 @@ model:
 cv:
   n_splits: 5
   seed: 0
+  groups: none                  # none | posture | block: grid states a fold keeps together (docs/holdout.md)
+  block_size: 2                 # lattice steps a side of a block (groups: block)
 metrics:
   threshold: 0.5                # predicted stable iff p_stable > threshold
 importance:
@@ -163,6 +168,13 @@ tuning:
     min_samples_leaf: [1, 20]
     max_features: [0.1, 1.0]
     class_weight: [null, balanced]
+
+# The held-out set of continuous states (docs/holdout.md; its size is the profile's
+# n_holdout, its draw seeded by dataset.seed) and the grouped against random CV: how they are
+# scored.
+holdout:
+  bootstrap: 2000               # replicates of every bootstrap 95% interval
+  seed: 0                       # seeds the bootstrap and the class-balanced resample
 
 # The champion, picked and registered by the register stage (docs/serving.md; schema
 # step_viability.serving.params): which trained forest is served, its operating point, what the

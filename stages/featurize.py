@@ -17,14 +17,14 @@ import mlflow
 
 from step_viability.config import load_stage_params
 from step_viability.features.extract import plan_family
-from step_viability.features.registry import FeatureConfigError
+from step_viability.features.params import FeatureConfigError
 from step_viability.features.table import (
     describe,
     feature_table,
     read_step_table,
     write_feature_table,
 )
-from step_viability.tracking import log_metrics, stage_run
+from step_viability.tracking.runs import log_metrics, stage_run
 from step_viability.workspace import stage_parser
 
 
