@@ -268,12 +268,12 @@ stages:
       params:
         - dataset.grid.angle_step   # the lattice of cv.groups
         - dataset.grid.speed_step
-        # the model keys tuning does not search (tuning.search_space sets all the others)
-        - model.criterion
-        - model.random_state
+        # all of model: the default forest it is compared with, and the keys it does not search
+        - model
         - cv
         - metrics
         - tuning
+        - profiles.${profile}.tuning_trials
       outs:
         - ${reports}/tuning/${key}.json:
             cache: false

@@ -2,13 +2,17 @@
 
     python stages/tune.py --family statistical
 
-``tune`` (docs/modeling.md) with ``tuning.n_trials`` trials per study; the outer folds are
+``tune`` (docs/modeling.md) with ``tuning.n_trials`` trials per study (the profile's
+``tuning_trials`` when set) and the family's own TPE seed; the outer folds are
 train@<family>'s, so the nested score compares fold for fold with the untuned forest. Writes
 reports/tuning/<family>.json: the settings, ``skipped`` and ``result``: the nested 8 metrics
-(pooled and per fold), the per-outer-fold best inner and held-out scores, ``best_params`` of
-the all-rows study and every trial (``study`` = ``outer_<f>`` or ``all rows``). ``n_trials:
-0`` skips: the file then says so. MLflow: run ``tune@<family>`` with the 8 nested metrics,
-``model.*`` = the tuned forest's parameters (``model`` with the all-rows study's best), every
+(pooled and per fold), ``gain_over_default`` (tuned − default forest on the outer folds, with
+a paired bootstrap interval and a verdict, per metric), the per-outer-fold best inner and
+held-out scores, ``best_params`` of the all-rows study, the ``seed`` and every trial
+(``study`` = ``outer_<f>`` or ``all rows``; ``pruned``). ``n_trials: 0`` skips: the file then
+says so. A progress bar on stderr counts the trials. MLflow: run ``tune@<family>`` with the
+8 nested metrics, ``gain.<metric>`` (and ``_ci95_low``/``_ci95_high``), ``model.*`` = the
+tuned forest's parameters (``model`` with the all-rows study's best), every completed
 trial's inner score as ``inner_score.<study>`` at step = trial (logged as the trial ends) and
 the result file as an artifact.
 """
@@ -21,6 +25,7 @@ from typing import Any
 import mlflow
 import optuna
 import pandas as pd
+from tqdm.auto import tqdm
 
 from step_viability.config import load_stage_params
 from step_viability.modeling.design import load_design
@@ -31,6 +36,13 @@ from step_viability.tracking.runs import log_metrics, log_params, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_json
 
 ALL_ROWS_STUDY = "all rows"
+VERDICTS = {"gain": "tuning pays", "loss": "tuning costs",
+            "none": "no clear gain: the interval holds 0"}
+
+
+def _short(value: Any) -> str:
+    """A parameter value for the summary line: floats to 3 significant digits."""
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
 
 
 def study_name(outer_fold: int | None) -> str:
@@ -38,13 +50,32 @@ def study_name(outer_fold: int | None) -> str:
     return ALL_ROWS_STUDY if outer_fold is None else f"outer_{outer_fold}"
 
 
-def trial_logger() -> TrialCallback:
-    """An ``on_trial`` hook logging each trial's inner score as a step of the active run's
-    ``inner_score.<study>`` (``all_rows`` for the final study)."""
+def trial_logger(bar: tqdm | None = None) -> TrialCallback:
+    """An ``on_trial`` hook logging each completed trial's inner score as a step of the
+    active run's ``inner_score.<study>`` (``all_rows`` for the final study), and advancing
+    ``bar`` (when given) by one trial, with the study and its best score so far."""
+    best: dict[str, float] = {}
+
     def log_trial(trial: dict[str, Any]) -> None:
         study = study_name(trial["outer_fold"]).replace(" ", "_")
-        log_metrics({"inner_score": {study: trial["value"]}}, step=trial["trial"])
+        if not trial["pruned"]:
+            log_metrics({"inner_score": {study: trial["value"]}}, step=trial["trial"])
+            best[study] = max(best.get(study, trial["value"]), trial["value"])
+        if bar is not None:
+            shown = f"{best[study]:.4f}" if study in best else "-"
+            bar.set_postfix_str(f"{study}, best {trial['scoring']} {shown}", refresh=False)
+            bar.update(1)
     return log_trial
+
+
+def gain_metrics(gain: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """``gain_over_default`` as flat MLflow metrics: ``<metric>``, ``<metric>_ci95_low`` and
+    ``<metric>_ci95_high`` (logged under ``gain.``)."""
+    flat: dict[str, float] = {}
+    for name, figures in gain.items():
+        low, high = figures["gain_ci95"]
+        flat |= {name: figures["gain"], f"{name}_ci95_low": low, f"{name}_ci95_high": high}
+    return flat
 
 
 def _records(table: pd.DataFrame) -> list[dict[str, Any]]:
@@ -80,22 +111,34 @@ def main(argv: Sequence[str] | None = None) -> None:
         grid = params.dataset.grid
         groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
                                grid.angle_step, grid.speed_step)
-        result = tune(design.X, design.y, modeling, args.n_jobs, on_trial=trial_logger(),
-                      groups=groups)
+        total = (modeling.cv.n_splits + 1) * settings.n_trials
+        with tqdm(total=total, desc=stage, unit="trial", dynamic_ncols=True) as bar:
+            result = tune(design.X, design.y, modeling, args.n_jobs,
+                          on_trial=trial_logger(bar), groups=groups, family=family)
         log_params({"model": tuned_forest_params(modeling, result.best_params)})
-        log_metrics({**result.evaluation.metrics, "best_inner_score": result.best_inner_score})
+        mlflow.log_params({"tuning.family_seed": result.seed})
+        log_metrics({**result.evaluation.metrics, "best_inner_score": result.best_inner_score,
+                     "gain": gain_metrics(result.gain)})
         trials = result.trials.assign(study=result.trials["outer_fold"].map(
             lambda fold: study_name(None if pd.isna(fold) else int(fold))))
         write_json({**header, "skipped": False, "result": {
             "nested": evaluation_record(result.evaluation),
+            "gain_over_default": result.gain,
+            "seed": result.seed,
             "outer_folds": _records(result.outer_folds),
             "best_params": result.best_params,
             "best_inner_score": result.best_inner_score,
             "trials": _records(trials.drop(columns="outer_fold")),
         }}, layout.tuning(family))
         mlflow.log_artifact(str(layout.tuning(family)))
+    gain = result.gain.get(settings.scoring, result.gain["roc_auc"])
+    metric = settings.scoring if settings.scoring in result.gain else "roc_auc"
+    low, high = gain["gain_ci95"]
     print(f"{stage}: nested {settings.scoring} "
-          f"{result.evaluation.metrics[settings.scoring]:.4f}, best {result.best_params}")
+          f"{result.evaluation.metrics[settings.scoring]:.4f}; {metric} tuned - default "
+          f"{gain['gain']:+.4f} [{low:+.4f}, {high:+.4f}] ({VERDICTS[gain['verdict']]}); "
+          f"{int(result.trials['pruned'].sum())} of {len(result.trials)} trials pruned; best "
+          + ", ".join(f"{k} {_short(v)}" for k, v in sorted(result.best_params.items())))
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import optuna
 import pandas as pd
 import pytest
 import yaml
@@ -25,6 +26,7 @@ from sklearn.metrics import (
 )
 
 from step_viability.modeling.ablation import PCA_ARM, ablate
+from step_viability.modeling.bootstrap import replicate_metrics
 from step_viability.modeling.cross_validation import (
     assign_folds,
     cross_validate,
@@ -39,7 +41,13 @@ from step_viability.modeling.metrics import (
     roc_points,
 )
 from step_viability.modeling.params import IMPORTANCE_METHODS, ModelingParams
-from step_viability.modeling.tuning import tune
+from step_viability.modeling.tuning import (
+    family_seed,
+    gain_over_default,
+    trial_forest_params,
+    tune,
+    tuned_forest_params,
+)
 
 # shap's import trips a matplotlib PendingDeprecationWarning (shap 0.51's colour maps): not ours.
 pytestmark = pytest.mark.filterwarnings("ignore::PendingDeprecationWarning:shap.*")
@@ -393,7 +401,10 @@ def test_ablation_rejects_k_above_the_feature_count(informative_table):
 # --- tuning --------------------------------------------------------------------------------
 
 
-TINY_SEARCH = {"n_estimators": [5, 15], "max_depth": [2, 8], "min_samples_leaf": [1, 10]}
+TINY_SEARCH = {"max_depth": [2, 8], "min_samples_leaf": [1, 10]}
+# trials of 5 trees, 2 random start-up trials then TPE, no pruning unless a test asks
+TINY_TUNING = {"n_trials": 4, "n_startup_trials": 2, "search_trees": 5, "pruning": False,
+               "inner_splits": 2, "bootstrap": 200, "search_space": TINY_SEARCH}
 
 
 def test_tuning_with_zero_trials_is_skipped(informative_table):
@@ -405,23 +416,20 @@ def test_tuning_with_zero_trials_is_skipped(informative_table):
 
 def test_nested_tuning_scores_outer_folds_it_never_tuned_on(informative_table):
     X, y = informative_table
-    params = small_params(
-        cv={"n_splits": 3},
-        tuning={"n_trials": 3, "inner_splits": 2, "search_space": TINY_SEARCH},
-    )
+    params = small_params(cv={"n_splits": 3}, tuning=TINY_TUNING)
     calls = []
-    result = tune(X, y, params, on_trial=calls.append)
+    result = tune(X, y, params, on_trial=calls.append, family="statistical")
 
     folds = assign_folds(y, params.cv)
-    assert Counter(c["outer_fold"] for c in calls) == {0: 3, 1: 3, 2: 3, None: 3}
+    assert Counter(c["outer_fold"] for c in calls) == {0: 4, 1: 4, 2: 4, None: 4}
     for call in calls:
         expected_rows = (
             len(y) if call["outer_fold"] is None else (folds != call["outer_fold"]).sum()
         )
         assert call["n_rows"] == expected_rows  # a study never sees its outer fold
         assert call["value"] == pytest.approx(np.mean(call["inner_scores"]))
-        assert len(call["inner_scores"]) == 2
-        assert 5 <= call["params"]["n_estimators"] <= 15 and 2 <= call["params"]["max_depth"] <= 8
+        assert len(call["inner_scores"]) == 2 and not call["pruned"]
+        assert 2 <= call["params"]["max_depth"] <= 8 and "n_estimators" not in call["params"]
 
     np.testing.assert_array_equal(result.oof["fold"], folds)
     assert result.oof["row_id"].tolist() == X.index.tolist()
@@ -431,13 +439,116 @@ def test_nested_tuning_scores_outer_folds_it_never_tuned_on(informative_table):
         assert outer["held_out_score"] == pytest.approx(roc_auc_score(rows.y_true, rows.p_stable))
         trials = result.trials[result.trials["outer_fold"] == outer["fold"]]
         assert outer["best_inner_score"] == trials["value"].max()
-        assert outer["n_estimators"] == trials.loc[trials["value"].idxmax(), "n_estimators"]
+        assert outer["max_depth"] == trials.loc[trials["value"].idxmax(), "max_depth"]
     final = result.trials[result.trials["outer_fold"].isna()]
     assert result.best_inner_score == final["value"].max()
-    assert len(result.trials) == 12
+    assert len(result.trials) == 16
+    # the tuned forest grows model.n_estimators trees, not the trials' search_trees
+    assert tuned_forest_params(params, result.best_params).n_estimators == 20
+    assert trial_forest_params(params, result.best_params).n_estimators == 5
 
-    again = tune(X, y, params)
+    again = tune(X, y, params, family="statistical")
     pd.testing.assert_frame_equal(again.trials, result.trials)  # seeded sampler
+
+
+def test_each_family_has_its_own_stable_tpe_seed(informative_table):
+    """The seed is a hash of tuning.seed and the family's name, not of Python's salted
+    ``hash``: fixed numbers, distinct per family and per tuning.seed; so two families draw
+    different start-up trials where they used to draw the same ones."""
+    assert family_seed(0, "statistical") == 2064919993
+    assert family_seed(0, "temporal") == 3310795170
+    names = ["statistical", "temporal", "advanced", "initial", "statistical2"]
+    assert len({family_seed(0, name) for name in names}) == len(names)
+    assert family_seed(1, "statistical") != family_seed(0, "statistical")
+
+    X, y = informative_table
+    params = small_params(cv={"n_splits": 3}, tuning=TINY_TUNING)
+    first, second = (tune(X, y, params, family=name) for name in ("statistical", "temporal"))
+    assert first.seed == family_seed(0, "statistical")
+    start_up = ["max_depth", "min_samples_leaf", "max_features"]
+    drawn = [result.trials.loc[result.trials["trial"] < 2, start_up].to_numpy()
+             for result in (first, second)]
+    assert not np.array_equal(*drawn)
+
+
+def test_trials_after_the_start_up_are_drawn_by_tpe(informative_table, monkeypatch):
+    """TPE hands the first n_startup_trials to its random sampler and samples the rest
+    itself: counting the random sampler's draws shows how many trials TPE drew."""
+    random_draws = Counter()
+    independent = optuna.samplers.RandomSampler.sample_independent
+
+    def counted(self, study, trial, name, distribution):
+        random_draws[trial.number] += 1
+        return independent(self, study, trial, name, distribution)
+
+    monkeypatch.setattr(optuna.samplers.RandomSampler, "sample_independent", counted)
+    params = small_params(cv={"n_splits": 2}, tuning={**TINY_TUNING, "n_trials": 7,
+                                                      "n_startup_trials": 3})
+    X, y = informative_table
+    result = tune(X, y, params, family="statistical")
+    n_studies, n_params = 3, 4     # 2 outer folds and the all-rows study; 4 searched
+    assert len(result.trials) == n_studies * 7
+    # random draws for trials 0-2 of every study only; trials 3-6 (4 per study) are TPE's
+    assert set(random_draws) == {0, 1, 2}
+    assert sum(random_draws.values()) == n_studies * 3 * n_params
+    assert (result.trials["trial"] >= 3).sum() == n_studies * 4
+
+
+def test_the_median_pruner_stops_weak_trials_after_an_inner_fold(informative_table):
+    """With pruning, no start-up trial is pruned, a pruned trial ran fewer than every inner
+    fold, its value is NaN in the table and the study's best is a completed trial."""
+    params = small_params(cv={"n_splits": 2}, tuning={
+        **TINY_TUNING, "n_trials": 14, "n_startup_trials": 3, "inner_splits": 3,
+        "pruning": True})
+    X, y = informative_table
+    calls = []
+    result = tune(X, y, params, on_trial=calls.append, family="statistical")
+    pruned = [c for c in calls if c["pruned"]]
+    assert pruned, "no trial was pruned"
+    assert all(c["trial"] >= 3 and len(c["inner_scores"]) < 3 for c in pruned)
+    assert all(len(c["inner_scores"]) == 3 for c in calls if not c["pruned"])
+    assert result.trials.loc[result.trials["pruned"], "value"].isna().all()
+    assert result.trials["pruned"].sum() == len(pruned)
+    assert result.outer_folds["best_inner_score"].notna().all()
+
+
+def test_the_gain_over_the_default_forest_is_paired_on_the_same_rows():
+    """A fixture with known scores: tuned ranks every pair right (ROC AUC 1), default half
+    of them (0.5). The gain is 0.5, its replicates are 1 minus the default's replicates
+    drawn from the same rows (so the interval is theirs mirrored), and equal scores gain
+    exactly 0 with a [0, 0] interval (an unpaired bootstrap would give a wide one)."""
+    y = np.array([1, 1, 0, 0] * 10)
+    tuned = np.array([0.9, 0.8, 0.1, 0.2] * 10)
+    default = np.array([0.9, 0.1, 0.8, 0.2] * 10)
+    gain = gain_over_default(y, tuned, default, 0.5, n_boot=500, seed=3)
+    auc = gain["roc_auc"]
+    assert (auc["tuned"], auc["default"], auc["gain"]) == (1.0, 0.5, 0.5)
+    replicates = replicate_metrics(y, default, 0.5, 500, 3)["roc_auc"]
+    low, high = np.quantile(1.0 - replicates, [0.025, 0.975])
+    assert auc["gain_ci95"] == pytest.approx([low, high])
+    assert auc["verdict"] == "gain" and low > 0.2
+    # balanced accuracy at 0.5: tuned 1.0, default 0.5 (one of two per class right)
+    assert gain["balanced_accuracy"]["gain"] == pytest.approx(0.5)
+
+    same = gain_over_default(y, default, default, 0.5, n_boot=500, seed=3)
+    assert all(g["gain"] == 0 and g["gain_ci95"] == [0.0, 0.0] and g["verdict"] == "none"
+               for g in same.values())
+    worse = gain_over_default(y, default, tuned, 0.5, n_boot=500, seed=3)
+    assert worse["roc_auc"]["verdict"] == "loss"
+
+
+def test_tuning_compares_with_the_default_forest_on_the_same_folds(informative_table):
+    """The default OOF predictions are those of train@<family> (the default forest
+    cross-validated on the outer folds), and the gain is computed from them."""
+    X, y = informative_table
+    params = small_params(cv={"n_splits": 3}, tuning=TINY_TUNING)
+    result = tune(X, y, params, family="statistical")
+    folds = assign_folds(y, params.cv)
+    trained = cross_validate(X, y, make_forest(params.model), folds).oof
+    pd.testing.assert_frame_equal(result.default_oof, trained)
+    expected = gain_over_default(y, result.oof["p_stable"].to_numpy(),
+                                 trained["p_stable"].to_numpy(), 0.5, 200, 0)
+    assert result.gain == expected
 
 
 # --- parameters ----------------------------------------------------------------------------
@@ -456,6 +567,8 @@ def test_nested_tuning_scores_outer_folds_it_never_tuned_on(informative_table):
         ({"ablation": {"selection": "peeking"}}, "ablation.selection"),
         ({"tuning": {"n_trials": -1}}, "tuning.n_trials"),
         ({"tuning": {"search_space": {"max_depth": [8, 2]}}}, "tuning.search_space.max_depth"),
+        ({"tuning": {"n_trials": 10, "n_startup_trials": 10}}, "tuning.n_trials (10)"),
+        ({"tuning": {"search_space": {"n_estimators": [5, 9]}}}, "tuning.search_trees"),
         ({"modle": {}}, "modle"),
     ],
 )

@@ -101,6 +101,14 @@ class Params(ModelingParams):
                 f"profile {self.profile!r} ({self.active_profile.reports.as_posix()!r}); run "
                 f"with -S profile={self.profile} -S "
                 f"reports={self.active_profile.reports.as_posix()}")
+        startup = self.tuning.n_startup_trials
+        no_tpe = [name for name, p in self.profiles.items()
+                  if p.tuning_trials is not None and 0 < p.tuning_trials <= startup]
+        if no_tpe:
+            raise ValueError(
+                f"profiles.{no_tpe[0]}.tuning_trials ({self.profiles[no_tpe[0]].tuning_trials}) "
+                f"must exceed tuning.n_startup_trials ({startup}), or TPE never runs "
+                "(0 skips tuning)")
         too_small = [name for name, p in self.profiles.items() if p.n_per_class < self.cv.n_splits]
         if too_small:
             raise ValueError(
@@ -119,8 +127,13 @@ class Params(ModelingParams):
 
     @property
     def modeling(self) -> ModelingParams:
-        """The modeling sections as one :class:`ModelingParams`."""
-        return ModelingParams(**{name: getattr(self, name) for name in ModelingParams.model_fields})
+        """The modeling sections as one :class:`ModelingParams`, with the active profile's
+        ``tuning_trials`` (when set) as ``tuning.n_trials``."""
+        sections = {name: getattr(self, name) for name in ModelingParams.model_fields}
+        trials = self.active_profile.tuning_trials
+        if trials is not None:
+            sections["tuning"] = self.tuning.model_copy(update={"n_trials": trials})
+        return ModelingParams(**sections)
 
 
 def _describe(error: dict[str, Any]) -> str:

@@ -80,12 +80,15 @@ class DatasetParams(ParamsSection):
 class ProfileParams(ParamsSection):
     """One scale of the pipeline: how many pool conditions to label (``null``: the whole
     pool), how many stable and unstable steps the balanced table keeps per class, how many
-    labelled continuous states the held-out set holds (``dataset.holdout``; 0: none), and the
-    directory of its committed results (the top-level ``reports`` must name it)."""
+    labelled continuous states the held-out set holds (``dataset.holdout``; 0: none), the
+    trials of each tuning study (``tuning_trials``) and the directory of its committed
+    results (the top-level ``reports`` must name it)."""
 
     n_label: int | None = Field(None, ge=1)
     n_per_class: int = Field(ge=1)
     n_holdout: int = Field(0, ge=0, description="labelled held-out states (docs/holdout.md)")
+    tuning_trials: int | None = Field(
+        None, ge=0, description="tuning.n_trials on this profile; null: tuning.n_trials")
     reports: Path = DEFAULT_REPORTS
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field, ValidationInfo, field_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from step_viability.modeling.metrics import MetricName
 from step_viability.section import ParamsSection
@@ -96,9 +96,12 @@ class AblationParams(ParamsSection):
 
 
 class SearchSpace(ParamsSection):
-    """``tuning.search_space:`` inclusive [low, high] ranges; class_weight lists choices."""
+    """``tuning.search_space:`` inclusive [low, high] ranges; class_weight lists choices.
+    ``n_estimators`` null (the default) is not searched: a forest's score grows with its
+    trees until it levels off, so a search over it mostly finds the largest count; the
+    trials then grow ``tuning.search_trees`` trees and the tuned forest ``model.n_estimators``."""
 
-    n_estimators: tuple[int, int] = (50, 300)
+    n_estimators: tuple[int, int] | None = None
     max_depth: tuple[int, int] = (2, 32)
     min_samples_leaf: tuple[int, int] = (1, 20)
     max_features: tuple[FeatureFraction, FeatureFraction] = (0.1, 1.0)
@@ -106,7 +109,10 @@ class SearchSpace(ParamsSection):
 
     @field_validator("n_estimators", "max_depth", "min_samples_leaf")
     @classmethod
-    def _positive_int_range(cls, bounds: tuple[int, int], info: ValidationInfo) -> tuple[int, int]:
+    def _positive_int_range(cls, bounds: tuple[int, int] | None,
+                            info: ValidationInfo) -> tuple[int, int] | None:
+        if bounds is None:
+            return bounds
         low, high = bounds
         if low < 1 or low > high:
             raise ValueError(f"{info.field_name}: need 1 <= low <= high, got [{low}, {high}]")
@@ -124,13 +130,35 @@ class SearchSpace(ParamsSection):
 
 
 class TuningParams(ParamsSection):
-    """``tuning:`` Optuna TPE inside nested CV (outer folds = ``cv``)."""
+    """``tuning:`` Optuna TPE inside nested CV (outer folds = ``cv``), a median pruner over
+    the inner folds, and the tuned forest's gain over the default one (``modeling.tuning``).
+    A profile's ``tuning_trials`` replaces ``n_trials`` (``config.Params.modeling``)."""
 
-    n_trials: int = Field(20, ge=0, description="trials per study; 0 skips tuning")
+    n_trials: int = Field(40, ge=0, description="trials per study; 0 skips tuning")
+    n_startup_trials: int = Field(
+        10, ge=1, description="random trials before TPE (and before the pruner) starts; "
+        "n_trials must exceed it")
+    search_trees: int | None = Field(
+        50, ge=1, description="trees of every trial's forest (cheaper trials); null: the "
+        "searched n_estimators, or model.n_estimators")
+    pruning: bool = Field(True, description="median pruner after each inner fold")
     inner_splits: int = Field(3, ge=2, description="stratified folds of the inner loop")
     scoring: MetricName = Field("roc_auc", description="metric maximised by the inner loop")
-    seed: int = Field(0, description="TPE seed (study i uses seed + i) and inner-fold shuffle")
+    seed: int = Field(0, description="with the family's name, the TPE seed of its studies "
+                      "(tuning.family_seed); the inner-fold shuffle and the gain's bootstrap")
+    bootstrap: int = Field(2000, ge=100, description="replicates of the gain's interval")
     search_space: SearchSpace = SearchSpace()
+
+    @model_validator(mode="after")
+    def _tpe_runs(self) -> TuningParams:
+        if 0 < self.n_trials <= self.n_startup_trials:
+            raise ValueError(
+                f"tuning.n_trials ({self.n_trials}) must exceed tuning.n_startup_trials "
+                f"({self.n_startup_trials}), or TPE never runs (0 skips tuning)")
+        if self.search_trees is not None and self.search_space.n_estimators is not None:
+            raise ValueError("tuning.search_trees: null it to search "
+                             "tuning.search_space.n_estimators (a trial grows one or the other)")
+        return self
 
 
 class HoldoutParams(ParamsSection):
