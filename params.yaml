@@ -3,7 +3,7 @@
 
 psv:
   intervals_per_step: 12        # Hermite-Simpson collocation intervals per step
-  step_duration: [0.15, 0.45]   # bounds on each step's free duration [s]; the minimum is also dt_min of the capturability filter
+  step_duration: [0.15, 0.45]   # bounds on each step's free duration [s]; the minimum is also dt_min of the capturability filter unless dataset.filters.capture_step_time is set
   min_step_length: 0.02         # touchdown: swing foot at least this far ahead of the stance foot [m]
   max_step_length: 0.38         # ... and at most this far: 2*sqrt(L^2 - min_com_height^2); l_max of the filter [m]
   max_angular_velocity: 20.0    # bound on every link's angular velocity along both steps [rad/s]
@@ -15,13 +15,14 @@ psv:
   margin_reference: S2          # margin = |d_cp(S3)| - |d_cp(<this>)|
   margin_tolerance: 0.001       # the NLP asks for margin <= -margin_tolerance [m]
   margin_penalty: 100.0         # weight of the elastic slack on the margin constraint
-  violation_penalty: 1000.0     # weight of the fall slack that relaxes posture and contact limits
+  violation_penalty: 1000.0     # weight of step 2's fall slack, which relaxes its posture and contact limits
+  step1_violation_penalty: 1.0e+5  # weight of step 1's fall slack (the two-phase search orders them anyway: docs/psv.md)
+  stored_step: psv_plan         # the stored step: psv_plan (the PSV's own plan, step 1 executable when one exists) or label_blind (docs/psv.md)
+  planner_capture_weight: 0.0   # label_blind only: weight of d_cp(S2)^2 in the planner's objective [1/m^2]
   violation_tolerance: 1.0e-4   # a certificate meets every row with the slacks at zero within constraint_tolerance + this (slack units)
   initial_guess_fractions: [0.5, 0.0, 0.3]  # starts, tried in order until a certificate: T = T_min + f (T_max - T_min)
-  starts_outside_trunk_range: 1 # only the first start(s) when S1's trunk is outside trunk_range; null: all (docs/psv.md)
   elastic_restart: true         # when no start converged: the first start again, slacks raised to make it elastic-feasible
   warm_start_library: 200       # the first start is the nearest certified plan of a library drawn from this many pool states; null: cold (docs/psv.md)
-  outside_start_library: 80     # ... and a state whose trunk starts outside trunk_range starts from the nearest min-slack plan of this many such states; null: as the others (docs/psv.md)
   warm_start_max_iter: 300      # IPOPT's iteration limit for a state's certified-plan first start (every other attempt keeps max_iter); null: max_iter
   max_resimulation_error: 0.05  # a certificate's plan re-simulates open loop within this [rad]
   refinement_intervals: [24, 36]  # finer meshes for plans the coarse mesh does not resolve (see docs/psv.md)
@@ -98,6 +99,7 @@ dataset:
     # CoM height > psv.min_com_height; d_N uses psv.max_step_length and psv.step_duration[0]
     min_com_vertical_velocity: -0.6          # [m/s]
     max_capture_steps: 3          # N-step capturability, N <= 3
+    capture_step_time: null       # [s] dt_min of the point-mass capturability filter; null: psv.step_duration[0] (docs/calibration.md)
   label_sampling:                 # where a subset (the profile's n_label set) is drawn: docs/dataset.md
     method: uniform               # uniform: the sample's stable fraction estimates the pool's; border: the band below
     variable: S1_dCoM_y           # CoM vertical velocity of S1 [m/s]: the border of the -0.6 filter

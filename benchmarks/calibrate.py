@@ -49,8 +49,7 @@ TRUNK_45 = (-0.7853982, 0.7853982)
 # what every candidate shares unless it says otherwise: the issue's trunk range and the four
 # starts the sweep ran with (the other psv settings are params.yaml's)
 SWEEP_BASE: dict[str, Any] = {"trunk_range": (-1.5707963, 0.7853982),
-                              "initial_guess_fractions": (0.5, 0.0, 1.0, 0.25),
-                              "starts_outside_trunk_range": None}  # the sweep's whole search
+                              "initial_guess_fractions": (0.5, 0.0, 1.0, 0.25)}
 CANDIDATES: dict[str, dict[str, Any]] = {
     "issue-0.15s-15rad": {"psv": {"step_duration": (0.15, 0.45)}, "max_speed": 15.0},
     "0.175s-18rad": {"psv": {"step_duration": (0.175, 0.45)}, "max_speed": 18.0},
@@ -86,7 +85,7 @@ def pool_sizes(base: PSVParams) -> list[dict[str, Any]]:
 
 
 def _label(condition_id: int, s1: np.ndarray, settings_json: str) -> dict[str, Any]:
-    from step_viability.psv.solve import label_state
+    from step_viability.psv.search import label_state
 
     outcome = label_state(PSVParams.model_validate_json(settings_json), s1)
     return {"condition_id": condition_id, "status": outcome.status, "reason": outcome.reason,

@@ -6,7 +6,7 @@ Unstable labels cost about three times the iterations of stable ones because eve
 ``initial_guess_fractions`` is tried. A stopping rule "start 1 converged with fall slack
 v > τ (or margin m ≥ μ): label unstable now" would save most of that, and is safe only if no
 row that a later start certifies looks like that after start 1. This reruns start 1 alone
-(with its mesh refinement, :func:`~step_viability.psv.solve.solve_psv` with one guess) on
+(with its mesh refinement, :func:`~step_viability.psv.search.solve_psv` with one guess) on
 
 * the *rescued* rows of ``data/labels.parquet``: stable, certified by a later start (the
   certificate's attempt is not the first start or its refinement: start 1 alone does not
@@ -16,20 +16,12 @@ row that a later start certifies looks like that after start 1. This reruns star
 and reports, for thresholds τ of the fall slack and μ of the margin, how many rescued rows
 start 1 would have wrongly stopped on (false unstable labels the rule would add) against the
 share of unstable rows it would stop early on (the saving). Two processes.
-
-With ``--outside-trunk`` the rows are instead up to ``n`` labelled rows whose start S1_Q3
-lies outside ``psv.trunk_range`` (every status), the candidates for a one-start search
-(docs/paper_profile.md, "What the 2.5 h target would take"), and the JSON counts start 1's
-status against the whole search's label:
-
-    python benchmarks/early_exit.py --outside-trunk --n 300 --labels PATH --json PATH
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-from collections import Counter
 from multiprocessing import Pool
 from pathlib import Path
 from typing import Any
@@ -43,11 +35,9 @@ from tqdm import tqdm  # noqa: E402
 from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
-from step_viability.psv.params import (
-    PSVParams,  # noqa: E402
-    outside_trunk_range,  # noqa: E402
-)
-from step_viability.psv.solve import initial_guesses, refined_settings, solve_psv  # noqa: E402
+from step_viability.psv.params import PSVParams  # noqa: E402
+from step_viability.psv.search import refined_settings, solve_psv  # noqa: E402
+from step_viability.psv.starts import initial_guesses  # noqa: E402
 from step_viability.workspace import write_json  # noqa: E402
 
 SLACK_THRESHOLDS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
@@ -63,7 +53,7 @@ def first_start(task: tuple[PSVParams, dict[str, Any]]) -> dict[str, Any]:
                         refined=[cached_problem(f) for f in refined_settings(settings)])
     record = outcome.record()
     return {"condition_id": int(row["condition_id"]), "label": row["status"],
-            "start1_status": record["status"], "start1_violation": record["violation"],
+            "start1_status": record["status"], "start1_violation": record["violation_step1"],
             "start1_margin": record["margin"], "start1_iterations": int(record["iterations"]),
             "search_iterations": int(row["iterations"])}
 
@@ -92,29 +82,6 @@ def first_starts(settings: PSVParams, rows: list[dict[str, Any]]) -> list[dict[s
                          total=len(rows), desc="start 1", unit="cond"))
 
 
-def outside_trunk(settings: PSVParams, table: Any, args: argparse.Namespace) -> None:
-    """Start 1 alone on up to ``args.n`` rows that start outside ``psv.trunk_range``."""
-    outside = table[outside_trunk_range(table["S1_Q3"].to_numpy(), settings.trunk_range)]
-    drawn = outside.sample(min(args.n, len(outside)), random_state=args.seed)
-    results = first_starts(settings, drawn.to_dict("records"))
-    pairs = Counter((r["label"], r["start1_status"]) for r in results)
-    result = {
-        "labels": str(args.labels), "n_labelled": len(table), "n_outside": len(outside),
-        "n_rerun": len(results),
-        "search_label_by_start1_status": [{"search": a, "start1": b, "n": n}
-                                          for (a, b), n in sorted(pairs.items())],
-        "mean_search_iterations": float(np.mean([r["search_iterations"] for r in results])),
-        "mean_start1_iterations": float(np.mean([r["start1_iterations"] for r in results])),
-        "rows": results,
-    }
-    for line in result["search_label_by_start1_status"]:
-        print(f"whole search {line['search']:>9}, start 1 {line['start1']:>9}: {line['n']}")
-    print(f"iterations: whole search {result['mean_search_iterations']:.0f}, "
-          f"start 1 {result['mean_start1_iterations']:.0f}")
-    if args.json:
-        write_json(result, args.json, sort_keys=False)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=150, help="unstable rows to rerun")
@@ -122,17 +89,12 @@ def main() -> None:
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
     parser.add_argument("--labels", type=Path, default=Path("data/labels.parquet"))
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--outside-trunk", action="store_true",
-                        help="rerun rows that start outside psv.trunk_range instead")
     args = parser.parse_args()
 
     settings = load_params(args.params).psv
     columns = ["condition_id", "status", "certificate_attempt", "iterations",
                *INITIAL_STATE_COLUMNS]
     table = pq.read_table(args.labels, columns=columns).to_pandas()
-    if args.outside_trunk:
-        outside_trunk(settings, table, args)
-        return
     stable = table[table.status == "stable"]
     later = stable[stable.certificate_attempt >= 2]  # start 1's refinement is attempt 2
     unstable = table[table.status == "unstable"]

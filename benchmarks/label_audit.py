@@ -56,7 +56,8 @@ def _durations(settings: PSVParams, fractions: tuple[float, ...],
 
 
 def _summary(outcome) -> dict[str, Any]:
-    keys = ("status", "reason", "margin", "violation", "constraint_violation",
+    keys = ("status", "cause", "reason", "margin", "violation_step1", "violation_step2",
+            "constraint_violation_step1", "constraint_violation_step2",
             "resimulation_error", "T1", "T2", "iterations", "attempts", "certificate_attempt",
             "wall_time_s")
     record = outcome.record()
@@ -67,13 +68,8 @@ def audit_condition(condition_id: int, s1: np.ndarray, settings_json: str, refin
                     strong_intervals: int, library: tuple[str, str] | None) -> dict[str, Any]:
     """Default label of S1 and its audit (see the module docstring)."""
     from step_viability.psv.backend import cached_problem
-    from step_viability.psv.solve import (
-        initial_guesses,
-        label_state,
-        refined_settings,
-        resampled_guess,
-        solve_psv,
-    )
+    from step_viability.psv.search import label_state, refined_settings, solve_psv
+    from step_viability.psv.starts import initial_guesses, resampled_guess
     from step_viability.psv.trajectory import resimulate_step
 
     settings = PSVParams.model_validate_json(settings_json)
@@ -194,8 +190,8 @@ def main() -> None:
     parser.add_argument("--records", type=Path, default=None,
                         help="JSON lines of finished conditions (resume)")
     parser.add_argument("--library", type=Path, default=None,
-                        help="the default search's warm-start library (psv.warm_start_library, "
-                             "psv.outside_start_library; default: the library stage's output)")
+                        help="the default search's warm-start library (psv.warm_start_library; "
+                             "default: the library stage's output)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 

@@ -6,7 +6,7 @@ Both files hold label rows (``condition_id``, ``status``, ``iterations``, ``S1_Q
 ``data/labels.parquet`` or a summary of an older run's shards). On the conditions both label,
 the JSON counts old status against new status, separately for the states whose trunk starts
 inside and outside ``psv.trunk_range`` of ``params.yaml`` (the narrowed search of
-``psv.starts_outside_trunk_range``), with the IPOPT iterations of each group under either
+the PSV's domain in trunk angle), with the IPOPT iterations of each group under either
 rule, and how many rows of the inside group differ in any of ``--columns``; it also counts
 the conditions only one of them labels.
 """
@@ -22,7 +22,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from step_viability.config import load_params
-from step_viability.psv.params import outside_trunk_range
+from step_viability.report.leakage import starts_outside_trunk_range
 from step_viability.workspace import write_json
 
 
@@ -30,7 +30,7 @@ def compare(old: pd.DataFrame, new: pd.DataFrame, trunk_range: tuple[float, floa
             columns: list[str]) -> dict[str, Any]:
     """The comparison described in the module docstring, on two label tables."""
     both = old.merge(new, on="condition_id", suffixes=("_old", "_new"))
-    outside = outside_trunk_range(both["S1_Q3_new"].to_numpy(), trunk_range)
+    outside = starts_outside_trunk_range(both["S1_Q3_new"].to_numpy(), trunk_range)
     groups = {}
     for name, rows in (("inside", both[~outside]), ("outside", both[outside])):
         pairs = Counter(zip(rows["status_old"], rows["status_new"], strict=True))

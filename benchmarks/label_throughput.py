@@ -21,7 +21,7 @@ real PSV labelling task, given the ``psv:`` settings of ``--params`` when it tak
 ``settings_json`` argument. Items are ``--n`` conditions drawn (seeded by ``--seed``) from
 the pool ``--items`` (``data/conditions.parquet``, the conditions stage's output); when that
 file is missing the pool is built in memory from the ``dataset:`` section of ``--params``.
-With ``psv.warm_start_library`` or ``psv.outside_start_library`` set, the task also gets the
+With ``psv.warm_start_library`` set, the task also gets the
 library file ``--library``, as the label stage gives it.
 """
 
@@ -139,8 +139,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--dask-malloc-trim", action="store_true",
                         help="also measure with Dask's MALLOC_TRIM_THRESHOLD_=65536")
     parser.add_argument("--library", type=Path, default=None,
-                        help="the warm-start library, when psv.warm_start_library or "
-                             "psv.outside_start_library is set (default: the library stage's "
+                        help="the warm-start library, when psv.warm_start_library "
+                             "is set (default: the library stage's "
                              "output)")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)

@@ -11,10 +11,9 @@ from the library file ``--library`` (the library stage's ``data/psv_library.parq
 ``--cold-too`` also labels every condition with the cold search (no library), right after its
 warm label in the same process, and reports both side by side (``cold``) with how many labels
 agree. ``--versus KEY=VALUE ...`` does the same with a second search, the ``psv`` settings
-with these values (YAML, e.g. ``outside_start_library=null warm_start_max_iter=null``; same
+with these values (YAML, e.g. ``warm_start_max_iter=null``; same
 library file), reported as ``versus``: the side-by-side measure of a change to the search.
-``--outside-trunk`` draws the conditions uniformly from the pool states whose trunk angle
-S1_Q3 lies outside ``psv.trunk_range`` instead. The JSON holds the summary of the default
+The JSON holds the summary of the default
 search at its top level and that of each other arm under ``cold`` and ``versus``, each with
 its ``labels_agree`` and ``label_changes`` against the default search and its
 ``per_condition`` outcomes (files written before 2026-12-23 night keep ``labels_agree`` at
@@ -44,8 +43,9 @@ from step_viability.dataset.labelling import library_for  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
 from step_viability.psv.library import library_digest  # noqa: E402
-from step_viability.psv.params import cold_search, outside_trunk_range  # noqa: E402
-from step_viability.psv.solve import PSVOutcome, label_state, refined_settings  # noqa: E402
+from step_viability.psv.outcome import PSVOutcome  # noqa: E402
+from step_viability.psv.params import cold_search  # noqa: E402
+from step_viability.psv.search import label_state, refined_settings  # noqa: E402
 from step_viability.robot import build_model  # noqa: E402
 
 
@@ -60,8 +60,6 @@ def main() -> None:
                         help="also label each condition without the warm-start library")
     parser.add_argument("--versus", nargs="+", default=None, metavar="KEY=VALUE",
                         help="also label each condition with these psv settings changed")
-    parser.add_argument("--outside-trunk", action="store_true",
-                        help="draw from the pool states whose S1_Q3 is outside psv.trunk_range")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
@@ -81,9 +79,6 @@ def main() -> None:
     if args.cold_too:
         arms["cold"] = (cold_search(params.psv), None)
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
-    if args.outside_trunk:
-        pool = pool.filter(outside_trunk_range(pool["S1_Q3"].to_numpy(),
-                                               params.psv.trunk_range))
     rng = np.random.default_rng(args.seed)
     conditions = pool_states(pool.take(np.sort(rng.choice(len(pool), size=args.n,
                                                           replace=False))))
@@ -97,7 +92,7 @@ def main() -> None:
         outcomes.append(label_state(params.psv, s1, library=library))
         for name, (settings, arm_library) in arms.items():
             others[name].append(label_state(settings, s1, library=arm_library))
-    result = {"n": args.n, "seed": args.seed, "outside_trunk": args.outside_trunk,
+    result = {"n": args.n, "seed": args.seed,
               "pool_size": int(len(pool)), "build_s": build_s,
               **summary(outcomes),
               "library_digest": None if library is None else library_digest(library),
@@ -112,8 +107,7 @@ def main() -> None:
     if args.versus:
         result["versus"]["psv_changes"] = dict(changes)
     result["load_average_1min"] = os.getloadavg()[0]
-    drawn_from = "states outside the trunk range" if args.outside_trunk else "a pool"
-    print(f"{'conditions':>22}: {args.n} from {drawn_from} of {len(pool)}")
+    print(f"{'conditions':>22}: {args.n} from a pool of {len(pool)}")
     for key in ("mean_iterations", "mean_s", "median_s", "p95_s", "max_s",
                 "worst_resim_error_rad"):
         beside = "".join(f"   ({name}: {result[name][key]:.4f})" for name in others)

@@ -3,7 +3,7 @@
     python stages/label.py
 
 reads data/conditions.parquet and data/psv_library.parquet (the warm-start library, when
-psv.warm_start_library or psv.outside_start_library is set); labels the profile's subset (with
+psv.warm_start_library is set); labels the profile's subset (with
 dataset.label_sampling.stop_at_n_per_class, in the order of the draw until n_per_class of
 each class); writes the result shards to data/labels/shards (resumable: a
 rerun after an interruption computes only what is missing), data/labels.parquet (one row per

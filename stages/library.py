@@ -3,12 +3,10 @@
     python stages/library.py
 
 reads data/conditions.parquet; labels a uniform draw of psv.warm_start_library conditions
-and one of psv.outside_start_library conditions whose trunk starts outside psv.trunk_range
 with the cold search (resumable shards in data/psv_library/shards) and writes
-data/psv_library.parquet (every outcome, the plans of the certificates on the default mesh
-and the min-slack plans of the unstable states outside the trunk range; psv/library.py) and
-reports/dataset/library.json. With both null it writes an empty library and the label
-stage's search uses none.
+data/psv_library.parquet (every outcome, and the plans of the certificates on the default
+mesh; psv/library.py) and reports/dataset/library.json. With null it writes an empty library
+and the label stage's search uses none.
 """
 
 from __future__ import annotations
@@ -32,8 +30,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     layout = params.layout(args.root)
     psv = params.psv
     pool = pq.read_table(layout.conditions)
-    ids = library_subset(pool, psv.warm_start_library, params.dataset.seed,
-                         psv.outside_start_library, psv.trunk_range)
+    ids = library_subset(pool, psv.warm_start_library, params.dataset.seed)
     tracked = {"psv": params.psv, "dataset": {"seed": params.dataset.seed},
                "compute": params.compute.model_dump(exclude={"scheduler_address"})}
     with stage_run("library", params=tracked, record_path=layout.run_record("library")):
@@ -44,9 +41,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json(report, layout.dataset_report("library"))
         log_json_artifact(report, "library.json")
         log_metrics({k: v for k, v in report.items() if isinstance(v, int)})
-    print(f"warm-start library: {report['n_plans']} certified and "
-          f"{report['n_min_slack_plans']} min-slack plans of {report['n_drawn']} drawn "
-          "conditions")
+    counts = report["counts"]
+    print(f"warm-start library: {report['n_drawn']} conditions drawn, "
+          + ", ".join(f"{counts[name]} {name}" for name in counts)
+          + f"; it keeps the {report['n_plans']} certificates on the default mesh")
 
 
 if __name__ == "__main__":

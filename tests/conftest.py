@@ -26,10 +26,7 @@ VENV_BIN = Path(sys.executable).parent
 # seconds; labels drawn from the border band of the CoM vertical velocity, where both classes
 # are found among a handful of conditions.
 TINY_OVERRIDES: dict[str, Any] = {
-    # outside_start_library: null: on 6 intervals the tiny pool's outside-range draws give no
-    # min-slack plan on the default mesh (one is even stable)
-    "psv": {"intervals_per_step": 6, "refinement_intervals": [12], "warm_start_library": 3,
-            "outside_start_library": None},
+    "psv": {"intervals_per_step": 6, "refinement_intervals": [12], "warm_start_library": 3},
     "dataset": {"grid": {"max_speed": 6.0}, "label_sampling": {"method": "border",
                                                                "stop_at_n_per_class": False}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},

@@ -657,15 +657,22 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     assert "roc_auc" in run_dvc(root, "metrics", "show", "--json").stdout
 
 
-def test_the_report_and_the_solver_agree_on_which_starts_are_outside_the_trunk_range() -> None:
-    """The layers keep one rule in two places (report may not import psv): equal everywhere,
-    edges of the closed range included."""
-    from step_viability.psv.params import outside_trunk_range
+def test_the_report_and_the_domain_filter_agree_on_which_starts_are_outside_the_trunk_range(
+        ) -> None:
+    """The layers keep one rule in two places (report may not import psv): the report's
+    trunk test equals the PSV domain's trunk row, edges of the closed range included."""
+    from step_viability.dataset.grid import closure_q5
+    from step_viability.psv.domain import domain_violation
+    from step_viability.psv.params import PSVParams
     from step_viability.report.leakage import starts_outside_trunk_range
+    from step_viability.robot import RABBIT, build_model
 
     trunk_range = (-0.7853982, 0.7853982)
-    values = np.array([-1.57, -0.942, -0.7853982, -0.785398, 0.0, 0.7853982, 0.79, np.inf])
-    expected = [True, True, False, False, False, False, True, True]
+    values = np.array([-1.57, -0.942, -0.7853982, -0.785398, 0.0, 0.7853982, 0.79])
+    expected = [True, True, False, False, False, False, True]
     assert starts_outside_trunk_range(values, trunk_range).tolist() == expected
-    assert outside_trunk_range(values, trunk_range).tolist() == expected
-    assert [outside_trunk_range(v, trunk_range) for v in values] == expected
+    postures = np.array([[0.0, 0.314, q3, 0.0, closure_q5(0.0, 0.314, 0.0, RABBIT.l)]
+                         for q3 in values])
+    verdict = domain_violation(build_model(), postures, PSVParams(trunk_range=trunk_range))
+    assert (verdict == "trunk_angle").tolist() == expected
+    assert set(verdict) <= {"", "trunk_angle"}

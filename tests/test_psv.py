@@ -11,9 +11,11 @@ import pytest
 
 from step_viability.dataset.grid import closure_q5
 from step_viability.psv.backend import cached_problem
+from step_viability.psv.certificate import post_impact_states
 from step_viability.psv.channels import CHANNELS
+from step_viability.psv.outcome import CONVERGED
 from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import CONVERGED, post_impact_states, solve_psv
+from step_viability.psv.search import solve_psv
 from step_viability.psv.trajectory import planned_channels, resimulate_step
 from step_viability.robot import RABBIT, build_model
 
@@ -122,7 +124,7 @@ import json, sys
 import numpy as np
 from step_viability.psv.backend import build_problem
 from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import solve_psv
+from step_viability.psv.search import solve_psv
 state = np.array(json.loads(sys.argv[1]))
 outcome = solve_psv(build_problem(PSVParams()), state)
 print(json.dumps({"status": outcome.status, "margin": outcome.plan.margin}))

@@ -11,25 +11,21 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import yaml
-from pydantic import ValidationError
 
 from conftest import TINY_OVERRIDES
 from step_viability.config import load_params
 from step_viability.dataset.filters import capture_ratio
 from step_viability.dataset.grid import closure_q5
 from step_viability.dataset.params import FilterParams
+from step_viability.psv import search
 from step_viability.psv.backend import cached_problem
-from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import (
-    bound_violated_by_s1,
-    check_plan,
-    constraint_violation,
+from step_viability.psv.certificate import check_plan, constraint_violation, without_slacks
+from step_viability.psv.params import PSVParams, cold_search
+from step_viability.psv.search import bound_violated_by_s1, label_state, solve_psv
+from step_viability.psv.starts import (
     elastic_guess,
-    first_start_count,
     initial_guesses,
-    label_state,
     resampled_guess,
-    solve_psv,
     start_durations,
 )
 from step_viability.psv.trajectory import resimulate_step
@@ -95,7 +91,9 @@ def test_every_stable_outcome_is_a_recheckable_certificate(problem, outcomes):
         assert outcome.reason == "certificate"
         assert 1 <= outcome.certificate_attempt <= outcome.attempts
         assert outcome.plan.margin < 0
-        assert outcome.plan.violation <= settings.violation_tolerance
+        assert outcome.cause is None
+        assert max(outcome.plan.violation_step1, outcome.plan.violation_step2) <= \
+            settings.violation_tolerance
         assert outcome.plan.constraint_violation <= (settings.constraint_tolerance
                                                 + settings.violation_tolerance)
         assert outcome.plan.resimulation_error <= settings.max_resimulation_error
@@ -107,10 +105,11 @@ def test_every_stable_outcome_is_a_recheckable_certificate(problem, outcomes):
         assert resimulate_step(problem.model, outcome.solution) == pytest.approx(
             outcome.plan.resimulation_error, abs=1e-12)
         # the slacks do not enter the check: it sets them to zero itself
-        padded = {**outcome.solution, "violation": np.array([0.5]),
-                  "margin_slack": np.array([0.5])}
+        padded = {**outcome.solution, "violation1": np.array([0.5]),
+                  "violation2": np.array([0.5]), "margin_slack": np.array([0.5])}
         assert constraint_violation(problem, s1, problem.pack(padded)) == pytest.approx(
-            outcome.plan.constraint_violation, abs=1e-12)
+            (outcome.plan.constraint_violation_step1, outcome.plan.constraint_violation_step2),
+            abs=1e-12)
         _physically_plausible(problem, outcome)
 
 
@@ -136,11 +135,14 @@ def _physically_plausible(problem, outcome) -> None:
 
 
 def test_the_check_scales_the_fall_slack_back_to_its_units(problem):
-    """A plan that needs the fall slack violates the relaxed rows by σ in σ's own units: an
-    active contact row (relaxed by σ·m·g) or a posture row (σ·1 m) both read as σ."""
+    """A plan that needs step 1's fall slack violates the rows of step 1 by σ₁ in σ₁'s own
+    units: an active contact row (relaxed by σ·m·g) or a posture row (σ·1 m) both read as
+    σ₁; such a state's cause is ``step1``."""
     outcome = solve_psv(problem, UNVIABLE)
-    assert outcome.status == "unstable" and outcome.plan.violation > 1e-3
-    assert outcome.plan.constraint_violation == pytest.approx(outcome.plan.violation, rel=1e-3)
+    assert (outcome.status, outcome.cause) == ("unstable", "step1")
+    assert outcome.plan.violation_step1 > 1e-3
+    assert outcome.plan.constraint_violation_step1 == pytest.approx(
+        outcome.plan.violation_step1, rel=1e-3)
 
 
 def test_a_tampered_plan_is_no_certificate(problem, outcomes):
@@ -149,12 +151,12 @@ def test_a_tampered_plan_is_no_certificate(problem, outcomes):
     tampered = {name: value.copy() for name, value in outcome.solution.items()}
     tampered["q1"][1, 4] += 0.05  # one knee angle off its dynamics by 0.05 rad
     w = problem.pack(tampered)
-    assert constraint_violation(problem, s1, w) > 1e-3
+    assert constraint_violation(problem, s1, w)[0] > 1e-3
     assert not check_plan(problem, s1, w).is_certificate(problem.settings)
     # a NaN anywhere is a violation, not a row to skip
     broken = {name: value.copy() for name, value in outcome.solution.items()}
     broken["u1"][0, 3] = np.nan
-    assert constraint_violation(problem, s1, problem.pack(broken)) == np.inf
+    assert constraint_violation(problem, s1, problem.pack(broken))[0] == np.inf
 
 
 def test_the_resimulation_check_decides(outcomes):
@@ -179,7 +181,7 @@ def test_a_state_outside_the_variable_bounds_is_unstable_without_a_search():
     state = _state(-0.314, 0.314, 0.0, 0.0, [-25.0] * 5)
     settings = PSVParams()
     outcome = solve_psv(cached_problem(settings), state)
-    assert outcome.label == 0
+    assert (outcome.label, outcome.cause) == (0, "step1")
     assert outcome.reason == "S1 violates the joint speed bound of 20 rad/s"
     assert outcome.attempts == 0 and outcome.iterations == 0
     assert bound_violated_by_s1(settings, _state(0.0, 0.314, 0.0, 0.0, [-20.0] * 5)) is None
@@ -268,7 +270,7 @@ def _params_file(tmp_path: Path, warm_start_library: int | None, coarse: bool = 
     (≈ 19 s)."""
     params = yaml.safe_load(Path("params.yaml").read_text())
     params["psv"] |= {**(TINY_OVERRIDES["psv"] if coarse else {}),
-                      "warm_start_library": warm_start_library, "outside_start_library": None}
+                      "warm_start_library": warm_start_library}
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params, sort_keys=False))
     return path
@@ -292,7 +294,7 @@ def test_command_line_searches_from_the_library_as_the_label_stage_does(tmp_path
     naming it), and with it labels as ``label_state`` does with that library."""
     from step_viability.dataset.labelling import library_for
     from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, LIBRARY_SCHEMA
-    from step_viability.psv.solve import label_state
+    from step_viability.psv.search import label_state
     from step_viability.workspace import write_table
 
     params = _params_file(tmp_path, 1, coarse=True)
@@ -320,9 +322,6 @@ def test_command_line_cold_labels_without_a_library_file(tmp_path):
     search, even when params.yaml asks for a library; as ``label_state`` does with
     ``cold_search`` of the settings (on the tests' coarse mesh this state's cold search
     ends ``failed``: the outcome, whatever it is, must be the same)."""
-    from step_viability.psv.params import cold_search
-    from step_viability.psv.solve import label_state
-
     params = _params_file(tmp_path, 1, coarse=True)
     out = subprocess.run([sys.executable, "-m", "step_viability.psv", *map(str, VIABLE),
                           "--json", "--cold", "--params", str(params)],
@@ -355,26 +354,30 @@ def test_command_line_rejects_bad_states(args, message):
 def _scripted(monkeypatch, script: list[tuple[str, dict | None]]):
     """Replace ``_attempt``: the k-th call returns the k-th (problem name, check) of
     ``script``; returns the list of problem names the search solved on."""
-    from step_viability.psv import solve
 
     calls: list[str] = []
     iterator = iter(script)
 
-    def fake(problem, s1, w0):
+    def fake(problem, s1, w0, bounds=None):
         calls.append(problem.name)
         _, figures = next(iterator)
         if figures is None:
-            return solve._Attempt("Maximum_Iterations_Exceeded", 100)
+            return search._Attempt("Maximum_Iterations_Exceeded", 100)
         if figures == "infeasible":
-            return solve._Attempt(solve.INFEASIBLE, 50)
-        check = solve.PlanCheck(**({"margin": -0.01, "d_cp_S2": 0.1, "d_cp_S3": 0.09,
-                                    "violation": 0.0, "constraint_violation": 0.0,
+            return search._Attempt(search.INFEASIBLE, 50)
+        check = search.PlanCheck(**({"margin": -0.01, "d_cp_reference": 0.1, "d_cp_S3": 0.09,
+                                    "violation_step1": 0.0, "violation_step2": 0.0,
+                                    "constraint_violation_step1": 0.0,
+                                    "constraint_violation_step2": 0.0,
                                     "resimulation_error": 0.01, "cost": 1.0, "T1": 0.3,
                                     "T2": 0.3} | figures))
-        return solve._Attempt("Solve_Succeeded", 10, check, np.zeros(3))
+        return search._Attempt("Solve_Succeeded", 10, check, np.zeros(3))
 
-    monkeypatch.setattr(solve, "_attempt", fake)
-    monkeypatch.setattr(solve, "resampled_guess", lambda problem, solution: np.zeros(3))
+    monkeypatch.setattr(search, "_attempt", fake)
+    monkeypatch.setattr(search, "resampled_guess", lambda problem, solution: np.zeros(3))
+    for phase in ("step1_alone", "step1_held"):  # the fake solver ignores the bounds
+        monkeypatch.setattr(search, phase, lambda problem, w: None)
+    monkeypatch.setattr(search, "step1_slack_free", lambda problem: None)
     return calls
 
 
@@ -389,8 +392,12 @@ class _Problem:
 
 COARSE, FINE = _Problem("coarse", 12), _Problem("fine", 24)
 UNRESOLVED = {"resimulation_error": 0.5}
-FALLS = {"constraint_violation": 0.05, "violation": 0.05, "resimulation_error": float("nan")}
-NO_GAIN = {"margin": 0.02, "resimulation_error": float("nan")}
+# a step 1 that needs its slack (not re-simulated), and an executable step 1 whose step 2
+# needs the slack
+FALLS1 = {"constraint_violation_step1": 0.05, "violation_step1": 0.05,
+          "resimulation_error": float("nan")}
+FALLS = {"constraint_violation_step2": 0.05, "violation_step2": 0.05}
+NO_GAIN = {"margin": 0.02}
 
 
 def test_an_unresolved_plan_is_refined_even_after_a_better_ranked_failure(monkeypatch):
@@ -417,9 +424,67 @@ def test_unresolved_everywhere_is_failed_and_falls_everywhere_unstable(monkeypat
     assert outcome.status == "failed" and "24 intervals" in outcome.reason
     _scripted(monkeypatch, [("coarse", FALLS), ("coarse", NO_GAIN)])
     outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)] * 2, [FINE])
-    assert outcome.status == "unstable"
-    assert outcome.reason == "no certificate: best plan has margin >= 0"   # the better plan
+    assert (outcome.status, outcome.cause) == ("unstable", "capture_point")  # the better plan
+    assert outcome.reason == "step 1 and step 2 within the bounds, margin >= 0"
     assert outcome.attempts == 2 and outcome.certificate_attempt is None
+
+
+def test_every_unstable_outcome_gets_the_cause_of_its_phases(monkeypatch):
+    """The three causes, each from its branch of the two-phase search: a best plan whose
+    step 1 is executable is classified as it stands (``step2``: step 2 needs its slack;
+    ``capture_point``: both within the bounds, margin ≥ 0); otherwise phase 1 (step 1
+    alone) decides ``step1`` when step 1 needs its slack at its least, and from an
+    executable step 1 phase 2 (σ₁ held at 0) decides ``step2``, ``capture_point`` or
+    ``stable``."""
+    def run(entries):
+        calls = _scripted(monkeypatch, entries)
+        return calls, solve_psv(COARSE, S1_ANY, [np.zeros(3)], [])
+
+    calls, outcome = run([("", FALLS)])
+    assert (outcome.status, outcome.cause, len(calls)) == ("unstable", "step2", 1)
+    calls, outcome = run([("", NO_GAIN)])
+    assert (outcome.status, outcome.cause, len(calls)) == ("unstable", "capture_point", 1)
+    calls, outcome = run([("", FALLS1), ("", FALLS1)])          # phase 1: σ₁ > 0 stays
+    assert (outcome.status, outcome.cause, len(calls)) == ("unstable", "step1", 2)
+    assert outcome.plan.violation_step1 == 0.05
+    calls, outcome = run([("", FALLS1), ("", FALLS), ("", FALLS)])  # phase 1 executable
+    assert (outcome.status, outcome.cause, len(calls)) == ("unstable", "step2", 3)
+    calls, outcome = run([("", FALLS1), ("", FALLS), ("", NO_GAIN)])
+    assert (outcome.status, outcome.cause) == ("unstable", "capture_point")
+    calls, outcome = run([("", FALLS1), ("", FALLS), ("", {})])  # phase 2 certifies
+    assert (outcome.status, outcome.cause, outcome.certificate_attempt) == ("stable", None, 3)
+    # phase 2 keeps no executable step 1: the executable step 1 of phase 1 stands, step2
+    calls, outcome = run([("", FALLS1), ("", FALLS), ("", FALLS1)])
+    assert (outcome.status, outcome.cause) == ("unstable", "step2")
+    assert outcome.plan.constraint_violation_step1 == 0.0
+    # a slack-free step 1 that never re-simulates is no label
+    calls, outcome = run([("", FALLS1), ("", {"resimulation_error": 0.5, **FALLS})])
+    assert outcome.status == "failed" and outcome.cause is None
+    # every start proven infeasible: step1
+    calls, outcome = run([("", "infeasible")])
+    assert (outcome.status, outcome.cause) == ("unstable", "step1")
+
+
+def test_the_phases_relax_and_hold_the_rows_of_each_step(problem):
+    """Phase 1 frees the rows of step 2 and the margin row and holds step 2's variables
+    (σ₂ and s_m at 0); phase 2 holds step 1 (σ₁ at 0) or only bounds σ₁ at 0: the row and
+    variable tags of the transcription, read as data."""
+    w = initial_guesses(problem, VIABLE)[0]
+    alone = search.step1_alone(problem, w)
+    step1_rows, step2_rows = problem.row_step == 1, problem.row_step == 2
+    assert step1_rows.sum() > 100 and step2_rows.sum() > 100
+    assert np.isneginf(alone.lbg[step2_rows | problem.margin_row]).all()
+    np.testing.assert_array_equal(alone.lbg[step1_rows], problem.lbg[step1_rows])
+    held2 = problem.variable_step != 1
+    np.testing.assert_array_equal(alone.lbw[held2], alone.ubw[held2])
+    sigma2 = problem.blocks["violation2"][0]
+    assert alone.ubw[sigma2] == 0.0
+    held = search.step1_held(problem, w)
+    assert np.isneginf(held.lbg[step1_rows]).all()
+    held1 = problem.variable_step == 1
+    np.testing.assert_array_equal(held.lbw[held1], held.ubw[held1])
+    assert held.ubw[problem.blocks["violation1"][0]] == 0.0
+    assert search.step1_slack_free(problem).ubw[problem.blocks["violation1"][0]] == 0.0
 
 
 def test_a_refinement_that_does_not_converge_keeps_the_coarse_plan(monkeypatch):
@@ -433,53 +498,21 @@ def test_the_elastic_restart_concludes_where_no_start_converges():
     """The deep-lean state ends every default start at the iteration limit (it used to be
     'failed'); restarted inside the elastic inequalities, IPOPT converges to a plan that
     needs the fall slack: unstable, a conclusion."""
-    settings = load_params("params.yaml").psv.model_copy(
-        update={"starts_outside_trunk_range": None})  # every start, though the trunk is out
+    settings = cold_search(load_params("params.yaml").psv)
     outcome = label_state(settings, UNVIABLE_TRUNK)
     starts = len(settings.initial_guess_fractions)
-    assert outcome.attempts == starts + 1
+    assert outcome.attempts >= starts + 1  # the restart, then phase 1 of the cause
     assert outcome.iterations >= starts * settings.max_iter  # every start hit the limit
-    assert outcome.status == "unstable"
-    assert outcome.reason == "no certificate: best plan needs the fall slack"
-    assert outcome.plan.violation > 0.1
+    assert (outcome.status, outcome.cause) == ("unstable", "step1")
+    assert outcome.plan.violation_step1 > 0.1
     off = label_state(settings.model_copy(update={"elastic_restart": False}), UNVIABLE_TRUNK)
     assert (off.status, off.reason, off.attempts) == ("failed", "no start converged", starts)
 
 
-def test_a_trunk_outside_its_range_narrows_the_search_to_its_first_starts():
-    """params.yaml searches a state whose trunk starts outside ``trunk_range`` with start 1
-    (and the elastic restart) only; the plan found is the full search's restart plan, and
-    the reason says the search was narrowed. States inside the range keep every start."""
-    settings = load_params("params.yaml").psv
-    assert settings.starts_outside_trunk_range == 1
-    assert first_start_count(settings, UNVIABLE_TRUNK, 3) == 1
-    assert first_start_count(settings, LEANING_BACK, 3) == 1    # 57° back: outside too
-    assert first_start_count(settings, VIABLE, 3) == 3          # upright
-    edge = VIABLE.copy()
-    edge[2] = settings.trunk_range[0]
-    assert first_start_count(settings, edge, 3) == 3            # the range is closed
-    assert first_start_count(settings.model_copy(update={"starts_outside_trunk_range": None}),
-                             UNVIABLE_TRUNK, 3) == 3
-    narrowed = label_state(settings, UNVIABLE_TRUNK)
-    # explicit starts (how the audit's stronger search passes them) are never narrowed
-    problem = cached_problem(settings)
-    full = solve_psv(problem, UNVIABLE_TRUNK,
-                     initial_guesses(problem, UNVIABLE_TRUNK, start_durations(settings)))
-    assert (full.attempts, full.reason) == (4, "no certificate: best plan needs the fall slack")
-    assert (narrowed.status, narrowed.attempts) == ("unstable", 2)  # start 1, then the restart
-    assert narrowed.reason == ("no certificate: best plan needs the fall slack (1 of 3 starts: "
-                               "S1's trunk is outside trunk_range)")
-    assert narrowed.iterations <= full.iterations - 2 * settings.max_iter
-    assert narrowed.plan.violation == pytest.approx(full.plan.violation)
-    with pytest.raises(ValidationError, match="starts_outside_trunk_range"):
-        PSVParams(starts_outside_trunk_range=4)
-
-
 def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):
-    from step_viability.psv import solve
 
     restarted = []
-    monkeypatch.setattr(solve, "elastic_guess",
+    monkeypatch.setattr(search, "elastic_guess",
                         lambda problem, s1, w: restarted.append(w) or np.ones(3))
     # no start converged: the restart from the first start is tried and decides
     calls = _scripted(monkeypatch, [("coarse", None), ("coarse", None), ("coarse", FALLS)])
@@ -517,64 +550,26 @@ def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):
     assert not restarted and outcome.status == "failed" and outcome.attempts == 1
 
 
-def test_a_narrowed_search_widens_when_its_first_start_reaches_no_conclusion(monkeypatch):
-    """Trunk outside the range, one first start: a conclusion there ends the search; no
-    conclusion (nothing converged, the elastic restart included, or an unresolved plan)
-    brings in the remaining starts, so the search ends failed only where the whole one
-    would."""
-    from step_viability.psv import solve
-
-    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: [np.zeros(3)] * 3)
-    monkeypatch.setattr(solve, "elastic_guess", lambda problem, s1, w: np.ones(3))
-    problem = _Problem("coarse", 12)
-    problem.settings = problem.settings.model_copy(update={"starts_outside_trunk_range": 1})
-    leaning = S1_ANY.copy()
-    leaning[2] = -1.256  # Q3 72° forward
-    three = [np.zeros(3)] * 3
-    calls = _scripted(monkeypatch, [("coarse", FALLS)])
-    outcome = solve_psv(problem, leaning, refined=[FINE])
-    assert (calls, outcome.status) == (["coarse"], "unstable")
-    assert outcome.reason.endswith("(1 of 3 starts: S1's trunk is outside trunk_range)")
-    # start 1 and the restart do not converge: starts 2 and 3 follow, 2 decides
-    calls = _scripted(monkeypatch, [("coarse", None), ("coarse", None), ("coarse", FALLS),
-                                    ("coarse", NO_GAIN)])
-    outcome = solve_psv(problem, leaning, refined=[FINE])
-    assert (len(calls), outcome.status, outcome.attempts) == (4, "unstable", 4)
-    assert "all 3 starts: S1's trunk is outside trunk_range and the first 1 reached" in \
-        outcome.reason
-    # an unresolved plan on every mesh is no conclusion either: start 2 certifies
-    calls = _scripted(monkeypatch, [("coarse", UNRESOLVED), ("fine", UNRESOLVED),
-                                    ("coarse", {})])
-    outcome = solve_psv(problem, leaning, refined=[FINE])
-    assert calls == ["coarse", "fine", "coarse"] and outcome.status == "stable"
-    # explicit starts are never narrowed; an upright state never is
-    calls = _scripted(monkeypatch, [("coarse", FALLS), ("coarse", FALLS), ("coarse", FALLS)])
-    assert solve_psv(problem, leaning, three, [FINE]).attempts == 3
-    calls = _scripted(monkeypatch, [("coarse", FALLS), ("coarse", FALLS), ("coarse", FALLS)])
-    assert solve_psv(problem, S1_ANY, refined=[FINE]).attempts == 3
-
-
 def test_a_library_start_replaces_the_first_and_the_cold_one_follows_a_failure(monkeypatch):
     """With a library, the first start is the library's plan (the cold first start is not
     tried when the search concludes); when the search would end failed, the cold first start
     follows as a last attempt and may conclude, with the reason saying so."""
-    from step_viability.psv import solve
-    from step_viability.psv.library import PlanLibrary, WarmStarts
+    from step_viability.psv.library import PlanLibrary
 
     cold = [np.zeros(3), np.full(3, 2.0), np.full(3, 3.0)]
-    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: list(cold))
-    monkeypatch.setattr(solve, "elastic_guess", lambda problem, s1, w: np.full(3, 9.0))
-    library = WarmStarts(certified=PlanLibrary(states=S1_ANY[None, :],
-                                               plans=np.full((1, 3), 7.0), scale=np.ones(10)))
+    monkeypatch.setattr(search, "initial_guesses", lambda problem, s1: list(cold))
+    monkeypatch.setattr(search, "elastic_guess", lambda problem, s1, w: np.full(3, 9.0))
+    library = PlanLibrary(states=S1_ANY[None, :], plans=np.full((1, 3), 7.0),
+                          scale=np.ones(10))
     seen: list[float] = []
 
     def script(entries: list) -> None:
         """The scripted attempts, recording the first value of every start tried."""
         _scripted(monkeypatch, entries)
-        fake = solve._attempt
-        monkeypatch.setattr(solve, "_attempt",
-                            lambda problem, s1, w0: seen.append(float(w0[0])) or fake(
-                                problem, s1, w0))
+        fake = search._attempt
+        monkeypatch.setattr(search, "_attempt",
+                            lambda problem, s1, w0, bounds=None: seen.append(float(w0[0]))
+                            or fake(problem, s1, w0))
 
     script([("coarse", {})])
     outcome = solve_psv(COARSE, S1_ANY, refined=[FINE], library=library)
@@ -591,7 +586,7 @@ def test_a_library_start_replaces_the_first_and_the_cold_one_follows_a_failure(m
     # nor from the cold first start: its elastic restart (from the cold start) decides
     seen.clear()
     restarts: list[float] = []
-    monkeypatch.setattr(solve, "elastic_guess",
+    monkeypatch.setattr(search, "elastic_guess",
                         lambda problem, s1, w: restarts.append(float(w[0])) or np.full(3, 9.0))
     script([("coarse", None)] * 5 + [("coarse", FALLS)])
     outcome = solve_psv(COARSE, S1_ANY, refined=[FINE], library=library)
@@ -613,72 +608,29 @@ def test_the_library_start_alone_is_solved_with_the_warm_start_limit(monkeypatch
     start and nothing else: not the other starts, the elastic restarts, the cold first start
     that follows a failure or the refinements; a certificate from it is on the default
     mesh; without a library start it is never used."""
-    from step_viability.psv import solve
-    from step_viability.psv.library import PlanLibrary, WarmStarts
+    from step_viability.psv.library import PlanLibrary
 
-    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: [np.zeros(3)] * 3)
-    monkeypatch.setattr(solve, "elastic_guess", lambda problem, s1, w: np.full(3, 9.0))
-    library = WarmStarts(certified=PlanLibrary(states=S1_ANY[None, :],
-                                               plans=np.full((1, 3), 7.0), scale=np.ones(10)))
+    monkeypatch.setattr(search, "initial_guesses", lambda problem, s1: [np.zeros(3)] * 3)
+    monkeypatch.setattr(search, "elastic_guess", lambda problem, s1, w: np.full(3, 9.0))
+    library = PlanLibrary(states=S1_ANY[None, :], plans=np.full((1, 3), 7.0),
+                          scale=np.ones(10))
     warm = _Problem("warm", 12)
 
-    def search(entries: list, with_library: bool = True) -> tuple[list[str], object]:
+    def run_search(entries: list, with_library: bool = True) -> tuple[list[str], object]:
         calls = _scripted(monkeypatch, entries)
         return calls, solve_psv(COARSE, S1_ANY, refined=[FINE], warm=warm,
                                 library=library if with_library else None)
 
-    calls, outcome = search([("", {})])
+    calls, outcome = run_search([("", {})])
     assert calls == ["warm"] and outcome.reason == "certificate"
-    calls, outcome = search([("", None)] * 5 + [("", FALLS)])
+    calls, outcome = run_search([("", None)] * 5 + [("", FALLS)])
     assert calls == ["warm"] + ["coarse"] * 5 and outcome.status == "unstable"
-    calls, outcome = search([("", UNRESOLVED), ("", {})])
+    calls, outcome = run_search([("", UNRESOLVED), ("", {})])
     assert calls == ["warm", "fine"]
     assert outcome.reason == "certificate on the refined mesh of 24 intervals"
-    calls, outcome = search([("", {})], with_library=False)
+    calls, outcome = run_search([("", {})], with_library=False)
     assert calls == ["coarse"]
 
-
-def test_a_min_slack_start_falls_back_to_the_certified_plan_then_the_cold_start(monkeypatch):
-    """A state outside the trunk range starts from the nearest min-slack plan, on the
-    problem's own iteration limit (never ``warm``); when the search would end failed, the
-    nearest certified plan follows, then the cold first start, each with its elastic
-    restart when nothing converged, and the reason names them in that order."""
-    from step_viability.psv import solve
-    from step_viability.psv.library import PlanLibrary, WarmStarts
-
-    outside = S1_ANY.copy()
-    outside[2] = 1.0  # the trunk 57° back, outside ±45°
-    cold = [np.zeros(3), np.full(3, 2.0), np.full(3, 3.0)]
-    monkeypatch.setattr(solve, "initial_guesses", lambda problem, s1: list(cold))
-    restarts: list[float] = []
-    monkeypatch.setattr(solve, "elastic_guess",
-                        lambda problem, s1, w: restarts.append(float(w[0])) or np.full(3, 9.0))
-    library = WarmStarts(
-        certified=PlanLibrary(states=S1_ANY[None, :], plans=np.full((1, 3), 7.0),
-                              scale=np.ones(10)),
-        min_slack=PlanLibrary(states=outside[None, :] + 0.1, plans=np.full((1, 3), 5.0),
-                              scale=np.ones(10)))
-    seen: list[float] = []
-
-    def search(entries: list) -> tuple[list[str], object]:
-        calls = _scripted(monkeypatch, entries)
-        fake = solve._attempt
-        monkeypatch.setattr(solve, "_attempt", lambda problem, s1, w0: seen.append(
-            float(w0[0])) or fake(problem, s1, w0))
-        return calls, solve_psv(COARSE, outside, refined=[FINE], library=library,
-                                warm=_Problem("warm", 12))
-
-    calls, outcome = search([("", None)] * 4 + [("", FALLS)])
-    assert seen == [5.0, 2.0, 3.0, 9.0, 7.0] and set(calls) == {"coarse"}
-    assert outcome.status == "unstable"
-    assert outcome.reason.endswith("(no conclusion from the library's start: the nearest "
-                                   "certified plan followed)")
-    seen.clear()
-    restarts.clear()
-    calls, outcome = search([("", None)] * 7 + [("", FALLS)])
-    assert seen == [5.0, 2.0, 3.0, 9.0, 7.0, 9.0, 0.0, 9.0] and restarts == [5.0, 7.0, 0.0]
-    assert outcome.reason.endswith("the nearest certified plan and its elastic restart, then "
-                                   "the cold first start and its elastic restart followed)")
 
 # leaning 57° back: the trunk row that the fall slack relaxes as q3 − σ ≤ 45° is violated
 LEANING_BACK = _state(-0.314, 0.314, 1.0, 0.0, [-1.0] * 5)
@@ -686,14 +638,13 @@ LEANING_BACK = _state(-0.314, 0.314, 1.0, 0.0, [-1.0] * 5)
 
 @pytest.mark.parametrize("s1", [UNVIABLE_TRUNK, LEANING_BACK], ids=["forward", "back"])
 def test_the_elastic_guess_is_the_least_slack_that_satisfies_the_relaxed_rows(problem, s1):
-    """σ and s_m of :func:`elastic_guess` make every row they relax hold (rows relaxed as
-    + σ and as − σ), and no smaller σ does: the start lies on the boundary of the elastic
-    problem's inequalities."""
-    from step_viability.psv import solve
+    """σ₁ and s_m of :func:`elastic_guess` make every row they relax hold (rows relaxed as
+    + σ and as − σ), and no smaller σ₁ does: the start lies on the boundary of the elastic
+    problem's inequalities; σ₁ moves only rows of step 1."""
 
     w0 = initial_guesses(problem, s1)[0]
     w = elastic_guess(problem, s1, w0)
-    sigma = float(problem.unpack(w)["violation"][0])
+    sigma = float(problem.unpack(w)["violation1"][0])
     assert sigma > 0.2  # the trunk starts 0.21 rad (back) or 0.47 rad (forward) outside
     g_of = problem.solver.get_function("nlp_g")
 
@@ -702,17 +653,18 @@ def test_the_elastic_guess_is_the_least_slack_that_satisfies_the_relaxed_rows(pr
         return rows, np.maximum(problem.lbg - rows, rows - problem.ubg)
 
     values = problem.unpack(w)
-    sigma_moves = excess(problem.pack(values | {"violation": np.array([sigma + 1.0])}))[0] \
+    sigma_moves = excess(problem.pack(values | {"violation1": np.array([sigma + 1.0])}))[0] \
         - excess(w)[0]
     fall_rows = np.abs(sigma_moves) > 1e-12  # relaxed by + σ or by − σ
-    assert fall_rows.sum() > 100 and sigma_moves.min() < 0 < sigma_moves.max()
+    assert fall_rows.sum() > 50 and sigma_moves.min() < 0 < sigma_moves.max()
+    assert set(problem.row_step[fall_rows]) == {1}
     over = excess(w)[1]
     assert over[fall_rows].max() <= 1e-9
     margin_slack = float(values["margin_slack"][0])
     # other fields are the start's
-    np.testing.assert_array_equal(solve._without_slacks(problem, w),
-                                  solve._without_slacks(problem, w0))
-    less = problem.pack(problem.unpack(w) | {"violation": np.array([0.99 * sigma])})
+    np.testing.assert_array_equal(without_slacks(problem, w),
+                                  without_slacks(problem, w0))
+    less = problem.pack(problem.unpack(w) | {"violation1": np.array([0.99 * sigma])})
     assert excess(less)[1][fall_rows].max() > 1e-6
     # the margin row (g = m + tol − s_m) holds, tightly when s_m > 0
     margin_row = np.abs(excess(problem.pack(values | {"margin_slack": np.array([

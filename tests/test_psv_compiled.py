@@ -17,8 +17,11 @@ import pytest
 
 from step_viability.psv import compiled
 from step_viability.psv.backend import build_problem
+from step_viability.psv.certificate import post_impact_states
+from step_viability.psv.outcome import CONVERGED
 from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import CONVERGED, initial_guesses, post_impact_states, solve_psv
+from step_viability.psv.search import solve_psv
+from step_viability.psv.starts import initial_guesses
 from step_viability.psv.transcription import Transcription, cp_offset, transcribe
 from step_viability.robot.model import N_Q, build_model
 from test_psv import UNVIABLE, VIABLE

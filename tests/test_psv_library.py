@@ -24,23 +24,19 @@ from step_viability.dataset.labelling import library_for, library_reference, rea
 from step_viability.dataset.pool import build_pool, pool_states
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS, LIBRARY_SCHEMA
 from step_viability.dataset.selection import label_subset, library_subset
+from step_viability.psv import search
 from step_viability.psv.backend import cached_problem
+from step_viability.psv.certificate import NO_PLAN, check_plan
 from step_viability.psv.library import (
     PlanLibrary,
-    WarmStarts,
     distance_scale,
-    library_digest,
     library_of,
     warm_starts_of,
 )
-from step_viability.psv.params import PSVParams, cold_search, outside_trunk_range
-from step_viability.psv.solve import (
-    build_library,
-    check_plan,
-    initial_guesses,
-    label_state,
-    solve_psv,
-)
+from step_viability.psv.outcome import PSVOutcome
+from step_viability.psv.params import PSVParams, cold_search
+from step_viability.psv.search import build_library, label_state, solve_psv
+from step_viability.psv.starts import initial_guesses
 from step_viability.robot import RABBIT, build_model
 from step_viability.workspace import write_table
 
@@ -116,31 +112,7 @@ def test_the_library_digest_names_its_plans_not_its_file(tmp_path) -> None:
     with pytest.raises(ValueError, match="not the one this run was fingerprinted with"):
         read_library(str(first), digests[2], settings)
     loaded = read_library(str(first), digests[0], settings)
-    assert loaded.certified.plans.tolist() == [[1.0, 2.0], [3.0, 4.0]]
-    assert loaded.min_slack is None
-
-
-def test_a_library_file_gives_min_slack_plans_when_asked_and_counts_them(tmp_path) -> None:
-    """The file's unstable rows with a plan are the min-slack set with
-    ``outside_start_library``, and ignored without it (the certified set and its digest
-    unchanged); the report counts both kinds."""
-    path = tmp_path / "library.parquet"
-    rows = [{"condition_id": i, **{name: float(i) for name in INITIAL_STATE_COLUMNS},
-             "status": status, "plan": plan, "error": None}
-            for i, (status, plan) in enumerate([("stable", [1.0, 2.0]), ("unstable", [5.0, 6.0]),
-                                                ("unstable", None), ("failed", None)])]
-    write_table(pa.Table.from_pylist(rows, LIBRARY_SCHEMA), path, LIBRARY_SCHEMA)
-    certified_only = PSVParams(warm_start_library=4)
-    both = PSVParams(warm_start_library=4, outside_start_library=4)
-    starts = read_library(*library_reference(both, path), both)
-    assert starts.certified.plans.tolist() == [[1.0, 2.0]]
-    assert starts.min_slack.plans.tolist() == [[5.0, 6.0]]
-    assert starts.min_slack.states[:, 0].tolist() == [1.0]
-    without = library_for(certified_only, path)
-    assert without.min_slack is None
-    assert library_reference(certified_only, path)[1] != library_reference(both, path)[1]
-    report = library_report(path)
-    assert (report["n_plans"], report["n_min_slack_plans"], report["n_drawn"]) == (1, 1, 4)
+    assert loaded.plans.tolist() == [[1.0, 2.0], [3.0, 4.0]]
 
 
 def test_the_library_shards_keep_their_fingerprint_whatever_the_warm_starts() -> None:
@@ -149,8 +121,7 @@ def test_the_library_shards_keep_their_fingerprint_whatever_the_warm_starts() ->
     grid = Params.model_validate(tiny_params()).dataset.grid
     base = PSVParams()
     changed = [base.model_copy(update=update) for update in (
-        {"warm_start_library": 200}, {"outside_start_library": 80},
-        {"warm_start_max_iter": 300})]
+        {"warm_start_library": 200}, {"warm_start_max_iter": 300})]
     fingerprints = {label_fingerprint(cold_search(psv), grid, "sx") for psv in [base, *changed]}
     assert len(fingerprints) == 1
     assert label_fingerprint(cold_search(base.model_copy(update={"max_iter": 300})), grid,
@@ -169,119 +140,52 @@ def test_library_draw_is_seeded_sorted_capped_and_not_the_label_sample() -> None
     assert len(library_subset(pool, len(pool) + 10, seed=0)) == len(pool)
 
 
-def _outside(q3: float, tail: float = 0.0) -> np.ndarray:
-    state = np.zeros(10)
-    state[2], state[9] = q3, tail
-    return state
-
-
-def test_a_state_outside_the_trunk_range_starts_from_the_nearest_min_slack_plan() -> None:
-    """Inside the range the nearest certified plan; outside it the nearest min-slack plan
-    (scaled over the min-slack states), or the certified one when there are none; no
-    certified plans: the cold start (None) inside the range."""
-    trunk_range = (-0.785, 0.785)
-    certified_states = np.array([_outside(0.0), _outside(0.5)])
-    certified = PlanLibrary(states=certified_states, plans=np.array([[1.0], [2.0]]),
-                            scale=distance_scale(certified_states))
-    slack_states = np.array([_outside(1.0), _outside(-1.2), _outside(1.1, 3.0)])
-    min_slack = PlanLibrary(states=slack_states, plans=np.array([[5.0], [6.0], [7.0]]),
-                            scale=distance_scale(slack_states))
-    both = WarmStarts(certified=certified, min_slack=min_slack)
-    assert both.start_for(_outside(0.1), trunk_range)[0] == 1.0
-    assert both.start_for(_outside(0.9), trunk_range)[0] == 5.0  # outside, nearest 1.0
-    assert both.start_for(_outside(-0.9), trunk_range)[0] == 6.0
-    assert both.start_for(_outside(1.0, 2.5), trunk_range)[0] == 7.0
-    assert WarmStarts(certified=certified).start_for(_outside(0.9), trunk_range)[0] == 2.0
-    only_outside = WarmStarts(min_slack=min_slack)
-    assert only_outside.start_for(_outside(0.1), trunk_range) is None
-    assert only_outside.start_for(_outside(0.9), trunk_range)[0] == 5.0
-    with pytest.raises(ValueError, match="certified or min-slack"):
-        WarmStarts()
-
-
-def test_the_library_rows_split_into_certified_and_min_slack_plans_as_asked() -> None:
-    """Stable rows give the certified plans (``warm_start_library``), unstable rows the
-    min-slack ones (``outside_start_library``); a set asked for without a plan stops,
-    naming its parameter; the digest tells the sets apart."""
-    states = np.array([_outside(0.0), _outside(1.0), _outside(0.3), _outside(-1.0)])
-    statuses = ["stable", "unstable", "stable", "unstable"]
-    plans = [np.array([1.0]), np.array([2.0]), None, np.array([4.0])]
-    certified_only = warm_starts_of(PSVParams(warm_start_library=4), states, statuses, plans)
-    assert certified_only.certified.plans.tolist() == [[1.0]]
-    assert certified_only.min_slack is None
-    both = warm_starts_of(PSVParams(warm_start_library=4, outside_start_library=2), states,
-                          statuses, plans)
-    assert both.min_slack.plans.tolist() == [[2.0], [4.0]]
-    assert both.min_slack.states[:, 2].tolist() == [1.0, -1.0]
-    outside_only = warm_starts_of(PSVParams(outside_start_library=2), states, statuses, plans)
-    assert outside_only.certified is None
+def test_the_library_keeps_the_plans_of_the_stable_rows() -> None:
+    """Stable rows give the plans (``warm_start_library``); without it no library; a
+    library asked for without a certified plan stops, naming its parameter."""
+    states = np.arange(40, dtype=float).reshape(4, 10)
+    statuses = ["stable", "unstable", "stable", "failed"]
+    plans = [np.array([1.0]), np.array([2.0]), None, None]
+    library = warm_starts_of(PSVParams(warm_start_library=4), states, statuses, plans)
+    assert library.plans.tolist() == [[1.0]] and library.states[:, 0].tolist() == [0.0]
     assert warm_starts_of(PSVParams(), states, statuses, plans) is None
-    with pytest.raises(ValueError, match="no min-slack plan .*psv.outside_start_library"):
-        warm_starts_of(PSVParams(outside_start_library=2), states, statuses,
-                       [plans[0], None, plans[2], None])
-    digests = {library_digest(starts) for starts in (certified_only, both, outside_only)}
-    assert len(digests) == 3
+    with pytest.raises(ValueError, match="no certified plan .*psv.warm_start_library"):
+        warm_starts_of(PSVParams(warm_start_library=2), states, statuses,
+                       [None, plans[1], None, None])
 
 
-def test_library_plan_keeps_a_min_slack_plan_only_outside_the_trunk_range(monkeypatch) -> None:
-    """What a library keeps of a cold outcome: a certificate on the default mesh, or an
-    unstable plan on the default mesh of a state outside the trunk range; not an unstable
-    plan inside it, nor a plan on a refined mesh."""
-    from step_viability.psv import solve
-
+def test_library_plan_keeps_only_a_certificate_on_the_default_mesh(monkeypatch) -> None:
+    """What a library keeps of a cold outcome: a certificate on the default mesh; not an
+    unstable plan, nor a plan on a refined mesh."""
     settings = PSVParams()
     default = {"q1": np.zeros((5, settings.intervals_per_step + 1))}
     refined = {"q1": np.zeros((5, 25))}
 
-    def keeps(status: str, solution: dict | None, s1: np.ndarray) -> bool:
-        outcome = solve.PSVOutcome(status=status, reason="", plan=solve.NO_PLAN,
-                                   solver_status="", iterations=1, attempts=1,
-                                   certificate_attempt=None, wall_time_s=0.0,
-                                   solution=solution)
-        monkeypatch.setattr(solve, "label_state", lambda *args, **kwargs: outcome)
-        monkeypatch.setattr(solve.PSVProblem, "pack", lambda self, values: np.ones(3),
+    def keeps(status: str, solution: dict | None) -> bool:
+        outcome = PSVOutcome(status=status, reason="", plan=NO_PLAN, solver_status="",
+                             iterations=1, attempts=1, certificate_attempt=None,
+                             wall_time_s=0.0, solution=solution)
+        monkeypatch.setattr(search, "label_state", lambda *args, **kwargs: outcome)
+        monkeypatch.setattr(search.PSVProblem, "pack", lambda self, values: np.ones(3),
                             raising=False)
-        return solve.library_plan(settings, s1)[1] is not None
+        return search.library_plan(settings, np.zeros(10))[1] is not None
 
-    inside, outside = _outside(0.2), _outside(1.0)
-    assert keeps("stable", default, inside) and keeps("stable", default, outside)
-    assert keeps("unstable", default, outside) and not keeps("unstable", default, inside)
-    assert not keeps("unstable", refined, outside) and not keeps("stable", refined, inside)
-    assert not keeps("failed", None, outside)
-
-
-def test_the_outside_draw_is_outside_the_trunk_range_seeded_and_its_own_stream() -> None:
-    params = Params.model_validate(tiny_params())
-    pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
-    trunk_range = params.psv.trunk_range
-    uniform = library_subset(pool, 5, 0)
-    both = library_subset(pool, 5, 0, 8, trunk_range)
-    assert both.tolist() == sorted(both.tolist()) == library_subset(pool, 5, 0, 8,
-                                                                     trunk_range).tolist()
-    assert set(uniform.tolist()) <= set(both.tolist())
-    outside_ids = library_subset(pool, None, 0, 8, trunk_range)
-    assert len(outside_ids) == 8 and set(outside_ids.tolist()) <= set(both.tolist())
-    rows = pool.take(pc.index_in(pa.array(outside_ids), pool["condition_id"]))
-    assert outside_trunk_range(rows["S1_Q3"].to_numpy(), trunk_range).all()
-    assert library_subset(pool, None, 1, 8, trunk_range).tolist() != outside_ids.tolist()
-    assert len(library_subset(pool, None, 0)) == 0
-    n_outside = int(outside_trunk_range(pool["S1_Q3"].to_numpy(), trunk_range).sum())
-    assert len(library_subset(pool, None, 0, n_outside + 5, trunk_range)) == n_outside
+    assert keeps("stable", default) and not keeps("unstable", default)
+    assert not keeps("stable", refined) and not keeps("failed", None)
 
 
 @pytest.fixture(scope="module")
-def library() -> WarmStarts:
+def library() -> PlanLibrary:
     return build_library(PSVParams(warm_start_library=1), VIABLE[None, :])
 
 
-def test_a_warm_start_certifies_a_neighbour_in_fewer_iterations(library: WarmStarts) -> None:
+def test_a_warm_start_certifies_a_neighbour_in_fewer_iterations(library: PlanLibrary) -> None:
     """The real solver from the library's plan: the neighbour's certificate comes from the
     first start, checked from the plan alone, in fewer IPOPT iterations than the cold
     search needs."""
     problem = cached_problem(PSVParams())
-    assert library.min_slack is None
-    assert len(library.certified.states) == 1
-    assert library.certified.plans.shape == (1, problem.n_w)
+    assert len(library.states) == 1
+    assert library.plans.shape == (1, problem.n_w)
     cold = solve_psv(problem, NEIGHBOUR)
     warm = solve_psv(problem, NEIGHBOUR, library=library)
     assert cold.status == warm.status == "stable"
@@ -291,7 +195,7 @@ def test_a_warm_start_certifies_a_neighbour_in_fewer_iterations(library: WarmSta
     assert check_plan(problem, NEIGHBOUR, plan).is_certificate(problem.settings)
 
 
-def test_explicit_starts_ignore_the_library(library: WarmStarts) -> None:
+def test_explicit_starts_ignore_the_library(library: PlanLibrary) -> None:
     problem = cached_problem(PSVParams())
     guesses = [problem.pack(solve_psv(problem, VIABLE).solution)]
     with_library = solve_psv(problem, NEIGHBOUR, guesses=guesses, library=library)
@@ -315,7 +219,7 @@ def test_labelling_with_a_library_needs_its_file_and_fingerprints_its_content(
 
 def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path, monkeypatch) -> None:
     """Build a tiny library on a real LocalCluster (every outcome kept, plans only for the
-    certificates and the min-slack plans of unstable states outside the trunk range; a task
+    certificates on the default mesh; a task
     that keeps raising stops the stage, and the rerun fills it in),
     read it back as the workers do, and label two conditions with it."""
     params = Params.model_validate(tiny_params({"psv": {"warm_start_library": 4}}))
@@ -339,11 +243,11 @@ def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path, monkeypa
     n_w = cached_problem(params.psv.model_copy(update={"warm_start_library": None})).n_w
     plans = [p for p in table["plan"].to_pylist() if p is not None]
     assert report["n_drawn"] == 4 and report["n_plans"] >= 1
-    assert report["n_plans"] + report["n_min_slack_plans"] == len(plans)
+    assert report["n_plans"] == len(plans)
     assert all(len(p) == n_w for p in plans)
     assert report["counts"]["stable"] >= report["n_plans"]
     loaded = library_for(params.psv, path)
-    assert len(loaded.certified.states) == report["n_plans"]
+    assert len(loaded.states) == report["n_plans"]
 
     # two conditions outside the library, labelled by the workers with it
     others = np.setdiff1d(pool["condition_id"].to_numpy(), ids)[:2]
@@ -371,35 +275,8 @@ def test_the_library_run_on_dask_and_a_label_run_that_uses_it(tmp_path, monkeypa
     assert label()[1] == 2
 
 
-# two states whose trunk starts 54° forward, outside the range: neither is stable
-OUTSIDE = _state(-0.628, 0.314, -0.942, -0.314, [-3.0, -3.0, -3.0, -6.0, -3.0])
-OUTSIDE_NEIGHBOUR = _state(-0.628, 0.314, -0.942, -0.314, [-3.0, -3.0, -3.0, -6.0, -6.0])
-
-
-def test_an_outside_state_searches_from_its_neighbours_min_slack_plan(monkeypatch) -> None:
-    """The real solver: the library keeps the cold min-slack plan of an unstable state
-    outside the trunk range, and the search of its neighbour starts from that plan and
-    reaches the same label as the cold search, in fewer IPOPT iterations."""
-    from step_viability.psv import solve
-
-    settings = PSVParams(outside_start_library=1)
-    starts = build_library(settings, OUTSIDE[None, :])
-    assert starts.certified is None
-    assert starts.min_slack.plans.shape == (1, cached_problem(PSVParams()).n_w)
-    first_starts = []
-    real = solve._attempt
-    monkeypatch.setattr(solve, "_attempt", lambda problem, s1, w0: first_starts.append(
-        w0) or real(problem, s1, w0))
-    warm = label_state(settings, OUTSIDE_NEIGHBOUR, library=starts)
-    np.testing.assert_array_equal(first_starts[0], starts.min_slack.plans[0])
-    monkeypatch.setattr(solve, "_attempt", real)
-    cold = label_state(PSVParams(), OUTSIDE_NEIGHBOUR)
-    assert warm.status == cold.status == "unstable"
-    assert warm.iterations < cold.iterations
-
-
 def test_the_warm_start_limit_stops_the_library_start_and_the_next_start_follows(
-        library: WarmStarts) -> None:
+        library: PlanLibrary) -> None:
     """The real solver with ``warm_start_max_iter`` 10: the library's start stops at 10
     iterations (it certifies in more from this neighbour), and the cold second start then
     certifies exactly as it does alone."""

@@ -156,7 +156,7 @@ def test_the_graph_sees_a_known_import() -> None:
                                     "step_viability.workspace", "step_viability.modeling.design"])
 def test_light_modules_load_without_the_solver(module: str) -> None:
     code = (f"import sys, {module}\n"
-            "heavy = ('casadi', 'step_viability.psv.solve')\n"
+            "heavy = ('casadi', 'step_viability.psv.search')\n"
             "print(','.join(m for m in heavy if m in sys.modules))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=True)

@@ -108,10 +108,9 @@ def build_plan_library(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams
                        library_path: Path, progress: bool = True) -> None:
     """Label the library states ``condition_ids`` with the cold search (no library) on Dask,
     resumably, and write every outcome with the plan a library keeps of it (a certificate
-    on the default mesh, or the min-slack plan of a state outside the trunk range:
-    ``psv.solve.library_plan``) to ``library_path`` (``LIBRARY_SCHEMA``, sorted by condition
-    id; see ``psv/library.py``). No ids (neither ``psv.warm_start_library`` nor
-    ``psv.outside_start_library``): an empty library. A task
+    on the default mesh: ``psv.search.library_plan``) to ``library_path``
+    (``LIBRARY_SCHEMA``, sorted by condition id; see ``psv/library.py``). No ids (no
+    ``psv.warm_start_library``): an empty library. A task
     that kept raising stops the stage instead of leaving a gap in the library (a rerun
     retries it; the finished rows resume from the shards)."""
     if not len(condition_ids):
@@ -139,15 +138,13 @@ def build_plan_library(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams
 
 def library_report(library_path: Path) -> dict[str, Any]:
     """How many library states were drawn, their outcomes, and how many certified plans
-    (``n_plans``: the certificates on the default mesh) and min-slack plans (of unstable
-    states outside the trunk range) the library holds."""
+    (``n_plans``: the certificates on the default mesh) the library holds."""
     table = pq.read_table(library_path, columns=["status", "plan"])
     statuses = Counter(table["status"].to_pylist())
     with_plan = Counter(status for status, plan in zip(table["status"].to_pylist(),
                                                        table["plan"].is_valid().to_pylist(),
                                                        strict=True) if plan)
     return {"n_drawn": len(table), "n_plans": with_plan["stable"],
-            "n_min_slack_plans": with_plan["unstable"],
             "counts": {name: statuses.get(name, 0) for name in STATUSES}}
 
 
@@ -164,11 +161,10 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
     draw's (:func:`~step_viability.dataset.selection.label_subset`).
 
     ``library_path`` (a ``build_plan_library`` file) gives the search its warm-start
-    library; it is required when ``psv.warm_start_library`` or ``psv.outside_start_library``
-    is set (read and checked here, before any work), and ignored otherwise."""
+    library; it is required when ``psv.warm_start_library`` is set (read and checked here,
+    before any work), and ignored otherwise."""
     if psv.uses_library and library_path is None:
-        raise ValueError("psv.warm_start_library or psv.outside_start_library is set: "
-                         "label_pool needs the library file")
+        raise ValueError("psv.warm_start_library is set: label_pool needs the library file")
     library = library_reference(psv, library_path) if library_path is not None else None
     consolidated = shard_dir.parent / "consolidated.parquet"
     backend = resolve_backend()  # decided once here, so every worker uses the same one

@@ -2,7 +2,8 @@
 
 A row (``dataset.schema.RESULT_SCHEMA``) holds the condition id, the initial state S1
 (``S1_Q1`` … ``S1_dQ5``), the PSV outcome (status, label, reason, and the certificate figures:
-margin, capture-point distances, fall slack, constraint violation without slacks,
+cause, margin, capture-point distances, the fall slack of each step, each step's constraint
+violation without slacks,
 re-simulation error, cost, durations, IPOPT status, iterations of every attempt, attempts, the
 attempt that found the certificate, wall time) and, for converged plans, the 1 kHz channels of
 step 1 as list<double> columns named as in the paper (``Q3``, ``CoM_y``, ``PSW_x``, …).
@@ -26,9 +27,9 @@ from step_viability.dataset.schema import (
     OUTCOME_FIELDS,
     RESULT_SCHEMA,
 )
-from step_viability.psv.library import WarmStarts, library_digest, warm_starts_of
+from step_viability.psv.library import PlanLibrary, library_digest, warm_starts_of
 from step_viability.psv.params import PSVParams
-from step_viability.psv.solve import label_state, library_plan
+from step_viability.psv.search import label_state, library_plan
 from step_viability.psv.trajectory import planned_channels
 from step_viability.robot.model import build_model
 
@@ -38,8 +39,8 @@ def _settings(settings_json: str) -> PSVParams:
     return PSVParams.model_validate_json(settings_json)
 
 
-def load_library(settings: PSVParams, path: Path) -> WarmStarts | None:
-    """The warm starts of the search of ``settings`` from a ``LIBRARY_SCHEMA`` file
+def load_library(settings: PSVParams, path: Path) -> PlanLibrary | None:
+    """The plan library of the search of ``settings`` from a ``LIBRARY_SCHEMA`` file
     (:func:`~step_viability.psv.library.warm_starts_of` of its rows)."""
     import pyarrow.parquet as pq
 
@@ -47,9 +48,9 @@ def load_library(settings: PSVParams, path: Path) -> WarmStarts | None:
         table = pq.read_table(path)
     except FileNotFoundError:
         raise FileNotFoundError(
-            f"psv.warm_start_library or psv.outside_start_library is set but the library "
-            f"{path} does not exist here: run `dvc repro library` first (on a cluster, give "
-            "the workers the project directory), or set both to null") from None
+            f"psv.warm_start_library is set but the library {path} does not exist here: "
+            "run `dvc repro library` first (on a cluster, give the workers the project "
+            "directory), or set it to null") from None
     states = np.column_stack([table[name].to_numpy() for name in INITIAL_STATE_COLUMNS])
     return warm_starts_of(settings, states, table["status"].to_pylist(),
                           [None if plan is None else np.asarray(plan)
@@ -58,15 +59,15 @@ def load_library(settings: PSVParams, path: Path) -> WarmStarts | None:
 
 def library_reference(settings: PSVParams, path: Path) -> tuple[str, str] | None:
     """What the label tasks get to find the library: (path, :func:`library_digest` of its
-    content), read and checked here, before any work; None when neither
-    ``psv.warm_start_library`` nor ``psv.outside_start_library`` is set."""
+    content), read and checked here, before any work; None when
+    ``psv.warm_start_library`` is not set."""
     starts = load_library(settings, path) if settings.uses_library else None
     return None if starts is None else (str(path), library_digest(starts))
 
 
 @functools.lru_cache(maxsize=2)
-def read_library(path: str, digest: str, settings: PSVParams) -> WarmStarts:
-    """The warm starts of ``settings`` from the library at ``path``, once per process,
+def read_library(path: str, digest: str, settings: PSVParams) -> PlanLibrary:
+    """The plan library of ``settings`` at ``path``, once per process,
     checked against the ``digest`` that the label fingerprint names (a worker that sees
     another file there stops)."""
     library = load_library(settings, Path(path))
@@ -76,8 +77,8 @@ def read_library(path: str, digest: str, settings: PSVParams) -> WarmStarts:
     return library
 
 
-def library_for(settings: PSVParams, path: Path) -> WarmStarts | None:
-    """The warm starts the search of ``settings`` uses (:func:`library_reference`), or
+def library_for(settings: PSVParams, path: Path) -> PlanLibrary | None:
+    """The plan library the search of ``settings`` uses (:func:`library_reference`), or
     None."""
     reference = library_reference(settings, path)
     return None if reference is None else read_library(*reference, settings)
@@ -128,7 +129,7 @@ def label_condition(item: dict[str, Any], settings_json: str | None = None,
 def library_condition(item: dict[str, Any], settings_json: str,
                       backend: str | None = None) -> dict[str, Any]:
     """One library state: its cold-search outcome and the plan a library keeps of it
-    (:func:`~step_viability.psv.solve.library_plan`; ``LIBRARY_SCHEMA``)."""
+    (:func:`~step_viability.psv.search.library_plan`; ``LIBRARY_SCHEMA``)."""
     inject_fault(condition_id_of(item))
     outcome, plan = library_plan(_settings(settings_json), _state(item), backend)
     row = _base_row(item, outcome.status, LIBRARY_SCHEMA.names)

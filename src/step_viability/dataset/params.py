@@ -18,10 +18,19 @@ from step_viability.workspace import DEFAULT_REPORTS
 
 class FilterParams(ParamsSection):
     """Thresholds of the filters that are not step limits: the ``dataset.filters`` section of
-    params.yaml (the CoM height floor, ℓ_max and Δt_min come from ``psv``)."""
+    params.yaml (the CoM height floor and ℓ_max come from ``psv``).
+
+    ``capture_step_time`` is Δt_min of the point-mass capturability filter, the idealised
+    model's shortest step; null takes the full robot's shortest step,
+    ``psv.step_duration[0]``. They may differ: the filter is an optimistic pre-filter, and a
+    point mass can step faster than the five-link robot, so a shorter Δt_min keeps states
+    the full robot might still save (docs/calibration.md)."""
 
     min_com_vertical_velocity: float = Field(-0.6, description="[m/s]")
     max_capture_steps: int = Field(3, ge=1, description="N of the N-step capturability filter")
+    capture_step_time: float | None = Field(
+        None, gt=0.0, description="[s] Δt_min of the capturability filter (null: "
+        "psv.step_duration[0])")
 
 
 POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")

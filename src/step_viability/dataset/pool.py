@@ -17,7 +17,7 @@ from step_viability.dataset.filters import (
     FILTER_NAMES,
     capture_ratio,
     com_states,
-    masks_of_com,
+    filter_masks,
 )
 from step_viability.dataset.grid import GridParams, grid_postures, initial_conditions
 from step_viability.dataset.params import FilterParams
@@ -41,7 +41,7 @@ def build_pool(grid: GridParams, filters: FilterParams, psv: PSVParams,
     many pass each filter alone, and the pool size against the paper's 74,618."""
     states = initial_conditions(grid, model)
     com = com_states(model, states)
-    masks = masks_of_com(model, com, filters, psv)
+    masks = filter_masks(model, states, filters, psv, com)
     keep = np.ones(len(states), dtype=bool)
     after_each: dict[str, int] = {}
     for name in FILTER_NAMES:
@@ -59,7 +59,8 @@ def build_pool(grid: GridParams, filters: FilterParams, psv: PSVParams,
         "filters": filters.model_dump(),
         "step_limits": {"min_com_height": psv.min_com_height,
                         "max_step_length": psv.max_step_length,
-                        "min_step_time": psv.step_duration[0]},
+                        "min_step_time": psv.step_duration[0],
+                        "trunk_range": list(psv.trunk_range)},
         "n_postures": int(len(grid_postures(grid, model.params.l))),
         "n_grid_states": int(len(states)),
         "filter_order": list(FILTER_NAMES),

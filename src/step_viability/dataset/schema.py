@@ -23,14 +23,17 @@ STATE_COLUMNS = ("Q1", "Q2", "Q3", "Q4", "Q5", "dQ1", "dQ2", "dQ3", "dQ4", "dQ5"
 INITIAL_STATE_COLUMNS = tuple(f"S1_{name}" for name in STATE_COLUMNS)
 COM_COLUMNS = ("S1_CoM_x", "S1_CoM_y", "S1_dCoM_x", "S1_dCoM_y")
 CAPTURE_RATIO_COLUMN = "S1_capture_ratio"
-# The PSV outcome of a labelled condition (``psv.solve.PSVOutcome.record``).
+# The PSV outcome of a labelled condition (``psv.outcome.PSVOutcome.record``).
 OUTCOME_FIELDS = (
+    ("cause", pa.string()),
     ("reason", pa.string()),
     ("margin", pa.float64()),
-    ("d_cp_S2", pa.float64()),
+    ("d_cp_reference", pa.float64()),
     ("d_cp_S3", pa.float64()),
-    ("violation", pa.float64()),
-    ("constraint_violation", pa.float64()),
+    ("violation_step1", pa.float64()),
+    ("violation_step2", pa.float64()),
+    ("constraint_violation_step1", pa.float64()),
+    ("constraint_violation_step2", pa.float64()),
     ("resimulation_error", pa.float64()),
     ("cost", pa.float64()),
     ("T1", pa.float64()),

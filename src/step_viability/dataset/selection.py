@@ -29,7 +29,6 @@ import pyarrow as pa
 
 from step_viability.dataset.sampling import cell_keys, equal_width_bins, stratified_round_robin
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
-from step_viability.psv.params import outside_trunk_range
 from step_viability.stats import clopper_pearson
 
 COVERAGE_HISTOGRAM_BINS = 10
@@ -70,7 +69,6 @@ def border_bins(values: np.ndarray, value_range: tuple[float, float], bins: int)
 
 
 LIBRARY_STREAM = 1  # the library's draw: default_rng([seed, 1]), beside the sample's
-OUTSIDE_LIBRARY_STREAM = 2  # its draw of states outside the trunk range: [seed, 2]
 
 
 def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str,
@@ -99,29 +97,16 @@ def label_subset(pool: pa.Table, n_label: int | None, method: str, variable: str
     return np.sort(ids[inside[picked]])
 
 
-def library_subset(pool: pa.Table, n_library: int | None, seed: int,
-                   n_outside: int | None = None,
-                   trunk_range: tuple[float, float] | None = None) -> np.ndarray:
+def library_subset(pool: pa.Table, n_library: int | None, seed: int) -> np.ndarray:
     """The condition ids of the warm-start library, sorted: a uniform draw of ``n_library``
-    pool rows (``psv.warm_start_library``) and one of ``n_outside`` pool rows whose trunk
-    angle ``S1_Q3`` is outside ``trunk_range`` (``psv.outside_start_library``), each of all
-    such rows if there are fewer, each from its own random stream of ``seed`` (independent
-    of the label sample's and of each other); an id drawn twice is labelled once. None
-    draws nothing."""
-    def draw(ids: np.ndarray, n: int | None, stream: int) -> np.ndarray:
-        if n is None:
-            return np.array([], dtype=np.int64)
-        rng = np.random.default_rng([seed, stream])
-        return rng.choice(ids, size=min(n, len(ids)), replace=False)
-
+    pool rows (``psv.warm_start_library``; all rows if there are fewer), from its own random
+    stream of ``seed`` (independent of the label sample's). None draws nothing."""
     ids = pool["condition_id"].to_numpy()
-    outside = np.array([], dtype=ids.dtype)
-    if n_outside is not None:
-        if trunk_range is None:
-            raise ValueError("an outside-range library draw needs the trunk range")
-        outside = ids[outside_trunk_range(pool["S1_Q3"].to_numpy(), trunk_range)]
-    return np.union1d(draw(ids, n_library, LIBRARY_STREAM),
-                      draw(outside, n_outside, OUTSIDE_LIBRARY_STREAM)).astype(np.int64)
+    if n_library is None:
+        return np.array([], dtype=np.int64)
+    rng = np.random.default_rng([seed, LIBRARY_STREAM])
+    return np.sort(rng.choice(ids, size=min(n_library, len(ids)), replace=False)).astype(
+        np.int64)
 
 
 def label_sample_size(n_per_class: int, counts: Mapping[str, int], margin: float = 1.1,

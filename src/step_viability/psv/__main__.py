@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"{error} (or --cold: the search without the library)")
 
     from step_viability.psv.backend import resolve_backend
-    from step_viability.psv.solve import label_state
+    from step_viability.psv.search import label_state
 
     outcome = label_state(settings, state, library=library)
     record = {"S1": dict(zip(STATE_COLUMNS, state.tolist(), strict=True)),

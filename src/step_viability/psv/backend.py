@@ -92,6 +92,9 @@ def build_problem(settings: PSVParams, model: RobotModel | None = None,
         ubg=t.ubg,
         blocks=t.layout.blocks,
         n_w=t.layout.size,
+        row_step=t.row_step,
+        row_fall_coefficient=t.row_fall_coefficient,
+        variable_step=t.variable_step,
     )
 
 

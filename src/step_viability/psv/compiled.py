@@ -59,14 +59,13 @@ def _source_hash(settings: PSVParams, flags: list[str]) -> str:
         "constraint_tolerance",
         "mu_strategy",
         "initial_guess_fractions",
-        "starts_outside_trunk_range",
         "elastic_restart",
         "warm_start_library",
-        "outside_start_library",
         "warm_start_max_iter",
         "max_resimulation_error",
         "violation_tolerance",
         "refinement_intervals",
+        "stored_step",
     }
     text = settings.model_dump_json(exclude=solver_only) + " ".join(flags) + ca.__version__
     for path in (

@@ -16,15 +16,6 @@ from which IPOPT does not always return to it), the lowest index winning a tie. 
 depends on nothing but its states and the PSV settings, so a label is as deterministic as
 before; re-deriving it needs the library file (``data/psv_library.parquet``, a DVC output),
 whose content :func:`library_digest` names.
-
-States whose trunk starts outside ``trunk_range`` are never stable in practice (none of the
-paper run's 2,818): their search converges to a plan that needs the fall slack, and a
-certified plan, of a state inside the range, is not the nearest such plan. With
-``psv.outside_start_library`` the library also holds the *min-slack plans* of such states
-(the unstable outcome's plan on the default mesh, labelled with the cold search), and a
-state outside the range starts from the nearest of those instead, with the same distance
-(scaled over the min-slack states): on 75 outside states 10% fewer IPOPT iterations and the
-same 75 outcomes (docs/psv.md). The two sets are :class:`WarmStarts`.
 """
 
 from __future__ import annotations
@@ -35,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from step_viability.psv.params import TRUNK_ANGLE, PSVParams, outside_trunk_range
+from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q
 
 
@@ -68,83 +59,42 @@ class PlanLibrary:
         return self.plans[self.nearest(s1)]
 
 
-@dataclass(frozen=True)
-class WarmStarts:
-    """The first starts a library gives the search: its ``certified`` plans and, with
-    ``psv.outside_start_library``, its ``min_slack`` plans of states outside ``trunk_range``
-    (either may be None, not both)."""
-
-    certified: PlanLibrary | None = None
-    min_slack: PlanLibrary | None = None
-
-    def __post_init__(self) -> None:
-        if self.certified is None and self.min_slack is None:
-            raise ValueError("warm starts need certified or min-slack plans")
-
-    def min_slack_for(self, s1: np.ndarray, trunk_range: tuple[float, float]) -> bool:
-        """S1 starts from a min-slack plan: its trunk is outside ``trunk_range`` and there
-        are min-slack plans."""
-        return (self.min_slack is not None
-                and bool(outside_trunk_range(float(s1[TRUNK_ANGLE]), trunk_range)))
-
-    def start_for(self, s1: np.ndarray, trunk_range: tuple[float, float]) -> np.ndarray | None:
-        """The first start of S1: the nearest min-slack plan when S1's trunk is outside
-        ``trunk_range`` and there are min-slack plans, else the nearest certified plan, else
-        None (the cold first start)."""
-        plans = self.min_slack if self.min_slack_for(s1, trunk_range) else self.certified
-        return None if plans is None else plans.start_for(s1)
-
-
 def distance_scale(states: np.ndarray) -> np.ndarray:
     """σ_i: the standard deviation of each coordinate over ``states`` (1 where it is 0)."""
     sigma = np.asarray(states, dtype=float).std(axis=0)
     return np.where(sigma > 0, sigma, 1.0)
 
 
-def library_of(states: np.ndarray, plans: Sequence[np.ndarray | None],
-               kind: str = "certified plan",
-               parameter: str = "psv.warm_start_library") -> PlanLibrary:
+def library_of(states: np.ndarray, plans: Sequence[np.ndarray | None]) -> PlanLibrary:
     """The library of the states whose plan is not None (``plans`` in the order of
-    ``states``), scaled over those states; an error naming ``parameter`` when there is no
-    ``kind`` of plan."""
+    ``states``), scaled over those states; an error naming ``psv.warm_start_library`` when
+    there is no plan."""
     kept = [i for i, plan in enumerate(plans) if plan is not None]
     if not kept:
-        raise ValueError(f"the warm-start library holds no {kind} ({len(plans)} states "
-                         f"drawn): draw more with {parameter}, or set it to null")
+        raise ValueError("the warm-start library holds no certified plan "
+                         f"({len(plans)} states drawn): draw more with "
+                         "psv.warm_start_library, or set it to null")
     chosen = np.asarray(states, dtype=float)[kept]
     matrix = np.array([plans[i] for i in kept], dtype=float).reshape(len(kept), -1)
     return PlanLibrary(states=chosen, plans=matrix, scale=distance_scale(chosen))
 
 
 def warm_starts_of(settings: PSVParams, states: np.ndarray, statuses: Sequence[str],
-                   plans: Sequence[np.ndarray | None]) -> WarmStarts | None:
-    """The warm starts of the search of ``settings`` from the library rows (``states``, their
+                   plans: Sequence[np.ndarray | None]) -> PlanLibrary | None:
+    """The library of the search of ``settings`` from the library rows (``states``, their
     cold-search ``statuses`` and plans, None where a row has none): the plans of the stable
-    rows are the certified ones (with ``psv.warm_start_library``), those of the unstable
-    rows the min-slack ones (with ``psv.outside_start_library``); None when neither is set.
-    An error when a set that is asked for holds no plan."""
-    def plans_of(status: str) -> list[np.ndarray | None]:
-        return [plan if row == status else None for row, plan in zip(statuses, plans,
-                                                                     strict=True)]
-
-    if settings.warm_start_library is None and settings.outside_start_library is None:
+    rows; None without ``psv.warm_start_library``. An error when it holds no plan."""
+    if settings.warm_start_library is None:
         return None
-    certified = (None if settings.warm_start_library is None
-                 else library_of(states, plans_of("stable")))
-    min_slack = (None if settings.outside_start_library is None
-                 else library_of(states, plans_of("unstable"), "min-slack plan",
-                                 "psv.outside_start_library"))
-    return WarmStarts(certified=certified, min_slack=min_slack)
+    return library_of(states, [plan if row == "stable" else None
+                               for row, plan in zip(statuses, plans, strict=True)])
 
 
-def library_digest(starts: WarmStarts) -> str:
-    """SHA-256 of the warm starts' content (the states and plans of each set, float64, C
-    order, and which set is absent): what the label fingerprint names, whatever file format
-    holds them."""
+def library_digest(library: PlanLibrary) -> str:
+    """SHA-256 of the library's content (its states and plans, float64, C order): what the
+    label fingerprint names, whatever file format holds them."""
     digest = hashlib.sha256()
-    for name, library in (("certified", starts.certified), ("min_slack", starts.min_slack)):
-        digest.update(name.encode())
-        for array in () if library is None else (library.states, library.plans):
-            digest.update(repr(array.shape).encode())
-            digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    for array in (library.states, library.plans):
+        digest.update(repr(array.shape).encode())
+        digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
     return digest.hexdigest()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-import numpy as np
 from pydantic import Field, model_validator
 
 from step_viability.section import ParamsSection
@@ -34,12 +33,13 @@ class PSVParams(ParamsSection):
     margin_tolerance: float = Field(1e-3, ge=0.0)
     margin_penalty: float = Field(100.0, gt=0.0)
     violation_penalty: float = Field(1000.0, gt=0.0)
+    step1_violation_penalty: float = Field(1e5, gt=0.0)
+    stored_step: Literal["psv_plan", "label_blind"] = "psv_plan"
+    planner_capture_weight: float = Field(0.0, ge=0.0)
     violation_tolerance: float = Field(1e-4, ge=0.0)
     initial_guess_fractions: tuple[float, ...] = Field((0.5, 0.0, 0.3), min_length=1)
-    starts_outside_trunk_range: int | None = Field(None, ge=1)
     elastic_restart: bool = True
     warm_start_library: int | None = Field(None, ge=1)
-    outside_start_library: int | None = Field(None, ge=1)
     warm_start_max_iter: int | None = Field(None, ge=10)
     max_resimulation_error: float = Field(0.05, gt=0.0)
     refinement_intervals: tuple[int, ...] = (24, 36)
@@ -50,9 +50,9 @@ class PSVParams(ParamsSection):
 
     @property
     def uses_library(self) -> bool:
-        """The search starts from the warm-start library's plans (certified, min-slack or
-        both), so labelling needs the library file."""
-        return self.warm_start_library is not None or self.outside_start_library is not None
+        """The search starts from the warm-start library's certified plans, so labelling
+        needs the library file."""
+        return self.warm_start_library is not None
 
     @model_validator(mode="after")
     def _ordered_ranges(self) -> PSVParams:
@@ -69,13 +69,12 @@ class PSVParams(ParamsSection):
         if any(b <= a for a, b in zip(meshes, meshes[1:], strict=False)) or meshes[-1] > 200:
             raise ValueError("psv.refinement_intervals must increase from above "
                              "psv.intervals_per_step up to at most 200 ([] for no refinement)")
-        n_starts = self.starts_outside_trunk_range
-        if n_starts is not None and n_starts > len(self.initial_guess_fractions):
-            raise ValueError("psv.starts_outside_trunk_range must be at most the number of "
-                             "psv.initial_guess_fractions (null: all of them)")
         if self.warm_start_max_iter is not None and self.warm_start_max_iter > self.max_iter:
             raise ValueError("psv.warm_start_max_iter must be at most psv.max_iter (null: "
                              "psv.max_iter)")
+        if self.planner_capture_weight > 0 and self.stored_step != "label_blind":
+            raise ValueError("psv.planner_capture_weight weighs the label-blind planner's "
+                             "objective: set psv.stored_step to label_blind, or the weight to 0")
         lo, hi = self.trunk_range
         if not lo < hi:
             raise ValueError(f"psv.trunk_range must satisfy min < max, got {self.trunk_range}")
@@ -86,19 +85,4 @@ def cold_search(settings: PSVParams) -> PSVParams:
     """The same search without warm starts (no library, no warm-start iteration limit): how
     the library's own states are labelled."""
     return settings.model_copy(update={"warm_start_library": None,
-                                       "outside_start_library": None,
                                        "warm_start_max_iter": None})
-
-
-TRUNK_ANGLE = 2  # Q3, the trunk's absolute angle, in S1 = (q1..q5, dq1..dq5)
-
-
-def outside_trunk_range(start_trunk: float | np.ndarray,
-                        trunk_range: tuple[float, float]) -> bool | np.ndarray:
-    """Q3 < lo or Q3 > hi for a start's trunk angle Q3 (element-wise; the range is closed).
-    The posture rows bind from node 1 on, 12.5–37.5 ms after S1, so such a start must bring
-    the trunk back inside by then."""
-    lo, hi = trunk_range
-    q3 = np.asarray(start_trunk, dtype=float)
-    outside = (q3 < lo) | (q3 > hi)
-    return bool(outside) if outside.ndim == 0 else outside

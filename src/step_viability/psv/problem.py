@@ -26,6 +26,13 @@ class PSVProblem:
     ubg: np.ndarray
     blocks: dict[str, tuple[int, tuple[int, ...]]]
     n_w: int
+    row_step: np.ndarray  # the step (1, 2) of every row of g; 0: the margin row
+    row_fall_coefficient: np.ndarray  # c of g = g₀ + c σ_step (0: not relaxed)
+    variable_step: np.ndarray  # the step (1, 2) of every entry of w; 0: the margin slack
+
+    @property
+    def margin_row(self) -> np.ndarray:
+        return self.row_step == 0
 
     def unpack(self, w: np.ndarray) -> dict[str, np.ndarray]:
         """Split a decision vector into named arrays (column-major, as built)."""

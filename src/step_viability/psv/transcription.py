@@ -4,7 +4,8 @@ Given the post-impact state S1 = (q, q̇) (an NLP *parameter*), find durations T
 torques u(t) for step 1 (S1 → heel strike → impact → S2) and step 2 (S2 → heel strike →
 impact → S3) that minimise
 
-    J = Σ_k ∫₀^{T_k} (‖u‖²/u_max² + w_a ‖q̈‖²/a_ref²) dt  +  ρ_m s_m + ρ_v σ
+    J = Σ_k ∫₀^{T_k} (‖u‖²/u_max² + w_a ‖q̈‖²/a_ref²) dt  +  ρ_m s_m + ρ₁ σ₁ + ρ₂ σ₂
+        + w_cp d_cp(S2)²
 
 subject to, on every step (Hermite–Simpson collocation, N intervals of h = T_k/N,
 implicit dynamics):
@@ -18,14 +19,16 @@ implicit dynamics):
     rigid impact at each heel strike (extended coordinates), impulse F_y ≥ 0, |F_x| ≤ μ F_y,
     lift-off: the trailing foot's vertical velocity after impact ≥ 0
 
-where every posture, contact and touchdown inequality is relaxed by the fall slack σ ≥ 0,
-and the elastic viability constraint
+where every posture, contact and touchdown inequality of step k and its impact is relaxed
+by the fall slack σ_k ≥ 0 of that step (ρ₁ = ``step1_violation_penalty``, ρ₂ =
+``violation_penalty``; w_cp = ``planner_capture_weight``, 0 unless the stored step is planned
+label-blind, see ``search.py``), and the elastic viability constraint
 
     |d_cp(S3)| − |d_cp(S2)| + margin_tolerance ≤ s_m,   s_m ≥ 0,
 
 with d_cp the capture-point offset from the stance foot (``capture_point.py``). The
-penalties are exact: when a plan with σ = 0 and margin ≤ −tolerance exists (and ρ exceeds
-the constraints' multipliers), the optimum has σ = s_m = 0. See ``docs/psv.md``.
+penalties are exact: when a plan with σ₁ = σ₂ = 0 and margin ≤ −tolerance exists (and ρ
+exceeds the constraints' multipliers), the optimum has σ₁ = σ₂ = s_m = 0. See ``docs/psv.md``.
 
 Collocation (compressed Hermite–Simpson): node values q, q̇, q̈, u and midpoint values
 q̈_m, u_m are variables; the midpoint state is q_m = (q_j + q_{j+1})/2 + h/8 (q̇_j − q̇_{j+1}),
@@ -36,29 +39,32 @@ Step 2 starts from the relabelled post-impact state of step 1, S2 = (R q_N, R q�
 The transcription (``transcribe``) is the one definition of the NLP that both backends of
 ``backend.py`` evaluate:
 
-* the decision vector w (``Layout``): named blocks ``violation`` (σ), ``margin_slack``
-  (s_m), then per step k = 1, 2 ``T{k}``, ``q{k}``, ``dq{k}``, ``ddq{k}``, ``u{k}``
-  (5 or 4 × (N + 1), column-major), ``ddq_mid{k}``, ``u_mid{k}`` (× N), ``dqe_plus{k}``
-  (7), ``impulse{k}`` (2), each with its simple bounds;
+* the decision vector w (``VariableLayout``): named blocks ``violation1`` (σ₁),
+  ``violation2`` (σ₂), ``margin_slack`` (s_m), then per step k = 1, 2 ``T{k}``, ``q{k}``,
+  ``dq{k}``, ``ddq{k}``, ``u{k}`` (5 or 4 × (N + 1), column-major), ``ddq_mid{k}``,
+  ``u_mid{k}`` (× N), ``dqe_plus{k}`` (7), ``impulse{k}`` (2), each with its simple bounds;
 * the constraints as ``Block``s: one small SX function of the variables of one node,
   interval or impact (and of S1), instantiated at several index sets of (w, S1). The rows
   of g are the blocks in order, each block instance-major: per step the initial state, the
   node blocks (dynamics residual, stance contact) at j = 0..N, the interval blocks
   (midpoint dynamics, Simpson defects) at j = 0..N−1, the interior blocks (posture,
   clearance) at j = 1..N−1, the final block (posture, touchdown), the impact block; then
-  the margin constraint;
+  the margin constraint. Each block records the step its rows belong to (0: the margin row)
+  and, row by row, the coefficient c of its step's slack (g = g₀ + c σ_k; 0: not relaxed),
+  so the certificate and the starts read which rows each slack relaxes as data;
 * the objective as the sum of the objective blocks: the effort of every interval of both
   steps, then the penalty ρ_m s_m + ρ_v σ.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
 
 from step_viability.psv.capture_point import capture_point_offset
+from step_viability.psv.domain import posture, posture_bounds
 from step_viability.psv.params import PSVParams
 from step_viability.robot.impact import RELABEL, impact_residual
 from step_viability.robot.model import N_Q, N_U, RobotModel
@@ -100,13 +106,19 @@ class Block:
     pidx: np.ndarray  # (instances, np) indices into S1
     lower: np.ndarray | None  # (m,) bounds of each row (None: objective block)
     upper: np.ndarray | None
+    step: int = 0  # the step (1, 2) whose rows these are; 0: the margin row, objectives
+    fall_coefficient: np.ndarray | None = None  # (m,) c of g = g₀ + c σ_step; None: 0
 
     @property
     def instances(self) -> int:
         return self.xidx.shape[0]
 
+    @property
+    def rows(self) -> int:
+        return self.fun.size1_out(0)
 
-class Layout:
+
+class VariableLayout:
     """Decision vector w: simple bounds and the offset and shape of every named block."""
 
     def __init__(self):
@@ -132,9 +144,33 @@ class Transcription:
 
     settings: PSVParams
     model: RobotModel
-    layout: Layout
+    layout: VariableLayout
     constraints: list[Block]
     objectives: list[Block]
+
+    def _per_row(self, of_block) -> np.ndarray:
+        return np.concatenate([np.tile(of_block(b), b.instances) for b in self.constraints])
+
+    @property
+    def row_step(self) -> np.ndarray:
+        """The step (1, 2) of every row of g; 0 for the margin row."""
+        return self._per_row(lambda b: np.full(b.rows, b.step))
+
+    @property
+    def row_fall_coefficient(self) -> np.ndarray:
+        """c of every row of g = g₀ + c σ_k, σ_k the slack of the row's step (0: not
+        relaxed)."""
+        return self._per_row(lambda b: np.zeros(b.rows) if b.fall_coefficient is None
+                             else b.fall_coefficient)
+
+    @property
+    def variable_step(self) -> np.ndarray:
+        """The step (1, 2) of every entry of w (``T1``, ``q1``, …, ``violation1``); 0 for
+        the margin slack."""
+        step = np.zeros(self.layout.size, dtype=int)
+        for name, (offset, shape) in self.layout.blocks.items():
+            step[offset:offset + int(np.prod(shape))] = int(name[-1]) if name[-1] in "12" else 0
+        return step
 
     @property
     def lbw(self) -> np.ndarray:
@@ -161,6 +197,25 @@ def _sx_fun(name, xs, ps, out):
     )
 
 
+def _fall_coefficient(fun: ca.Function, fall_input: int) -> np.ndarray:
+    """∂g/∂σ of a block whose local input ``fall_input`` is its step's fall slack: every
+    relaxed row is affine in σ, so the derivative is a constant row vector."""
+    x = ca.SX.sym("x", fun.size1_in(0))
+    pp = ca.SX.sym("p", fun.size1_in(1))
+    return np.asarray(ca.evalf(ca.jacobian(fun(x, pp), x[fall_input]))).ravel()
+
+
+def _of_step(block: Block, k: int) -> Block:
+    """``block`` as a block of step k, with the coefficients of that step's fall slack (the
+    last local input of every relaxed block)."""
+    relaxed = block.fun.name() in RELAXED_BLOCKS
+    return replace(block, step=k, fall_coefficient=(
+        _fall_coefficient(block.fun, block.fun.size1_in(0) - 1) if relaxed else None))
+
+
+RELAXED_BLOCKS = ("node", "interior", "final", "impact")
+
+
 def transcribe(model: RobotModel, s: PSVParams) -> Transcription:
     """Layout of w and the constraint / objective blocks (in a fixed order)."""
     p = model.params
@@ -168,10 +223,10 @@ def transcribe(model: RobotModel, s: PSVParams) -> Transcription:
     mu = s.friction_coefficient
     weight = p.total_mass * p.g
     R = ca.DM(RELABEL)
-    L = Layout()
+    L = VariableLayout()
     cons: list[Block] = []
     objs: list[Block] = []
-    fall = L.add("violation", (1,), 0.0, INF)
+    falls = {k: L.add(f"violation{k}", (1,), 0.0, INF) for k in (1, 2)}
     slack = L.add("margin_slack", (1,), 0.0, INF)
     sym = lambda name, k=N_Q: ca.SX.sym(name, k)  # noqa: E731
     q, dq, ddq, u, f = sym("q"), sym("dq"), sym("ddq"), sym("u", N_U), sym("fall", 1)
@@ -214,22 +269,16 @@ def transcribe(model: RobotModel, s: PSVParams) -> Transcription:
         ],
     )
     # posture at nodes 1..n (knees, hip and trunk top above the ground), swing foot
-    pts = model.points(q)
     foot = model.swing_foot(q, dq)
-    posture = [
-        model.com(q, dq)[1] + f,
-        ca.vec(pts[1, 1:5]) + f,
-        q[1] - q[0] + f,
-        q[3] - q[4] + f,
-        q[2] + f,
-        q[2] - f,
-    ]
-    post_lo = [s.min_com_height] + [0.0] * 6 + [s.trunk_range[0], -INF]
-    post_hi = [INF] * 8 + [s.trunk_range[1]]
-    interior_f = _sx_fun("interior", [q, dq, f], [], posture + [foot[1] + f])
+    *lower_bounded, trunk = posture(model, q, dq)
+    posture_rows = [row + f for row in lower_bounded] + [trunk + f, trunk - f]
+    lo, hi = posture_bounds(s)
+    post_lo = [*lo, -INF]
+    post_hi = [INF] * 8 + [hi[-1]]
+    interior_f = _sx_fun("interior", [q, dq, f], [], posture_rows + [foot[1] + f])
     interior_b = (post_lo + [s.swing_clearance], post_hi + [INF])
     final_f = _sx_fun(
-        "final", [q, dq, f], [], posture + [foot[1], foot[3] - f, foot[0] + f, foot[0] - f]
+        "final", [q, dq, f], [], posture_rows + [foot[1], foot[3] - f, foot[0] + f, foot[0] - f]
     )
     final_b = (
         post_lo + [0.0, -INF, s.min_step_length, -INF],
@@ -278,13 +327,16 @@ def transcribe(model: RobotModel, s: PSVParams) -> Transcription:
         DDQM = L.add(f"ddq_mid{k}", (N_Q, n), -ACCELERATION_BOUND, ACCELERATION_BOUND)
         UM = L.add(f"u_mid{k}", (N_U, n), -p.u_max, p.u_max)
         z10 = np.zeros(2 * N_Q)
+        first_block = len(cons)
         if k == 1:
-            cons.append(Block(init1_f, np.r_[Q[:, 0], DQ[:, 0]][None], S1, z10, z10))
+            cons.append(Block(init1_f, np.r_[Q[:, 0], DQ[:, 0]][None], S1, z10, z10, step=1))
         else:
             qn_prev, dqe_prev = prev
             cons.append(
-                Block(init2_f, np.r_[Q[:, 0], DQ[:, 0], qn_prev, dqe_prev][None], zero, z10, z10)
+                Block(init2_f, np.r_[Q[:, 0], DQ[:, 0], qn_prev, dqe_prev][None], zero, z10, z10,
+                      step=2)
             )
+        fall = falls[k]
         j = np.arange(n + 1)
         F = np.full((n + 1, 1), fall[0])
         cons.append(
@@ -339,6 +391,7 @@ def transcribe(model: RobotModel, s: PSVParams) -> Transcription:
         )
         prev = (Q[:, n], DQE)
         ends.append((Q[:, n], DQE))
+        cons[first_block:] = [_of_step(block, k) for block in cons[first_block:]]
     # margin constraint
     ms = sym("s", 1)
     (qa, dqa), (qb, dqb) = ends
@@ -371,14 +424,22 @@ def transcribe(model: RobotModel, s: PSVParams) -> Transcription:
         cons.append(
             Block(margin_f, np.r_[qb, dqb, slack][None], S1, np.array([-INF]), np.array([0.0]))
         )
-    xs = sym("xs", 2)
+    xs = sym("xs", 3)
+    penalty = (s.margin_penalty * xs[0] + s.step1_violation_penalty * xs[1]
+               + s.violation_penalty * xs[2])
     objs.append(
-        Block(
-            _sx_fun("penalty", [xs], [], s.margin_penalty * xs[0] + s.violation_penalty * xs[1]),
-            np.r_[slack, fall][None],
-            zero,
-            None,
-            None,
-        )
+        Block(_sx_fun("penalty", [xs], [], penalty), np.r_[slack, falls[1], falls[2]][None],
+              zero, None, None)
     )
+    if s.planner_capture_weight > 0:
+        objs.append(
+            Block(
+                _sx_fun("capture", [qe_a, dqe_a], [],
+                        s.planner_capture_weight * cp_offset(model, R @ qe_a, R @ dqe_a[:N_Q])**2),
+                np.r_[qa, dqa][None],
+                zero,
+                None,
+                None,
+            )
+        )
     return Transcription(settings=s, model=model, layout=L, constraints=cons, objectives=objs)
