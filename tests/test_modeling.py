@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import sys
 import warnings
 from collections import Counter
 from pathlib import Path
@@ -161,6 +162,28 @@ def test_bad_inputs_are_rejected_with_the_reason(informative_table):
     with_nan.iloc[3, 2] = np.nan
     with pytest.raises(ValueError, match=re.escape(X.columns[2])):
         cross_validate(with_nan, y, make_forest(params.model), folds)
+
+
+def test_threaded_forests_keep_the_warning_filters_whole(informative_table):
+    """A forest on two threads, and two forests predicting at once, with a thread switch
+    every microsecond: scikit-learn's per-task ``catch_warnings`` then interleaves, and
+    unguarded it leaves ``warnings.filters`` empty (every later task then warns that
+    ``delayed`` should be used with ``Parallel``). Made by ``make_forest``, the filters stay
+    as they were and nothing warns."""
+    X, y = informative_table
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            before = len(warnings.filters)
+            for seed in range(8):
+                forest = make_forest(small_params(model={"random_state": seed}).model, 2)
+                stable_probability(forest.fit(X, y), X)
+                assert len(warnings.filters) >= before
+    finally:
+        sys.setswitchinterval(interval)
+    assert not [w for w in caught if "sklearn.utils.parallel.delayed" in str(w.message)]
 
 
 # --- metrics -------------------------------------------------------------------------------

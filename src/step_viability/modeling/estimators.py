@@ -1,6 +1,8 @@
 """Unfitted scikit-learn estimators built from the ``model:`` parameters.
 
-Cross-validation clones them once per fold, so one template serves every fold.
+Cross-validation clones them once per fold, so one template serves every fold. Making a
+forest guards scikit-learn's warning filters against its own threads first
+(:mod:`~step_viability.modeling.sklearn_threads`).
 """
 
 from __future__ import annotations
@@ -11,10 +13,12 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 
 from step_viability.modeling.params import ForestParams
+from step_viability.modeling.sklearn_threads import guard_warning_filters
 
 
 def make_forest(model: ForestParams, n_jobs: int = 1) -> RandomForestClassifier:
     """The paper's classifier: a bootstrap random forest (``n_jobs`` threads over trees)."""
+    guard_warning_filters()
     return RandomForestClassifier(**model.model_dump(), n_jobs=n_jobs)
 
 
@@ -22,6 +26,7 @@ def make_extra_trees(model: ForestParams, n_jobs: int = 1) -> ExtraTreesClassifi
     """Extra Trees (Geurts et al. 2006) with the forest's hyper-parameters, for the second MDI
     ranking: random cut points, and scikit-learn's default of no bootstrap (each tree sees
     every training row)."""
+    guard_warning_filters()
     return ExtraTreesClassifier(**model.model_dump(), n_jobs=n_jobs)
 
 
