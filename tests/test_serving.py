@@ -1057,7 +1057,7 @@ def _without_mlflow_log(err: str) -> str:
 
 
 def test_a_missing_alias_is_one_line_naming_the_stores_aliases(tmp_path: Path, monkeypatch,
-                                                               capsys) -> None:
+                                                               capsys, request) -> None:
     """A tiny run registers ``@champion-tiny``: serving or promoting what the store does not
     have exits with 2 and one line that names the aliases and versions it does have (no
     MLflow traceback); a new store says it has no model."""
@@ -1066,6 +1066,9 @@ def test_a_missing_alias_is_one_line_naming_the_stores_aliases(tmp_path: Path, m
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    previous = mlflow.get_tracking_uri()  # an earlier test's set_tracking_uri wins over the env
+    mlflow.set_tracking_uri(uri)
+    request.addfinalizer(lambda: mlflow.set_tracking_uri(previous))
     client = MlflowClient(uri)
     assert "no registered model 'step-viability'" in missing_model(
         client, "models:/step-viability@champion")
