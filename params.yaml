@@ -116,17 +116,15 @@ profiles:
     n_label: 60
     n_per_class: 10
     n_holdout: 8                  # labelled held-out continuous states (docs/holdout.md)
-    tuning_trials: 12             # trials per tuning study: 10 start-up, 2 TPE (a smoke test of both)
+    tuning_trials: 12             # replaces tuning.n_trials: 10 start-up and 2 TPE trials (a smoke test of both)
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250
     n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
-    tuning_trials: 40             # trials per tuning study (tuning.n_trials)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
     n_label: 23700                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
     n_holdout: 1000               # labelled held-out continuous states (docs/holdout.md)
-    tuning_trials: 40             # trials per tuning study: all three tune stages within 20 min (docs/paper_profile.md)
     reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick
 reports: reports                  # the active profile's results directory (dvc.yaml paths)
@@ -163,7 +161,7 @@ ablation:
     - shap
   selection: nested             # nested (honest) | full_data (the paper's, optimistic)
 tuning:
-  n_trials: 40                  # per study (a profile's tuning_trials replaces it); 0 skips the tune stage
+  n_trials: 40                  # per study (all three tune stages within 20 min on paper; a profile's tuning_trials replaces it); 0 skips
   n_startup_trials: 10          # random trials before TPE (and the pruner) starts; n_trials must exceed it
   search_trees: 50              # trees of a trial's forest (the tuned forest has model.n_estimators)
   pruning: true                 # median pruner after each inner fold

@@ -31,13 +31,11 @@ from step_viability.config import load_stage_params
 from step_viability.modeling.design import load_design
 from step_viability.modeling.groups import design_groups
 from step_viability.modeling.metrics import evaluation_record
-from step_viability.modeling.tuning import TrialCallback, tune, tuned_forest_params
+from step_viability.modeling.tuning import VERDICTS, TrialCallback, tune, tuned_forest_params
 from step_viability.tracking.runs import log_metrics, log_params, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_json
 
 ALL_ROWS_STUDY = "all rows"
-VERDICTS = {"gain": "tuning pays", "loss": "tuning costs",
-            "none": "no clear gain: the interval holds 0"}
 
 
 def _short(value: Any) -> str:
@@ -94,7 +92,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 
     stage = f"tune@{family}"
-    header = {"family": family, "n_trials": settings.n_trials, "scoring": settings.scoring,
+    header = {"family": family, "n_trials": settings.n_trials,
+              "n_startup_trials": settings.n_startup_trials, "search_trees": settings.search_trees,
+              "pruning": settings.pruning, "scoring": settings.scoring,
               "inner_splits": settings.inner_splits}
     tracked = {"family": family, "cv": modeling.cv, "metrics": modeling.metrics,
                "tuning": settings}

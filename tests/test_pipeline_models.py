@@ -41,7 +41,7 @@ from sklearn.metrics import (
 from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.modeling.metrics import METRIC_NAMES
-from step_viability.modeling.params import IMPORTANCE_METHODS, ForestParams, SearchSpace
+from step_viability.modeling.params import IMPORTANCE_METHODS
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
 from step_viability.report.leakage import (
@@ -61,13 +61,13 @@ SERIES = ("Q3", "CoM_y", "PSW_x", "PSW_y")
 N_PER_CLASS = 30
 NAN_COLUMN = "PSW_y__f2"          # one NaN: the column must go, the rows must stay
 ARMS = (*IMPORTANCE_METHODS, "pca")
-N_TRIALS, N_SPLITS = 2, 5
+N_TRIALS, N_SPLITS = 3, 5
 MODELING_OVERRIDES = {
     "model": {"n_estimators": 12},
     "importance": {"permutation_repeats": 2, "shap_sample_size": 20, "top_k": 5},
     "ablation": {"k": 3},
-    "tuning": {"n_trials": N_TRIALS, "inner_splits": 2,
-               "search_space": {"n_estimators": [5, 15], "max_depth": [2, 8]}},
+    "tuning": {"n_trials": N_TRIALS, "n_startup_trials": 2, "search_trees": 5, "inner_splits": 2,
+               "bootstrap": 200, "search_space": {"max_depth": [2, 8]}},
 }
 
 
@@ -197,12 +197,8 @@ def test_dvc_yaml_runs_every_family_of_params_yaml() -> None:
         assert stages[stage]["foreach"] == "${features.families}", stage
         assert "--family ${key}" in stages[stage]["do"]["cmd"] or stage == "featurize"
     assert "--family initial" in stages["baseline"]["cmd"]
-    # tune reads only the model keys its search space does not set: a model.n_estimators
-    # edit must not rerun it, a model.criterion edit must
-    tuned = {f"model.{key}" for key in ForestParams.model_fields} - {
-        f"model.{key}" for key in SearchSpace.model_fields}
-    tune_params = stages["tune"]["do"]["params"]
-    assert {p for p in tune_params if p.startswith("model")} == tuned and tuned
+    # tune reads all of model: the default forest it is compared with grows model's trees
+    assert "model" in stages["tune"]["do"]["params"]
 
 
 def test_a_family_named_like_the_baseline_stops_dvc_before_work(tmp_path: Path) -> None:
@@ -352,8 +348,13 @@ def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
     for family in FAMILIES:
         tune_run = stages[f"tune@{family}"]
         best = json.loads(workspace.tuning(family).read_text())["result"]["best_params"]
-        assert tune_run.data.params["model.n_estimators"] == str(best["n_estimators"])
+        # the tuned forest: model with the search's best, and model's trees (not searched)
+        assert tune_run.data.params["model.max_depth"] == str(best["max_depth"])
+        assert "n_estimators" not in best
+        assert tune_run.data.params["model.n_estimators"] == "12"
         assert train_stage.data.params["model.n_estimators"] == "12"
+        low, high = (tune_run.data.metrics[f"gain.roc_auc_ci95_{end}"] for end in ("low", "high"))
+        assert low <= tune_run.data.metrics["gain.roc_auc"] <= high
         studies = [f"outer_{k}" for k in range(N_SPLITS)] + ["all_rows"]
         for study in studies:
             steps = client.get_metric_history(tune_run.info.run_id, f"inner_score.{study}")
@@ -398,6 +399,16 @@ def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layo
     n_beat = sum(all(arms[a][m] > arms["pca"][m] for m in ("roc_auc", "balanced_accuracy"))
                  for arms in ablation.values() for a in arms if a != "pca")
     assert f"{n_beat} of {len(FAMILIES) * len(IMPORTANCE_METHODS)} (family, method)" in text
+    # tuning: the gain of each family and the answer follow from the gains' intervals
+    gains = {f: json.loads(workspace.tuning(f).read_text())["result"]["gain_over_default"]
+             ["roc_auc"] for f in FAMILIES}
+    for family, gain in gains.items():
+        low, high = gain["gain_ci95"]
+        assert f"| {family} | {gain['default']:.4f} | {gain['tuned']:.4f} | " \
+               f"{gain['gain']:+.4f} | [{low:+.4f}, {high:+.4f}] |" in text
+    paying = [f for f, gain in gains.items() if gain["gain_ci95"][0] > 0]
+    assert (f"For {len(paying)} of {len(FAMILIES)} families" if paying
+            else "**Does tuning pay?** No:") in text
     found = json.loads(workspace.findings.read_text())
     importance = pd.DataFrame([row for f in FAMILIES for row in json.loads(
         workspace.importance(f).read_text())["by_series"]])

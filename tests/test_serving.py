@@ -20,6 +20,7 @@ import sys
 import textwrap
 import time
 import urllib.parse
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -52,7 +53,7 @@ from step_viability.serving.classifier import StepClassifier, StepInputError, va
 from step_viability.serving.domain import Envelope, max_com_height
 from step_viability.serving.forest import flatten_forest, predict_stable
 from step_viability.serving.params import ChampionParams
-from step_viability.serving.registry import model_uri, profile_alias
+from step_viability.serving.registry import model_uri, profile_alias, register_version
 from step_viability.serving.selection import (
     ALL_FEATURES,
     Candidate,
@@ -536,9 +537,14 @@ def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: Layout
         assert version.tags[key], key
     assert float(version.tags["latency.p99_ms"]) > 0
     assert "p99" in version.description and version.tags["selection_rule"] == "best_top_k"
-    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
     frame = pd.DataFrame([{s: step[s].tolist() for s in SERIES} for step in held_out[0][:40]])
-    served = model.predict(frame)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+        served = model.predict(frame)
+    # predict's DataFrame hint: MLflow neither asks for hints nor infers a schema from them
+    assert not [w for w in caught if "type hint" in str(w.message)], caught
+    assert model.metadata.get_input_schema().input_names() == list(SERIES)
     manifest, forest = load_champion(workspace.root / "models" / "champion")
     expected = manifest.classifier(forest).predict_proba(
         manifest.classifier(forest).validated(held_out[0][:40]))
@@ -977,8 +983,9 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
     runs, and only its branch; it is in the metrics, the report's tables and the champion's
     candidates; removing it again removes it from all of them and leaves nothing to do."""
     params = merge(yaml.safe_load((REPO / "params.yaml").read_text()), {
-        **OVERRIDES, "tuning": {"n_trials": 1, "inner_splits": 2,
-                                "search_space": {"n_estimators": [5, 15], "max_depth": [2, 8]}}})
+        **OVERRIDES, "tuning": {"n_trials": 2, "n_startup_trials": 1, "search_trees": 5,
+                                "inner_splits": 2, "bootstrap": 100,
+                                "search_space": {"max_depth": [2, 8]}}})
     params["features"]["families"] = {"statistical": params["features"]["families"]["statistical"]}
     root = make_workspace(tmp_path / "repo", params)
     pipeline = yaml.safe_load((root / "dvc.yaml").read_text())
@@ -1054,6 +1061,26 @@ def test_registry_uris_and_profile_aliases():
 def _without_mlflow_log(err: str) -> str:
     """``err`` less MLflow's own log lines (a new store logs the creation of its tables)."""
     return "\n".join(line for line in err.splitlines() if " INFO mlflow." not in line)
+
+
+def test_a_new_store_says_it_registered_the_model_not_that_it_existed(tmp_path: Path,
+                                                                      capsys) -> None:
+    client = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    source = tmp_path / "model"
+    source.mkdir()
+    previous = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(client.tracking_uri)
+    try:
+        first = register_version(client, str(source), "step-viability", {"k": "1"})
+        said_first = capsys.readouterr().err
+        second = register_version(client, str(source), "step-viability", {"k": "2"})
+        said_second = capsys.readouterr().err
+    finally:
+        mlflow.set_tracking_uri(previous)
+    assert "Successfully registered model 'step-viability'" in said_first
+    assert "already exists" not in said_first and "already exists" in said_second
+    assert (int(first.version), int(second.version)) == (1, 2)
+    assert "step viability" in client.get_registered_model("step-viability").description
 
 
 def test_a_missing_alias_is_one_line_naming_the_stores_aliases(tmp_path: Path, monkeypatch,

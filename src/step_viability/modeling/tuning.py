@@ -73,6 +73,8 @@ from step_viability.modeling.metrics import Evaluation, classification_metrics, 
 from step_viability.modeling.params import CrossValidationParams, ForestParams, ModelingParams
 
 TrialCallback = Callable[[dict[str, Any]], None]
+VERDICTS = {"gain": "tuning pays", "loss": "tuning costs",
+            "none": "no clear gain: the interval holds 0"}  # gain_over_default's verdicts in words
 
 
 @dataclass(frozen=True)

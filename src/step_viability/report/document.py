@@ -27,6 +27,7 @@ from step_viability.features.params import INITIAL
 from step_viability.modeling.ablation import PCA_ARM
 from step_viability.modeling.metrics import METRIC_NAMES
 from step_viability.modeling.results import load_ablation, load_importance, load_tuning
+from step_viability.modeling.tuning import VERDICTS
 from step_viability.report import findings, paper
 from step_viability.report.figures import (
     label_of,
@@ -503,28 +504,45 @@ def table3_section(inputs: ReportInputs,
 
 
 def tuning_section(inputs: ReportInputs) -> str:
-    """The nested-CV tuning result against the untuned forest."""
+    """The nested-CV tuning result against the default forest: per family the gain of the
+    tuned procedure on the outer folds with its paired bootstrap interval, and whether
+    tuning pays (the interval above 0) or not."""
     tuning = inputs.tuning
     if tuning["skipped"]:
         return ("## Hyper-parameter tuning\n\nSkipped: `tuning.n_trials` is 0 "
                 "(set it to run Optuna inside nested CV).\n")
     scoring = tuning["scoring"]
-    rows = []
+    first = tuning["families"][inputs.families[0]]["gain_over_default"]
+    metric = scoring if scoring in first else "roc_auc"
+    rows, verdicts = [], {}
     for family in inputs.families:
         result = tuning["families"][family]
-        untuned, nested = inputs.metrics(family)[scoring], result["nested"]["metrics"][scoring]
+        gain = result["gain_over_default"][metric]
+        low, high = gain["gain_ci95"]
         params = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                            for k, v in sorted(result["best_params"].items()))
-        rows.append([family, _num(untuned), _num(nested), _signed(nested - untuned),
-                     _num(result["best_inner_score"]), params])
+        pruned = sum(bool(trial.get("pruned")) for trial in result["trials"])
+        verdicts[family] = gain["verdict"]
+        rows.append([family, _num(gain["default"]), _num(gain["tuned"]), _signed(gain["gain"]),
+                     f"[{_signed(low)}, {_signed(high)}]", VERDICTS[gain["verdict"]],
+                     f"{pruned} of {len(result['trials'])}", params])
+    paying = [family for family, verdict in verdicts.items() if verdict == "gain"]
+    conclusion = (f"**Does tuning pay?** For {len(paying)} of {len(verdicts)} families "
+                  f"({', '.join(paying)}): their interval lies above 0." if paying else
+                  f"**Does tuning pay?** No: no family's {metric} interval lies above 0, so "
+                  "the default forest (`model`) is as good as the tuned one on these folds.")
     return "\n".join([
         "## Hyper-parameter tuning (not in the paper)", "",
-        f"Optuna TPE, {tuning['n_trials']} trials per study, inner {tuning['inner_splits']}-fold "
-        f"CV maximising {scoring}; the outer folds are the classifiers' folds, so the nested "
-        "score is an honest estimate of tuning-then-training (the best inner score is a "
-        "maximum over trials, hence optimistic).", "",
-        _table(["family", f"untuned {scoring}", f"nested tuned {scoring}", "difference",
-                "best inner (all rows)", "best parameters (all rows)"], rows), "",
+        f"Optuna TPE, {tuning['n_trials']} trials per study (the first "
+        f"{tuning['n_startup_trials']} at random), a median pruner over the inner "
+        f"{tuning['inner_splits']} folds, inner CV maximising {scoring}, each family with its "
+        "own seed. The outer folds are the classifiers' folds, so the tuned forest's "
+        "out-of-fold score compares row for row with the default forest's; the interval is a "
+        "paired stratified bootstrap of the difference (95%).", "",
+        _table(["family", f"default {metric}", f"tuned {metric} (nested)", "gain",
+                "gain 95% interval", "verdict", "pruned trials", "best parameters (all rows)"],
+               rows), "",
+        conclusion, "",
         _image("tuning_trials.png", "Optuna trials per study"), "",
     ])
 

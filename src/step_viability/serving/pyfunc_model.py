@@ -114,9 +114,11 @@ class StepViabilityModel(PythonModel):
         self.classifier.predict_proba(warm_up)
         self.classifier.answer(warm_up)
 
-    # No type hints: MLflow would read them as an input schema and warn; the signature
-    # logged with the model is the schema.
-    def predict(self, context, model_input, params=None):  # noqa: ANN001, ANN201
+    # A DataFrame hint is one MLflow infers no schema from and validates nothing against
+    # (mlflow.types.type_hints.type_hints_no_signature_inference): the signature logged with
+    # the model stays the schema, and MLflow does not warn that the hints are missing.
+    def predict(self, context: PythonModelContext, model_input: pd.DataFrame,
+                params: dict[str, Any] | None = None) -> pd.DataFrame:
         classifier = self.classifier
         try:
             threshold = _threshold(params, classifier.threshold)

@@ -161,11 +161,15 @@ def latency_tags(profile: Mapping[str, Any]) -> dict[str, str]:
 
 def register_version(client: MlflowClient, model_uri: str, name: str,
                      tags: Mapping[str, str]) -> ModelVersion:
-    """A new version of ``name`` (created if needed) from ``model_uri`` with ``tags``."""
-    if client.search_registered_models(filter_string=f"name = '{name}'") == []:
-        client.create_registered_model(name, description="Predicted step viability from the "
+    """A new version of ``name`` (created if needed) from ``model_uri`` with ``tags``.
+    ``mlflow.register_model`` creates the model itself, so that its one line says what
+    happened ("Successfully registered model" in a new store, "already exists" after)."""
+    new = client.search_registered_models(filter_string=f"name = '{name}'") == []
+    version = mlflow.register_model(model_uri, name, tags=dict(tags))
+    if new:
+        client.update_registered_model(name, description="Predicted step viability from the "
                                        "planned step's series (step-viability project)")
-    return mlflow.register_model(model_uri, name, tags=dict(tags))
+    return version
 
 
 def refresh_version(client: MlflowClient, version: ModelVersion, alias: str | None,
