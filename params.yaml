@@ -117,14 +117,17 @@ profiles:
     n_per_class: 10
     n_holdout: 8                  # labelled held-out continuous states (docs/holdout.md)
     tuning_trials: 12             # replaces tuning.n_trials: 10 start-up and 2 TPE trials (a smoke test of both)
+    reports: reports/tiny         # git-ignored: a smoke run leaves the committed reports/ alone
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250
     n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
+    tuning_trials: null           # null: tuning.n_trials (dvc.yaml reads every profile's key)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
     n_label: 23700                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
     n_holdout: 1000               # labelled held-out continuous states (docs/holdout.md)
+    tuning_trials: null
     reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick
 reports: reports                  # the active profile's results directory (dvc.yaml paths)

@@ -72,7 +72,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 log_metrics(metrics[arm])
         for path in (layout.ablation_metrics(family), layout.ablation_details(family)):
             mlflow.log_artifact(str(path))
-    print(pd.DataFrame(metrics).T[["roc_auc", "balanced_accuracy"]].to_string())
+    print(pd.DataFrame(metrics).T[["roc_auc", "balanced_accuracy"]].to_string(
+        float_format="{:.4f}".format))
 
 
 if __name__ == "__main__":

@@ -70,7 +70,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         log_figure_artifact(series_importance_figure(per_series), "by_series.png")
         log_figure_artifact(top_features_figure(top), "top_features.png")
     leaders = per_series.groupby("method", sort=False).first()
-    print(f"{stage}:\n{leaders[['series', 'percent']].to_string()}")
+    print(f"{stage}:\n{leaders[['series', 'percent']].to_string(float_format='{:.1f}%'.format)}")
 
 
 if __name__ == "__main__":

@@ -81,7 +81,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                      "solver_time": {k: v for k, v in timing.items() if k != "n"}})
     print(f"labelled {report['n_labelled']} ({run.summary.n_resumed} resumed from shards, "
           f"{run.summary.n_computed} computed): {report['counts']}, stable fraction "
-          f"{report['stable_fraction']} (paper {report['paper_stable_fraction']})")
+          f"{_fraction(report['stable_fraction'])} (paper "
+          f"{_fraction(report['paper_stable_fraction'])})")
+
+
+def _fraction(value: float | None) -> str:
+    """A fraction to 4 decimals (``-`` when there is none: nothing decided yet)."""
+    return "-" if value is None else f"{value:.4f}"
 
 
 if __name__ == "__main__":

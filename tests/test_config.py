@@ -37,6 +37,27 @@ def test_the_repository_params_load_with_quick_as_default() -> None:
     assert params.modeling.cv.n_splits >= 2  # the modeling sections, defaults when absent
 
 
+def test_the_tiny_profile_writes_to_its_own_ignored_directory() -> None:
+    """A smoke run leaves the committed reports/ alone: tiny has its own results directory,
+    git ignores everything there but the (empty) baseline/ the report stage reads, and it
+    tunes with more trials than TPE's random start-up."""
+    params = load_params(REPO_ROOT / "params.yaml")
+    tiny = params.profiles["tiny"]
+    assert tiny.reports == Path("reports/tiny")
+    assert len({p.reports for p in params.profiles.values()}) == len(params.profiles)
+    assert tiny.tuning_trials > params.tuning.n_startup_trials
+    tiny_params = parse_params(merge(repo_params(), {"profile": "tiny",
+                                                     "reports": "reports/tiny"}))
+    assert tiny_params.modeling.tuning.n_trials == tiny.tuning_trials
+    assert params.modeling.tuning.n_trials == params.tuning.n_trials  # quick: null
+    ignored = subprocess.run(
+        ["git", "check-ignore", "--no-index", "reports/tiny/metrics/initial.json",
+         "reports/tiny/report.md", "reports/report.md", "reports/tiny/baseline"],
+        cwd=REPO_ROOT, capture_output=True, text=True).stdout.split()
+    assert ignored == ["reports/tiny/metrics/initial.json", "reports/tiny/report.md"]
+    assert (REPO_ROOT / "reports" / "tiny" / "baseline").is_dir()
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [

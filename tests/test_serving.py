@@ -929,6 +929,9 @@ def run_guard(guard: Any, chunks: list[bytes],
     return start["status"], body, dict(start["headers"])
 
 
+FRAME_PRINTOUT = "                   Q3  CoM_y\n0  [0.1, 0.2, ...]  [0.5, ...]\n"
+
+
 def test_request_guard_in_process() -> None:
     """The guard's rules on an app that answers with what it was given: a chunked body over
     the limit (no Content-Length to check) is a 413; the Content-Type default; the error cap
@@ -938,9 +941,13 @@ def test_request_guard_in_process() -> None:
 
     async def echo(scope: Any, receive: Any, send: Any) -> None:
         message = await receive()
-        status = 400 if message["body"].startswith(b"bad") else 200
-        body = json.dumps({"error_code": "BAD_REQUEST", "message": "quoted " + "x" * 5000
-                           + " the end"}).encode() if status == 400 else message["body"]
+        body, status = message["body"], 200
+        if body.startswith((b"bad", b"frame")):
+            quoted = ("quoted " + "x" * 5000 + " the end" if body.startswith(b"bad") else
+                      f"Failed to predict data '{FRAME_PRINTOUT * int(body[5:])}'. "
+                      "\nError: unexpected series 'X'")  # how MLflow wraps the model's message
+            body = json.dumps({"error_code": "BAD_REQUEST", "message": quoted}).encode()
+            status = 400
         await send({"type": "http.response.start", "status": status, "headers": [
             (b"content-length", str(len(body)).encode()), *dict(scope["headers"]).items()]})
         await send({"type": "http.response.body", "body": body})
@@ -957,6 +964,14 @@ def test_request_guard_in_process() -> None:
     assert status == 400 and b"unknown params ['th']" in body
     status, body, _ = run_guard(guard, [b"bad"], [(b"content-type", b"text/csv")])
     assert status == 400 and len(body) <= 300 and json.loads(body)["message"].endswith("the end")
+    # the model's reason comes first, before MLflow's printout of the input, short or long
+    for copies in (1, 40):
+        status, body, _ = run_guard(guard, [b"frame%d" % copies], [])
+        message = json.loads(body)["message"]
+        assert status == 400 and len(body) <= 300
+        assert message.startswith("unexpected series 'X' (input as MLflow read it: "), message
+    assert json.loads(run_guard(guard, [b"frame1"], [])[1])["message"].endswith(
+        FRAME_PRINTOUT.strip() + ")")
     assert nesting_depth(b'{"a": "[[[[{{", "b": [[1], {"c": "]]\\"[["}]}') == 3
     assert nesting_depth(b"") == 0 and nesting_depth(b"[" * 50) == 50
     # an unclosed string full of escaped quotes: linear, not a retry at every quote (that

@@ -4,7 +4,8 @@ A message that names a bad value (a series name, a text sample) or that MLflow p
 its rendering of the input (``Failed to predict data '<input>'. Error: <the model's
 message>``) is as long as the request made it. :func:`shorten` keeps the beginning and the
 end of such a message (the end is where MLflow puts the model's own message) and says how
-many characters it left out. A light module (standard library only): the served model
+many characters it left out. :func:`reason_first` turns MLflow's prefix around, so that
+an answer begins with the reason. A light module (standard library only): the served model
 carries it (``artifact.SERVED_SOURCES``) and the request guard of ``serving.serve`` uses it.
 """
 
@@ -12,6 +13,17 @@ from __future__ import annotations
 
 # The served model's own messages (``StepInputError``) are cut to this many characters.
 MAX_MESSAGE_CHARS = 500
+# How MLflow's scoring server wraps the message of the model's MlflowException.
+_MLFLOW_PREFIX, _MLFLOW_ERROR = "Failed to predict data '", "'. \nError: "
+
+
+def reason_first(message: str) -> str:
+    """MLflow's ``Failed to predict data '<input>'. \nError: <reason>`` as
+    ``<reason> (input as MLflow read it: <input>)``; any other message unchanged."""
+    if not message.startswith(_MLFLOW_PREFIX) or _MLFLOW_ERROR not in message:
+        return message
+    data, _, reason = message[len(_MLFLOW_PREFIX):].rpartition(_MLFLOW_ERROR)
+    return f"{reason.strip()} (input as MLflow read it: {data.strip()})"
 
 
 def shorten(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:

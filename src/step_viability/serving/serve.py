@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from step_viability.serving.messages import shorten
+from step_viability.serving.messages import reason_first, shorten
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -120,17 +120,21 @@ def error_body(error_code: str, message: str) -> bytes:
 
 def capped_error(body: bytes, limit: int) -> bytes:
     """``body`` of an error answer in at most ``limit`` bytes: for a JSON object with a
-    ``message``, the message shortened (the other fields kept, unless they take more than
-    half the limit: then only ``error_code``); otherwise the text shortened."""
-    if len(body) <= limit:
-        return body
+    ``message``, the message with its reason first (:func:`~messages.reason_first`) and
+    shortened (the other fields kept, unless they take more than half the limit: then only
+    ``error_code``); otherwise the text shortened."""
     text = body.decode("utf-8", errors="replace")
     try:
         error = json.loads(text)
     except ValueError:
         error = None
     if isinstance(error, dict) and isinstance(error.get("message"), str):
-        message = error["message"]
+        message = reason_first(error["message"])
+        if message != error["message"]:
+            error = {**error, "message": message}
+            body = json.dumps(error).encode()
+        if len(body) <= limit:
+            return body
         if len(json.dumps({**error, "message": ""}).encode()) > limit // 2:
             error = {"error_code": error.get("error_code"), "message": ""}
         budget = limit - len(json.dumps({**error, "message": ""}).encode())
@@ -140,6 +144,8 @@ def capped_error(body: bytes, limit: int) -> bytes:
                 return out
             budget -= len(out) - limit  # JSON escapes take more bytes than characters
         text = message
+    elif len(body) <= limit:
+        return body
     for budget in range(limit, 0, -max(limit // 8, 1)):
         out = shorten(text, budget).encode()
         if len(out) <= limit:
