@@ -7,7 +7,9 @@ Writes, in reports/ablation/<family>/: metrics.json (DVC metrics: ``arms.<arm>``
 metrics, plus ``family``, ``k`` and ``selection``), details.json (per arm and fold the selected
 features and metrics, PCA's kept variance), oof.csv (family, arm, row_id, fold, y_true,
 p_stable) and roc.csv (family, arm, fpr, tpr, threshold; Figure 6). MLflow: run
-``ablate@<family>``, one child ``ablate@<family>/<arm>`` per arm with the same 8 metric names.
+``ablate@<family>``, one child ``ablate@<family>/<arm>`` per arm with the same 8 metric names
+and the forest's ``model.*`` parameters. A progress bar on stderr counts the rankings and the
+arms.
 """
 
 from __future__ import annotations
@@ -18,12 +20,18 @@ import mlflow
 import pandas as pd
 
 from step_viability.config import load_stage_params
-from step_viability.modeling.ablation import ablate
+from step_viability.modeling.ablation import ablate, n_steps
 from step_viability.modeling.design import load_design
 from step_viability.modeling.groups import design_groups
 from step_viability.modeling.metrics import evaluation_record
 from step_viability.tracking.runs import child_run, log_metrics, stage_run
-from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
+from step_viability.workspace import (
+    checked_family,
+    stage_parser,
+    stage_progress,
+    write_csv,
+    write_json,
+)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -44,7 +52,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         grid = params.dataset.grid
         groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
                                grid.angle_step, grid.speed_step)
-        result = ablate(design.X, design.y, modeling, args.n_jobs, groups)
+        with stage_progress(stage, n_steps(modeling), "step") as bar:
+            result = ablate(design.X, design.y, modeling, args.n_jobs, groups,
+                            on_step=lambda step: (bar.set_postfix_str(step, refresh=False),
+                                                  bar.update(1)))
         metrics = {arm: value.evaluation.metrics for arm, value in result.arms.items()}
         details = {
             "pca_explained_variance": list(result.pca_explained_variance),
@@ -66,9 +77,12 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         mlflow.log_params({"n_rows": len(design.X), "n_features": design.X.shape[1]})
         for arm in result.arms:
+            # every arm fits the forest of model (PCA-k after its projection): model.* as
+            # in train@, so the arms compare with the other runs in mlflow ui
             with child_run(f"{stage}/{arm}", params={"family": family, "arm": arm,
-                                                     "ablation.k": settings.k,
-                                                     "ablation.selection": settings.selection}):
+                                                     "ablation": {"k": settings.k,
+                                                                  "selection": settings.selection},
+                                                     "model": modeling.model}):
                 log_metrics(metrics[arm])
         for path in (layout.ablation_metrics(family), layout.ablation_details(family)):
             mlflow.log_artifact(str(path))

@@ -27,9 +27,16 @@ from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.groups import design_groups
 from step_viability.modeling.importance import by_series, compute_importances, shap_table, top_k
 from step_viability.modeling.metrics import evaluate
+from step_viability.modeling.params import IMPORTANCE_METHODS
 from step_viability.report.figures import series_importance_figure, top_features_figure
 from step_viability.tracking.runs import log_figure_artifact, log_metrics, stage_run
-from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
+from step_viability.workspace import (
+    checked_family,
+    stage_parser,
+    stage_progress,
+    write_csv,
+    write_json,
+)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -50,7 +57,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         folds = assign_folds(design.y, modeling.cv, groups)
         cv_result = cross_validate(design.X, design.y, make_forest(modeling.model, args.n_jobs),
                                    folds)
-        result = compute_importances(design.X, design.y, cv_result, modeling, args.n_jobs)
+        with stage_progress(stage, len(IMPORTANCE_METHODS), "method") as bar:
+            result = compute_importances(
+                design.X, design.y, cv_result, modeling, args.n_jobs,
+                on_method=lambda method: (bar.set_postfix_str(method, refresh=False),
+                                          bar.update(1)))
         cv_metrics = evaluate(cv_result.oof, modeling.metrics.threshold).metrics
         per_series = by_series(result.table).assign(family=family)
         top = top_k(result.table, modeling.importance.top_k).assign(family=family)

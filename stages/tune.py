@@ -25,7 +25,6 @@ from typing import Any
 import mlflow
 import optuna
 import pandas as pd
-from tqdm.auto import tqdm
 
 from step_viability.config import load_stage_params
 from step_viability.modeling.design import load_design
@@ -33,7 +32,7 @@ from step_viability.modeling.groups import design_groups
 from step_viability.modeling.metrics import evaluation_record
 from step_viability.modeling.tuning import VERDICTS, TrialCallback, tune, tuned_forest_params
 from step_viability.tracking.runs import log_metrics, log_params, stage_run
-from step_viability.workspace import checked_family, stage_parser, write_json
+from step_viability.workspace import checked_family, stage_parser, stage_progress, write_json
 
 ALL_ROWS_STUDY = "all rows"
 
@@ -48,7 +47,7 @@ def study_name(outer_fold: int | None) -> str:
     return ALL_ROWS_STUDY if outer_fold is None else f"outer_{outer_fold}"
 
 
-def trial_logger(bar: tqdm | None = None) -> TrialCallback:
+def trial_logger(bar: Any = None) -> TrialCallback:
     """An ``on_trial`` hook logging each completed trial's inner score as a step of the
     active run's ``inner_score.<study>`` (``all_rows`` for the final study), and advancing
     ``bar`` (when given) by one trial, with the study and its best score so far."""
@@ -112,7 +111,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
                                grid.angle_step, grid.speed_step)
         total = (modeling.cv.n_splits + 1) * settings.n_trials
-        with tqdm(total=total, desc=stage, unit="trial", dynamic_ncols=True) as bar:
+        with stage_progress(stage, total, "trial") as bar:
             result = tune(design.X, design.y, modeling, args.n_jobs,
                           on_trial=trial_logger(bar), groups=groups, family=family)
         log_params({"model": tuned_forest_params(modeling, result.best_params)})

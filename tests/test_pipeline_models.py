@@ -41,7 +41,7 @@ from sklearn.metrics import (
 from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.modeling.metrics import METRIC_NAMES
-from step_viability.modeling.params import IMPORTANCE_METHODS
+from step_viability.modeling.params import IMPORTANCE_METHODS, ForestParams
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
 from step_viability.report.leakage import (
@@ -337,6 +337,11 @@ def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
     assert len(model_runs) == len(NAMES) + 2 * len(FAMILIES) + len(ablation_arms)
     assert all(with_8_metrics(run) for run in model_runs)
     assert all(run.data.params["family"] in NAMES for run in model_runs)
+    # every run that fits a forest says which: the arms compare with train@ in mlflow ui
+    forest_keys = {f"model.{key}" for key in ForestParams.model_fields}
+    for run in [stages["train@statistical"], *ablation_arms]:
+        assert forest_keys <= set(run.data.params), run.info.run_name
+        assert run.data.params["model.n_estimators"] == "12"
     assert len(set(run.info.run_name for run in runs)) == len(runs)  # names do not repeat
     train_stage = stages["train@statistical"]
     assert {train_stage.data.metrics[m] for m in METRIC_NAMES} == set(

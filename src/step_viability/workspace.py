@@ -1,6 +1,7 @@
 """The workspace on disk: where every stage's inputs and outputs live (:class:`Layout`, the
 one path table; ``dvc.yaml`` declares the same paths), the command line every stage shares
-(:func:`stage_parser`), and the one way files are written.
+(:func:`stage_parser`) and progress bar (:func:`stage_progress`), and the one way files are
+written.
 
 Every file is written atomically (:func:`atomic_output`: a temporary file in the same
 directory, fsynced, then renamed into place, parents created), so a reader sees the old file
@@ -35,6 +36,7 @@ import pyarrow.parquet as pq
 
 if TYPE_CHECKING:
     import pandas as pd
+    from tqdm import tqdm
 
 TMP_PREFIX = ".tmp-"
 DEFAULT_REPORTS = Path("reports")
@@ -52,6 +54,14 @@ PARQUET_WRITE_OPTIONS: dict[str, Any] = {
     "store_schema": True,
 }
 OUTPUT_ROW_GROUP_SIZE = 1024
+
+
+def stage_progress(stage: str, total: int, unit: str) -> tqdm:
+    """A progress bar on stderr for ``total`` ``unit`` of ``stage`` (a trial, an arm, a
+    method), to advance with ``update(1)`` (its postfix names what just finished)."""
+    from tqdm.auto import tqdm  # imported here: the light importers of this module need none
+
+    return tqdm(total=total, desc=stage, unit=unit, dynamic_ncols=True)
 
 
 def stage_parser(doc: str, n_jobs_help: str | None = "forest threads",

@@ -17,10 +17,15 @@ Where the top-k ranking comes from (``ablation.selection``):
 
 PCA-k: standardise → PCA(k) → forest as one pipeline refitted per training split, so the
 reference never sees held-out rows either.
+
+``on_step``, when given, is called with ``"rankings"`` once the rankings are made and then
+with each arm's name once it is scored (:func:`n_steps` calls in all), e.g. for a progress
+bar.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,13 +100,19 @@ def _rank(
     return compute_importances(X, labels, cv_result, params, n_jobs, params.ablation.methods)
 
 
+def n_steps(params: ModelingParams) -> int:
+    """The calls of ``ablate``'s ``on_step``: the rankings, one per method's arm, PCA-k."""
+    return 1 + len(params.ablation.methods) + 1
+
+
 def ablate(
     X: pd.DataFrame, y: pd.Series | np.ndarray, params: ModelingParams, n_jobs: int = 1,
-    groups: np.ndarray | None = None,
+    groups: np.ndarray | None = None, on_step: Callable[[str], None] | None = None,
 ) -> AblationResult:
     """Top-k forests per importance method and the PCA-k reference (module docstring);
     ``groups`` (one per row) when ``cv.groups`` is set, for the outer folds and each nested
     ranking's inner folds alike."""
+    done = on_step or (lambda _step: None)
     labels = as_labels(y)
     k, selection = params.ablation.k, params.ablation.selection
     if k > X.shape[1]:
@@ -118,19 +129,25 @@ def ablate(
         )
     else:
         rankings = [_rank(X, labels, params, n_jobs, groups)] * n_folds
+    done("rankings")
 
-    def scored(estimator: ClassifierMixin, features: tuple[tuple[str, ...], ...]) -> AblationArm:
+    def scored(arm: str, estimator: ClassifierMixin,
+               features: tuple[tuple[str, ...], ...]) -> AblationArm:
         cv_result = cross_validate(X, labels, estimator, folds, features)
-        return AblationArm(features, cv_result, evaluate(cv_result.oof, params.metrics.threshold))
+        scored_arm = AblationArm(features, cv_result,
+                                 evaluate(cv_result.oof, params.metrics.threshold))
+        done(arm)
+        return scored_arm
 
     arms = {
         method: scored(
-            make_forest(params.model, n_jobs),
+            method, make_forest(params.model, n_jobs),
             tuple(top_features(ranking.table, method, k) for ranking in rankings),
         )
         for method in params.ablation.methods
     }
-    arms[PCA_ARM] = scored(make_pca_forest(params.model, k, n_jobs), (tuple(X.columns),) * n_folds)
+    arms[PCA_ARM] = scored(PCA_ARM, make_pca_forest(params.model, k, n_jobs),
+                           (tuple(X.columns),) * n_folds)
     explained = tuple(
         float(pipeline.named_steps["pca"].explained_variance_ratio_.sum())
         for pipeline in arms[PCA_ARM].cv.estimators

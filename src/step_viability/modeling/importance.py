@@ -23,7 +23,7 @@ before the first ``__`` (a name without ``__`` is its own series).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,10 +178,12 @@ def compute_importances(
     params: ModelingParams,
     n_jobs: int = 1,
     methods: Sequence[ImportanceMethod] = IMPORTANCE_METHODS,
+    on_method: Callable[[str], None] | None = None,
 ) -> ImportanceResult:
     """Importance of every column of ``X`` by each of ``methods`` (module docstring), using
     the fold forests of ``cv_result`` — the result of cross-validating
-    ``make_forest(params.model)`` on all columns of this same ``X``, ``y``."""
+    ``make_forest(params.model)`` on all columns of this same ``X``, ``y``. ``on_method``,
+    when given, is called with each method's name once it is done (a progress bar)."""
     labels = as_labels(y)
     _check_forests(X, cv_result)
     tables, shap_values = [], pd.DataFrame(columns=X.columns)
@@ -198,6 +200,8 @@ def compute_importances(
         else:
             raise ValueError(f"unknown importance method {method!r}; known: {IMPORTANCE_METHODS}")
         tables.append(_ranked(method, X.columns, raw))
+        if on_method is not None:
+            on_method(method)
     return ImportanceResult(table=pd.concat(tables, ignore_index=True), shap_values=shap_values)
 
 
