@@ -1,4 +1,5 @@
-# Two entry points, each creating the virtual environment when it is missing:
+# Entry points, each creating the virtual environment when it is missing:
+#   make install create .venv and install the project with its dev extra, nothing else
 #   make repro   install, then run the whole DVC pipeline on the default (quick) profile
 #   make test    install, then run the test suite
 PYTHON ?= python3
@@ -6,7 +7,7 @@ VENV := .venv
 BIN := $(CURDIR)/$(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: repro test lint compare
+.PHONY: install repro test lint compare
 
 # What people compare across experiments (README "Results and runs"): dvc exp show keeps the
 # profile, the forest's size, every model's ROC AUC and balanced accuracy, the top-k arms'
@@ -18,6 +19,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
+
+install: $(STAMP)
 
 repro: $(STAMP)
 	PATH="$(BIN):$$PATH" OMP_NUM_THREADS=1 $(BIN)/dvc repro

@@ -542,9 +542,9 @@ def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: Layout
         warnings.simplefilter("always")
         model = mlflow.pyfunc.load_model("models:/step-viability@champion")
         served = model.predict(frame)
-    # predict's DataFrame hint: MLflow neither asks for hints nor infers a schema from them
+    # predict's DataFrame hint: MLflow neither asks for hints nor infers an input schema
     assert not [w for w in caught if "type hint" in str(w.message)], caught
-    assert model.metadata.get_input_schema().input_names() == list(SERIES)
+    assert model.metadata.get_input_schema() is None
     manifest, forest = load_champion(workspace.root / "models" / "champion")
     expected = manifest.classifier(forest).predict_proba(
         manifest.classifier(forest).validated(held_out[0][:40]))

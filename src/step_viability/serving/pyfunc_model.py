@@ -116,7 +116,10 @@ class StepViabilityModel(PythonModel):
 
     # A DataFrame hint is one MLflow infers no schema from and validates nothing against
     # (mlflow.types.type_hints.type_hints_no_signature_inference): the signature logged with
-    # the model stays the schema, and MLflow does not warn that the hints are missing.
+    # the model stays the schema, and MLflow does not warn that hints are missing (any other
+    # hint, Any or a union, makes it warn that the hint is unsupported). A table is what the
+    # scoring server passes for dataframe_records and dataframe_split; _rows also takes the
+    # list or mapping of an "inputs" request.
     def predict(self, context: PythonModelContext, model_input: pd.DataFrame,
                 params: dict[str, Any] | None = None) -> pd.DataFrame:
         classifier = self.classifier
