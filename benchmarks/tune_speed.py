@@ -62,6 +62,8 @@ def main() -> None:
         # other processes share the cores: the 1-minute load average before and after
         "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "tune_s": round(seconds, 1),
+        # the work itself: on a machine of its own, wall ≈ cpu_s / cores_busy there
+        "cpu_s": round(time.process_time() - cpu_before, 1),
         "three_families_s": round(3 * seconds, 1),
         "cores_busy": round((time.process_time() - cpu_before) / seconds, 2),
         "trials": len(result.trials),
