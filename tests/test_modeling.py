@@ -26,7 +26,7 @@ from sklearn.metrics import (
     roc_curve,
 )
 
-from step_viability.modeling.ablation import PCA_ARM, ablate
+from step_viability.modeling.ablation import PCA_ARM, ablate, n_steps
 from step_viability.modeling.bootstrap import replicate_metrics
 from step_viability.modeling.cross_validation import (
     assign_folds,
@@ -265,7 +265,10 @@ def test_degenerate_predictions_follow_the_zero_division_rule_silently():
 @pytest.fixture(scope="module")
 def importances(informative_table, forest_cv):
     X, y = informative_table
-    return compute_importances(X, y, forest_cv, small_params())
+    done = []
+    result = compute_importances(X, y, forest_cv, small_params(), on_method=done.append)
+    assert done == list(IMPORTANCE_METHODS)  # the progress hook, once per method, in order
+    return result
 
 
 def test_informative_feature_ranks_first_by_every_method(importances):
@@ -392,9 +395,13 @@ def test_top5_beats_pca5_when_the_signal_has_low_variance(low_variance_signal):
 def test_ablation_runs_the_same_in_parallel(low_variance_signal):
     X, y, _ = low_variance_signal
     params = small_params(cv={"n_splits": 3}, ablation={"methods": ["mdi", "permutation"]})
-    serial, parallel = ablate(X, y, params, n_jobs=1), ablate(X, y, params, n_jobs=2)
+    steps = []
+    serial = ablate(X, y, params, n_jobs=1, on_step=steps.append)
+    parallel = ablate(X, y, params, n_jobs=2)
     pd.testing.assert_frame_equal(serial.metrics, parallel.metrics)
     pd.testing.assert_frame_equal(serial.selections, parallel.selections)
+    # the progress hook: the rankings, then each arm as it is scored
+    assert steps == ["rankings", "mdi", "permutation", PCA_ARM] and len(steps) == n_steps(params)
 
 
 def test_full_data_selection_is_optimistic_and_nested_is_not():
