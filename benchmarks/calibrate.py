@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
-from step_viability.dataset.filters import com_states, masks_of_com  # noqa: E402
+from step_viability.dataset.filters import com_states, filter_masks  # noqa: E402
 from step_viability.dataset.grid import GridParams, initial_conditions  # noqa: E402
 from step_viability.dataset.label_run import PAPER_STABLE_FRACTION  # noqa: E402
 from step_viability.dataset.pool import PAPER_POOL_SIZE, build_pool, pool_states  # noqa: E402
@@ -75,7 +75,7 @@ def pool_sizes(base: PSVParams) -> list[dict[str, Any]]:
         com = com_states(model, states)
         for step_time in POOL_STEP_TIMES:
             limits = base.model_copy(update={"step_duration": (step_time, base.step_duration[1])})
-            masks = masks_of_com(model, com, filters, limits)
+            masks = filter_masks(model, states, filters, limits, com=com)
             size = int(np.logical_and.reduce(list(masks.values())).sum())
             rows.append({"min_step_time": step_time, "max_speed": max_speed,
                          "n_grid_states": int(len(states)), "pool_size": size,

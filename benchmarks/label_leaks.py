@@ -27,7 +27,8 @@ bootstrap 95% interval (``modeling.bootstrap``):
   ``model`` and the folds of ``cv`` in params.yaml) on the same states.
 
 Rows are appended to ``--rows`` (JSON lines) as they finish, so a killed run resumes. The
-JSON records the load average, the settings of each design and the git commit.
+JSON records the load average, the settings of each design, the label fingerprint of each
+(the cold search's: settings, grid, backend, solver source) and the git commit.
 """
 
 from __future__ import annotations
@@ -50,11 +51,13 @@ import pyarrow.parquet as pq  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
+from step_viability.dataset.label_run import label_fingerprint, solver_source_digest  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS  # noqa: E402
 from step_viability.modeling.bootstrap import metrics_with_intervals  # noqa: E402
 from step_viability.modeling.cross_validation import assign_folds, cross_validate  # noqa: E402
 from step_viability.modeling.estimators import make_forest  # noqa: E402
+from step_viability.psv.backend import resolve_backend  # noqa: E402
 from step_viability.psv.outcome import CAUSES  # noqa: E402
 from step_viability.psv.params import PSVParams, cold_search  # noqa: E402
 from step_viability.psv.search import label_state  # noqa: E402
@@ -232,6 +235,9 @@ def main() -> None:
                                                args.seed)
                        for name, (label, series) in CANDIDATES.items()},
         "psv": {name: json.loads(text) for name, text in settings_json.items()},
+        "label_fingerprint": {name: label_fingerprint(s, params.dataset.grid, resolve_backend())
+                              for name, s in settings.items()},
+        "solver_source_sha256": solver_source_digest(),
     }
     for name, summary in result["candidates"].items():
         print(f"{name:>26}: n {summary['n']}, stable {summary['stable_fraction']}, "

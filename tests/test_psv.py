@@ -52,7 +52,7 @@ def test_clearly_viable_condition_is_stable(viable_outcome):
     assert viable_outcome.label == 1
     assert viable_outcome.solver_status in CONVERGED
     assert viable_outcome.plan.margin < 0
-    assert viable_outcome.plan.d_cp_S3 < viable_outcome.plan.d_cp_S2
+    assert viable_outcome.plan.d_cp_S3 < viable_outcome.plan.d_cp_reference
 
 
 def test_clearly_unviable_condition_is_unstable(problem):

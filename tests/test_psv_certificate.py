@@ -494,19 +494,16 @@ def test_a_refinement_that_does_not_converge_keeps_the_coarse_plan(monkeypatch):
     assert outcome.reason == "slack-free plan fails the re-simulation check"
 
 
-def test_the_elastic_restart_concludes_where_no_start_converges():
-    """The deep-lean state ends every default start at the iteration limit (it used to be
-    'failed'); restarted inside the elastic inequalities, IPOPT converges to a plan that
-    needs the fall slack: unstable, a conclusion."""
+def test_the_deep_lean_state_is_a_step1_fall_with_or_without_the_elastic_restart():
+    """With one slack for both steps no default start converged on the deep-lean state, and
+    only the elastic restart concluded; with a slack per step a default start converges and
+    the state is a ``step1`` fall either way (the restart itself: the scripted tests)."""
     settings = cold_search(load_params("params.yaml").psv)
-    outcome = label_state(settings, UNVIABLE_TRUNK)
-    starts = len(settings.initial_guess_fractions)
-    assert outcome.attempts >= starts + 1  # the restart, then phase 1 of the cause
-    assert outcome.iterations >= starts * settings.max_iter  # every start hit the limit
-    assert (outcome.status, outcome.cause) == ("unstable", "step1")
-    assert outcome.plan.violation_step1 > 0.1
-    off = label_state(settings.model_copy(update={"elastic_restart": False}), UNVIABLE_TRUNK)
-    assert (off.status, off.reason, off.attempts) == ("failed", "no start converged", starts)
+    for restart in (True, False):
+        outcome = label_state(settings.model_copy(update={"elastic_restart": restart}),
+                              UNVIABLE_TRUNK)
+        assert (outcome.status, outcome.cause) == ("unstable", "step1")
+        assert outcome.plan.violation_step1 > 0.1
 
 
 def test_the_elastic_restart_runs_only_when_no_start_converged(monkeypatch):

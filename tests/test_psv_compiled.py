@@ -119,7 +119,7 @@ def small_problems():
 
 def _solve_from_first_start(problem, state):
     """One IPOPT solve from the first deterministic start: (IPOPT status, iterations, the
-    plan w, its margin |d_cp(S3)| − |d_cp(S2)|, its fall slack σ)."""
+    plan w, its margin |d_cp(S3)| − |d_cp(S2)|, its fall slacks σ₁ + σ₂)."""
     w0 = initial_guesses(problem, state)[0]
     result = problem.solver(x0=w0, p=state, lbx=problem.lbw, ubx=problem.ubw,
                             lbg=problem.lbg, ubg=problem.ubg)
@@ -128,7 +128,7 @@ def _solve_from_first_start(problem, state):
     sol = problem.unpack(w)
     s2, s3 = post_impact_states(problem, sol)
     d2, d3 = (abs(float(cp_offset(problem.model, s[:5], s[5:]))) for s in (s2, s3))
-    return stats["return_status"], stats["iter_count"], w, d3 - d2, float(sol["violation"][0])
+    return stats["return_status"], stats["iter_count"], w, d3 - d2, float(sol["violation1"][0] + sol["violation2"][0])
 
 
 # The backends evaluate the same functions, C-compiled or by CasADi's virtual machine, with

@@ -269,6 +269,7 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         raise ValueError("solve_psv needs at least one start")
     clock = time.perf_counter()
     attempts: list[_Attempt] = []
+    suffix = ""  # says so when the cold first start followed the library's
 
     def outcome(status: str, cause: str | None, reason: str, attempt: _Attempt | None = None,
                 on: PSVProblem = problem, certificate_attempt: int | None = None,
@@ -276,6 +277,7 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         mesh = on.settings.intervals_per_step
         if attempt is not None and mesh != settings.intervals_per_step:
             reason += f" on the refined mesh of {mesh} intervals"
+        reason += suffix
         return PSVOutcome(
             status=status, cause=cause, reason=reason,
             plan=NO_PLAN if attempt is None else attempt.check,
@@ -315,7 +317,6 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         for i, w0 in enumerate(starts))
     if best is None and settings.elastic_restart and undecided():
         run(elastic_guess(problem, s1, starts[0]))
-    suffix = ""
     for w0 in fallbacks:
         if not undecided():  # the outcome would no longer be failed
             break
@@ -327,13 +328,13 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         suffix = f" (no conclusion from the library's start: {followed} followed)"
     if best is None:
         if all(a.solver_status == INFEASIBLE for a in attempts):
-            return outcome("unstable", "step1", "every start proven infeasible" + suffix)
-        return outcome("failed", None, "no start converged" + suffix)
+            return outcome("unstable", "step1", "every start proven infeasible")
+        return outcome("failed", None, "no start converged")
     _, attempt, solved_on, number = best
     check = attempt.check
     if check.is_certificate(solved_on.settings) or unresolved(check, solved_on.settings):
         status, reason = verdict(check, solved_on.settings, settings)
-        return outcome(status, None, reason + suffix, attempt, solved_on,
+        return outcome(status, None, reason, attempt, solved_on,
                        number if status == "stable" else None)
     if check.step1_executable(solved_on.settings):
         return outcome(*_classified(check, solved_on.settings), attempt, solved_on)
