@@ -81,6 +81,7 @@ stages:
       - profile
       - profiles.${profile}
       - dataset.label_sampling
+      - dataset.balance
       - dataset.coverage_bins
       - dataset.seed
     outs:
@@ -111,6 +112,7 @@ stages:
     params:
       - profile
       - profiles.${profile}
+      - dataset.balance
       - dataset.coverage_bins
       - dataset.seed
     outs:

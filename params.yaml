@@ -106,6 +106,8 @@ dataset:
     value_range: [-0.6, -0.2]     # border method only (and the report's bins)
     bins: 2                       # equal shares over [-0.6, -0.4] and [-0.4, -0.2]
     stop_at_n_per_class: true     # uniform: label the draw in order, stop once both classes have n_per_class (n_label caps it)
+  balance:
+    unstable_causes: [step2, capture_point]   # the unstable labels the balanced table holds; step1 falls show in their series (docs/dataset.md)
   coverage_bins: 2                # equal-width bins per state variable: 2^10 coverage cells
   seed: 0
 
@@ -116,6 +118,7 @@ profiles:
     n_label: 60
     n_per_class: 10
     n_holdout: 8                  # labelled held-out continuous states (docs/holdout.md)
+    unstable_causes: [step1, step2, capture_point]   # a smoke run balances every cause (its models are no benchmark)
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250

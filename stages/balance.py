@@ -5,7 +5,8 @@ variable space, as the step table the featurize stage reads.
 
 reads data/labels.parquet and data/conditions.parquet; writes data/steps.parquet and
 reports/dataset/balance.json (counts, a warning when a class had fewer than n_per_class, the
-stable fraction of the labelled sample against the paper's 44.4%, per-variable coverage).
+unstable causes balanced (dataset.balance.unstable_causes) and those left out, the stable
+fraction of the labelled sample against the paper's 44.4%, per-variable coverage).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 import pyarrow.parquet as pq
 
 from step_viability.config import load_stage_params
+from step_viability.dataset.params import balanced_causes
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import balance_report, select_steps, write_steps
 from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
@@ -29,12 +31,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     layout = params.layout(args.root)
 
     dataset, profile = params.dataset, params.active_profile
+    causes = balanced_causes(dataset.balance, profile)
     tracked = {"profile": params.profile, "n_per_class": profile.n_per_class,
+               "unstable_causes": list(causes),
                "dataset": {"coverage_bins": dataset.coverage_bins, "seed": dataset.seed}}
     with stage_run("balance", params=tracked, record_path=layout.run_record("balance")):
         pool = pq.read_table(layout.conditions)
         coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
-        selection = select_steps(layout.labels, profile.n_per_class, coverage, dataset.seed)
+        selection = select_steps(layout.labels, profile.n_per_class, coverage, dataset.seed,
+                                 causes)
         write_steps(layout.labels, selection, layout.steps)
         report = balance_report(selection, layout.labels, pool)
         write_json(report, layout.dataset_report("balance"))

@@ -4,13 +4,15 @@
 
 reads data/conditions.parquet and data/psv_library.parquet (the warm-start library, when
 psv.warm_start_library is set); labels the profile's subset (with
-dataset.label_sampling.stop_at_n_per_class, in the order of the draw until n_per_class of
-each class); writes the result shards to data/labels/shards (resumable: a
+dataset.label_sampling.stop_at_n_per_class, in the order of the draw until n_per_class
+stable rows and n_per_class unstable rows of the causes the balanced table holds,
+dataset.balance.unstable_causes); writes the result shards to data/labels/shards (resumable: a
 rerun after an interruption computes only what is missing), data/labels.parquet (one row per
 labelled condition, sorted by condition_id, failed rows included; no wall times, so reruns give
-identical bytes), data/labels/timing.parquet (wall times), reports/dataset/labels.json (counts,
-stable fraction) and reports/dataset/solver_time.{json,png}. Runs on a LocalCluster of
-compute.n_workers processes, or on compute.scheduler_address / DASK_SCHEDULER_ADDRESS.
+identical bytes), data/labels/timing.parquet (wall times), reports/dataset/labels.json
+(counts, stable fraction, each cause's share) and reports/dataset/solver_time.{json,png}.
+Runs on a LocalCluster of compute.n_workers processes, or on compute.scheduler_address /
+DASK_SCHEDULER_ADDRESS.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from step_viability.dataset.label_run import (
     solver_time_figure,
     timing_report,
 )
-from step_viability.dataset.params import sequential_stop
+from step_viability.dataset.params import balanced_causes, sequential_stop
 from step_viability.dataset.selection import CoverageGrid, label_subset
 from step_viability.tracking.runs import (
     log_figure_artifact,
@@ -51,8 +53,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     ids = label_subset(pool, profile.n_label, sampling.method, sampling.variable,
                        sampling.value_range, sampling.bins, coverage, dataset.seed)
     stop = sequential_stop(sampling, profile)
+    causes = balanced_causes(dataset.balance, profile)
     tracked = {"profile": params.profile, "n_label": profile.n_label,
-               "stop_at_n_per_class": stop, "psv": params.psv,
+               "stop_at_n_per_class": stop, "unstable_causes": list(causes), "psv": params.psv,
                "dataset": {"label_sampling": sampling, "coverage_bins": dataset.coverage_bins,
                            "seed": dataset.seed},
                "compute": params.compute.model_dump(exclude={"scheduler_address"})}
@@ -60,10 +63,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         run = label_pool(pool, ids, params.psv, dataset.grid, params.compute,
                          layout.label_shards, layout.labels, layout.label_timing,
                          progress=not args.no_progress, stop_at_n_per_class=stop,
-                         library_path=layout.plan_library)
+                         library_path=layout.plan_library, unstable_causes=causes)
         drawn = "whole pool" if profile.n_label is None else sampling.method
         report = label_report(layout.labels, pool, drawn, sampling.variable,
-                              sampling.value_range, sampling.bins, run.stopping_class)
+                              sampling.value_range, sampling.bins, run.stopping_class, causes)
         timing = timing_report(layout.label_timing)
         write_json(report, layout.dataset_report("labels"))
         write_json(timing, layout.dataset_report("solver_time"))

@@ -32,6 +32,7 @@ from pydantic import ValidationError
 from step_viability.compute.executor import (
     QUIET_HOUSEKEEPING,
     WORKER_ENVIRONMENT,
+    Quota,
     _Prefix,
     map_to_parquet,
     resolve_scheduler_address,
@@ -475,7 +476,7 @@ def test_a_quota_stops_at_the_shortest_prefix_and_reruns_extend_it(cluster_addre
                               shard_dir=tmp_path / "shards",
                               output_path=tmp_path / "labels.parquet", fingerprint="quota",
                               settings=ComputeParams(scheduler_address=address, shard_size=2),
-                              progress=False, quota=quota)
+                              progress=False, quota=Quota(quota))
 
     first = run({"stable": 3, "unstable": 5})
     assert first.stopped_by == "unstable"  # the fifth unstable row ended the prefix
@@ -514,12 +515,12 @@ def test_an_empty_or_zero_quota_is_rejected_before_work(tmp_path: Path,
         map_to_parquet(quick_row, make_items(3), schema=SCHEMA, failure_row=failure_row,
                        shard_dir=tmp_path / "shards", output_path=tmp_path / "out.parquet",
                        fingerprint="q", settings=ComputeParams(scheduler_address="tcp://127.0.0.1:9"),
-                       progress=False, quota=quota)
+                       progress=False, quota=Quota(quota))
     assert not (tmp_path / "shards").exists()
 
 
 def test_the_prefix_grows_only_through_known_rows_and_projects_its_length() -> None:
-    prefix = _Prefix(list(range(10)), {"b": 2})
+    prefix = _Prefix(list(range(10)), Quota({"b": 2}))
     assert (prefix.length, prefix.projected_length(), prefix.complete) == (0, 10, False)
     prefix.add({1: "b", 2: "a"})          # row 0 unknown: nothing counts yet
     assert prefix.length == 0 and prefix.stopped_by is None
@@ -528,7 +529,39 @@ def test_the_prefix_grows_only_through_known_rows_and_projects_its_length() -> N
     prefix.add({4: "b", 3: "a", 5: "b"})   # the second "b" is row 4: stop there
     assert (prefix.length, prefix.complete, prefix.stopped_by) == (5, True, "b")
     assert prefix.ids == [0, 1, 2, 3, 4]   # row 5 is known but past the prefix
-    unmet = _Prefix([7, 8], {"b": 5})
+    unmet = _Prefix([7, 8], Quota({"b": 5}))
     unmet.add({7: "b", 8: "a"})
     assert (unmet.complete, unmet.stopped_by, unmet.ids) == (True, None, [7, 8])
     assert _Prefix([7, 8], None).ids == [7, 8]
+
+
+def deep_unstable(row: dict[str, Any]) -> str | None:
+    """A quota class from two columns: stable rows, and unstable rows with value < -0.5
+    (the other unstable rows count for no class)."""
+    if row["status"] == "stable":
+        return "stable"
+    return "deep" if row["status"] == "unstable" and row["value"] < -0.5 else None
+
+
+def test_a_quota_counts_classes_read_from_other_columns_also_on_resume(
+        cluster_address: str, tmp_path: Path) -> None:
+    items = make_items(80)
+    rows = [quick_row(item) for item in items]
+    classes = [deep_unstable(row) for row in rows]
+    end = [i for i, c in enumerate(classes) if c == "deep"][5]  # the sixth counted row
+    assert classes[:end + 1].count("stable") >= 4 and None in classes[:end + 1]
+    quota = Quota({"stable": 4, "deep": 6}, columns=("status", "value"),
+                  classify=deep_unstable)
+
+    def run(address: str) -> Any:
+        return map_to_parquet(quick_row, items, schema=SCHEMA, failure_row=failure_row,
+                              shard_dir=tmp_path / "shards",
+                              output_path=tmp_path / "out.parquet", fingerprint="classes",
+                              settings=ComputeParams(scheduler_address=address, shard_size=2),
+                              progress=False, quota=quota)
+
+    first = run(cluster_address)
+    assert (first.n_items, first.stopped_by) == (end + 1, "deep")
+    # resumed from the shards alone (no cluster at this address): the classes are read back
+    again = run("tcp://127.0.0.1:9")
+    assert (again.n_items, again.n_computed, again.stopped_by) == (end + 1, 0, "deep")

@@ -58,6 +58,10 @@ def test_the_repository_params_load_with_quick_as_default() -> None:
         ({"dataset": {"filters": {"capture_step_time": 0}}},
          "dataset.filters.capture_step_time: must be > 0"),
         ({"compute": {"retries": -1}}, "compute.retries: must be >= 0"),
+        ({"dataset": {"balance": {"unstable_causes": []}}},
+         "dataset.balance: .*unstable_causes must name at least one cause"),
+        ({"dataset": {"balance": {"unstable_causes": ["step3"]}}},
+         "dataset.balance.unstable_causes"),
         ({"dataset": {"seeds": 3}}, "dataset.seeds: unknown parameter"),
         ({"psv": {"tol": 0}}, "psv.tol: must be > 0"),
         ({"dataset": {"grid": {"max_speed": 24.0}}},
@@ -108,3 +112,12 @@ def test_stages_stop_before_any_work(stage: str, overrides: dict[str, Any], mess
     # Nothing was computed or written: no data, no reports, no MLflow store.
     assert sorted(path.name for path in tmp_path.iterdir()) == ["dvc.yaml", "params.yaml"]
     assert time.monotonic() - started < 60
+
+
+def test_the_balance_causes_are_the_psv_causes():
+    from typing import get_args
+
+    from step_viability.dataset.params import UnstableCause
+    from step_viability.psv.outcome import CAUSES
+
+    assert get_args(UnstableCause) == CAUSES

@@ -34,6 +34,7 @@ from step_viability.dataset.label_run import label_pool, label_report
 from step_viability.dataset.schema import LABELS_SCHEMA, STEPS_SCHEMA
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import select_steps, write_steps
+from step_viability.psv.outcome import CAUSES
 from step_viability.stats import inverse_sampling_interval
 from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import write_table
@@ -265,7 +266,8 @@ def test_a_retried_fault_heals_and_a_permanent_one_is_a_failed_row_balance_drops
     report = label_report(labels_path, pool, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2)
     assert report["counts"]["failed"] == 1
     assert [f["condition_id"] for f in report["failed"]] == [broken]
-    selection = select_steps(labels_path, 5, CoverageGrid.of_pool(pool, 2), seed=0)
+    selection = select_steps(labels_path, 5, CoverageGrid.of_pool(pool, 2), seed=0,
+                             unstable_causes=CAUSES)
     assert broken not in selection.condition_ids.tolist()
     write_steps(labels_path, selection, tmp_path / "steps.parquet")
     steps = pq.read_table(tmp_path / "steps.parquet")

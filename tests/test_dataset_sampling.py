@@ -14,10 +14,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from step_viability.config import load_params
-from step_viability.dataset.filters import com_states, filter_masks
-from step_viability.dataset.grid import GridParams, initial_conditions
+from step_viability.dataset.filters import com_states, filter_masks, outside_domain
+from step_viability.dataset.grid import GridParams, closure_q5, initial_conditions
 from step_viability.dataset.label_run import label_report
-from step_viability.dataset.params import FilterParams
+from step_viability.dataset.params import BalanceParams, FilterParams
 from step_viability.dataset.pool import build_pool
 from step_viability.dataset.sampling import stratified_round_robin
 from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_COLUMNS, POOL_SCHEMA
@@ -29,8 +29,11 @@ from step_viability.dataset.selection import (
 )
 from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q, build_model
+from step_viability.robot.parameters import RABBIT
 from step_viability.stats import clopper_pearson, inverse_sampling_interval
 from step_viability.workspace import write_batches, write_table
+
+BALANCED = BalanceParams().unstable_causes  # step2 and capture_point
 
 SMALL_GRID = GridParams(max_speed=6.0)
 
@@ -57,15 +60,33 @@ def test_pool_counts_follow_the_filters(small_pool: tuple[pa.Table, dict]) -> No
     masks = filter_masks(model, initial_conditions(SMALL_GRID, model), FilterParams(),
                          PSVParams())
     after = report["n_after_filter"]
-    assert report["filter_order"] == ["com_height", "com_vertical_velocity", "capturability"]
+    assert report["filter_order"] == ["com_height", "com_vertical_velocity", "capturability",
+                                      "psv_domain"]
     assert report["n_grid_states"] >= after["com_height"] >= after["com_vertical_velocity"]
-    assert after["com_vertical_velocity"] >= after["capturability"] == report["pool_size"]
+    assert after["com_vertical_velocity"] >= after["capturability"] >= after["psv_domain"]
+    assert after["psv_domain"] == report["pool_size"]
     assert report["pool_size"] == len(table) == int(np.logical_and.reduce(
         list(masks.values())).sum())
     assert table.schema.equals(POOL_SCHEMA)
     assert np.all(np.diff(table["condition_id"].to_numpy()) > 0)
     assert np.all(table[CAPTURE_RATIO_COLUMN].to_numpy() <= 1.0)
     assert np.all(table["S1_dCoM_y"].to_numpy() > -0.6)
+
+
+def test_a_state_outside_the_psv_domain_at_t0_is_filtered_out_not_labelled(
+        small_pool: tuple[pa.Table, dict]) -> None:
+    """The domain filter names the posture bound S1 violates; the pool (what the label
+    stage draws from) holds no such state, and it removes states the other three keep."""
+    table, report = small_pool
+    model, psv = build_model(), PSVParams()
+    lean = [0.0, 0.314, 0.942, 0.0, closure_q5(0.0, 0.314, 0.0, RABBIT.l), *[-3.0] * 5]
+    bent = [0.314, 0.0, 0.0, 0.0, closure_q5(0.314, 0.0, 0.0, RABBIT.l), *[-3.0] * 5]
+    upright = [0.0, 0.314, 0.0, 0.0, closure_q5(0.0, 0.314, 0.0, RABBIT.l), *[-3.0] * 5]
+    verdict = outside_domain(model, np.array([lean, bent, upright]), psv)
+    assert verdict.tolist() == ["trunk_angle", "stance_knee", ""]
+    q3 = table["S1_Q3"].to_numpy()
+    assert np.all((q3 >= psv.trunk_range[0]) & (q3 <= psv.trunk_range[1]))
+    assert report["n_after_filter"]["capturability"] > report["n_after_filter"]["psv_domain"]
 
 
 def test_round_robin_gives_equal_shares_capped_by_small_strata() -> None:
@@ -115,13 +136,16 @@ def test_label_subset_stays_in_the_band_and_is_seeded(small_pool: tuple[pa.Table
     assert np.array_equal(everything, table["condition_id"].to_numpy())
 
 
-def _labels(labels: list[int | None]) -> pa.Table:
+def _labels(labels: list[int | None], causes: list[str] | None = None) -> pa.Table:
+    """Label rows; an unstable row's cause is ``causes``' (in order), step2 by default."""
     n = len(labels)
     rng = np.random.default_rng(0)
+    unstable_causes = iter(causes or [])
     columns = {"condition_id": np.arange(n) * 3,
                "status": ["failed" if v is None else ("stable" if v else "unstable")
                           for v in labels],
-               "label": pa.array(labels, pa.int8())}
+               "label": pa.array(labels, pa.int8()),
+               "cause": [next(unstable_causes, "step2") if v == 0 else None for v in labels]}
     columns |= {name: rng.uniform(-1, 0, n) for name in INITIAL_STATE_COLUMNS}
     return pa.table(columns)
 
@@ -129,7 +153,7 @@ def _labels(labels: list[int | None]) -> pa.Table:
 def test_balance_excludes_failed_rows_and_caps_by_the_minority() -> None:
     labels = _labels([1] * 12 + [0] * 4 + [None] * 3)
     coverage = CoverageGrid.of_pool(labels, bins=2)
-    selection = balanced_selection(labels, 10, coverage, seed=0)
+    selection = balanced_selection(labels, 10, coverage, seed=0, unstable_causes=BALANCED)
     assert (selection.n_per_class, selection.short) == (4, True)
     assert selection.available == {"stable": 12, "unstable": 4}
     chosen = set(selection.condition_ids.tolist())
@@ -138,8 +162,25 @@ def test_balance_excludes_failed_rows_and_caps_by_the_minority() -> None:
     label_of = dict(zip(labels["condition_id"].to_pylist(), labels["label"].to_pylist(),
                         strict=True))
     assert sorted(label_of[i] for i in chosen) == [0] * 4 + [1] * 4
-    enough = balanced_selection(labels, 3, coverage, seed=0)
+    enough = balanced_selection(labels, 3, coverage, seed=0, unstable_causes=BALANCED)
     assert (enough.n_per_class, enough.short, len(enough.condition_ids)) == (3, False, 6)
+
+
+def test_the_default_balanced_set_holds_no_step1_label_and_counts_them() -> None:
+    causes = ["step1", "step2", "step1", "capture_point", "step1", "step2"]
+    labels = _labels([1] * 8 + [0] * 6, causes)
+    coverage = CoverageGrid.of_pool(labels, bins=2)
+    selection = balanced_selection(labels, 8, coverage, seed=0, unstable_causes=BALANCED)
+    assert selection.available == {"stable": 8, "unstable": 3}
+    assert selection.left_out == {"step1": 3} and selection.n_per_class == 3
+    cause_of = dict(zip(labels["condition_id"].to_pylist(), labels["cause"].to_pylist(),
+                        strict=True))
+    chosen = [cause_of[i] for i in selection.condition_ids.tolist()]
+    assert "step1" not in chosen and sorted(c for c in chosen if c) == [
+        "capture_point", "step2", "step2"]
+    everything = balanced_selection(labels, 8, coverage, seed=0,
+                                    unstable_causes=("step1", "step2", "capture_point"))
+    assert (everything.n_per_class, everything.left_out) == (6, {})
 
 
 def test_written_bytes_do_not_depend_on_how_rows_are_split(tmp_path: Path) -> None:
@@ -169,6 +210,8 @@ def _synthetic_labels(pool: pa.Table, ids: np.ndarray, path: Path) -> float:
         "condition_id": pa.array(ids, pa.int64()), "status": status.tolist(),
         "label": pa.array([None if s == "failed" else int(s == "stable") for s in status],
                           pa.int8()),
+        "cause": [("step2" if k % 2 else "step1") if s == "unstable" else None
+                  for k, s in enumerate(status)],
         "error": [None] * len(ids), "reason": [None] * len(ids),
         **{name: pool[name].take(rows) for name in INITIAL_STATE_COLUMNS}}), path)
     return float(stable.mean())
@@ -233,7 +276,8 @@ def test_balance_from_a_uniform_sample_spreads_each_class_evenly_over_the_cells(
     ids = label_subset(table, 2000, "uniform", "S1_dCoM_y", (-0.6, -0.2), 2, coverage, seed=3)
     _synthetic_labels(table, ids, tmp_path / "labels.parquet")
     labels = pq.read_table(tmp_path / "labels.parquet")
-    selection = balanced_selection(labels, 200, coverage, seed=0)
+    selection = balanced_selection(labels, 200, coverage, seed=0,
+                                   unstable_causes=("step1", "step2", "capture_point"))
     assert (selection.n_per_class, selection.short) == (200, False)
     chosen = np.isin(labels["condition_id"].to_numpy(), selection.condition_ids)
     cells, label = coverage.cells(labels), labels["label"].to_numpy(zero_copy_only=False)

@@ -60,10 +60,12 @@ def test_clearly_unviable_condition_is_unstable(problem):
     assert outcome.status == "unstable"
     assert outcome.label == 0
     assert outcome.solver_status in CONVERGED
-    # the robot cannot keep its posture and contact limits: the fall slack is active
-    assert outcome.plan.violation > problem.settings.violation_tolerance
-    # "unstable" comes only after the whole search: every start was tried
-    assert outcome.attempts == len(problem.settings.initial_guess_fractions)
+    # the robot cannot keep its posture and contact limits in step 1: its fall slack is
+    # active at its least (the cause step1)
+    assert outcome.cause == "step1"
+    assert outcome.plan.violation_step1 > problem.settings.violation_tolerance
+    # "unstable" comes only after the whole search: every start, then phase 1
+    assert outcome.attempts > len(problem.settings.initial_guess_fractions)
     assert outcome.certificate_attempt is None
 
 

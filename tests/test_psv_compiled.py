@@ -128,7 +128,8 @@ def _solve_from_first_start(problem, state):
     sol = problem.unpack(w)
     s2, s3 = post_impact_states(problem, sol)
     d2, d3 = (abs(float(cp_offset(problem.model, s[:5], s[5:]))) for s in (s2, s3))
-    return stats["return_status"], stats["iter_count"], w, d3 - d2, float(sol["violation1"][0] + sol["violation2"][0])
+    sigma = float(sol["violation1"][0] + sol["violation2"][0])
+    return stats["return_status"], stats["iter_count"], w, d3 - d2, sigma
 
 
 # The backends evaluate the same functions, C-compiled or by CasADi's virtual machine, with

@@ -91,8 +91,8 @@ class MapSummary:
     prefix a ``quota`` stopped at), ``n_resumed`` of them were already done in the shards of
     an earlier run, ``n_computed`` tasks ran now (with a quota, a few of them past the
     prefix: kept in the shards, not written), ``status_counts`` counts the statuses of the
-    consolidated output; ``stopped_by`` is the status of the prefix's last row when a quota
-    stopped the map (the status whose count the stop fixed)."""
+    consolidated output; ``stopped_by`` is the quota class of the prefix's last row when a
+    quota stopped the map (the class whose count the stop fixed)."""
 
     output_path: Path
     n_items: int
@@ -100,7 +100,28 @@ class MapSummary:
     n_computed: int
     status_counts: dict[str, int]
     wall_time_s: float
-    stopped_by: str | None = None  # the status of the row that met the quota, if one did
+    stopped_by: str | None = None  # the class of the row that met the quota, if one did
+
+
+def row_status(row: Mapping[str, Any]) -> str | None:
+    """A row's status: the class a :class:`Quota` counts unless it says otherwise."""
+    return row[STATUS_COLUMN]
+
+
+@dataclass(frozen=True)
+class Quota:
+    """The stop of a sequential map: the shortest prefix holding ``counts[c]`` rows of every
+    class c. A row's class is ``classify(row)``, which reads only the ``columns`` of the row
+    (the status by default); a row of class None counts for no class."""
+
+    counts: Mapping[str, int]
+    columns: tuple[str, ...] = (STATUS_COLUMN,)
+    classify: Callable[[Mapping[str, Any]], str | None] = row_status
+
+    def __post_init__(self) -> None:
+        if not self.counts or any(n < 1 for n in self.counts.values()):
+            raise ValueError("a quota needs at least one class, each with a count >= 1, "
+                             f"got {dict(self.counts)}")
 
 
 def condition_id_of(item: Item) -> int:
@@ -233,34 +254,31 @@ def _failure_row_of(failure_row: FailureRowFunction, item: Item, text: str,
 
 class _Prefix:
     """The prefix of ``order`` a map writes: all of it without a ``quota``; with one, the
-    shortest prefix whose statuses hold every quota count (it grows as rows arrive)."""
+    shortest prefix whose classes hold every quota count (it grows as rows arrive)."""
 
-    def __init__(self, order: list[int], quota: Mapping[str, int] | None) -> None:
-        if quota is not None and (not quota or any(n < 1 for n in quota.values())):
-            raise ValueError("a quota needs at least one status, each with a count >= 1, "
-                             f"got {dict(quota)}")
-        self.order, self.quota = order, dict(quota or {})
-        self.statuses: dict[int, str] = {}
-        self.length = 0  # the statuses of order[:length] are all known
-        self.counts: Counter[str] = Counter()
+    def __init__(self, order: list[int], quota: Quota | None) -> None:
+        self.order, self.quota = order, dict(quota.counts) if quota else {}
+        self.classes: dict[int, str | None] = {}
+        self.length = 0  # the classes of order[:length] are all known
+        self.counts: Counter[str | None] = Counter()
 
-    def add(self, statuses: Mapping[int, str]) -> None:
-        self.statuses.update(statuses)
+    def add(self, classes: Mapping[int, str | None]) -> None:
+        self.classes.update(classes)
         while (not self.complete and self.length < len(self.order)
-               and self.order[self.length] in self.statuses):
-            self.counts[self.statuses[self.order[self.length]]] += 1
+               and self.order[self.length] in self.classes):
+            self.counts[self.classes[self.order[self.length]]] += 1
             self.length += 1
 
     @property
     def complete(self) -> bool:
-        """Every quota count is met by ``order[:length]``, or every status is known."""
+        """Every quota count is met by ``order[:length]``, or every class is known."""
         return self.stopped_by is not None or self.length == len(self.order)
 
     @property
     def stopped_by(self) -> str | None:
-        """The status of the row that met the quota, or None (no quota, or not met)."""
-        met = bool(self.quota) and all(self.counts[s] >= n for s, n in self.quota.items())
-        return self.statuses[self.order[self.length - 1]] if met else None
+        """The class of the row that met the quota, or None (no quota, or not met)."""
+        met = bool(self.quota) and all(self.counts[c] >= n for c, n in self.quota.items())
+        return self.classes[self.order[self.length - 1]] if met else None
 
     @property
     def ids(self) -> list[int]:
@@ -272,7 +290,7 @@ class _Prefix:
         scaled by the slowest status's count so far against its quota."""
         if not self.quota or self.length == 0:
             return len(self.order)
-        scale = max(n / max(self.counts[s], 1) for s, n in self.quota.items())
+        scale = max(n / max(self.counts[c], 1) for c, n in self.quota.items())
         return min(len(self.order), max(self.length, math.ceil(self.length * scale)))
 
 
@@ -288,7 +306,7 @@ def map_to_parquet(
     settings: ComputeParams | None = None,
     progress: bool = True,
     description: str = "tasks",
-    quota: Mapping[str, int] | None = None,
+    quota: Quota | None = None,
 ) -> MapSummary:
     """Run ``task`` on every item not already done and write all rows to ``output_path``.
 
@@ -308,9 +326,10 @@ def map_to_parquet(
     No cluster is started when every item is already done.
 
     Items run in their order, ``IN_FLIGHT_PER_THREAD`` per worker thread in flight at a
-    time. With a ``quota`` (status → count) the map is sequential: it stops at the shortest
-    prefix of ``items`` whose rows hold at least the quota's count of every status in it (or
-    at all items), cancels what is still running and writes that prefix only. The prefix
+    time. With a ``quota`` (:class:`Quota`: class → count) the map is sequential: it stops at
+    the shortest prefix of ``items`` whose rows hold at least the quota's count of every
+    class in it (or at all items), cancels what is still running and writes that prefix
+    only. The prefix
     depends on the rows alone, not on their timing, so the output is the same whatever the
     interruptions. The bar's total is then the prefix length projected from the counts so
     far.
@@ -324,11 +343,14 @@ def map_to_parquet(
             raise ValueError(f"duplicate {ID_COLUMN} {condition_id} among the items")
         items_by_id[condition_id] = item
     prefix = _Prefix(list(items_by_id), quota)
+    classify = quota.classify if quota else row_status
+    columns = tuple(dict.fromkeys((STATUS_COLUMN, *(quota.columns if quota else ()))))
 
     shards = open_shard_directory(shard_dir, schema, fingerprint, settings.shard_size)
-    done = {condition_id: status for condition_id, status in shards.finished_statuses().items()
-            if condition_id in items_by_id}
-    prefix.add(done)
+    finished = {condition_id: row for condition_id, row in shards.finished_rows(columns).items()
+                if condition_id in items_by_id}
+    done = {condition_id: row[STATUS_COLUMN] for condition_id, row in finished.items()}
+    prefix.add({condition_id: classify(row) for condition_id, row in finished.items()})
     to_run = [] if prefix.complete else [item for i, item in items_by_id.items()
                                          if i not in done]
     status_counts = Counter(done.values())
@@ -368,7 +390,7 @@ def map_to_parquet(
                 shards.add(row)
                 n_computed += 1
                 status_counts[row[STATUS_COLUMN]] += 1
-                prefix.add({row[ID_COLUMN]: row[STATUS_COLUMN]})
+                prefix.add({row[ID_COLUMN]: classify(row)})
 
             top_up(refresh=True)
             try:

@@ -17,7 +17,7 @@ import hashlib
 import json
 import logging
 from collections import Counter
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -127,23 +127,34 @@ class ShardDirectory:
         self._buffer.clear()
 
     def finished_statuses(self) -> dict[int, str]:
-        """``condition_id -> status`` of every id whose latest shard row is final: any status
-        but ``failed``, or ``failed`` with no (or an empty) ``error`` text, an outcome the
-        task itself returned, which a rerun of the same deterministic task would repeat. The
-        failure row of a task that raised carries its error text and is left out, so it is
-        tried again; without an ``error`` column in the schema every failed row is. (So a
-        task should not put text in ``error`` of a ``failed`` outcome it returns.)
+        """``condition_id -> status`` of every id whose latest shard row is final
+        (:meth:`finished_rows`)."""
+        return {condition_id: row[STATUS_COLUMN]
+                for condition_id, row in self.finished_rows((STATUS_COLUMN,)).items()}
+
+    def finished_rows(self, columns: Sequence[str]) -> dict[int, dict[str, Any]]:
+        """``condition_id -> {column: value}`` (of ``columns``, which must hold the status)
+        of every id whose latest shard row is final: any status but ``failed``, or
+        ``failed`` with no (or an empty) ``error`` text, an outcome the task itself
+        returned, which a rerun of the same deterministic task would repeat. The failure row
+        of a task that raised carries its error text and is left out, so it is tried again;
+        without an ``error`` column in the schema every failed row is. (So a task should not
+        put text in ``error`` of a ``failed`` outcome it returns.)
 
         A shard that cannot be read (truncated or corrupt: not written by this module, or
         damaged on disk) is deleted with a warning; its rows are then simply missing and
         get recomputed.
         """
-        columns = [ID_COLUMN, STATUS_COLUMN]
+        columns = list(dict.fromkeys(columns))
+        if STATUS_COLUMN not in columns:
+            raise ValueError(f"finished_rows needs the {STATUS_COLUMN!r} column")
         has_error = ERROR_COLUMN in self.schema.names
-        latest: dict[int, tuple[str, bool]] = {}
+        read = [ID_COLUMN, *columns] + [ERROR_COLUMN] * (has_error and ERROR_COLUMN
+                                                          not in columns)
+        latest: dict[int, tuple[dict[str, Any], bool]] = {}
         for shard in list_shards(self.path):
             try:
-                table = pq.read_table(shard, columns=columns + [ERROR_COLUMN] * has_error)
+                table = pq.read_table(shard, columns=read)
             except (pa.ArrowException, OSError) as error:
                 logger.warning("deleting unreadable shard %s (%s); its rows will be recomputed",
                                shard, error)
@@ -151,11 +162,11 @@ class ShardDirectory:
                 continue
             raised = ([bool(text) for text in table[ERROR_COLUMN].to_pylist()] if has_error
                       else [True] * len(table))
-            latest.update(zip(table[ID_COLUMN].to_pylist(),
-                              zip(table[STATUS_COLUMN].to_pylist(), raised, strict=True),
+            rows = table.select(columns).to_pylist()
+            latest.update(zip(table[ID_COLUMN].to_pylist(), zip(rows, raised, strict=True),
                               strict=True))
-        return {condition_id: status for condition_id, (status, raised) in latest.items()
-                if status != FAILED_STATUS or not raised}
+        return {condition_id: row for condition_id, (row, raised) in latest.items()
+                if row[STATUS_COLUMN] != FAILED_STATUS or not raised}
 
     def consolidate(self, condition_ids: Iterable[int], output_path: Path) -> dict[str, int]:
         """Write the latest row of each of ``condition_ids`` to ``output_path``, sorted by

@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import os
 from collections import Counter
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ import pyarrow.parquet as pq
 from matplotlib.figure import Figure
 
 import step_viability
-from step_viability.compute.executor import MapSummary, map_to_parquet
+from step_viability.compute.executor import MapSummary, Quota, map_to_parquet
 from step_viability.compute.params import ComputeParams
 from step_viability.compute.shards import fingerprint_of
 from step_viability.dataset.grid import GridParams
@@ -46,6 +47,7 @@ from step_viability.dataset.schema import (
 from step_viability.dataset.selection import border_bins
 from step_viability.digest import files_sha256
 from step_viability.psv.backend import resolve_backend
+from step_viability.psv.outcome import CAUSES
 from step_viability.psv.params import PSVParams, cold_search
 from step_viability.stats import clopper_pearson, inverse_sampling_interval
 from step_viability.workspace import row_groups, write_batches, write_table
@@ -53,7 +55,7 @@ from step_viability.workspace import row_groups, write_batches, write_table
 PAPER_STABLE_FRACTION = 0.444
 # Bump when label_condition changes what a row means: old shards are then discarded.
 LABEL_TASK_VERSION = 2
-SUMMARY_COLUMNS = ("condition_id", "status", "label", "error")
+SUMMARY_COLUMNS = ("condition_id", "status", "label", "cause", "error")
 
 
 CLASS_STATUSES = ("stable", "unstable")
@@ -148,17 +150,30 @@ def library_report(library_path: Path) -> dict[str, Any]:
             "counts": {name: statuses.get(name, 0) for name in STATUSES}}
 
 
+def balance_class(row: Mapping[str, Any], unstable_causes: Collection[str]) -> str | None:
+    """The class of a label row that a sequential run counts: ``stable``; ``unstable`` for
+    an unstable row whose cause is one of ``unstable_causes`` (``dataset.balance``); None
+    for the others (failed rows, and unstable rows of another cause)."""
+    if row["status"] == "stable":
+        return "stable"
+    if row["status"] == "unstable" and row["cause"] in unstable_causes:
+        return "unstable"
+    return None
+
+
 def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: GridParams,
                compute: ComputeParams, shard_dir: Path, labels_path: Path, timing_path: Path,
                progress: bool = True, stop_at_n_per_class: int | None = None,
-               library_path: Path | None = None) -> LabelRun:
+               library_path: Path | None = None,
+               unstable_causes: Collection[str] = CAUSES) -> LabelRun:
     """Label the pool rows ``condition_ids`` and write ``labels_path`` (``LABELS_SCHEMA``,
     sorted by condition id) and ``timing_path`` (``TIMING_SCHEMA``).
 
     With ``stop_at_n_per_class`` the conditions are labelled in the given order and only the
-    shortest prefix holding that many stable and unstable rows is written (see
-    ``map_to_parquet``'s quota): a sequential uniform sample when the order is a uniform
-    draw's (:func:`~step_viability.dataset.selection.label_subset`).
+    shortest prefix holding that many stable rows and unstable rows of ``unstable_causes``
+    (:func:`balance_class`) is written (see ``map_to_parquet``'s quota): a sequential
+    uniform sample when the order is a uniform draw's
+    (:func:`~step_viability.dataset.selection.label_subset`).
 
     ``library_path`` (a ``build_plan_library`` file) gives the search its warm-start
     library; it is required when ``psv.warm_start_library`` is set (read and checked here,
@@ -177,8 +192,10 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
                                       None if library is None else library[1]),
         settings=compute,
         progress=progress, description="label",
-        quota=None if stop_at_n_per_class is None else dict.fromkeys(CLASS_STATUSES,
-                                                                     stop_at_n_per_class),
+        quota=None if stop_at_n_per_class is None else Quota(
+            dict.fromkeys(CLASS_STATUSES, stop_at_n_per_class), columns=("status", "cause"),
+            classify=functools.partial(balance_class,
+                                       unstable_causes=frozenset(unstable_causes))),
     )
     write_batches(row_groups(consolidated, LABELS_SCHEMA.names), LABELS_SCHEMA, labels_path)
     write_table(pq.read_table(consolidated, columns=TIMING_SCHEMA.names), timing_path)
@@ -189,22 +206,34 @@ def label_pool(pool: pa.Table, condition_ids: np.ndarray, psv: PSVParams, grid: 
 
 def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str,
                  value_range: tuple[float, float], bins: int,
-                 stopping_class: str | None = None) -> dict[str, Any]:
+                 stopping_class: str | None = None,
+                 unstable_causes: Collection[str] = CAUSES) -> dict[str, Any]:
     """Deterministic figures of a labelled sample: how it was drawn (``sampling``:
     ``uniform``, ``border`` or ``whole pool``) from a pool of how many conditions, counts per
     status, the stable fraction of the decided rows with its exact 95% interval (an estimate
     of the pool's when the sample is uniform or the whole pool) against the paper's 44.4%,
-    the stable fraction in each border bin of ``variable``, the reasons of the outcomes, and
-    the failed rows with their errors.
+    each cause's count and share of the decided rows (with its Clopper–Pearson 95%
+    interval) and whether the balanced table holds it (``unstable_causes``), the stable
+    fraction in each border bin of ``variable``, the reasons of the outcomes, and the failed
+    rows with their errors.
 
     ``stopping_class`` names the class whose quota stopped a sequential sample
     (``LabelRun.stopping_class``): the decided rows are then an inverse sample of that
     class, and the interval is :func:`~step_viability.stats.inverse_sampling_interval`'s
-    (mapped to the stable fraction) instead of Clopper–Pearson's."""
+    (mapped to the stable fraction) instead of Clopper–Pearson's (see
+    :func:`stable_fraction_interval`)."""
     labels = pq.read_table(labels_path, columns=[*SUMMARY_COLUMNS, "reason"])
     status = np.array(labels["status"].to_pylist(), dtype=object)
+    cause = np.array(labels["cause"].to_pylist(), dtype=object)
     counts = {name: int((status == name).sum()) for name in STATUSES}
     decided = counts["stable"] + counts["unstable"]
+    causes = {}
+    for name in CAUSES:
+        k = int(((status == "unstable") & (cause == name)).sum())
+        causes[name] = {"n": k, "share_of_decided": k / decided if decided else None,
+                        "share_ci95": clopper_pearson(k, decided),
+                        "balanced": name in unstable_causes}
+    eligible = sum(c["n"] for c in causes.values() if c["balanced"])
     by_id = dict(zip(pool["condition_id"].to_pylist(), pool[variable].to_pylist(), strict=True))
     values = np.array([by_id[i] for i in labels["condition_id"].to_pylist()])
     border = border_bins(values, value_range, bins)
@@ -226,8 +255,9 @@ def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str
         "n_labelled": len(labels),
         "counts": counts,
         "stable_fraction": counts["stable"] / decided if decided else None,
-        "stable_fraction_ci95": stable_fraction_interval(counts, stopping_class),
+        "stable_fraction_ci95": stable_fraction_interval(counts, stopping_class, eligible),
         "stopping_class": stopping_class,
+        "causes": causes,
         "paper_stable_fraction": PAPER_STABLE_FRACTION,
         "reasons": dict(sorted(Counter(r or "task error" for r in
                                        labels["reason"].to_pylist()).items())),
@@ -236,13 +266,19 @@ def label_report(labels_path: Path, pool: pa.Table, sampling: str, variable: str
     }
 
 
-def stable_fraction_interval(counts: dict[str, int],
-                             stopping_class: str | None) -> list[float | None]:
+def stable_fraction_interval(counts: dict[str, int], stopping_class: str | None,
+                             counted_unstable: int | None = None) -> list[float | None]:
     """The exact 95% interval of the stable fraction of the decided rows: Clopper–Pearson's
     for a fixed-size sample; for a sequential one stopped by ``stopping_class``'s quota,
-    the inverse-sampling interval of that class's share (1 − it for ``unstable``)."""
+    the inverse-sampling interval of that class's share (1 − it for ``unstable``).
+
+    When the quota counted only ``counted_unstable`` of the unstable rows (some causes left
+    out of the balanced table) and the unstable quota stopped the run, the stop fixed that
+    count, not the stable fraction's complement: Clopper–Pearson's interval is then given,
+    an approximation for a sequential sample."""
     decided = counts["stable"] + counts["unstable"]
-    if stopping_class is None:
+    partial_unstable = counted_unstable is not None and counted_unstable != counts["unstable"]
+    if stopping_class is None or (stopping_class == "unstable" and partial_unstable):
         return clopper_pearson(counts["stable"], decided)
     low, high = inverse_sampling_interval(counts[stopping_class], decided)
     return [low, high] if stopping_class == "stable" else [1 - high, 1 - low]

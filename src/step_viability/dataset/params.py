@@ -34,6 +34,28 @@ class FilterParams(ParamsSection):
 
 
 POOL_QUANTITIES = tuple(name for name in POOL_SCHEMA.names if name != "condition_id")
+# the causes of an unstable label (psv.outcome.CAUSES; a test keeps the two equal)
+UnstableCause = Literal["step1", "step2", "capture_point"]
+
+
+class BalanceParams(ParamsSection):
+    """``dataset.balance``: which unstable labels the balanced table holds against the stable
+    ones, by cause (``psv/search.py``). The default leaves out ``step1``, the states whose
+    stored step 1 itself needs the fall slack: its series cross a bound, so the failure is
+    visible in them, and the served model answers such a step by rule
+    (``serving/falls.py``). They stay in ``labels.parquet`` and are counted. A sequential
+    label run (``label_sampling.stop_at_n_per_class``) counts the unstable rows of these
+    causes only."""
+
+    unstable_causes: tuple[UnstableCause, ...] = ("step2", "capture_point")
+
+    @model_validator(mode="after")
+    def _distinct_causes(self) -> BalanceParams:
+        if not self.unstable_causes or len(set(self.unstable_causes)) < len(
+                self.unstable_causes):
+            raise ValueError("unstable_causes must name at least one cause, each once, got "
+                             f"{list(self.unstable_causes)}")
+        return self
 
 
 class LabelSamplingParams(ParamsSection):
@@ -74,12 +96,14 @@ class LabelSamplingParams(ParamsSection):
 
 
 class DatasetParams(ParamsSection):
-    """``dataset``: the grid and filters of section 2.3, the sampling, and the seed of every
-    random choice of the conditions, label and balance stages."""
+    """``dataset``: the grid and filters of section 2.3, the sampling, the causes the balanced
+    table holds, and the seed of every random choice of the conditions, label and balance
+    stages."""
 
     grid: GridParams = GridParams()
     filters: FilterParams = FilterParams()
     label_sampling: LabelSamplingParams = LabelSamplingParams()
+    balance: BalanceParams = BalanceParams()
     coverage_bins: int = Field(
         2, ge=1, le=8,
         description="equal-width bins per state variable; cells are their combinations")
@@ -89,13 +113,25 @@ class DatasetParams(ParamsSection):
 class ProfileParams(ParamsSection):
     """One scale of the pipeline: how many pool conditions to label (``null``: the whole
     pool), how many stable and unstable steps the balanced table keeps per class, how many
-    labelled continuous states the held-out set holds (``dataset.holdout``; 0: none), and the
+    labelled continuous states the held-out set holds (``dataset.holdout``; 0: none), the
+    unstable causes it balances when they differ from ``dataset.balance``'s, and the
     directory of its committed results (the top-level ``reports`` must name it)."""
 
     n_label: int | None = Field(None, ge=1)
     n_per_class: int = Field(ge=1)
     n_holdout: int = Field(0, ge=0, description="labelled held-out states (docs/holdout.md)")
+    unstable_causes: tuple[UnstableCause, ...] | None = Field(
+        None, description="this profile's dataset.balance.unstable_causes (null: that one)")
     reports: Path = DEFAULT_REPORTS
+
+
+def balanced_causes(balance: BalanceParams, profile: ProfileParams) -> tuple[str, ...]:
+    """The causes of the unstable labels the balanced table holds: the profile's
+    ``unstable_causes`` when it sets them (a smoke run may take every cause), else
+    ``dataset.balance``'s."""
+    if profile.unstable_causes is not None:
+        return BalanceParams(unstable_causes=profile.unstable_causes).unstable_causes
+    return balance.unstable_causes
 
 
 def sequential_stop(sampling: LabelSamplingParams, profile: ProfileParams) -> int | None:

@@ -20,8 +20,8 @@ the pool's range of each variable (so the cells are the same for every stage):
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -140,6 +140,8 @@ class BalancedSelection:
     n_per_class_requested: int
     n_per_class: int
     available: dict[str, int]
+    unstable_causes: tuple[str, ...] = ()
+    left_out: dict[str, int] = field(default_factory=dict)  # unstable rows per other cause
 
     @property
     def short(self) -> bool:
@@ -148,12 +150,19 @@ class BalancedSelection:
 
 
 def balanced_selection(labels: pa.Table, n_per_class: int, coverage: CoverageGrid,
-                       seed: int) -> BalancedSelection:
+                       seed: int, unstable_causes: Sequence[str]) -> BalancedSelection:
     """Equal numbers of stable and unstable rows of ``labels`` (``label`` 1 / 0; failed rows,
     whose label is null, are left out), ``n_per_class`` each or the minority count when a
-    class has fewer, spread over coverage cells within each class."""
+    class has fewer, spread over coverage cells within each class. Unstable rows count only
+    when their ``cause`` is one of ``unstable_causes`` (``dataset.balance``); the others
+    are counted per cause in ``left_out``."""
     label = labels["label"].to_numpy(zero_copy_only=False)
     label = np.where(labels["label"].is_null().to_numpy(zero_copy_only=False), -1, label)
+    cause = np.array(labels["cause"].to_pylist(), dtype=object)
+    left_out = {str(c): int(((label == UNSTABLE) & (cause == c)).sum())
+                for c in sorted(set(cause[label == UNSTABLE]) - set(unstable_causes),
+                                key=str)}
+    label = np.where((label == UNSTABLE) & ~np.isin(cause, list(unstable_causes)), -1, label)
     ids = labels["condition_id"].to_numpy()
     cells = coverage.cells(labels)
     available = {"stable": int((label == STABLE).sum()), "unstable": int((label == UNSTABLE).sum())}
@@ -164,7 +173,8 @@ def balanced_selection(labels: pa.Table, n_per_class: int, coverage: CoverageGri
         chosen.append(rows[stratified_round_robin([cells[rows]], n, seed + offset)])
     return BalancedSelection(condition_ids=np.sort(ids[np.concatenate(chosen)]),
                              n_per_class_requested=n_per_class, n_per_class=n,
-                             available=available)
+                             available=available, unstable_causes=tuple(unstable_causes),
+                             left_out=left_out)
 
 
 def coverage_report(selection: pa.Table, pool: pa.Table,

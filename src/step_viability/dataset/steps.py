@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,14 +23,15 @@ from step_viability.dataset.selection import (
 from step_viability.workspace import row_groups, write_batches
 
 PAPER_N_PER_CLASS = 4000
-SELECTION_COLUMNS = ("condition_id", "status", "label", *INITIAL_STATE_COLUMNS)
+SELECTION_COLUMNS = ("condition_id", "status", "label", "cause", *INITIAL_STATE_COLUMNS)
 
 
 def select_steps(labels_path: Path, n_per_class: int, coverage: CoverageGrid,
-                 seed: int) -> BalancedSelection:
-    """The balanced selection from the labelled rows of ``labels_path``."""
+                 seed: int, unstable_causes: Sequence[str]) -> BalancedSelection:
+    """The balanced selection from the labelled rows of ``labels_path``: stable rows against
+    the unstable rows of ``unstable_causes``."""
     labels = pq.read_table(labels_path, columns=list(SELECTION_COLUMNS))
-    return balanced_selection(labels, n_per_class, coverage, seed)
+    return balanced_selection(labels, n_per_class, coverage, seed, unstable_causes)
 
 
 def write_steps(labels_path: Path, selection: BalancedSelection, steps_path: Path) -> None:
@@ -43,11 +45,13 @@ def write_steps(labels_path: Path, selection: BalancedSelection, steps_path: Pat
 
 def balance_report(selection: BalancedSelection, labels_path: Path,
                    pool: pa.Table) -> dict[str, Any]:
-    """Counts, whether a class was short, the labelled sample's stable fraction against
-    the paper's, and per-variable coverage of the selection against the pool."""
+    """Counts, whether a class was short, the unstable causes balanced and the unstable rows
+    left out per cause, the labelled sample's stable fraction against the paper's, and
+    per-variable coverage of the selection against the pool."""
     labels = pq.read_table(labels_path, columns=list(SELECTION_COLUMNS))
     available = selection.available
     decided = available["stable"] + available["unstable"]
+    left_out = sum(selection.left_out.values())
     chosen = pool.filter(pc.is_in(pool["condition_id"],
                                   pa.array(selection.condition_ids, pa.int64())))
     columns = (*INITIAL_STATE_COLUMNS, CAPTURE_RATIO_COLUMN)
@@ -57,10 +61,13 @@ def balance_report(selection: BalancedSelection, labels_path: Path,
         "n_steps": int(len(selection.condition_ids)),
         "short_of_requested": selection.short,
         "minority_class": min(available, key=available.get) if selection.short else None,
+        "unstable_causes": list(selection.unstable_causes),
+        "unstable_left_out": selection.left_out,
         "labelled": {"n_rows": len(labels), **available,
                      "failed_excluded": int(np.sum(np.array(labels["status"].to_pylist())
                                                    == "failed"))},
-        "stable_fraction_labelled": available["stable"] / decided if decided else None,
+        "stable_fraction_labelled": ((available["stable"] / (decided + left_out))
+                                     if decided + left_out else None),
         "paper_stable_fraction": PAPER_STABLE_FRACTION,
         "paper_n_per_class": PAPER_N_PER_CLASS,
         "coverage": coverage_report(chosen, pool, columns),
