@@ -26,7 +26,10 @@ bootstrap 95% interval (``modeling.bootstrap``):
 * the initial-state baseline's out-of-fold ROC AUC (the ten numbers of S1, the forest of
   ``model`` and the folds of ``cv`` in params.yaml) on the same states.
 
-Rows are appended to ``--rows`` (JSON lines) as they finish, so a killed run resumes. The
+``--n-label-blind`` labels (b) only on the first states of the seeded draw (a uniform
+sub-sample), so (b) and (c) are measured on fewer states than (a). States run in the draw's
+order, so a killed run leaves a uniform prefix. Rows are appended to ``--rows`` (JSON lines)
+as they finish, so a killed run resumes. The
 JSON records the load average, the settings of each design, the label fingerprint of each
 (the cold search's: settings, grid, backend, solver source) and the git commit.
 """
@@ -83,10 +86,11 @@ def design_settings(base: PSVParams, capture_weight: float) -> dict[str, PSVPara
 
 
 def label_one(task: tuple[int, list[float], dict[str, str]]) -> dict[str, Any]:
-    """Both designs' outcomes of one state, with the crossing e and T₁ of each stored step."""
+    """The outcomes of one state under the designs of ``settings_json`` (design → settings),
+    with the crossing e and T₁ of each stored step."""
     condition_id, s1, settings_json = task
     model = build_model()
-    row: dict[str, Any] = {"condition_id": condition_id, "S1": s1}
+    row: dict[str, Any] = {"condition_id": condition_id, "S1": s1, "settings": settings_json}
     for design, text in settings_json.items():
         settings = PSVParams.model_validate_json(text)
         outcome = label_state(settings, np.array(s1))
@@ -131,7 +135,8 @@ def initial_state_auc(states: np.ndarray, y: np.ndarray, params: Any) -> dict[st
 def candidate_summary(rows: list[dict[str, Any]], label_design: str, series_design: str,
                       params: Any, n_boot: int, seed: int) -> dict[str, Any]:
     """The leak figures of one candidate (module docstring)."""
-    kept = [r for r in rows if r[label_design]["status"] in ("stable", "unstable")
+    kept = [r for r in rows if label_design in r and series_design in r
+            and r[label_design]["status"] in ("stable", "unstable")
             and r[series_design]["e"] is not None]
     y = np.array([r[label_design]["status"] == "stable" for r in kept], dtype=int)
     e = np.array([r[series_design]["e"] for r in kept], dtype=float)
@@ -184,6 +189,9 @@ def main() -> None:
     parser.add_argument("--capture-weight", type=float, default=10.0,
                         help="the label-blind planner's weight of d_cp(S2)^2 [1/m^2]")
     parser.add_argument("--rows", type=Path, default=Path("data/benchmarks/label_leaks.jsonl"))
+    parser.add_argument("--n-label-blind", type=int, default=None,
+                        help="label the label-blind design on the first this many states of "
+                        "the draw only (a uniform sub-sample; default: all --n)")
     parser.add_argument("--processes", type=int, default=2)
     parser.add_argument("--n-boot", type=int, default=1000)
     parser.add_argument("--json", type=Path, default=None)
@@ -199,8 +207,9 @@ def main() -> None:
         pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv,
                              build_model())
     rng = np.random.default_rng(args.seed)
-    picked = np.sort(rng.choice(len(pool), size=min(args.n, len(pool)), replace=False))
-    rows_table = pool.take(picked)
+    drawn = rng.choice(len(pool), size=min(args.n, len(pool)), replace=False)  # draw order
+    n_blind = len(drawn) if args.n_label_blind is None else min(args.n_label_blind, len(drawn))
+    rows_table = pool.take(drawn)
     ids = rows_table["condition_id"].to_numpy().tolist()
     states = pool_states(rows_table).tolist()
 
@@ -210,26 +219,39 @@ def main() -> None:
     if args.rows.exists():
         for line in args.rows.read_text().splitlines():
             row = json.loads(line)
-            if row.get("settings") == settings_json:
-                done[row["condition_id"]] = row
-    tasks = [(i, s, settings_json) for i, s in zip(ids, states, strict=True) if i not in done]
+            kept = {d: row[d] for d in DESIGNS
+                    if d in row and row["settings"].get(d) == settings_json[d]}
+            if kept:
+                merged = done.setdefault(row["condition_id"], {
+                    "condition_id": row["condition_id"], "S1": row["S1"], "settings": {}})
+                merged.update(kept)
+                merged["settings"] |= {d: settings_json[d] for d in kept}
+    tasks = []
+    for k, (i, s) in enumerate(zip(ids, states, strict=True)):
+        wanted = DESIGNS if k < n_blind else ("psv_plan",)
+        missing = {d: settings_json[d] for d in wanted if d not in done.get(i, {})}
+        if missing:
+            tasks.append((i, s, missing))
     clock = time.perf_counter()
     with args.rows.open("a") as out, Pool(args.processes) as workers:
-        for row in tqdm(workers.imap_unordered(label_one, tasks), total=len(tasks),
+        for row in tqdm(workers.imap(label_one, tasks), total=len(tasks),
                         desc="label_leaks", unit="state"):
-            row["settings"] = settings_json
             out.write(json.dumps(row) + "\n")
             out.flush()
-            done[row["condition_id"]] = row
+            merged = done.setdefault(row["condition_id"], {
+                "condition_id": row["condition_id"], "S1": row["S1"], "settings": {}})
+            merged.update({d: row[d] for d in row["settings"]})
+            merged["settings"] |= row["settings"]
     rows = [done[i] for i in ids]
     result: dict[str, Any] = {
-        "n": len(rows), "seed": args.seed, "pool_size": len(pool),
+        "n": len(rows), "n_label_blind": n_blind, "seed": args.seed, "pool_size": len(pool),
         "capture_weight": args.capture_weight, "search": "cold",
         "wall_time_s": time.perf_counter() - clock,
         "load_average_1min": os.getloadavg()[0], "git_commit": git_commit(),
-        "failed": {design: sum(r[design]["status"] == "failed" for r in rows)
+        "failed": {design: sum(r[design]["status"] == "failed" for r in rows if design in r)
                    for design in DESIGNS},
-        "mean_iterations": {design: float(np.mean([r[design]["iterations"] for r in rows]))
+        "mean_iterations": {design: float(np.mean([r[design]["iterations"]
+                                                   for r in rows if design in r]))
                             for design in DESIGNS},
         "candidates": {name: candidate_summary(rows, label, series, params, args.n_boot,
                                                args.seed)
