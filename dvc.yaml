@@ -51,6 +51,8 @@ stages:
       - data/conditions.parquet
     params:
       - psv
+      - profile
+      - profiles.${profile}
       - dataset.seed
     outs:
       - data/psv_library/shards:

@@ -119,6 +119,7 @@ profiles:
     n_per_class: 10
     n_holdout: 8                  # labelled held-out continuous states (docs/holdout.md)
     unstable_causes: [step1, step2, capture_point]   # a smoke run balances every cause (its models are no benchmark)
+    n_library: 20                 # warm-start library states (null: psv.warm_start_library)
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250

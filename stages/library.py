@@ -3,7 +3,7 @@
     python stages/library.py
 
 reads data/conditions.parquet; labels a uniform draw of psv.warm_start_library conditions
-with the cold search (resumable shards in data/psv_library/shards) and writes
+(the profile's n_library when it sets one) with the cold search (resumable shards in data/psv_library/shards) and writes
 data/psv_library.parquet (every outcome, and the plans of the certificates on the default
 mesh; psv/library.py) and reports/dataset/library.json. With null it writes an empty library
 and the label stage's search uses none.
@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 
 from step_viability.config import load_stage_params
 from step_viability.dataset.label_run import build_plan_library, library_report
+from step_viability.dataset.params import library_size
 from step_viability.dataset.selection import library_subset
 from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_json
@@ -30,8 +31,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     layout = params.layout(args.root)
     psv = params.psv
     pool = pq.read_table(layout.conditions)
-    ids = library_subset(pool, psv.warm_start_library, params.dataset.seed)
-    tracked = {"psv": params.psv, "dataset": {"seed": params.dataset.seed},
+    n_library = library_size(psv.warm_start_library, params.active_profile)
+    ids = library_subset(pool, n_library, params.dataset.seed)
+    tracked = {"psv": params.psv, "n_library": n_library,
+               "dataset": {"seed": params.dataset.seed},
                "compute": params.compute.model_dump(exclude={"scheduler_address"})}
     with stage_run("library", params=tracked, record_path=layout.run_record("library")):
         build_plan_library(pool, ids, params.psv, params.dataset.grid, params.compute,

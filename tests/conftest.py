@@ -30,7 +30,7 @@ TINY_OVERRIDES: dict[str, Any] = {
     "dataset": {"grid": {"max_speed": 6.0}, "label_sampling": {"method": "border",
                                                                "stop_at_n_per_class": False}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},
-    "profiles": {"tiny": {"n_label": 6, "n_per_class": 2}},
+    "profiles": {"tiny": {"n_label": 6, "n_per_class": 2, "n_library": 3}},
     "cv": {"n_splits": 2},
     "profile": "tiny",
 }

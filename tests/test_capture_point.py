@@ -93,3 +93,13 @@ def test_steps_to_capture():
     assert steps_to_capture(d2 * 1.001, Z, l_max, dt_min, g=G) == 3
     d_inf = capturability_bound(math.inf, Z, l_max, dt_min, G)
     assert steps_to_capture(d_inf * 1.01, Z, l_max, dt_min, g=G) == math.inf
+
+
+def test_a_com_below_the_ground_gives_nan_without_a_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        omega = natural_frequency(np.array([0.25, -0.01]), G)
+        assert np.isfinite(omega[0]) and np.isnan(omega[1])
+        assert np.isnan(capture_point(0.0, -0.01, 0.5, G))

@@ -121,3 +121,13 @@ def test_the_balance_causes_are_the_psv_causes():
     from step_viability.psv.outcome import CAUSES
 
     assert get_args(UnstableCause) == CAUSES
+
+
+def test_a_profile_sizes_its_own_library():
+    from step_viability.dataset.params import ProfileParams, library_size
+
+    assert library_size(200, ProfileParams(n_per_class=5)) == 200
+    assert library_size(200, ProfileParams(n_per_class=5, n_library=20)) == 20
+    assert library_size(None, ProfileParams(n_per_class=5, n_library=20)) is None
+    params = load_params("params.yaml")
+    assert params.profiles["tiny"].n_library < params.psv.warm_start_library

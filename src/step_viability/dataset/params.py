@@ -114,14 +114,19 @@ class ProfileParams(ParamsSection):
     """One scale of the pipeline: how many pool conditions to label (``null``: the whole
     pool), how many stable and unstable steps the balanced table keeps per class, how many
     labelled continuous states the held-out set holds (``dataset.holdout``; 0: none), the
-    unstable causes it balances when they differ from ``dataset.balance``'s, and the
-    directory of its committed results (the top-level ``reports`` must name it)."""
+    unstable causes it balances when they differ from ``dataset.balance``'s, how many states
+    its warm-start library draws when not ``psv.warm_start_library`` (a smoke run needs few;
+    the library's content digest is in the label fingerprint), and the directory of its
+    committed results (the top-level ``reports`` must name it)."""
 
     n_label: int | None = Field(None, ge=1)
     n_per_class: int = Field(ge=1)
     n_holdout: int = Field(0, ge=0, description="labelled held-out states (docs/holdout.md)")
     unstable_causes: tuple[UnstableCause, ...] | None = Field(
         None, description="this profile's dataset.balance.unstable_causes (null: that one)")
+    n_library: int | None = Field(
+        None, ge=1, description="states drawn for this profile's warm-start library (null: "
+        "psv.warm_start_library)")
     reports: Path = DEFAULT_REPORTS
 
 
@@ -132,6 +137,15 @@ def balanced_causes(balance: BalanceParams, profile: ProfileParams) -> tuple[str
     if profile.unstable_causes is not None:
         return BalanceParams(unstable_causes=profile.unstable_causes).unstable_causes
     return balance.unstable_causes
+
+
+def library_size(warm_start_library: int | None, profile: ProfileParams) -> int | None:
+    """How many pool states the warm-start library draws: none without a library
+    (``psv.warm_start_library: null``), else the profile's ``n_library`` when it sets one,
+    else ``psv.warm_start_library``."""
+    if warm_start_library is None:
+        return None
+    return profile.n_library if profile.n_library is not None else warm_start_library
 
 
 def sequential_stop(sampling: LabelSamplingParams, profile: ProfileParams) -> int | None:

@@ -10,7 +10,8 @@ A point-foot state is N-step capturable when d_cp ≤ d_N with
 
 ℓ_max the maximum step length and Δt_min the minimum step duration; d_0 = 0 and
 d_∞ = ℓ_max / (exp(ω Δt_min) − 1). The functions work on floats, numpy arrays and CasADi
-symbols alike.
+symbols alike. A CoM at or below the ground (z ≤ 0, which a converged plan that needs the
+fall slack can reach) has no ω: numerically, ω and x_cp are then NaN (or inf), silently.
 """
 
 from __future__ import annotations
@@ -25,7 +26,10 @@ Scalar = TypeVar("Scalar", float, np.ndarray, ca.SX, ca.MX)
 
 
 def _sqrt(x):
-    return ca.sqrt(x) if isinstance(x, (ca.SX, ca.MX, ca.DM)) else np.sqrt(x)
+    if isinstance(x, (ca.SX, ca.MX, ca.DM)):
+        return ca.sqrt(x)
+    with np.errstate(invalid="ignore"):  # z ≤ 0 (a plan through the floor): NaN, no warning
+        return np.sqrt(x)
 
 
 def _exp(x):
