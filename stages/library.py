@@ -5,8 +5,8 @@
 reads data/conditions.parquet; labels a uniform draw of psv.warm_start_library conditions
 (the profile's n_library when it sets one) with the cold search (resumable shards in
 data/psv_library/shards) and writes data/psv_library.parquet (every outcome, and the plans
-of the certificates on the default mesh; psv/library.py) and reports/dataset/library.json. With null it writes an empty library
-and the label stage's search uses none.
+of the certificates on the default mesh; psv/library.py) and reports/dataset/library.json.
+With null it writes an empty library and the label stage's search uses none.
 """
 
 from __future__ import annotations
