@@ -40,7 +40,7 @@ from step_viability.dataset.grid import GridParams, initial_conditions  # noqa: 
 from step_viability.dataset.label_run import PAPER_STABLE_FRACTION  # noqa: E402
 from step_viability.dataset.pool import PAPER_POOL_SIZE, build_pool, pool_states  # noqa: E402
 from step_viability.psv.params import PSVParams  # noqa: E402
-from step_viability.robot import build_model  # noqa: E402
+from step_viability.robot.model import build_model  # noqa: E402
 from step_viability.stats import clopper_pearson  # noqa: E402
 
 POOL_STEP_TIMES = (0.15, 0.175, 0.2, 0.225, 0.25)

@@ -31,7 +31,7 @@ from step_viability.compute import executor  # noqa: E402
 from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.labelling import condition_item, label_condition, library_reference  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
-from step_viability.robot import build_model  # noqa: E402
+from step_viability.robot.model import build_model  # noqa: E402
 from step_viability.workspace import write_json  # noqa: E402
 
 

@@ -40,7 +40,7 @@ from step_viability.config import load_params  # noqa: E402
 from step_viability.dataset.labelling import library_reference, read_library  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.psv.params import PSVParams  # noqa: E402
-from step_viability.robot import build_model  # noqa: E402
+from step_viability.robot.model import build_model  # noqa: E402
 from step_viability.stats import clopper_pearson  # noqa: E402
 
 STRONG_FRACTIONS = tuple(round(0.1 * i, 1) for i in range(11))

@@ -66,7 +66,7 @@ from step_viability.psv.params import PSVParams, cold_search  # noqa: E402
 from step_viability.psv.search import label_state  # noqa: E402
 from step_viability.psv.trajectory import planned_channels  # noqa: E402
 from step_viability.report.leakage import plan_exceedance  # noqa: E402
-from step_viability.robot import build_model  # noqa: E402
+from step_viability.robot.model import build_model  # noqa: E402
 from step_viability.workspace import write_json  # noqa: E402
 
 ON_A_BOUND = -1e-6

@@ -46,7 +46,7 @@ from step_viability.psv.library import library_digest  # noqa: E402
 from step_viability.psv.outcome import PSVOutcome  # noqa: E402
 from step_viability.psv.params import cold_search  # noqa: E402
 from step_viability.psv.search import label_state, refined_settings  # noqa: E402
-from step_viability.robot import build_model  # noqa: E402
+from step_viability.robot.model import build_model  # noqa: E402
 
 
 def main() -> None:

@@ -665,7 +665,8 @@ def test_the_report_and_the_domain_filter_agree_on_which_starts_are_outside_the_
     from step_viability.psv.domain import domain_violation
     from step_viability.psv.params import PSVParams
     from step_viability.report.leakage import starts_outside_trunk_range
-    from step_viability.robot import RABBIT, build_model
+    from step_viability.robot.model import build_model
+    from step_viability.robot.parameters import RABBIT
 
     trunk_range = (-0.7853982, 0.7853982)
     values = np.array([-1.57, -0.942, -0.7853982, -0.785398, 0.0, 0.7853982, 0.79])

@@ -17,7 +17,8 @@ from step_viability.psv.outcome import CONVERGED
 from step_viability.psv.params import PSVParams
 from step_viability.psv.search import solve_psv
 from step_viability.psv.trajectory import planned_channels, resimulate_step
-from step_viability.robot import RABBIT, build_model
+from step_viability.robot.model import build_model
+from step_viability.robot.parameters import RABBIT
 
 
 def _state(q1: float, q2: float, q3: float, q4: float, speeds: list[float]) -> np.ndarray:
@@ -83,7 +84,7 @@ def test_plan_respects_torque_limits_and_touchdown(problem, viable_outcome):
 
 
 def test_post_impact_states_follow_the_impact_map(problem, viable_outcome):
-    from step_viability.robot import impact_map
+    from step_viability.robot.impact import impact_map
 
     sol = viable_outcome.solution
     s2, _ = post_impact_states(problem, sol)

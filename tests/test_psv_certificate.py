@@ -29,8 +29,8 @@ from step_viability.psv.starts import (
     start_durations,
 )
 from step_viability.psv.trajectory import resimulate_step
-from step_viability.robot import RABBIT, build_model
-from step_viability.robot.model import N_Q, forward_dynamics
+from step_viability.robot.model import N_Q, build_model, forward_dynamics
+from step_viability.robot.parameters import RABBIT
 
 # Two conditions the first-converged-attempt labeller called unstable although viable plans
 # exist under the bounds of the time, step durations in [0.15, 0.45] s (issue "Trustworthy

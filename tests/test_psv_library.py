@@ -37,7 +37,8 @@ from step_viability.psv.outcome import PSVOutcome
 from step_viability.psv.params import PSVParams, cold_search
 from step_viability.psv.search import build_library, label_state, solve_psv
 from step_viability.psv.starts import initial_guesses
-from step_viability.robot import RABBIT, build_model
+from step_viability.robot.model import build_model
+from step_viability.robot.parameters import RABBIT
 from step_viability.workspace import write_table
 
 

@@ -6,8 +6,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from step_viability.robot import N_Q, build_model, forward_dynamics, impact_map, relabel
-from step_viability.robot.model import ACTUATION_MAP
+from step_viability.robot.impact import impact_map, relabel
+from step_viability.robot.model import ACTUATION_MAP, N_Q, build_model, forward_dynamics
 
 
 @pytest.fixture(scope="module")
