@@ -317,6 +317,7 @@ stages:
       - src/step_viability/workspace.py
       - src/step_viability/report/figures.py
       - data/steps.parquet
+      - data/labels.parquet   # the certified plans: the fall rule's tolerances
       - data/features
       - ${reports}/oof
       - ${reports}/ablation
@@ -328,6 +329,8 @@ stages:
       - importance
       - ablation
       - champion
+      - psv.trunk_range       # the fall rule's bounds
+      - psv.min_com_height
     outs:
       - models/champion
       - ${reports}/serving/example_request.json

@@ -7,7 +7,8 @@ harness.c, Makefile: the champion's features and forest, docs/serving.md) and
 reports/serving/embedded.json (the check and the timing; measured, so not cached). The
 check compiles the sources with gcc in a temporary directory and runs the harness on every
 balanced step of data/steps.parquet: the labels, the domain decisions (in the domain or not,
-and the first bound broken) must equal the served classifier's answers and the probabilities
+and the first bound broken) and the visible falls (the bound crossed, serving.falls) must
+equal the served classifier's answers and the probabilities
 agree to 1e-6, or the stage fails. MLflow: run ``export`` with the agreement
 and the time per step as metrics and the sources as artifacts.
 """
@@ -61,21 +62,25 @@ def main(argv: Sequence[str] | None = None) -> None:
             us_per_step = time_harness(executable, steps)
         compared = agreement(c, expected)
         same_labels, same_domain = compared["labels_equal"], compared["domain_equal"]
+        same_falls = compared["falls_equal"]
         largest, n_outside = compared["max_abs_diff"], compared["n_out_of_domain"]
         check = {"n_steps": len(steps), "labels_equal": same_labels,
                  "domain_equal": same_domain, "n_out_of_domain": n_outside,
+                 "falls_equal": same_falls, "n_visible_falls": compared["n_visible_falls"],
                  "max_abs_diff": largest, "tolerance": TOLERANCE,
                  "c_us_per_step": us_per_step, "compiler": args.cc,
                  "files": sorted(p.name for p in sources)}
         write_json(check, layout.serving_dir / "embedded.json")
         log_metrics({"max_abs_diff": largest, "labels_equal": float(same_labels),
                      "domain_equal": float(same_domain), "n_out_of_domain": n_outside,
+                     "falls_equal": float(same_falls),
                      "c_us_per_step": us_per_step})
         mlflow.log_artifacts(str(out_dir), "embedded")
-        if not same_labels or not same_domain or largest > TOLERANCE:
+        if not same_labels or not same_domain or not same_falls or largest > TOLERANCE:
             raise SystemExit(f"error: the C export disagrees with Python: labels equal "
-                             f"{same_labels}, domain decisions equal {same_domain}, max |Δp| "
-                             f"{largest:.3g} (tolerance {TOLERANCE})")
+                             f"{same_labels}, domain decisions equal {same_domain}, visible "
+                             f"falls equal {same_falls}, max |Δp| {largest:.3g} (tolerance "
+                             f"{TOLERANCE})")
     print(f"exported {len(classifier.columns)} features and {classifier.forest.n_trees} trees "
           f"to {out_dir}: {len(steps)} steps ({n_outside} out of the domain), labels and "
           f"domain decisions equal, max |Δp| {largest:.3g}, {us_per_step:.2f} µs per step")

@@ -5,7 +5,9 @@
 Candidates and rule: ``champion:`` of params.yaml (docs/serving.md). Writes the artifact
 models/champion/{champion.json,forest.skops} (champion.json holds the domain the served model
 checks: the robot's physical bounds and the envelope of the balanced steps' features, widened
-by ``champion.envelope_margin``), reports/serving/champion.json (DVC metrics:
+by ``champion.envelope_margin``; and, with ``champion.fall_rule``, the visible-fall rule:
+``psv.trunk_range`` and ``psv.min_com_height`` with the largest excess of any certified plan
+of data/labels.parquet as tolerances), reports/serving/champion.json (DVC metrics:
 every candidate's out-of-fold ROC AUC, the champion, its operating point),
 reports/serving/example_request.json (a request body for the scoring server: the first
 balanced step), reports/serving/latency.json (the latency profile; measured, so not cached,
@@ -43,6 +45,7 @@ from step_viability.serving.champion import (
     candidate_p99,
     champion_manifest,
     check_step_lengths,
+    fall_rule,
     fit_candidate,
     load_candidates,
     provenance,
@@ -91,15 +94,17 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     tracked = {"champion": settings, "model": modeling.model, "ablation": modeling.ablation}
     with stage_run("register", params=tracked, record_path=layout.run_record("register")):
+        falls = (fall_rule(layout.labels, params.psv.trunk_range, params.psv.min_com_height)
+                 if settings.fall_rule else None)
         candidates = load_candidates(layout, params.features, modeling)
-        p99 = (candidate_p99(layout, candidates, params.features, modeling, settings, steps)
-               if settings.rule == "latency_budget" else None)
+        p99 = (candidate_p99(layout, candidates, params.features, modeling, settings, steps,
+                             falls) if settings.rule == "latency_budget" else None)
         selection = select_champion(candidates, settings, p99)
         champion = selection.champion
         point = operating_point(champion.oof["y_true"], champion.oof["p_stable"],
                                 settings.target_specificity)
         forest = fit_candidate(layout, champion, modeling, args.n_jobs)
-        manifest = champion_manifest(champion, params.features, point, settings, steps)
+        manifest = champion_manifest(champion, params.features, point, settings, steps, falls)
         save_champion(manifest, forest, champion_dir)
         classifier = manifest.classifier(forest)
         origin = provenance(layout, champion, point, {

@@ -34,6 +34,8 @@ from step_viability.dataset.label_run import label_pool, label_report
 from step_viability.dataset.schema import LABELS_SCHEMA, STEPS_SCHEMA
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import select_steps, write_steps
+from step_viability.serving.champion import fall_rule
+from step_viability.serving.falls import visible_fall
 from step_viability.stats import inverse_sampling_interval
 from step_viability.tracking import tracking_uri
 from step_viability.workspace import write_table
@@ -79,6 +81,32 @@ def test_dvc_repro_twice_does_nothing_the_second_time(reference: tuple[Path, str
     assert "Running stage" not in second, second
     status = run([DVC, "status", *TARGETS], workspace).stdout
     assert "Data and pipelines are up to date" in status, status
+
+
+def test_the_served_fall_rule_rejects_none_of_the_stable_balanced_steps(
+        reference: tuple[Path, str]) -> None:
+    """On real PSV labels: the rule the register stage computes (psv.trunk_range,
+    psv.min_com_height, and per series the largest excess of any certified plan of
+    labels.parquet, 0 if none exceeds) catches no stable balanced step of steps.parquet, and
+    its tolerances are the certified plans' largest excesses over the bounds, per series."""
+    workspace, _ = reference
+    psv = load_params(workspace / "params.yaml").psv
+    rule = fall_rule(workspace / "data" / "labels.parquet", psv.trunk_range, psv.min_com_height)
+    assert (rule.trunk_range, rule.min_com_height) == (psv.trunk_range, psv.min_com_height)
+
+    def series(path: Path) -> list[dict[str, np.ndarray]]:
+        rows = pq.read_table(path, columns=["label", "Q3", "CoM_y"]).to_pylist()
+        return [{s: np.array(r[s]) for s in ("Q3", "CoM_y")} for r in rows if r["label"] == 1]
+
+    certified = series(workspace / "data" / "labels.parquet")
+    stable = series(workspace / "data" / "steps.parquet")
+    assert certified and stable
+    lo, hi = psv.trunk_range
+    assert rule.tolerance == max(0.0, *(max(p["Q3"].max() - hi, lo - p["Q3"].min())
+                                        for p in certified))
+    assert rule.com_height_tolerance == max(0.0, *(psv.min_com_height - p["CoM_y"].min()
+                                                   for p in certified))
+    assert [visible_fall(step, rule) for step in stable] == [None] * len(stable)
 
 
 def test_one_parent_run_with_a_child_per_stage(reference: tuple[Path, str]) -> None:

@@ -165,7 +165,7 @@ def artifact(tmp_path: Path) -> Path:
     manifest = ChampionManifest(candidate="statistical/top-mdi", family="statistical", method="mdi",
                         series=SERIES, entries=entries, columns=COLUMNS, threshold=0.3,
                         min_samples=150, max_samples=10_000, operating_point={"threshold": 0.3},
-                        domain=domain())
+                        domain=domain(), fall_rule=None)
     save_champion(manifest, forest, tmp_path)
     return tmp_path
 

@@ -1,7 +1,8 @@
 """The embedded C export (serving/c_export/), compiled with the real gcc: every feature of the
 registry (defaults, non-default parameters, every family of params.yaml) against the Python
-implementation, and a whole classifier's answers (labels, probabilities and the domain decision:
-the first bound broken and its value) on held-out and out-of-domain steps."""
+implementation, and a whole classifier's answers (labels, probabilities, the domain decision:
+the first bound broken and its value, and the visible fall) on held-out, out-of-domain and
+visibly falling steps."""
 
 from __future__ import annotations
 
@@ -40,6 +41,7 @@ from step_viability.serving.domain import (
     max_com_height,
     physical_bounds,
 )
+from step_viability.serving.falls import FALL_BOUNDS, FallRule
 from step_viability.serving.forest import FlatForest, flatten_forest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -255,16 +257,19 @@ def trained(gcc: str, tmp_path_factory: pytest.TempPathFactory
 
 def _assert_answers_match(classifier: StepClassifier, harness: Path,
                           steps: list[npt.NDArray[np.float64]]) -> c_harness.HarnessAnswers:
-    """The C answers are Python's: probabilities to 1e-12, the labels, and the domain decision:
-    in the domain or not, the first bound broken and the value that broke it (to 1e-9)."""
+    """The C answers are Python's: probabilities to 1e-12, the labels, the domain decision:
+    in the domain or not, the first bound broken and the value that broke it (to 1e-9), and the
+    visible fall with its sample."""
     python = classifier.answer(steps)
     c = c_harness.harness_answers(harness, steps)
     np.testing.assert_allclose(c.p_stable, [a.p_stable for a in python], rtol=0.0, atol=1e-12)
     np.testing.assert_array_equal(c.label, [int(a.stable) for a in python])
     np.testing.assert_array_equal(c.in_domain, [int(a.in_domain) for a in python])
     np.testing.assert_array_equal(c.bound, [a.first_bound for a in python])
+    np.testing.assert_array_equal(c.fall, [a.fall_bound for a in python])
     # the value: bit for bit for a sample, to rounding for some features (see the features)
-    np.testing.assert_allclose(c.value, [a.violations[0].value if a.violations else np.nan
+    np.testing.assert_allclose(c.value, [a.violations[0].value if a.violations else
+                                         a.fall.value if a.fall else np.nan
                                          for a in python], rtol=1e-9, atol=0.0)
     return c
 
@@ -374,6 +379,73 @@ def test_the_domain_constants_are_in_the_source(
         classifier.validated([dict(zip(SERIES, lost, strict=True))])
     c = c_harness.harness_answers(harness, [lost])
     assert (c.in_domain[0], c.label[0], np.isnan(c.p_stable[0])) == (-1, -1, True)
+
+
+TRUNK = (-0.7853982, 0.7853982)
+H_MIN = 0.231
+
+
+def test_visible_falls_are_answered_alike_in_c(
+        trained: tuple[StepClassifier, Path, list[npt.NDArray[np.float64]]], gcc: str,
+        tmp_path: Path) -> None:
+    """With the fall rule: a held-out step whose Q3 crosses an end of the trunk range, or whose
+    CoM_y crosses the floor, by more than the tolerance gets label 0, p_stable 0, in_domain 1,
+    no domain bound and the fall Python names, with its sample; by less, the forest answers, as
+    in Python; a step beyond a physical bound is answered by the domain first. The same steps
+    without the rule: no fall. A classifier without Q3 checks only CoM_y."""
+    classifier, plain_harness, held_out = trained
+    rule = FallRule(TRUNK, H_MIN, 0.008, 0.001)
+    falling = dataclasses.replace(classifier, falls=rule)
+    harness = _build(falling, tmp_path / "rule", gcc)
+    base = held_out[0]
+
+    def edited(row: int, value: float) -> npt.NDArray[np.float64]:
+        step = base.copy()
+        step[row, 100] = value
+        return step
+
+    cases = {  # name: (step, the fall's index or -1)
+        "Q3 above by more": (edited(0, TRUNK[1] + 0.008 + 1e-6), 1),
+        "Q3 above by less": (edited(0, TRUNK[1] + 0.008 - 1e-6), -1),
+        "Q3 below by more": (edited(0, TRUNK[0] - 0.008 - 1e-6), 0),
+        "CoM_y below by more": (edited(1, H_MIN - 0.001 - 1e-6), 2),
+        "CoM_y below by less": (edited(1, H_MIN - 0.001 + 1e-6), -1),
+        "CoM_y below the ground": (edited(1, -0.01), -1),
+        "Q3 past pi": (edited(0, 4.0), -1),
+        "genuine": (base, -1),
+    }
+    steps = [step for step, _ in cases.values()]
+    c = _assert_answers_match(falling, harness, steps)
+    assert c.fall.tolist() == [k for _, k in cases.values()]
+    fell = c.fall >= 0
+    assert (c.label[fell] == 0).all() and (c.p_stable[fell] == 0).all()
+    assert (c.in_domain[fell] == 1).all() and (c.bound[fell] == -1).all()
+    assert c.value[fell].tolist() == [TRUNK[1] + 0.008 + 1e-6, TRUNK[0] - 0.008 - 1e-6,
+                                      H_MIN - 0.001 - 1e-6]
+    assert [FALL_BOUNDS[k] for k in c.fall[fell]] == [
+        a.visible_fall for a in falling.answer(steps) if a.fall is not None]
+    assert c.in_domain[5:7].tolist() == [0, 0]  # the physical bounds first
+    compared = c_harness.agreement(c, falling.answer(steps))
+    assert compared["falls_equal"] and compared["n_visible_falls"] == 3
+    source = c_sources(falling)["step_viability.c"]
+    assert all(f'"{name}"' in source for name in FALL_BOUNDS)
+    assert all(repr(v) in source for v in (*TRUNK, H_MIN, 0.008, 0.001))
+
+    plain = _assert_answers_match(classifier, plain_harness, steps)
+    assert (plain.fall == -1).all()
+
+    config = FeaturesParams.model_validate({"series": ["CoM_y", "PSW_x"],
+                                            "families": {"f": [{"name": "mean"}]}})
+    plan = plan_family(config, "f")
+    no_trunk = StepClassifier(plan, _one_leaf_forest(len(plan.columns)), 0.4, 150, 10_000,
+                              _open_domain(plan), rule)
+    assert "static const int sv_fall_series[3] = {\n    -1, -1, 0,\n};" in c_sources(
+        no_trunk)["step_viability.c"]
+    partial = _build(no_trunk, tmp_path / "no_trunk", gcc)
+    low = np.stack([base[1], base[2]])
+    low[0, 3] = H_MIN - 0.01
+    c = _assert_answers_match(no_trunk, partial, [np.stack([base[1], base[2]]), low])
+    assert c.fall.tolist() == [-1, 2]
 
 
 def test_undefined_steps_and_timing(

@@ -46,9 +46,10 @@ from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.robot.parameters import RABBIT
 from step_viability.serving.artifact import load_champion, load_classifier
 from step_viability.serving.c_export.harness import agreement, compile_harness, harness_answers
-from step_viability.serving.champion import raw_steps
+from step_viability.serving.champion import fall_rule, raw_steps
 from step_viability.serving.classifier import StepClassifier, StepInputError, validated_steps
 from step_viability.serving.domain import Envelope, max_com_height
+from step_viability.serving.falls import FALL_BOUNDS
 from step_viability.serving.forest import flatten_forest, predict_stable
 from step_viability.serving.params import ChampionParams
 from step_viability.serving.registry import model_uri, profile_alias
@@ -116,6 +117,23 @@ def write_steps(path: Path, steps: list[dict[str, np.ndarray]], label: np.ndarra
     pq.write_table(table, path)
 
 
+# A certified plan of the label table that is not among the balanced steps and crosses the
+# trunk range's upper end and the CoM floor between its nodes by these much [rad, m]: the
+# served rule's tolerances (the balanced steps stay well inside).
+CROSSING_Q3, CROSSING_COM = 0.005, 3e-4
+
+
+def write_labels(path: Path, steps: list[dict[str, np.ndarray]], label: np.ndarray) -> None:
+    """The label table: the balanced ``steps`` and one more certified plan, which crosses the
+    PSV bounds by ``CROSSING_Q3`` and ``CROSSING_COM``."""
+    params = yaml.safe_load((REPO / "params.yaml").read_text())["psv"]
+    crossing = synthetic_step(200, np.random.default_rng(9))
+    crossing["Q3"][50] = params["trunk_range"][1] + CROSSING_Q3
+    crossing["CoM_y"] -= 0.2
+    crossing["CoM_y"][120] = params["min_com_height"] - CROSSING_COM
+    write_steps(path, [*steps, crossing], np.r_[label, 1].astype(np.int8))
+
+
 def featurize(root: Path) -> None:
     stage = load_stage("featurize")
     for family in ("statistical", "temporal", "advanced"):
@@ -132,6 +150,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
     steps, label = labelled_steps(N_STEPS, seed=1)
     layout = Layout(root)
     write_steps(layout.steps, steps, label)
+    write_labels(layout.labels, steps, label)
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(root)
         for key in [k for k in os.environ if k.startswith(("MLFLOW_", "DVC_"))]:
@@ -380,13 +399,13 @@ def test_impossible_steps_are_answered_out_of_the_domain_in_process(
     model = mlflow.pyfunc.load_model("models:/step-viability@champion")
     genuine = held_out[0][1]
     served = model.predict(pd.DataFrame([*steps.values(), genuine]))
-    assert list(served.columns) == ["p_stable", "stable", "in_domain", "domain"]
+    assert list(served.columns) == ["p_stable", "stable", "in_domain", "domain", "visible_fall"]
     assert served["in_domain"].tolist() == [False] * len(IMPOSSIBLE) + [True]
     assert not served["stable"][:-1].any() and (served["p_stable"][:-1] == 0).all()
     for reason, domain in zip(IMPOSSIBLE.values(), served["domain"], strict=False):
         assert reason in domain
     expected = classifier.answer_step(genuine)
-    assert served.iloc[-1].tolist() == [expected.p_stable, expected.stable, True, ""]
+    assert served.iloc[-1].tolist() == [expected.p_stable, expected.stable, True, "", ""]
     assert served["p_stable"].dtype == np.float64 and served["stable"].dtype == np.bool_
 
 
@@ -419,23 +438,30 @@ def test_a_feature_outside_the_training_envelope_names_its_column(workspace: Lay
     model = mlflow.pyfunc.load_model("models:/step-viability@champion")
     model.unwrap_python_model().classifier = tight
     served = model.predict(pd.DataFrame(held_out[0][:1]))
-    assert served.iloc[0].tolist() == [0.0, False, False, answer.domain]
+    assert served.iloc[0].tolist() == [0.0, False, False, answer.domain, ""]
 
 
 @pytest.mark.parametrize("kind", ["guarded", "plain"])
 def test_impossible_steps_are_answered_out_of_the_domain_over_http(
         servers: dict[str, str], kind: str, held_out: Any) -> None:
     """Through ``mlflow models serve`` (and the guarded launcher): HTTP 200, in_domain and
-    stable false, p_stable 0, the reason; the genuine step beside them in the domain."""
+    stable false, p_stable 0, the reason (no visible fall: the physical bounds come first,
+    though the constant step's Q3 of 1 rad is beyond the trunk range); the genuine step beside
+    them in the domain; a visibly falling step stable false, p_stable 0, the bound named."""
     steps = impossible_steps(held_out)
-    body = {"dataframe_records": as_json([*steps.values(), held_out[0][1]])}
+    falling = falling_steps(held_out)["Q3 above by more"][0]
+    body = {"dataframe_records": as_json([*steps.values(), held_out[0][1], falling])}
     status, text = request(f"{servers[kind]}/invocations", json.dumps(body).encode())
     assert status == 200, text
     predictions = json.loads(text)["predictions"]
     for reason, answer in zip(IMPOSSIBLE.values(), predictions, strict=False):
         assert answer["in_domain"] is False and answer["stable"] is False, answer
         assert answer["p_stable"] == 0.0 and reason in answer["domain"], answer
-    assert predictions[-1]["in_domain"] is True and predictions[-1]["domain"] == ""
+        assert answer["visible_fall"] == "", answer
+    assert predictions[-2]["in_domain"] is True and predictions[-2]["domain"] == ""
+    assert predictions[-2]["visible_fall"] == ""
+    assert predictions[-1] == {"p_stable": 0.0, "stable": False, "in_domain": True,
+                               "domain": "", "visible_fall": "Q3 above psv.trunk_range"}
 
 
 def test_impossible_steps_are_answered_out_of_the_domain_in_c(
@@ -448,6 +474,77 @@ def test_impossible_steps_are_answered_out_of_the_domain_in_c(
     names = classifier.domain.bound_names()
     assert [names[b] for b in c.bound] == [f"CoM_y <= {max_com_height(RABBIT)!r}"] * len(steps)
     assert c.value.tolist() == [1.0, 5.0, float(np.nextafter(max_com_height(RABBIT), 1.0))]
+
+
+# --- visible falls ---------------------------------------------------------------------------
+
+
+def falling_steps(held_out: Any) -> dict[str, tuple[dict[str, np.ndarray], str]]:
+    """The first held-out step with one sample of Q3 or CoM_y moved beyond a PSV bound by a
+    little more or less than the rule's tolerance: name → (step, the bound it visibly crosses,
+    "" for none)."""
+    psv = yaml.safe_load((REPO / "params.yaml").read_text())["psv"]
+    (lo, hi), h_min = psv["trunk_range"], psv["min_com_height"]
+    base = held_out[0][0]
+
+    def edited(series: str, value: float) -> dict[str, np.ndarray]:
+        step = {k: v.copy() for k, v in base.items()}
+        step[series][60] = value
+        return step
+
+    return {"Q3 above by more": (edited("Q3", hi + CROSSING_Q3 + 1e-4), FALL_BOUNDS[1]),
+            "Q3 above by less": (edited("Q3", hi + CROSSING_Q3 - 1e-4), ""),
+            "Q3 below by more": (edited("Q3", lo - CROSSING_Q3 - 1e-4), FALL_BOUNDS[0]),
+            "CoM_y below by more": (edited("CoM_y", h_min - CROSSING_COM - 1e-5), FALL_BOUNDS[2]),
+            "CoM_y below by less": (edited("CoM_y", h_min - CROSSING_COM + 1e-5), "")}
+
+
+def test_the_registered_rule_holds_the_tolerances_of_every_certified_plan(
+        workspace: Layout) -> None:
+    """The register stage stored psv.trunk_range and psv.min_com_height with the largest
+    excess of the certified plans of data/labels.parquet (here a plan that is not balanced)
+    as tolerances; no balanced step visibly falls, and none is answered as falling."""
+    params = parse_params(yaml.safe_load((workspace.root / "params.yaml").read_text()))
+    manifest, forest = load_champion(workspace.champion_dir)
+    rule = manifest.fall_rule
+    assert rule == fall_rule(workspace.labels, params.psv.trunk_range, params.psv.min_com_height)
+    assert rule.trunk_range == params.psv.trunk_range
+    assert rule.min_com_height == params.psv.min_com_height
+    assert rule.tolerance == pytest.approx(CROSSING_Q3, abs=1e-9)
+    assert rule.com_height_tolerance == pytest.approx(CROSSING_COM, abs=1e-9)
+    classifier = manifest.classifier(forest)
+    training = classifier.validated(raw_steps(workspace.steps, SERIES))
+    assert [a.fall for a in classifier.answer(training)] == [None] * len(training)
+
+
+def test_visible_falls_are_answered_unstable_in_every_path(workspace: Layout, held_out: Any,
+                                                          tmp_path: Path) -> None:
+    """A step crossing a bound by more than the tolerance: stable false, p_stable 0, in the
+    domain, the bound named, through the in-process classifier, the registered pyfunc and the
+    exported C; by less than the tolerance it is the forest's, as before."""
+    cases = falling_steps(held_out)
+    steps = [step for step, _ in cases.values()]
+    names = [name for _, name in cases.values()]
+    classifier = load_classifier(workspace.champion_dir)
+    answers = [classifier.answer_step(step) for step in steps]
+    assert [a.visible_fall for a in answers] == names
+    for answer, name in zip(answers, names, strict=True):
+        if name:
+            assert (answer.stable, answer.p_stable, answer.in_domain, answer.domain) == (
+                False, 0.0, True, "")
+
+    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+    served = model.predict(pd.DataFrame(steps))
+    assert served["visible_fall"].tolist() == names
+    assert served.values.tolist() == [[a.p_stable, a.stable, a.in_domain, a.domain,
+                                       a.visible_fall] for a in answers]
+
+    c = harness_answers(exported_harness(workspace, tmp_path), classifier.validated(steps))
+    assert [FALL_BOUNDS[k] if k >= 0 else "" for k in c.fall] == names
+    fell = c.fall >= 0
+    assert c.label[fell].tolist() == c.p_stable[fell].tolist() == [0] * 3
+    assert c.in_domain[fell].tolist() == [1] * 3
+    assert agreement(c, answers)["falls_equal"] and agreement(c, answers)["labels_equal"]
 
 
 # --- input validation ------------------------------------------------------------------------
@@ -501,7 +598,9 @@ def test_champion_params_are_validated_naming_the_parameter() -> None:
                                  ("alias", "latest", "champion.alias"),
                                  ("colour", "red", "champion.colour"),
                                  ("min_samples", 151, "champion.min_samples"),
-                                 ("max_samples", 450, "champion.max_samples")):
+                                 ("max_samples", 450, "champion.max_samples"),
+                                 ("fall_rule", "often", "champion.fall_rule"),
+                                 ("fall_rule", 1, "champion.fall_rule")):
         bad = {**params, "champion": {**params["champion"], key: value}}
         with pytest.raises(ParamsError, match=expected.replace(".", r"\.")):
             parse_params(bad)
@@ -990,6 +1089,7 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     steps, label = labelled_steps(N_STEPS, seed=1)
     write_steps(root / "data" / "steps.parquet", steps, label, planned=True)
+    write_labels(root / "data" / "labels.parquet", steps, label)
     run_dvc(root, "repro")
     assert not ran_stages(run_dvc(root, "repro"))
     client = MlflowClient(tracking_uri=f"sqlite:///{root / 'mlflow.db'}")

@@ -3,10 +3,11 @@ C export are built from.
 
 ``champion.json`` (:class:`ChampionManifest`, a pydantic model dumped as it is: the family's
 feature entries, the ``features.params.FeatureEntry`` models of params.yaml, the forest's input
-columns, the series, the threshold, the accepted step lengths, the operating point and the
-domain: physical bounds and training envelope, ``serving.domain``) and ``forest.skops`` (the
-scikit-learn forest, byte-reproducible). :func:`load_classifier` rebuilds the served
-classifier from them; an artifact written before the domain existed is refused. A light
+columns, the series, the threshold, the accepted step lengths, the operating point, the
+domain: physical bounds and training envelope, ``serving.domain``, and the visible-fall rule,
+``serving.falls``) and ``forest.skops`` (the scikit-learn forest, byte-reproducible).
+:func:`load_classifier` rebuilds the served classifier from them; an artifact written before
+the domain or the fall rule existed is refused. A light
 module: the served model imports it, so it needs nothing beyond the features, the flat
 forest, pydantic and skops (no solver, no Dask, no Optuna); :data:`SERVED_SOURCES` lists the
 package files the served model carries.
@@ -29,6 +30,7 @@ from step_viability.features.params import FeatureEntry, FeaturesParams
 from step_viability.persistence import load_model, save_model
 from step_viability.serving.classifier import StepClassifier
 from step_viability.serving.domain import StepDomain
+from step_viability.serving.falls import FallRule
 from step_viability.serving.forest import flatten_forest
 
 MANIFEST_FILE = "champion.json"
@@ -39,7 +41,8 @@ FOREST_FILE = "forest.skops"
 SERVED_SOURCES = ("__init__.py", "digest.py", "persistence.py", "section.py", "features",
                   "serving/__init__.py",
                   "serving/artifact.py", "serving/classifier.py", "serving/domain.py",
-                  "serving/forest.py", "serving/messages.py", "serving/pyfunc_model.py")
+                  "serving/falls.py", "serving/forest.py", "serving/messages.py",
+                  "serving/pyfunc_model.py")
 
 
 def champion_plan(series: Sequence[str], family: str, entries: Sequence[FeatureEntry],
@@ -58,12 +61,21 @@ DomainField = Annotated[StepDomain, BeforeValidator(_domain),
                         PlainSerializer(StepDomain.to_json, return_type=dict[str, Any])]
 
 
+def _fall_rule(value: Any) -> Any:
+    return FallRule.from_json(value) if isinstance(value, Mapping) else value
+
+
+# In champion.json as FallRule.to_json writes it (null: the rule is off, champion.fall_rule).
+FallRuleField = Annotated[FallRule, BeforeValidator(_fall_rule),
+                          PlainSerializer(FallRule.to_json, return_type=dict[str, Any])]
+
+
 class ChampionManifest(BaseModel):
     """What the served model needs besides the forest (``champion.json``, this model's
     ``model_dump``): the family's feature ``entries`` as params.yaml gives them and the
     forest's input ``columns``, the input ``series``, the decision ``threshold``, the accepted
-    step lengths, the out-of-fold ``operating_point`` (the metrics and ``n_false_stable``)
-    and the ``domain``."""
+    step lengths, the out-of-fold ``operating_point`` (the metrics and ``n_false_stable``),
+    the ``domain`` and the visible-fall rule ``fall_rule`` (``None``: off)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
 
@@ -78,12 +90,14 @@ class ChampionManifest(BaseModel):
     max_samples: int
     operating_point: dict[str, int | float]
     domain: DomainField
+    fall_rule: FallRuleField | None
 
     def classifier(self, forest: RandomForestClassifier) -> StepClassifier:
-        """The served classifier: the columns' plan, ``forest`` flattened, the domain."""
+        """The served classifier: the columns' plan, ``forest`` flattened, the domain, the
+        fall rule."""
         plan = champion_plan(self.series, self.family, self.entries, self.columns)
         return StepClassifier(plan, flatten_forest(forest), self.threshold, self.min_samples,
-                              self.max_samples, self.domain)
+                              self.max_samples, self.domain, self.fall_rule)
 
 
 def save_champion(manifest: ChampionManifest, forest: RandomForestClassifier,
@@ -98,14 +112,18 @@ def save_champion(manifest: ChampionManifest, forest: RandomForestClassifier,
 
 def load_champion(directory: Path) -> tuple[ChampionManifest, RandomForestClassifier]:
     """The manifest and the scikit-learn forest of an artifact directory; ``ValueError`` naming
-    the directory for an artifact without a ``domain`` (written before the domain check:
-    register the champion again)."""
+    the directory for an artifact without a ``domain`` or a ``fall_rule`` (written before the
+    domain check or the fall rule: register the champion again)."""
     data = json.loads((directory / MANIFEST_FILE).read_text())
-    if "domain" not in data:
-        raise ValueError(
-            f"{directory}: {MANIFEST_FILE} has no 'domain' (the physical bounds and the training "
-            "envelope the served model checks every step against): it was written before the "
-            "domain check; rerun the register stage (dvc repro register)")
+    for key, what in (("domain", "the physical bounds and the training envelope the served "
+                                 "model checks every step against"),
+                      ("fall_rule", "the PSV bounds and tolerances by which a step visibly "
+                                    "falls; null when champion.fall_rule is off")):
+        if key not in data:
+            raise ValueError(
+                f"{directory}: {MANIFEST_FILE} has no {key!r} ({what}): it was written before "
+                f"the {key.replace('_', ' ')} existed; rerun the register stage (dvc repro "
+                "register)")
     try:
         manifest = ChampionManifest.model_validate(data)
     except ValidationError as error:

@@ -1,14 +1,15 @@
 """Building the champion from the modeling stages' results: the candidates, the chosen
 forest refitted on every row, its manifest and domain (the robot's physical bounds and the
-envelope of the training steps' features), the planned steps it is measured on, and the
-candidates' latencies for ``rule: latency_budget``. The artifact it produces is
+envelope of the training steps' features), its visible-fall rule (the PSV's bounds, with the
+tolerances of the certified plans of the label table), the planned steps it is measured on,
+and the candidates' latencies for ``rule: latency_budget``. The artifact it produces is
 ``serving.artifact``."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,12 @@ from step_viability.modeling.results import load_ablation, load_importance
 from step_viability.robot.parameters import RABBIT, RobotParameters
 from step_viability.serving.artifact import ChampionManifest, champion_plan
 from step_viability.serving.domain import Envelope, StepDomain, physical_bounds
+from step_viability.serving.falls import (
+    COM_HEIGHT_SERIES,
+    TRUNK_SERIES,
+    FallRule,
+    certified_rule,
+)
 from step_viability.serving.latency import timings_ms
 from step_viability.serving.params import ChampionParams
 from step_viability.serving.selection import ALL_FEATURES, Candidate
@@ -82,11 +89,40 @@ def training_domain(plan: ExtractionPlan, steps: Sequence[Mapping[str, np.ndarra
     return StepDomain(plan.series, bounds, reaches, Envelope.of(plan.columns, X, margin))
 
 
+def certified_plans(labels: Path, series: Sequence[str] = (TRUNK_SERIES, COM_HEIGHT_SERIES)
+                    ) -> Iterator[dict[str, np.ndarray]]:
+    """``{series: samples}`` of every certified plan of the label table ``labels`` (its stable
+    rows, ``label`` 1), as views of one array per series: the paper profile's table holds
+    tens of thousands of plans, too many to turn into Python lists."""
+    table = pq.read_table(labels, columns=["label", *series], filters=[("label", "==", 1)])
+    flat = []
+    for s in series:
+        column = table[s].combine_chunks()
+        flat.append((s, column.values.to_numpy(zero_copy_only=False),
+                     column.offsets.to_numpy()))
+    for i in range(table.num_rows):
+        plan = {s: values[offsets[i]:offsets[i + 1]] for s, values, offsets in flat}
+        empty = [s for s, x in plan.items() if x.size == 0]
+        if empty:
+            raise ValueError(f"{labels}: a stable row without samples of {empty}")
+        yield plan
+
+
+def fall_rule(labels: Path, trunk_range: tuple[float, float],
+              min_com_height: float) -> FallRule:
+    """The visible-fall rule of the served model (``serving.falls``): the PSV's
+    ``trunk_range`` and ``min_com_height`` with the largest excess over them of any
+    certified plan of ``labels`` (``data/labels.parquet``) as tolerances."""
+    return certified_rule(certified_plans(labels), trunk_range, min_com_height)
+
+
 def champion_manifest(candidate: Candidate, features: FeaturesParams,
                   operating_point: dict[str, float], settings: ChampionParams,
-                  steps: Sequence[Mapping[str, np.ndarray]]) -> ChampionManifest:
-    """The manifest of ``candidate``: its family's entries, the series, its operating point and
-    its :func:`training_domain` over ``steps`` (the steps it was fitted on)."""
+                  steps: Sequence[Mapping[str, np.ndarray]],
+                  falls: FallRule | None) -> ChampionManifest:
+    """The manifest of ``candidate``: its family's entries, the series, its operating point,
+    its :func:`training_domain` over ``steps`` (the steps it was fitted on) and the fall rule
+    ``falls`` (``None``: off)."""
     entries = tuple(features.family(candidate.family))
     plan = champion_plan(features.series, candidate.family, entries, candidate.features)
     return ChampionManifest(candidate=candidate.name, family=candidate.family,
@@ -94,7 +130,8 @@ def champion_manifest(candidate: Candidate, features: FeaturesParams,
                         columns=candidate.features, threshold=operating_point["threshold"],
                         min_samples=settings.min_samples, max_samples=settings.max_samples,
                         operating_point=operating_point,
-                        domain=training_domain(plan, steps, settings.envelope_margin))
+                        domain=training_domain(plan, steps, settings.envelope_margin),
+                        fall_rule=falls)
 
 
 def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndarray]]:
@@ -109,12 +146,15 @@ def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndar
 
 def candidate_p99(layout: Layout, candidates: Sequence[Candidate], features: FeaturesParams,
                   modeling: ModelingParams, settings: ChampionParams,
-                  steps: Sequence[Mapping[str, np.ndarray]]) -> dict[str, float]:
-    """Single-step p99 [ms] of every candidate's fast path (for ``rule: latency_budget``)."""
+                  steps: Sequence[Mapping[str, np.ndarray]],
+                  falls: FallRule | None) -> dict[str, float]:
+    """Single-step p99 [ms] of every candidate's fast path (for ``rule: latency_budget``),
+    with the fall rule ``falls`` as served."""
     p99 = {}
     for candidate in candidates:
         forest = fit_candidate(layout, candidate, modeling)
-        manifest = champion_manifest(candidate, features, {"threshold": 0.5}, settings, steps)
+        manifest = champion_manifest(candidate, features, {"threshold": 0.5}, settings, steps,
+                                     falls)
         times = timings_ms(manifest.classifier(forest).predict_step, steps,
                            settings.latency_calls, settings.latency_seed)
         p99[candidate.name] = float(np.percentile(times, 99))

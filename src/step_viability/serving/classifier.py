@@ -13,8 +13,11 @@ Answer (:meth:`StepClassifier.answer`): a step inside the classifier's domain
 forest's ``p_stable`` and is predicted stable iff ``p_stable > threshold`` (the convention of
 ``metrics.threshold``; the threshold is the operating point chosen by the register stage). A
 step outside it gets ``in_domain`` false, ``stable`` false, ``p_stable`` 0 and the reasons; the
-forest is not asked. So ``p_stable > threshold`` is the decision in both cases (thresholds are
->= 0).
+forest is not asked. A physically possible step whose series visibly fall (``serving.falls``:
+Q3 or CoM_y beyond the PSV's bounds by more than any certified plan) gets ``stable`` false,
+``p_stable`` 0 and the bound it crossed (``visible_fall``); the envelope is not checked and the
+forest is not asked, so ``in_domain`` stays true (the answer is vouched for, by the rule). So
+``p_stable > threshold`` is the decision in every case (thresholds are >= 0).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -30,6 +34,7 @@ import numpy.typing as npt
 from step_viability.features.extract import ExtractionPlan, extract
 from step_viability.features.registry import BoundFeature
 from step_viability.serving.domain import StepDomain, Violation
+from step_viability.serving.falls import BOUND_SERIES, Fall, FallRule, first_fall
 from step_viability.serving.forest import FlatForest, predict_stable
 
 FloatArray = npt.NDArray[np.float64]
@@ -50,13 +55,15 @@ class ColumnFeature:
 
 @dataclass(frozen=True)
 class Answer:
-    """The answer for one step: ``p_stable`` (the forest's, 0 outside the domain), ``stable``
-    (in the domain and ``p_stable > threshold``) and the domain ``violations`` (none: in the
-    domain)."""
+    """The answer for one step: ``p_stable`` (the forest's, 0 outside the domain or for a
+    visible fall), ``stable`` (in the domain, no visible fall and ``p_stable > threshold``),
+    the domain ``violations`` (none: in the domain) and the visible ``fall`` (``None``:
+    none)."""
 
     p_stable: float
     stable: bool
     violations: tuple[Violation, ...] = ()
+    fall: Fall | None = None
 
     @property
     def in_domain(self) -> bool:
@@ -73,12 +80,25 @@ class Answer:
         """Every bound the step broke, ``"; "``-separated; empty in the domain."""
         return "; ".join(v.message for v in self.violations)
 
+    @property
+    def visible_fall(self) -> str:
+        """The bound the step's series visibly cross (``serving.falls.FALL_BOUNDS``); empty
+        when they do not (or the rule was not checked: outside the physical bounds)."""
+        return "" if self.fall is None else self.fall.name
+
+    @property
+    def fall_bound(self) -> int:
+        """The index of :attr:`visible_fall` in ``FALL_BOUNDS``, -1 if none: what the C
+        export reports."""
+        return -1 if self.fall is None else self.fall.bound
+
 
 @dataclass(frozen=True, eq=False)
 class StepClassifier:
     """Features ``plan`` (its ``columns`` are the forest's inputs, in order) over the series
     ``plan.series``, the flat ``forest``, the decision ``threshold``, the accepted step
-    lengths and the ``domain`` (over the same series and columns)."""
+    lengths, the ``domain`` (over the same series and columns) and the visible-fall rule
+    ``falls`` (``None``: not applied)."""
 
     plan: ExtractionPlan
     forest: FlatForest
@@ -86,6 +106,7 @@ class StepClassifier:
     min_samples: int
     max_samples: int
     domain: StepDomain
+    falls: FallRule | None = None
 
     def __post_init__(self) -> None:
         if len(self.plan.columns) != self.forest.n_features:
@@ -99,6 +120,21 @@ class StepClassifier:
     @property
     def series(self) -> tuple[str, ...]:
         return self.plan.series
+
+    @cached_property
+    def fall_rows(self) -> tuple[tuple[str, int], ...]:
+        """The series of ``FALL_BOUNDS`` among the classifier's and their rows in a step (none
+        without a rule): what the rule reads."""
+        if self.falls is None:
+            return ()
+        return tuple((s, self.series.index(s)) for s in dict.fromkeys(BOUND_SERIES)
+                     if s in self.series)
+
+    def _fall(self, step: FloatArray) -> Fall | None:
+        rows = self.fall_rows
+        if not rows:
+            return None
+        return first_fall({s: step[row] for s, row in rows}, self.falls)
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -139,28 +175,34 @@ class StepClassifier:
     def answer(self, steps: Sequence[FloatArray],
                threshold: float | None = None) -> list[Answer]:
         """The :class:`Answer` of every validated step: the physical bounds on its samples
-        first (features are not computed for an impossible step), then the features (raises
+        first (features are not computed for an impossible step), then the visible-fall rule
+        on its samples (nor for a step that visibly falls), then the features (raises
         :class:`StepInputError` when one is undefined) and their envelope, then the forest on
-        the steps in the domain; stable iff in the domain and ``p_stable > threshold``
-        (default: the registered ``self.threshold``)."""
+        the steps in the domain that do not fall; stable iff the forest was asked and
+        ``p_stable > threshold`` (default: the registered ``self.threshold``)."""
         threshold = self.threshold if threshold is None else threshold
         X = np.empty((len(steps), len(self.columns)))
         broken: list[list[Violation]] = []
+        falls: list[Fall | None] = []
         for i, step in enumerate(steps):
             violations = self.domain.series_violations(step)
-            if not violations:
+            fall = None if violations else self._fall(step)
+            if not violations and fall is None:
                 X[i] = self._step_features(i, step)
                 violations = self.domain.feature_violations(X[i])
             broken.append(violations)
-        inside = [i for i, violations in enumerate(broken) if not violations]
-        if len(inside) == len(steps):
+            falls.append(fall)
+        asked = [i for i, (violations, fall) in enumerate(zip(broken, falls, strict=True))
+                 if not violations and fall is None]
+        if len(asked) == len(steps):
             p_stable = predict_stable(self.forest, X)
         else:
             p_stable = np.zeros(len(steps))
-            if inside:
-                p_stable[inside] = predict_stable(self.forest, X[inside])
-        return [Answer(p, not violations and p > threshold, tuple(violations))
-                for p, violations in zip(p_stable.tolist(), broken, strict=True)]
+            if asked:
+                p_stable[asked] = predict_stable(self.forest, X[asked])
+        return [Answer(p, not violations and fall is None and p > threshold, tuple(violations),
+                       fall)
+                for p, violations, fall in zip(p_stable.tolist(), broken, falls, strict=True)]
 
     def validated(self, rows: Sequence[Mapping[str, Any]]) -> list[FloatArray]:
         """:func:`validated_steps` with this classifier's series and length bounds."""
@@ -172,7 +214,8 @@ class StepClassifier:
         return self.answer(self.validated([series]))[0]
 
     def predict_step(self, series: Mapping[str, Any]) -> float:
-        """``answer_step(series).p_stable``: the forest's P(stable), 0 outside the domain."""
+        """``answer_step(series).p_stable``: the forest's P(stable), 0 outside the domain or
+        for a visible fall."""
         return self.answer_step(series).p_stable
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, StrictBool, model_validator
 
 from step_viability.section import ParamsSection
 
@@ -28,6 +28,11 @@ class ChampionParams(ParamsSection):
 
     ``envelope_margin``: a served step is in the domain only if every feature lies within
     ``[min − m·(max − min), max + m·(max − min)]`` of the training steps (``serving.domain``).
+
+    ``fall_rule``: the served model answers a step whose Q3 or CoM_y cross ``psv.trunk_range``
+    or ``psv.min_com_height`` by more than any certified plan of ``data/labels.parquet`` does
+    as unstable, naming the bound, without asking the forest (``serving.falls``); ``false``
+    serves the forest alone (``fall_rule: null`` in the artifact). A YAML boolean.
     """
 
     rule: SelectionRule = "best_top_k"
@@ -44,6 +49,9 @@ class ChampionParams(ParamsSection):
         0.05, ge=0.0, le=1.0,
         description="the training envelope of every feature, widened by this fraction of its "
                     "range at each end (serving.domain)")
+    fall_rule: StrictBool = Field(
+        True, description="answer a step whose Q3 or CoM_y visibly cross the PSV's bounds as "
+                          "unstable, naming the bound (serving.falls)")
     model_name: str = Field("step-viability", min_length=1)
     alias: str = Field("champion", pattern=r"^[A-Za-z_][A-Za-z0-9_-]*$")
     latency_calls: int = Field(2000, ge=100, description="single-step calls of the profile")

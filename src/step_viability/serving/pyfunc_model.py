@@ -3,9 +3,11 @@
 Input: one row per planned step, one column per series of the champion (e.g. ``Q3``,
 ``CoM_y``, ``PSW_x``, ``PSW_y``), each cell the series' samples at 1 kHz. Output: one row
 per step (:func:`output_frame`), ``p_stable`` (the forest's probability of a stable step; 0
-outside the domain), ``stable`` (in the domain and ``p_stable > threshold``, the operating
-point chosen by the register stage), ``in_domain`` and ``domain`` (the bounds of
-``serving.domain`` the step broke; empty in the domain).
+outside the domain and for a visible fall), ``stable`` (in the domain, no visible fall and
+``p_stable > threshold``, the operating point chosen by the register stage), ``in_domain`` and
+``domain`` (the bounds of ``serving.domain`` the step broke; empty in the domain) and
+``visible_fall`` (the PSV bound its series cross, ``serving.falls``, e.g. ``"Q3 above
+psv.trunk_range"``; empty when they do not).
 
 Every request is validated (``serving.classifier.validated_steps``) before any feature is
 computed; a bad one raises ``MlflowException`` with ``INVALID_PARAMETER_VALUE`` and a message
@@ -80,22 +82,25 @@ def _threshold(params: Mapping[str, Any] | None, registered: float) -> float:
     return float(value)
 
 
-OUTPUT_COLUMNS = pd.Index(["p_stable", "stable", "in_domain", "domain"], dtype=object)
+OUTPUT_COLUMNS = pd.Index(["p_stable", "stable", "in_domain", "domain", "visible_fall"],
+                          dtype=object)
 
 
 def output_frame(answers: Sequence[Answer]) -> pd.DataFrame:
     """The answers as the output table: ``p_stable`` (float), ``stable``, ``in_domain``
-    (bool) and ``domain`` (str, empty in the domain)."""
+    (bool), ``domain`` (str, empty in the domain) and ``visible_fall`` (str, empty when the
+    step does not visibly fall)."""
     p_stable = np.array([a.p_stable for a in answers])
     stable = np.array([a.stable for a in answers], dtype=bool)
     in_domain = np.array([a.in_domain for a in answers], dtype=bool)
     domain = np.array([a.domain for a in answers], dtype=object)
+    falls = np.array([a.visible_fall for a in answers], dtype=object)
     # For one step DataFrame({...}) costs 0.1 ms, as much as the features (pandas infers a
     # string dtype for the names and the reasons); _from_arrays takes the columns as they are,
     # for a fifth of that. A private method: pandas is pinned in the model's requirements
     # (registry.SERVED_PACKAGES), and tests/test_serving.py checks the table it makes.
     return pd.DataFrame._from_arrays(
-        [p_stable, stable, in_domain, domain],
+        [p_stable, stable, in_domain, domain, falls],
         columns=OUTPUT_COLUMNS, index=pd.RangeIndex(len(answers)), verify_integrity=False)
 
 

@@ -60,9 +60,9 @@ def model_uri(name: str, *, alias: str | None = None, version: int | str | None 
 
 
 def signature() -> ModelSignature:
-    """Outputs ``p_stable``, ``stable``, ``in_domain`` and ``domain`` (``serving.domain``),
-    and one param, ``threshold`` (a double, default null: the registered operating point),
-    which the model validates (finite, in [0, 1]).
+    """Outputs ``p_stable``, ``stable``, ``in_domain``, ``domain`` (``serving.domain``) and
+    ``visible_fall`` (``serving.falls``), and one param, ``threshold`` (a double, default
+    null: the registered operating point), which the model validates (finite, in [0, 1]).
 
     No input schema: it would make MLflow drop extra columns before the model sees them (and
     coerce some types), so the model could not reject a request with an unexpected series;
@@ -74,7 +74,8 @@ def signature() -> ModelSignature:
     return ModelSignature(outputs=Schema([ColSpec(DataType.double, "p_stable"),
                                           ColSpec(DataType.boolean, "stable"),
                                           ColSpec(DataType.boolean, "in_domain"),
-                                          ColSpec(DataType.string, "domain")]),
+                                          ColSpec(DataType.string, "domain"),
+                                          ColSpec(DataType.string, "visible_fall")]),
                           params=ParamSchema([ParamSpec("threshold", DataType.double, None)]))
 
 

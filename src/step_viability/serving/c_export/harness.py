@@ -6,10 +6,10 @@ Harness input: whitespace-separated numbers, first the number of steps, then per
 length ``N`` followed by the ``n_series * N`` samples, series-major in ``classifier.series``
 order; :func:`harness_answers` and the others write the samples with ``repr`` (shortest round
 trip), so the C side reads exactly the doubles Python holds. Output: one line per step,
-``p_stable label in_domain bound value`` (``%.17g %d %d %d %.17g``), or with ``--features``
-the column values; ``--time R`` also prints the mean time of ``sv_p_stable`` per step on
-stderr; ``--columns`` and ``--series`` print the names (the comment at the top of the
-generated ``harness.c`` says the same).
+``p_stable label in_domain bound value fall`` (``%.17g %d %d %d %.17g %d``), or with
+``--features`` the column values; ``--time R`` also prints the mean time of ``sv_p_stable``
+per step on stderr; ``--columns`` and ``--series`` print the names (the comment at the top of
+the generated ``harness.c`` says the same).
 
 Flags: :data:`COMPILE_FLAGS` always (the generated ``Makefile``'s recipe,
 :func:`compile_harness`), :data:`DEFAULT_CFLAGS` unless the caller chooses others (the
@@ -50,8 +50,8 @@ def harness_source(classifier: StepClassifier, name: str) -> str:
 /* Usage: harness [--features] [--time REPEATS] < steps.txt | harness --columns | --series
  * stdin: n_steps, then per step N and the SV_N_SERIES * N samples (series-major, in
  * sv_series_names order), whitespace separated. stdout, a line per step: "p_stable label
- * in_domain bound value" (%.17g %d %d %d %.17g: label 1 stable / 0 not / -1 undefined, and the
- * sv_answer's in_domain, bound and value), or with --features the SV_N_COLUMNS
+ * in_domain bound value fall" (%.17g %d %d %d %.17g %d: label 1 stable / 0 not / -1 undefined,
+ * and the sv_answer's in_domain, bound, value and fall), or with --features the SV_N_COLUMNS
  * feature values (%.17g). --time REPEATS also calls sv_p_stable REPEATS times per step and prints
  * "time_us_per_step <mean microseconds>" on stderr. --columns / --series print the column /
  * series names, one a line. */
@@ -137,8 +137,8 @@ int main(int argc, char **argv)
         } else {
             sv_answer answer;
             sv_answer_work(series, n, work, &answer);
-            printf("%.17g %d %d %d %.17g\n", answer.p_stable, sv_label(answer.p_stable),
-                   answer.in_domain, answer.bound, answer.value);
+            printf("%.17g %d %d %d %.17g %d\n", answer.p_stable, sv_label(answer.p_stable),
+                   answer.in_domain, answer.bound, answer.value, answer.fall);
         }
         if (repeats > 0) {
             const double start = now_us();
@@ -239,16 +239,18 @@ def harness_columns(executable: Path | str) -> list[str]:
 
 @dataclass(frozen=True)
 class HarnessAnswers:
-    """The C ``sv_answer`` of every step: ``p_stable`` (0 out of the domain, NaN undefined),
-    ``label`` (1 stable, 0 not, -1 undefined), ``in_domain`` (1, 0, or -1 undefined), the
-    first ``bound`` broken (an index of ``StepDomain.bound_names``, -1 if none) and the
-    ``value`` that broke it (NaN if none)."""
+    """The C ``sv_answer`` of every step: ``p_stable`` (0 out of the domain or for a visible
+    fall, NaN undefined), ``label`` (1 stable, 0 not, -1 undefined), ``in_domain`` (1, 0, or
+    -1 undefined), the first ``bound`` broken (an index of ``StepDomain.bound_names``, -1 if
+    none), the ``value`` that broke it or fell (NaN if none) and the visible ``fall`` (an
+    index of ``serving.falls.FALL_BOUNDS``, -1 if none)."""
 
     p_stable: FloatArray
     label: IntArray
     in_domain: IntArray
     bound: IntArray
     value: FloatArray
+    fall: IntArray
 
 
 def harness_answers(executable: Path | str, steps: Sequence[npt.ArrayLike]) -> HarnessAnswers:
@@ -257,27 +259,30 @@ def harness_answers(executable: Path | str, steps: Sequence[npt.ArrayLike]) -> H
     n_series = _harness_series(executable)
     result = _run(executable, steps, n_series=n_series)
     rows = [line.split() for line in result.stdout.splitlines()]
-    if len(rows) != len(steps) or any(len(row) != 5 for row in rows):
-        raise RuntimeError(f"expected {len(steps)} lines of 5 fields from the harness, got "
+    if len(rows) != len(steps) or any(len(row) != 6 for row in rows):
+        raise RuntimeError(f"expected {len(steps)} lines of 6 fields from the harness, got "
                            f"{result.stdout[:200]!r}")
-    columns = list(zip(*rows, strict=True)) or [()] * 5
-    p_stable, label, in_domain, bound, value = (np.array(c, dtype=str) for c in columns)
+    columns = list(zip(*rows, strict=True)) or [()] * 6
+    p_stable, label, in_domain, bound, value, fall = (np.array(c, dtype=str) for c in columns)
     return HarnessAnswers(p_stable.astype(np.float64), label.astype(np.int64),
                           in_domain.astype(np.int64), bound.astype(np.int64),
-                          value.astype(np.float64))
+                          value.astype(np.float64), fall.astype(np.int64))
 
 
 def agreement(c: HarnessAnswers, expected: Sequence[Answer]) -> dict[str, Any]:
     """How the C answers ``c`` compare with Python's ``expected`` (``StepClassifier.answer``)
     on the same steps: ``labels_equal``, ``domain_equal`` (in-domain flags and first broken
-    bounds), ``max_abs_diff`` of ``p_stable`` and ``n_out_of_domain``."""
+    bounds), ``falls_equal`` (the visible falls' bounds), ``max_abs_diff`` of ``p_stable``,
+    ``n_out_of_domain`` and ``n_visible_falls``."""
     return {
         "labels_equal": bool(np.array_equal(c.label, [a.stable for a in expected])),
         "domain_equal": bool(np.array_equal(c.in_domain, [a.in_domain for a in expected])
                              and np.array_equal(c.bound, [a.first_bound for a in expected])),
+        "falls_equal": bool(np.array_equal(c.fall, [a.fall_bound for a in expected])),
         "max_abs_diff": float(np.max(np.abs(c.p_stable - [a.p_stable for a in expected]),
                                      initial=0.0)),
         "n_out_of_domain": sum(not a.in_domain for a in expected),
+        "n_visible_falls": sum(a.fall is not None for a in expected),
     }
 
 

@@ -14,6 +14,7 @@ from step_viability.serving.c_export.harness import HARNESS, harness_source, mak
 from step_viability.serving.c_export.helpers import INCLUDES, helper_code
 from step_viability.serving.c_export.text import banner, c_array, c_double, int_type, template
 from step_viability.serving.classifier import StepClassifier
+from step_viability.serving.falls import BOUND_ABOVE, BOUND_SERIES, FALL_BOUNDS
 from step_viability.serving.forest import FlatForest
 
 DEFAULT_TABLE_SAMPLES = 1024
@@ -33,6 +34,7 @@ def _header(classifier: StepClassifier, name: str) -> str:
 #define SV_MIN_SAMPLES ${min_samples}
 #define SV_THRESHOLD ${threshold}
 #define SV_N_BOUNDS ${n_bounds}
+#define SV_N_FALL_BOUNDS ${n_fall_bounds}
 
 /* Series names in input order, and the forest's input columns. */
 extern const char *const sv_series_names[SV_N_SERIES];
@@ -44,16 +46,24 @@ extern const char *const sv_column_names[SV_N_COLUMNS];
  * (lower then upper end). */
 extern const char *const sv_bound_names[SV_N_BOUNDS];
 
+/* The visible-fall rule (step_viability.serving.falls; constants in the .c file), checked
+ * after the physical bounds and before the features: bound k is sv_fall_names[k]. */
+extern const char *const sv_fall_names[SV_N_FALL_BOUNDS];
+
 /* The answer for one step (step_viability.serving.classifier.Answer). */
 typedef struct {
-    int stable;      /* 1: in the domain and p_stable > SV_THRESHOLD; 0 otherwise */
-    int in_domain;   /* 1 in the domain; 0 out of it (bound, value); -1 undefined: fewer than
-                      * SV_MIN_SAMPLES samples, a series it needs NULL or with a non-finite
-                      * sample, or an undefined feature (a request Python refuses) */
+    int stable;      /* 1: in the domain, no visible fall and p_stable > SV_THRESHOLD; 0
+                      * otherwise */
+    int in_domain;   /* 1 in the domain (also for a visible fall); 0 out of it (bound, value);
+                      * -1 undefined: fewer than SV_MIN_SAMPLES samples, a series it needs NULL
+                      * or with a non-finite sample, or an undefined feature (a request Python
+                      * refuses) */
     int bound;       /* the first bound broken, an index into sv_bound_names; -1 if none */
-    double value;    /* what broke it: a series' min or max sample, the swing foot's largest
-                      * distance from the stance foot, a feature; NaN if none */
-    double p_stable; /* the forest's P(stable) in the domain, 0 out of it, NaN if undefined */
+    double value;    /* what broke it or fell: a series' min or max sample, the swing foot's
+                      * largest distance from the stance foot, a feature; NaN if none */
+    double p_stable; /* the forest's P(stable) in the domain, 0 out of it or for a visible
+                      * fall, NaN if undefined */
+    int fall;        /* the visible fall, an index into sv_fall_names; -1 if none */
 } sv_answer;
 
 /* Doubles of workspace sv_features and sv_p_stable_work need for series of n_samples. */
@@ -77,13 +87,15 @@ int sv_answer_work(const double *const series[], int n_samples, double *work,
 /* sv_answer_work with a workspace from malloc (undefined if the allocation fails). */
 int sv_answer_step(const double *const series[], int n_samples, sv_answer *answer);
 
-/* The answer's p_stable: the forest's in the domain, 0 out of it, NaN if undefined. */
+/* The answer's p_stable: the forest's in the domain, 0 out of it or for a visible fall, NaN if
+ * undefined. */
 double sv_p_stable_work(const double *const series[], int n_samples, double *work);
 
 /* sv_p_stable_work with a workspace from malloc (NaN if the allocation fails). */
 double sv_p_stable(const double *const series[], int n_samples);
 
-/* 1 if p_stable > SV_THRESHOLD, 0 if not (also out of the domain), -1 if p_stable is NaN. */
+/* 1 if p_stable > SV_THRESHOLD, 0 if not (also out of the domain or for a visible fall), -1 if
+ * p_stable is NaN. */
 int sv_label(double p_stable);
 
 /* sv_label(sv_p_stable(series, n_samples)). */
@@ -92,7 +104,7 @@ int sv_is_stable(const double *const series[], int n_samples);
 #endif
 """, guard=guard, n_series=len(classifier.series), n_columns=len(classifier.columns),
         min_samples=int(classifier.min_samples), threshold=c_double(classifier.threshold),
-        n_bounds=len(classifier.domain.bound_names()))
+        n_bounds=len(classifier.domain.bound_names()), n_fall_bounds=len(FALL_BOUNDS))
 
 
 def _forest_arrays(forest: FlatForest) -> str:
@@ -110,13 +122,38 @@ def _forest_arrays(forest: FlatForest) -> str:
     )
 
 
+def _fall_arrays(classifier: StepClassifier) -> tuple[str, list[int]]:
+    """The visible-fall rule's constants (``serving.falls``, every formula there) per bound of
+    ``FALL_BOUNDS``, and the rows it reads: ``sv_fall_series[k]`` -1 when the bound is not
+    checked (no rule, or its series is not the classifier's)."""
+    rule, rows = classifier.falls, dict(classifier.fall_rows)
+    checked = [rows.get(s, -1) for s in BOUND_SERIES]
+    none = (0.0,) * len(FALL_BOUNDS)
+    limits, tolerances = (none, none) if rule is None else (rule.limits, rule.tolerances)
+    names = ",\n    ".join(json.dumps(n) for n in FALL_BOUNDS)
+    return (
+        f"const char *const sv_fall_names[SV_N_FALL_BOUNDS] = {{\n    {names}\n}};\n\n"
+        "/* Visible falls (the formulas: step_viability.serving.falls): series\n"
+        " * sv_fall_series[k] (-1: not checked) falls by bound k when its excess, the limit minus\n"
+        " * its lowest sample (its highest minus the limit where sv_fall_above[k]), is above\n"
+        f" * sv_fall_tolerance[k]. {'No rule: nothing is checked.' if rule is None else ''} */\n"
+        + c_array("int", "sv_fall_series", checked, str)
+        + c_array("int", "sv_fall_above", [int(above) for above in BOUND_ABOVE], str)
+        + c_array("double", "sv_fall_limit", limits, c_double)
+        + c_array("double", "sv_fall_tolerance", tolerances, c_double)), [
+            r for r in checked if r >= 0]
+
+
 def _domain_arrays(classifier: StepClassifier) -> str:
-    """The domain's bounds as constants (``serving.domain``, every formula there), in the
-    Python classifier's checking order, and the series a step needs."""
+    """The domain's bounds and the fall rule as constants (``serving.domain``,
+    ``serving.falls``, every formula there), in the Python classifier's checking order, and
+    the series a step needs."""
     domain = classifier.domain
     reaches = domain.reach_index
+    falls, fall_rows = _fall_arrays(classifier)
     needed = sorted({c.series_index for c in classifier.column_features()}
-                    | set(domain.bound_rows) | {i for x, y, _ in reaches for i in (x, y)})
+                    | set(domain.bound_rows) | {i for x, y, _ in reaches for i in (x, y)}
+                    | set(fall_rows))
     names = ",\n    ".join(json.dumps(n) for n in domain.bound_names())
     return (
         f"const char *const sv_bound_names[SV_N_BOUNDS] = {{\n    {names}\n}};\n\n"
@@ -137,7 +174,8 @@ def _domain_arrays(classifier: StepClassifier) -> str:
         f"#define SV_FIRST_ENVELOPE_BOUND {domain.first_envelope_bound}\n"
         + c_array("double", "sv_envelope_low", domain.envelope.low.tolist(), c_double)
         + c_array("double", "sv_envelope_high", domain.envelope.high.tolist(), c_double)
-        + "/* The series a step needs (the features' and the bounds'). */\n"
+        + falls
+        + "/* The series a step needs (the features', the bounds' and the fall rule's). */\n"
         f"#define SV_N_NEEDED {len(needed)}\n"
         + c_array("int", "sv_needed_series", needed, str))
 
@@ -246,6 +284,16 @@ static int sv_outside(sv_answer *answer, int in_domain, int bound, double value)
     answer->bound = bound;
     answer->value = value;
     answer->p_stable = in_domain < 0 ? NAN : 0.0;
+    answer->fall = -1;
+    return 0;
+}
+
+/* The answer for a visible fall by bound k, value the sample beyond it: in the domain, not
+ * stable, p_stable 0, the forest not asked. Returns 0. */
+static int sv_falls(sv_answer *answer, int k, double value)
+{
+    sv_outside(answer, 1, -1, value);
+    answer->fall = k;
     return 0;
 }
 
@@ -292,6 +340,23 @@ int sv_answer_work(const double *const series[], int n_samples, double *work,
             return sv_outside(answer, 0, 2 * SV_N_SERIES_BOUNDS + r, sqrt(farthest));
         }
     }
+    for (int k = 0; k < SV_N_FALL_BOUNDS; k++) {
+        const double *x;
+        double extreme;
+        if (sv_fall_series[k] < 0) {
+            continue;
+        }
+        x = series[sv_fall_series[k]];
+        extreme = x[0];
+        for (int i = 1; i < n_samples; i++) {
+            extreme = sv_fall_above[k] ? (x[i] > extreme ? x[i] : extreme)
+                                       : (x[i] < extreme ? x[i] : extreme);
+        }
+        if ((sv_fall_above[k] ? extreme - sv_fall_limit[k] : sv_fall_limit[k] - extreme)
+                > sv_fall_tolerance[k]) {
+            return sv_falls(answer, k, extreme);
+        }
+    }
     if (sv_features(series, n_samples, features, work) > 0) {
         return sv_outside(answer, -1, -1, NAN);
     }
@@ -308,6 +373,7 @@ int sv_answer_work(const double *const series[], int n_samples, double *work,
     answer->in_domain = 1;
     answer->bound = -1;
     answer->value = NAN;
+    answer->fall = -1;
     return answer->stable;
 }
 
@@ -362,10 +428,11 @@ def c_sources(classifier: StepClassifier, name: str = "step_viability", *,
     (the features the classifier's columns use and the forest), ``harness.c`` and ``Makefile``.
 
     ``sv_answer_work(series, n, work, &answer)`` answers as :meth:`StepClassifier.answer`
-    does: the domain's bounds in the same order with the same constants, then
+    does: the domain's physical bounds, the visible-fall rule and the envelope in the same
+    order with the same constants, then
     ``p_stable = (1/T) Σ_t v_t(leaf_t(x))`` as :meth:`StepClassifier.predict_proba` computes
-    it, each leaf found with ``(double)(float)x_f <= threshold``; 0 out of the domain, NaN
-    when a feature is undefined or ``n < min_samples``.
+    it, each leaf found with ``(double)(float)x_f <= threshold``; 0 out of the domain and for
+    a visible fall, NaN when a feature is undefined or ``n < min_samples``.
     Detrending bases (DFA) and ``log E[R/S]_n`` (corrected Hurst) are baked in for the window
     sizes of series up to ``table_samples`` samples.
 
