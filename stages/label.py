@@ -3,7 +3,7 @@
     python stages/label.py
 
 reads data/conditions.parquet and data/psv_library.parquet (the warm-start library, when
-psv.warm_start_library or psv.outside_start_library is set); labels the profile's subset (with
+psv.warm_start_library is set); labels the profile's subset (with
 dataset.label_sampling.stop_at_n_per_class, in the order of the draw until n_per_class of
 each class); writes the result shards to data/labels/shards (resumable: a
 rerun after an interruption computes only what is missing), data/labels.parquet (one row per
@@ -28,7 +28,12 @@ from step_viability.dataset.label_run import (
 )
 from step_viability.dataset.params import sequential_stop
 from step_viability.dataset.selection import CoverageGrid, label_subset
-from step_viability.tracking import log_figure_artifact, log_json_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import (
+    log_figure_artifact,
+    log_json_artifact,
+    log_metrics,
+    stage_run,
+)
 from step_viability.workspace import stage_parser, write_figure, write_json
 
 

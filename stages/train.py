@@ -21,17 +21,14 @@ from mlflow.models import infer_signature
 
 from step_viability.config import load_stage_params
 from step_viability.features.params import INITIAL
-from step_viability.modeling import (
-    assign_folds,
-    cross_validate,
-    evaluate,
-    evaluation_record,
-    make_forest,
-)
+from step_viability.modeling.cross_validation import assign_folds, cross_validate
 from step_viability.modeling.design import load_design
+from step_viability.modeling.estimators import make_forest
+from step_viability.modeling.groups import design_groups
+from step_viability.modeling.metrics import evaluate, evaluation_record
 from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
-from step_viability.tracking import log_figure_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import log_figure_artifact, log_metrics, stage_run
 from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
 
 
@@ -48,7 +45,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     tracked = {"family": name, "model": modeling.model, "cv": modeling.cv,
                "metrics": modeling.metrics}
     with stage_run(stage, params=tracked, record_path=layout.run_record(stage)):
-        folds = assign_folds(design.y, modeling.cv)
+        grid = params.dataset.grid
+        groups = design_groups(layout, design.X.index.to_numpy(), modeling.cv,
+                               grid.angle_step, grid.speed_step)
+        folds = assign_folds(design.y, modeling.cv, groups)
         cv_result = cross_validate(design.X, design.y, make_forest(modeling.model, args.n_jobs),
                                    folds)
         evaluation = evaluate(cv_result.oof, modeling.metrics.threshold)

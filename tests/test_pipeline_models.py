@@ -40,17 +40,18 @@ from sklearn.metrics import (
 
 from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
-from step_viability.modeling import IMPORTANCE_METHODS, METRIC_NAMES
-from step_viability.modeling.params import ForestParams, SearchSpace
+from step_viability.modeling.metrics import METRIC_NAMES
+from step_viability.modeling.params import IMPORTANCE_METHODS, ForestParams, SearchSpace
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
-from step_viability.report.shortcuts import (
+from step_viability.report.leakage import (
     plan_exceedance,
     plan_exceedance_summary,
     trunk_start_summary,
 )
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
-from step_viability.tracking import RunRecord, tracking_uri
+from step_viability.tracking.runs import RunRecord
+from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import Layout, write_json
 
 REPO = Path(__file__).resolve().parents[1]
@@ -656,15 +657,22 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     assert "roc_auc" in run_dvc(root, "metrics", "show", "--json").stdout
 
 
-def test_the_report_and_the_solver_agree_on_which_starts_are_outside_the_trunk_range() -> None:
-    """The layers keep one rule in two places (report may not import psv): equal everywhere,
-    edges of the closed range included."""
-    from step_viability.psv.params import outside_trunk_range
-    from step_viability.report.shortcuts import starts_outside_trunk_range
+def test_the_report_and_the_domain_filter_agree_on_which_starts_are_outside_the_trunk_range(
+        ) -> None:
+    """The layers keep one rule in two places (report may not import psv): the report's
+    trunk test equals the PSV domain's trunk row, edges of the closed range included."""
+    from step_viability.dataset.grid import closure_q5
+    from step_viability.psv.domain import domain_violation
+    from step_viability.psv.params import PSVParams
+    from step_viability.report.leakage import starts_outside_trunk_range
+    from step_viability.robot import RABBIT, build_model
 
     trunk_range = (-0.7853982, 0.7853982)
-    values = np.array([-1.57, -0.942, -0.7853982, -0.785398, 0.0, 0.7853982, 0.79, np.inf])
-    expected = [True, True, False, False, False, False, True, True]
+    values = np.array([-1.57, -0.942, -0.7853982, -0.785398, 0.0, 0.7853982, 0.79])
+    expected = [True, True, False, False, False, False, True]
     assert starts_outside_trunk_range(values, trunk_range).tolist() == expected
-    assert outside_trunk_range(values, trunk_range).tolist() == expected
-    assert [outside_trunk_range(v, trunk_range) for v in values] == expected
+    postures = np.array([[0.0, 0.314, q3, 0.0, closure_q5(0.0, 0.314, 0.0, RABBIT.l)]
+                         for q3 in values])
+    verdict = domain_violation(build_model(), postures, PSVParams(trunk_range=trunk_range))
+    assert (verdict == "trunk_angle").tolist() == expected
+    assert set(verdict) <= {"", "trunk_angle"}

@@ -21,6 +21,7 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -58,14 +59,13 @@ def _source_hash(settings: PSVParams, flags: list[str]) -> str:
         "constraint_tolerance",
         "mu_strategy",
         "initial_guess_fractions",
-        "starts_outside_trunk_range",
         "elastic_restart",
         "warm_start_library",
-        "outside_start_library",
         "warm_start_max_iter",
         "max_resimulation_error",
         "violation_tolerance",
         "refinement_intervals",
+        "stored_step",
     }
     text = settings.model_dump_json(exclude=solver_only) + " ".join(flags) + ca.__version__
     for path in (
@@ -88,6 +88,8 @@ def _compiled(fns: dict, settings: PSVParams, flags: list[str]) -> dict:
     with open(so.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not so.exists():
+            print("building the compiled PSV problem, once per machine: ~1 min",
+                  file=sys.stderr, flush=True)
             _compile(fns, so, flags)
     return {name: ca.external(name, str(so), {"enable_fd": True}) for name in fns}
 
