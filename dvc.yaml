@@ -330,8 +330,7 @@ stages:
       - src/step_viability/robot/parameters.py   # the domain's physical bounds
       - src/step_viability/workspace.py
       - src/step_viability/report/figures.py
-      - data/steps.parquet
-      - data/labels.parquet   # the certified plans: the fall rule's tolerances
+      - data/steps.parquet    # also the certified plans: the fall rule's tolerances
       - data/features
       - ${reports}/oof
       - ${reports}/ablation

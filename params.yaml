@@ -188,7 +188,7 @@ champion:
   target_specificity: 0.95      # threshold: the lowest with out-of-fold specificity >= this
   min_samples: 150              # shortest planned step accepted (psv.step_duration min at 1 kHz)
   envelope_margin: 0.05         # in the domain: every feature within its training [min, max] widened by this fraction of max - min at each end (docs/serving.md)
-  fall_rule: true               # answer a step whose Q3 / CoM_y cross psv.trunk_range / min_com_height by more than any certified plan of data/labels.parquet as unstable, naming the bound (docs/serving.md)
+  fall_rule: true               # answer a step whose Q3 / CoM_y cross psv.trunk_range / min_com_height by more than any stable step of data/steps.parquet as unstable, naming the bound (docs/serving.md)
   model_name: step-viability
   alias: champion
   latency_calls: 2000           # single-step calls of the latency profile

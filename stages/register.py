@@ -6,15 +6,16 @@ Candidates and rule: ``champion:`` of params.yaml (docs/serving.md). Writes the 
 models/champion/{champion.json,forest.skops} (champion.json holds the domain the served model
 checks: the robot's physical bounds and the envelope of the balanced steps' features, widened
 by ``champion.envelope_margin``; and, with ``champion.fall_rule``, the visible-fall rule:
-``psv.trunk_range`` and ``psv.min_com_height`` with the largest excess of any certified plan
-of data/labels.parquet as tolerances), reports/serving/champion.json (DVC metrics:
-every candidate's out-of-fold ROC AUC, the champion, its operating point),
+``psv.trunk_range`` and ``psv.min_com_height`` with the largest excess over them of any
+stable balanced step of data/steps.parquet as tolerances), reports/serving/champion.json
+(DVC metrics: every candidate's out-of-fold ROC AUC, the champion, its operating point, the
+fall rule),
 reports/serving/example_request.json (a request body for the scoring server: the first
 balanced step), reports/serving/latency.json (the latency profile; measured, so not cached,
 which also keeps DVC's run cache from skipping the registration),
 reports/serving/registry.json (name, version, alias, model URI) and
-reports/serving/champion.png. MLflow: run ``register`` with
-the operating point and latency as metrics, the pyfunc (models-from-code) logged when its
+reports/serving/champion.png. MLflow: run ``register`` with the operating point, latency
+and the fall rule's tolerances as metrics, the pyfunc (models-from-code) logged when its
 artifact is new, registered as a version of ``champion.model_name`` with the alias
 ``champion.alias`` (``<alias>-<profile>`` for a profile other than quick), the profile name
 and latency profile in the version's tags and description. In a DVC experiment
@@ -95,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     tracked = {"champion": settings, "model": modeling.model, "ablation": modeling.ablation}
     with stage_run("register", params=tracked, record_path=layout.run_record("register")):
-        falls = (fall_rule(layout.labels, params.psv.trunk_range, params.psv.min_com_height)
+        falls = (fall_rule(layout.steps, params.psv.trunk_range, params.psv.min_com_height)
                  if settings.fall_rule else None)
         candidates = load_candidates(layout, params.features, modeling)
         p99 = (candidate_p99(layout, candidates, params.features, modeling, settings, steps,
@@ -115,7 +116,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json({"rule": selection.rule, "champion": champion.name, "provenance": origin,
                     "folds_using_each_feature": champion.fold_agreement(modeling.cv.n_splits),
                     "n_folds": modeling.cv.n_splits,
-                    "operating_point": point, "candidates": selection.table},
+                    "operating_point": point, "candidates": selection.table,
+                    "fall_rule": None if falls is None else falls.to_json()},
                    layout.champion_record)
         example = [{s: steps[0][s].tolist() for s in manifest.series}]
         write_json({"dataframe_records": example}, serving_dir / "example_request.json")
@@ -169,7 +171,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json(registry, serving_dir / "registry.json")
         mlflow.log_params({"family": champion.family, "candidate": champion.name,
                            "artifact_digest": digest})
-        log_metrics({**point, "latency": profile})  # roc_auc etc. as in the train runs
+        log_metrics({**point, "latency": profile,  # roc_auc etc. as in the train runs
+                     **({} if falls is None else {"fall_rule": {
+                         "tolerance_q3_rad": falls.tolerance,
+                         "tolerance_com_y_m": falls.com_height_tolerance}})})
         for path in (layout.champion_record, serving_dir / "latency.json",
                      champion_dir / MANIFEST_FILE):
             mlflow.log_artifact(str(path))

@@ -85,27 +85,23 @@ def test_dvc_repro_twice_does_nothing_the_second_time(reference: tuple[Path, str
 
 def test_the_served_fall_rule_rejects_none_of_the_stable_balanced_steps(
         reference: tuple[Path, str]) -> None:
-    """On real PSV labels: the rule the register stage computes (psv.trunk_range,
-    psv.min_com_height, and per series the largest excess of any certified plan of
-    labels.parquet, 0 if none exceeds) catches no stable balanced step of steps.parquet, and
-    its tolerances are the certified plans' largest excesses over the bounds, per series."""
+    """On real PSV labels: the rule the register stage computes from steps.parquet has as
+    tolerances the largest excess of the stable steps over each series' bounds (0 if none
+    crosses), small (the certificates meet the bounds at their nodes: they cross between them
+    only), and catches none of them."""
     workspace, _ = reference
     psv = load_params(workspace / "params.yaml").psv
-    rule = fall_rule(workspace / "data" / "labels.parquet", psv.trunk_range, psv.min_com_height)
+    steps_path = workspace / "data" / "steps.parquet"
+    rule = fall_rule(steps_path, psv.trunk_range, psv.min_com_height)
     assert (rule.trunk_range, rule.min_com_height) == (psv.trunk_range, psv.min_com_height)
-
-    def series(path: Path) -> list[dict[str, np.ndarray]]:
-        rows = pq.read_table(path, columns=["label", "Q3", "CoM_y"]).to_pylist()
-        return [{s: np.array(r[s]) for s in ("Q3", "CoM_y")} for r in rows if r["label"] == 1]
-
-    certified = series(workspace / "data" / "labels.parquet")
-    stable = series(workspace / "data" / "steps.parquet")
-    assert certified and stable
-    lo, hi = psv.trunk_range
-    assert rule.tolerance == max(0.0, *(max(p["Q3"].max() - hi, lo - p["Q3"].min())
-                                        for p in certified))
-    assert rule.com_height_tolerance == max(0.0, *(psv.min_com_height - p["CoM_y"].min()
-                                                   for p in certified))
+    rows = pq.read_table(steps_path, columns=["label", "Q3", "CoM_y"]).to_pylist()
+    stable = [{s: np.array(r[s]) for s in ("Q3", "CoM_y")} for r in rows if r["label"] == 1]
+    assert stable
+    (lo, hi), h_min = psv.trunk_range, psv.min_com_height
+    trunk = [max(p["Q3"].max() - hi, lo - p["Q3"].min()) for p in stable]
+    com = [h_min - p["CoM_y"].min() for p in stable]
+    assert (rule.tolerance, rule.com_height_tolerance) == (max(0.0, *trunk), max(0.0, *com))
+    assert rule.tolerance < 0.02 and rule.com_height_tolerance < 0.005
     assert [visible_fall(step, rule) for step in stable] == [None] * len(stable)
 
 

@@ -1,9 +1,9 @@
 """The visible-fall rule (serving/falls.py): its formula on each bound (a crossing by more than
-the tolerance is caught, by less is not), its order, the series it reads, the tolerance of
-certified plans that cross between their nodes, the label table it is computed from, and its
-answer through the in-process classifier and the artifact (the C export: tests/test_embedded.py;
-the registered pyfunc: tests/test_serving.py; the real tiny pipeline:
-tests/test_dataset_pipeline.py)."""
+the tolerance is caught, by less is not), its order, the series it reads, the same terms as
+the report's crossing score, the tolerance of certified plans that cross between their nodes,
+the balanced set it is computed from, and its answer through the in-process classifier, the
+artifact and the hook (the C export: tests/test_embedded.py; the registered pyfunc:
+tests/test_serving.py; the real tiny pipeline: tests/test_dataset_pipeline.py)."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 from sklearn.ensemble import RandomForestClassifier
 
+from step_viability.report.leakage import plan_exceedance
 from step_viability.robot.parameters import RABBIT
 from step_viability.serving.artifact import (
     MANIFEST_FILE,
@@ -31,6 +32,7 @@ from step_viability.serving.falls import (
     FALL_BOUNDS,
     Fall,
     FallRule,
+    answered_fall,
     certified_rule,
     certified_tolerances,
     excesses,
@@ -157,8 +159,9 @@ def test_certified_plans_crossing_between_nodes_are_not_falls() -> None:
     assert certified_tolerances([], TRUNK, H_MIN) == (0.0, 0.0)
 
 
-def write_labels(path: Path, steps: list[dict[str, np.ndarray]], label: list[int]) -> None:
-    """A label table of ``steps`` (stable where ``label`` is 1), in row groups of two rows."""
+def write_steps(path: Path, steps: list[dict[str, np.ndarray]], label: list[int]) -> None:
+    """A balanced-step table of ``steps`` (stable where ``label`` is 1), in row groups of two
+    rows."""
     table = pa.table({"condition_id": np.arange(len(steps), dtype=np.int64),
                       "status": ["stable" if y == 1 else "unstable" for y in label],
                       "label": pa.array(label, pa.int8()),
@@ -167,17 +170,19 @@ def write_labels(path: Path, steps: list[dict[str, np.ndarray]], label: list[int
     pq.write_table(table, path, row_group_size=2)
 
 
-def test_the_tolerance_comes_from_the_stable_rows_of_the_label_table(tmp_path: Path) -> None:
-    """Every stable row counts (several row groups, lengths differ), unstable rows do not,
-    however far they fall."""
+def test_the_tolerance_comes_from_the_stable_rows_of_the_balanced_set(tmp_path: Path) -> None:
+    """A tiny balanced set whose stable steps cross by known amounts (0.003 and 0.006 rad
+    above, 0.001 rad below the trunk range, 1e-3 m below the CoM floor): every stable row
+    counts (several row groups, lengths differ), the unstable ones do not, however far they
+    fall; none of the stable steps is caught, the falling unstable one is."""
     steps = [{**plan(300), "Q3": between_nodes(12, 0.003, 300)},
              {**plan(500, q3_peak=3.0, com_low=0.0)},        # unstable: a visible fall
              {**plan(200), "Q3": between_nodes(12, 0.006, 200)},
              {**plan(350, com_low=H_MIN - 1e-3)},
              {**plan(250), "Q3": -between_nodes(12, 0.001, 250)}]
     label = [1, 0, 1, 1, 1]
-    path = tmp_path / "labels.parquet"
-    write_labels(path, steps, label)
+    path = tmp_path / "steps.parquet"
+    write_steps(path, steps, label)
     read = list(certified_plans(path))
     assert len(read) == 4
     for got, want in zip(read, [s for s, y in zip(steps, label, strict=True) if y == 1],
@@ -192,6 +197,18 @@ def test_the_tolerance_comes_from_the_stable_rows_of_the_label_table(tmp_path: P
     assert rule.com_height_tolerance == pytest.approx(1e-3, abs=1e-5)
     assert visible_fall(steps[1], rule) == "Q3 above psv.trunk_range"
     assert [visible_fall(s, rule) for s, y in zip(steps, label, strict=True) if y] == [None] * 4
+
+
+def test_the_excesses_are_the_terms_of_the_reports_crossing_score() -> None:
+    """report.leakage.plan_exceedance = max_k e_k, on steps inside, across each bound and
+    across several (the two layers cannot share the code)."""
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        step = plan(int(rng.integers(150, 400)), q3_peak=float(rng.uniform(-0.5, 1.5)),
+                    com_low=float(rng.uniform(0.1, 0.32)))
+        step["Q3"] = step["Q3"] - float(rng.uniform(0.0, 1.0)) * (rng.random() < 0.3)
+        assert max(excesses(step, TRUNK, H_MIN)) == plan_exceedance(
+            step["Q3"], step["CoM_y"], TRUNK, H_MIN)
 
 
 def classifier_manifest(rule: FallRule | None, margin: float = 0.1) -> tuple[
@@ -241,6 +258,10 @@ def test_the_classifier_answers_a_falling_step_unstable_naming_the_bound(tmp_pat
             False, 0.0, True, "")
         assert answer.visible_fall == name and answer.fall_bound == FALL_BOUNDS.index(name)
     assert q3.fall.value == over["Q3"].max() and com.fall.value == under["CoM_y"].min()
+    # the hook other code scores answers with: the bound, "" for none
+    assert [answered_fall(a) for a in answers] == [a.visible_fall for a in answers] == [
+        "", "Q3 above psv.trunk_range", "CoM_y below psv.min_com_height",
+        "Q3 above psv.trunk_range", ""]
     # the physical bound first: no fall is named for a step no robot plans
     assert not ground.in_domain and ground.fall is None and ground.visible_fall == ""
     assert ground.domain.startswith("CoM_y min") and not ground.stable
@@ -254,6 +275,7 @@ def test_the_classifier_answers_a_falling_step_unstable_naming_the_bound(tmp_pat
     off = off_manifest.classifier(forest)
     answers_off = off.answer([as_array(s) for s in steps])
     assert [a.fall for a in answers_off] == [None] * len(steps)
+    assert [answered_fall(a) for a in answers_off] == [""] * len(steps)
     assert [a.in_domain for a in answers_off] == [True, True, True, False, False]
     np.testing.assert_array_equal([a.p_stable for a in answers_off[:3]], off.predict_proba(
         [as_array(s) for s in steps[:3]]))

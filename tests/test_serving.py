@@ -60,6 +60,7 @@ from step_viability.serving.selection import (
     operating_point,
     select_champion,
 )
+from step_viability.tracking.runs import RunRecord
 from step_viability.workspace import Layout
 from test_pipeline_models import load_stage, run_stages, write_params
 
@@ -118,21 +119,21 @@ def write_steps(path: Path, steps: list[dict[str, np.ndarray]], label: np.ndarra
     pq.write_table(table, path)
 
 
-# A certified plan of the label table that is not among the balanced steps and crosses the
-# trunk range's upper end and the CoM floor between its nodes by these much [rad, m]: the
-# served rule's tolerances (the balanced steps stay well inside).
+# The first stable balanced step crosses the trunk range's upper end and the CoM floor by
+# these much [rad, m], once each, as a certified plan crosses between its nodes: the served
+# rule's tolerances (the other balanced steps stay well inside).
 CROSSING_Q3, CROSSING_COM = 0.005, 3e-4
 
 
-def write_labels(path: Path, steps: list[dict[str, np.ndarray]], label: np.ndarray) -> None:
-    """The label table: the balanced ``steps`` and one more certified plan, which crosses the
-    PSV bounds by ``CROSSING_Q3`` and ``CROSSING_COM``."""
-    params = yaml.safe_load((REPO / "params.yaml").read_text())["psv"]
-    crossing = synthetic_step(200, np.random.default_rng(9))
-    crossing["Q3"][50] = params["trunk_range"][1] + CROSSING_Q3
-    crossing["CoM_y"] -= 0.2
-    crossing["CoM_y"][120] = params["min_com_height"] - CROSSING_COM
-    write_steps(path, [*steps, crossing], np.r_[label, 1].astype(np.int8))
+def balanced_steps() -> tuple[list[dict[str, np.ndarray]], np.ndarray]:
+    """The balanced set: :func:`labelled_steps` with the first stable step crossing the PSV
+    bounds by ``CROSSING_Q3`` and ``CROSSING_COM``."""
+    steps, label = labelled_steps(N_STEPS, seed=1)
+    psv = yaml.safe_load((REPO / "params.yaml").read_text())["psv"]
+    crossing = steps[int(np.flatnonzero(label == 1)[0])]
+    crossing["Q3"][50] = psv["trunk_range"][1] + CROSSING_Q3
+    crossing["CoM_y"][90] = psv["min_com_height"] - CROSSING_COM
+    return steps, label
 
 
 def featurize(root: Path) -> None:
@@ -148,10 +149,9 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
     root.mkdir()
     (root / "dvc.yaml").write_text("stages: {}\n")
     write_params(root, OVERRIDES)
-    steps, label = labelled_steps(N_STEPS, seed=1)
+    steps, label = balanced_steps()
     layout = Layout(root)
     write_steps(layout.steps, steps, label)
-    write_labels(layout.labels, steps, label)
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(root)
         for key in [k for k in os.environ if k.startswith(("MLFLOW_", "DVC_"))]:
@@ -500,19 +500,24 @@ def falling_steps(held_out: Any) -> dict[str, tuple[dict[str, np.ndarray], str]]
             "CoM_y below by less": (edited("CoM_y", h_min - CROSSING_COM + 1e-5), "")}
 
 
-def test_the_registered_rule_holds_the_tolerances_of_every_certified_plan(
+def test_the_registered_rule_holds_the_largest_excess_of_the_stable_balanced_steps(
         workspace: Layout) -> None:
     """The register stage stored psv.trunk_range and psv.min_com_height with the largest
-    excess of the certified plans of data/labels.parquet (here a plan that is not balanced)
-    as tolerances; no balanced step visibly falls, and none is answered as falling."""
+    excess of the stable balanced steps (here CROSSING_Q3 and CROSSING_COM, of one step) as
+    tolerances, in the artifact, the champion record and the run's metrics; no balanced step
+    is answered as falling, though one stable step crosses both bounds."""
     params = parse_params(yaml.safe_load((workspace.root / "params.yaml").read_text()))
     manifest, forest = load_champion(workspace.champion_dir)
     rule = manifest.fall_rule
-    assert rule == fall_rule(workspace.labels, params.psv.trunk_range, params.psv.min_com_height)
+    assert rule == fall_rule(workspace.steps, params.psv.trunk_range, params.psv.min_com_height)
     assert rule.trunk_range == params.psv.trunk_range
     assert rule.min_com_height == params.psv.min_com_height
     assert rule.tolerance == pytest.approx(CROSSING_Q3, abs=1e-9)
     assert rule.com_height_tolerance == pytest.approx(CROSSING_COM, abs=1e-9)
+    assert champion_record(workspace)["fall_rule"] == rule.to_json()
+    run = MlflowClient().get_run(RunRecord.read(workspace.run_record("register")).run_id)
+    assert run.data.metrics["fall_rule.tolerance_q3_rad"] == rule.tolerance
+    assert run.data.metrics["fall_rule.tolerance_com_y_m"] == rule.com_height_tolerance
     classifier = manifest.classifier(forest)
     training = classifier.validated(raw_steps(workspace.steps, SERIES))
     assert [a.fall for a in classifier.answer(training)] == [None] * len(training)
@@ -1088,9 +1093,8 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
                    "${reports}/dataset"):
         pipeline["stages"]["report"]["deps"].remove(absent)
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
-    steps, label = labelled_steps(N_STEPS, seed=1)
+    steps, label = balanced_steps()
     write_steps(root / "data" / "steps.parquet", steps, label, planned=True)
-    write_labels(root / "data" / "labels.parquet", steps, label)
     run_dvc(root, "repro")
     assert not ran_stages(run_dvc(root, "repro"))
     client = MlflowClient(tracking_uri=f"sqlite:///{root / 'mlflow.db'}")

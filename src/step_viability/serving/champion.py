@@ -1,7 +1,7 @@
 """Building the champion from the modeling stages' results: the candidates, the chosen
 forest refitted on every row, its manifest and domain (the robot's physical bounds and the
 envelope of the training steps' features), its visible-fall rule (the PSV's bounds, with the
-tolerances of the certified plans of the label table), the planned steps it is measured on,
+tolerances of the stable balanced steps, certified plans), the planned steps it is measured on,
 and the candidates' latencies for ``rule: latency_budget``. The artifact it produces is
 ``serving.artifact``."""
 
@@ -89,12 +89,14 @@ def training_domain(plan: ExtractionPlan, steps: Sequence[Mapping[str, np.ndarra
     return StepDomain(plan.series, bounds, reaches, Envelope.of(plan.columns, X, margin))
 
 
-def certified_plans(labels: Path, series: Sequence[str] = (TRUNK_SERIES, COM_HEIGHT_SERIES)
+def certified_plans(steps_path: Path,
+                    series: Sequence[str] = (TRUNK_SERIES, COM_HEIGHT_SERIES)
                     ) -> Iterator[dict[str, np.ndarray]]:
-    """``{series: samples}`` of every certified plan of the label table ``labels`` (its stable
-    rows, ``label`` 1), as views of one array per series: the paper profile's table holds
-    tens of thousands of plans, too many to turn into Python lists."""
-    table = pq.read_table(labels, columns=["label", *series], filters=[("label", "==", 1)])
+    """``{series: samples}`` of every certified plan of the step table ``steps_path`` (its
+    stable rows, ``label`` 1), as views of one array per series (no Python list per
+    sample)."""
+    # dataset.schema's label column, 1 for stable (this layer does not import the dataset's)
+    table = pq.read_table(steps_path, columns=["label", *series], filters=[("label", "==", 1)])
     flat = []
     for s in series:
         column = table[s].combine_chunks()
@@ -104,16 +106,17 @@ def certified_plans(labels: Path, series: Sequence[str] = (TRUNK_SERIES, COM_HEI
         plan = {s: values[offsets[i]:offsets[i + 1]] for s, values, offsets in flat}
         empty = [s for s, x in plan.items() if x.size == 0]
         if empty:
-            raise ValueError(f"{labels}: a stable row without samples of {empty}")
+            raise ValueError(f"{steps_path}: a stable row without samples of {empty}")
         yield plan
 
 
-def fall_rule(labels: Path, trunk_range: tuple[float, float],
+def fall_rule(steps_path: Path, trunk_range: tuple[float, float],
               min_com_height: float) -> FallRule:
     """The visible-fall rule of the served model (``serving.falls``): the PSV's
     ``trunk_range`` and ``min_com_height`` with the largest excess over them of any
-    certified plan of ``labels`` (``data/labels.parquet``) as tolerances."""
-    return certified_rule(certified_plans(labels), trunk_range, min_com_height)
+    certified plan of the balanced set ``steps_path`` (``data/steps.parquet``, its stable
+    rows) as tolerances."""
+    return certified_rule(certified_plans(steps_path), trunk_range, min_com_height)
 
 
 def champion_manifest(candidate: Candidate, features: FeaturesParams,

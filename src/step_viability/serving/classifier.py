@@ -14,10 +14,10 @@ forest's ``p_stable`` and is predicted stable iff ``p_stable > threshold`` (the 
 ``metrics.threshold``; the threshold is the operating point chosen by the register stage). A
 step outside it gets ``in_domain`` false, ``stable`` false, ``p_stable`` 0 and the reasons; the
 forest is not asked. A physically possible step whose series visibly fall (``serving.falls``:
-Q3 or CoM_y beyond the PSV's bounds by more than any certified plan) gets ``stable`` false,
-``p_stable`` 0 and the bound it crossed (``visible_fall``); the envelope is not checked and the
-forest is not asked, so ``in_domain`` stays true (the answer is vouched for, by the rule). So
-``p_stable > threshold`` is the decision in every case (thresholds are >= 0).
+Q3 or CoM_y beyond the PSV's bounds by more than any stable balanced step) gets ``stable``
+false, ``p_stable`` 0 and the bound it crossed (``visible_fall``); the envelope is not checked
+and the forest is not asked, so ``in_domain`` stays true (the answer is vouched for, by the
+rule). So ``p_stable > threshold`` is the decision in every case (thresholds are >= 0).
 """
 
 from __future__ import annotations
@@ -34,7 +34,13 @@ import numpy.typing as npt
 from step_viability.features.extract import ExtractionPlan, extract
 from step_viability.features.registry import BoundFeature
 from step_viability.serving.domain import StepDomain, Violation
-from step_viability.serving.falls import BOUND_SERIES, Fall, FallRule, first_fall
+from step_viability.serving.falls import (
+    BOUND_SERIES,
+    Fall,
+    FallRule,
+    answered_fall,
+    first_fall,
+)
 from step_viability.serving.forest import FlatForest, predict_stable
 
 FloatArray = npt.NDArray[np.float64]
@@ -83,8 +89,9 @@ class Answer:
     @property
     def visible_fall(self) -> str:
         """The bound the step's series visibly cross (``serving.falls.FALL_BOUNDS``); empty
-        when they do not (or the rule was not checked: outside the physical bounds)."""
-        return "" if self.fall is None else self.fall.name
+        when they do not (or the rule was not checked: outside the physical bounds):
+        ``serving.falls.answered_fall``."""
+        return answered_fall(self)
 
     @property
     def fall_bound(self) -> int:

@@ -33,8 +33,10 @@ every sample of the step:
 A series with none of these names has no physical bound (the envelope still applies to its
 features). The PSV's *stability* constraints (``psv.trunk_range``, ``psv.min_com_height``,
 the swing clearance) are not domain bounds: a step that breaks them is a step the PSV labels
-unstable and the forest was trained on (45 of the 250 stable training steps of the quick
-profile even leave ``trunk_range`` by up to 0.008 rad between the collocation nodes).
+unstable (45 of the 250 stable training steps of the quick profile even leave
+``trunk_range`` by up to 0.008 rad between the collocation nodes). A step that crosses the
+first two by more than any stable training step is answered by the visible-fall rule
+(``serving.falls``), checked after the physical bounds and before the envelope.
 
 **Training envelope**, per forest input column c, with min_c and max_c over the balanced
 training steps (the rows the forest was fitted on, as the served classifier computes them)

@@ -4,7 +4,7 @@ posture bounds is answered unstable, naming the bound, without asking the forest
 The PSV (docs/psv.md) bounds the trunk angle by ``psv.trunk_range`` = [lo, hi] and the CoM
 height from below by ``psv.min_com_height`` = h_min at every collocation node; a plan that
 crosses them needed a fall slack, so no certificate has it. The default balanced set keeps
-such ``step1`` falls out (issue 28, item 5), so the classifier never sees one: the rule
+such ``step1`` falls out (``dataset.balance``), so the classifier never sees one: the rule
 answers for it. Per bound k of :data:`FALL_BOUNDS`, in this order, the *excess* of a
 step's 1 kHz series,
 
@@ -19,12 +19,15 @@ the rule's tolerance of that series: ``τ_0 = τ_1 = tolerance`` (Q3, rad) and
 
 **The tolerance.** A certified plan meets the bounds at the nodes only; between them its
 sampled series may cross slightly (by up to 0.008 rad of Q3 on the quick profile). So τ is
-the largest excess of any certified plan (:func:`certified_tolerances`),
+the largest excess of any certified plan p (:func:`certified_tolerances`),
 
     τ_Q3 = max(0, max_p max(e_0(p), e_1(p))),    τ_CoM = max(0, max_p e_2(p)),
 
-over the stable rows of ``data/labels.parquet`` (every certificate, not only the balanced
-ones): with ``e > τ`` computed by the same expressions, no certified plan is caught.
+over the stable rows of the balanced set ``data/steps.parquet``, the certificates the forest
+is fitted on (the register stage): with ``e > τ`` computed by the same expressions, no stable
+balanced step is caught. e_0..e_2 are the terms of the report's untrained crossing score,
+``report.leakage.plan_exceedance`` = max_k e_k (a test keeps the two equal; neither layer may
+import the other).
 
 **One tolerance per series, not per bound.** The between-node overshoot comes from the
 interpolation of the collocated motion, which does not depend on which end of the trunk
@@ -44,7 +47,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -142,6 +145,21 @@ def first_fall(series: Mapping[str, np.ndarray], rule: FallRule) -> Fall | None:
     return None
 
 
+class AnsweredStep(Protocol):
+    """What :func:`answered_fall` reads of an answer (``serving.classifier.Answer``)."""
+
+    @property
+    def fall(self) -> Fall | None: ...
+
+
+def answered_fall(answer: AnsweredStep) -> str:
+    """The hook for code that scores served answers: the bound ``answer``'s series visibly
+    cross (a name of :data:`FALL_BOUNDS`), ``""`` when they do not, or when the rule was not
+    applied (a classifier without one, or a step outside the physical bounds). It is the
+    answer's ``visible_fall``, the pyfunc's output column of that name."""
+    return "" if answer.fall is None else answer.fall.name
+
+
 def visible_fall(series: Mapping[str, np.ndarray], rule: FallRule) -> str | None:
     """``None`` when the step's series do not visibly fall by ``rule``; else the name of the
     first bound they cross by more than its tolerance (:data:`FALL_BOUNDS`, e.g.
@@ -167,6 +185,6 @@ def certified_tolerances(plans: Iterable[Mapping[str, np.ndarray]],
 def certified_rule(plans: Iterable[Mapping[str, np.ndarray]], trunk_range: tuple[float, float],
                    min_com_height: float) -> FallRule:
     """The rule of ``trunk_range`` and ``min_com_height`` with :func:`certified_tolerances`
-    of ``plans`` (the stable rows of the label table)."""
+    of ``plans`` (the stable balanced steps)."""
     trunk, com = certified_tolerances(plans, trunk_range, min_com_height)
     return FallRule(trunk_range, min_com_height, trunk, com)

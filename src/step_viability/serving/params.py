@@ -30,9 +30,10 @@ class ChampionParams(ParamsSection):
     ``[min − m·(max − min), max + m·(max − min)]`` of the training steps (``serving.domain``).
 
     ``fall_rule``: the served model answers a step whose Q3 or CoM_y cross ``psv.trunk_range``
-    or ``psv.min_com_height`` by more than any certified plan of ``data/labels.parquet`` does
-    as unstable, naming the bound, without asking the forest (``serving.falls``); ``false``
-    serves the forest alone (``fall_rule: null`` in the artifact). A YAML boolean.
+    or ``psv.min_com_height`` by more than any stable balanced step (``data/steps.parquet``,
+    certified plans) does as unstable, naming the bound, without asking the forest
+    (``serving.falls``); ``false`` serves the forest alone (``fall_rule: null`` in the
+    artifact). A YAML boolean.
     """
 
     rule: SelectionRule = "best_top_k"
