@@ -74,6 +74,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         log_metrics({"max_abs_diff": largest, "labels_equal": float(same_labels),
                      "domain_equal": float(same_domain), "n_out_of_domain": n_outside,
                      "falls_equal": float(same_falls),
+                     "n_visible_falls": compared["n_visible_falls"],
                      "c_us_per_step": us_per_step})
         mlflow.log_artifacts(str(out_dir), "embedded")
         if not same_labels or not same_domain or not same_falls or largest > TOLERANCE:
@@ -82,8 +83,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                              f"falls equal {same_falls}, max |Δp| {largest:.3g} (tolerance "
                              f"{TOLERANCE})")
     print(f"exported {len(classifier.columns)} features and {classifier.forest.n_trees} trees "
-          f"to {out_dir}: {len(steps)} steps ({n_outside} out of the domain), labels and "
-          f"domain decisions equal, max |Δp| {largest:.3g}, {us_per_step:.2f} µs per step")
+          f"to {out_dir}: {len(steps)} steps ({n_outside} out of the domain, "
+          f"{compared['n_visible_falls']} visibly falling), labels, domain decisions and "
+          f"visible falls equal, max |Δp| {largest:.3g}, {us_per_step:.2f} µs per step")
 
 
 if __name__ == "__main__":
