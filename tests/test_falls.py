@@ -104,7 +104,7 @@ def test_a_crossing_by_more_than_the_tolerance_is_caught_by_less_it_is_not(
         step[series][150] = limit + sign * by
         assert (visible_fall(step, rule) == FALL_BOUNDS[k]) is caught, (by, caught)
     # a zero tolerance catches any crossing, and a sample on the bound is no crossing
-    strict = FallRule(TRUNK, H_MIN, 0.0)
+    strict = FallRule(TRUNK, H_MIN, 0.0, 0.0)
     step = plan()
     step[series][150] = limit
     assert visible_fall(step, strict) is None
@@ -124,14 +124,14 @@ def test_only_the_series_given_are_checked() -> None:
 
 
 def test_the_rule_validates_and_round_trips() -> None:
-    one = FallRule(TRUNK, H_MIN, 0.008)  # the one-number form: the same tolerance for both
-    assert one.tolerances == (0.008, 0.008, 0.008) and one.com_height_tolerance == 0.008
-    assert FallRule(trunk_range=TRUNK, min_com_height=H_MIN, tolerance=0.008) == one
+    assert FallRule(trunk_range=TRUNK, min_com_height=H_MIN, tolerance=0.008,
+                    com_height_tolerance=0.002) == RULE
     assert RULE.tolerances == (0.008, 0.008, 0.002) and RULE.limits == (*TRUNK, H_MIN)
     assert FallRule.from_json(json.loads(json.dumps(RULE.to_json()))) == RULE
-    assert FallRule([-0.5, 0.5], 0.2, 0).trunk_range == (-0.5, 0.5)
-    for bad in ((TRUNK, H_MIN, -1e-3), (TRUNK, H_MIN, 0.0, -1.0), ((0.5, -0.5), H_MIN, 0.0),
-                (TRUNK, math.nan, 0.0), (TRUNK, H_MIN, math.inf)):
+    assert FallRule([-0.5, 0.5], 0.2, 0, 0).trunk_range == (-0.5, 0.5)
+    for bad in ((TRUNK, H_MIN, -1e-3, 0.0), (TRUNK, H_MIN, 0.0, -1.0),
+                ((0.5, -0.5), H_MIN, 0.0, 0.0), (TRUNK, math.nan, 0.0, 0.0),
+                (TRUNK, H_MIN, math.inf, 0.0), (TRUNK, H_MIN, 0.0, math.nan)):
         with pytest.raises(ValueError, match="fall rule"):
             FallRule(*bad)
 

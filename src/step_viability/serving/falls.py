@@ -33,9 +33,7 @@ import the other).
 interpolation of the collocated motion, which does not depend on which end of the trunk
 range a plan meets; a tolerance per end would be 0 at an end that no certified plan of the
 sample happens to cross, and would call the first certificate that does a fall. The units
-differ between Q3 (rad) and CoM_y (m), so one number for both would make no sense; the
-one-number constructor ``FallRule(trunk_range, min_com_height, tolerance)`` still exists and
-uses ``tolerance`` for both.
+differ between Q3 (rad) and CoM_y (m), so one number for both would make no sense.
 
 A light module (numpy only): the served model carries it (``artifact.SERVED_SOURCES``), and
 the C export (``serving.c_export``) checks the same bounds with the same constants and the
@@ -63,21 +61,18 @@ BOUND_ABOVE = (False, True, False)  # an upper bound: e = max − limit (else li
 @dataclass(frozen=True)
 class FallRule:
     """The PSV's ``trunk_range`` [rad] and ``min_com_height`` [m] and the tolerances of the
-    module docstring: ``tolerance`` for Q3 [rad], ``com_height_tolerance`` for CoM_y [m]
-    (``None``: ``tolerance``, the one-number form)."""
+    module docstring: ``tolerance`` for Q3 [rad], ``com_height_tolerance`` for CoM_y [m]."""
 
     trunk_range: tuple[float, float]
     min_com_height: float
     tolerance: float
-    com_height_tolerance: float | None = None
+    com_height_tolerance: float
 
     def __post_init__(self) -> None:
         lo, hi = (float(v) for v in self.trunk_range)
         object.__setattr__(self, "trunk_range", (lo, hi))
         object.__setattr__(self, "min_com_height", float(self.min_com_height))
         object.__setattr__(self, "tolerance", float(self.tolerance))
-        if self.com_height_tolerance is None:
-            object.__setattr__(self, "com_height_tolerance", self.tolerance)
         object.__setattr__(self, "com_height_tolerance", float(self.com_height_tolerance))
         values = (lo, hi, self.min_com_height, self.tolerance, self.com_height_tolerance)
         if not all(math.isfinite(v) for v in values):
@@ -95,7 +90,7 @@ class FallRule:
     @property
     def tolerances(self) -> tuple[float, float, float]:
         """τ_k per bound of :data:`FALL_BOUNDS`."""
-        return (self.tolerance, self.tolerance, float(self.com_height_tolerance))
+        return (self.tolerance, self.tolerance, self.com_height_tolerance)
 
     def to_json(self) -> dict[str, Any]:
         return {**asdict(self), "trunk_range": list(self.trunk_range)}
