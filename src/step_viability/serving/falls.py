@@ -5,8 +5,8 @@ The PSV (docs/psv.md) bounds the trunk angle by ``psv.trunk_range`` = [lo, hi] a
 height from below by ``psv.min_com_height`` = h_min at every collocation node; a plan that
 crosses them needed a fall slack, so no certificate has it: the PSV labels it unstable
 (cause ``step1``, ``psv.outcome``). The rule answers such a step by that definition, not by
-the forest, which need not have seen one (a balanced set without ``step1`` falls holds none). Per bound k of :data:`FALL_BOUNDS`, in this order, the *excess* of a
-step's 1 kHz series,
+the forest, which need not have seen one (a balanced set without ``step1`` falls holds none).
+Per bound k of :data:`FALL_BOUNDS`, in this order, the *excess* of a step's 1 kHz series,
 
     e_0 = lo − min_t Q3(t)          (Q3 below psv.trunk_range, rad)
     e_1 = max_t Q3(t) − hi          (Q3 above psv.trunk_range, rad)
