@@ -334,7 +334,7 @@ stages:
       - src/step_viability/robot/parameters.py   # the domain's physical bounds
       - src/step_viability/workspace.py
       - src/step_viability/report/figures.py
-      - data/steps.parquet
+      - data/steps.parquet    # also the certified plans: the fall rule's tolerances
       - data/features
       - ${reports}/oof
       - ${reports}/ablation
@@ -346,6 +346,8 @@ stages:
       - importance
       - ablation
       - champion
+      - psv.trunk_range       # the fall rule's bounds
+      - psv.min_com_height
     outs:
       - models/champion
       - ${reports}/serving/example_request.json

@@ -35,6 +35,8 @@ from step_viability.dataset.schema import LABELS_SCHEMA, STEPS_SCHEMA
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import select_steps, write_steps
 from step_viability.psv.outcome import CAUSES
+from step_viability.serving.champion import fall_rule
+from step_viability.serving.falls import visible_fall
 from step_viability.stats import inverse_sampling_interval
 from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import write_table
@@ -80,6 +82,28 @@ def test_dvc_repro_twice_does_nothing_the_second_time(reference: tuple[Path, str
     assert "Running stage" not in second, second
     status = run([DVC, "status", *TARGETS], workspace).stdout
     assert "Data and pipelines are up to date" in status, status
+
+
+def test_the_served_fall_rule_rejects_none_of_the_stable_balanced_steps(
+        reference: tuple[Path, str]) -> None:
+    """On real PSV labels: the rule the register stage computes from steps.parquet has as
+    tolerances the largest excess of the stable steps over each series' bounds (0 if none
+    crosses), small (the certificates meet the bounds at their nodes: they cross between them
+    only), and catches none of them."""
+    workspace, _ = reference
+    psv = load_params(workspace / "params.yaml").psv
+    steps_path = workspace / "data" / "steps.parquet"
+    rule = fall_rule(steps_path, psv.trunk_range, psv.min_com_height)
+    assert (rule.trunk_range, rule.min_com_height) == (psv.trunk_range, psv.min_com_height)
+    rows = pq.read_table(steps_path, columns=["label", "Q3", "CoM_y"]).to_pylist()
+    stable = [{s: np.array(r[s]) for s in ("Q3", "CoM_y")} for r in rows if r["label"] == 1]
+    assert stable
+    (lo, hi), h_min = psv.trunk_range, psv.min_com_height
+    trunk = [max(p["Q3"].max() - hi, lo - p["Q3"].min()) for p in stable]
+    com = [h_min - p["CoM_y"].min() for p in stable]
+    assert (rule.tolerance, rule.com_height_tolerance) == (max(0.0, *trunk), max(0.0, *com))
+    assert rule.tolerance < 0.02 and rule.com_height_tolerance < 0.005
+    assert [visible_fall(step, rule) for step in stable] == [None] * len(stable)
 
 
 def test_one_parent_run_with_a_child_per_stage(reference: tuple[Path, str]) -> None:
