@@ -14,8 +14,9 @@ the library is a start, not a label rule), in two processes:
 * **(c) state label, label-blind step**: (a)'s label (section 2.2: does a viable step
   exist?) with (b)'s planned step as the stored series (computed from the same rows).
 
-For each candidate, on its decided states with a stored step, each with a stratified
-bootstrap 95% interval (``modeling.bootstrap``):
+For each candidate, on its decided states with a stored step, and again with the unstable
+labels restricted to ``dataset.balance.unstable_causes`` (what the balanced table holds),
+each with a stratified bootstrap 95% interval (``modeling.bootstrap``):
 
 * the ROC AUC of the untrained crossing score −e on the 1 kHz series, e as the report's
   ``report.leakage.plan_exceedance`` computes it (and the balanced accuracy of the rule
@@ -133,10 +134,14 @@ def initial_state_auc(states: np.ndarray, y: np.ndarray, params: Any) -> dict[st
 
 
 def candidate_summary(rows: list[dict[str, Any]], label_design: str, series_design: str,
-                      params: Any, n_boot: int, seed: int) -> dict[str, Any]:
-    """The leak figures of one candidate (module docstring)."""
+                      params: Any, n_boot: int, seed: int,
+                      unstable_causes: tuple[str, ...] = CAUSES) -> dict[str, Any]:
+    """The leak figures of one candidate (module docstring), its unstable labels restricted
+    to ``unstable_causes`` (the balanced table's view: ``dataset.balance``)."""
     kept = [r for r in rows if label_design in r and series_design in r
             and r[label_design]["status"] in ("stable", "unstable")
+            and (r[label_design]["status"] == "stable"
+                 or r[label_design]["cause"] in unstable_causes)
             and r[series_design]["e"] is not None]
     y = np.array([r[label_design]["status"] == "stable" for r in kept], dtype=int)
     e = np.array([r[series_design]["e"] for r in kept], dtype=float)
@@ -144,7 +149,8 @@ def candidate_summary(rows: list[dict[str, Any]], label_design: str, series_desi
     n_stable = int(y.sum())
     causes = [r[label_design]["cause"] for r in kept if r[label_design]["status"] == "unstable"]
     summary: dict[str, Any] = {
-        "label": label_design, "series": series_design, "n": len(kept),
+        "label": label_design, "series": series_design,
+        "unstable_causes": list(unstable_causes), "n": len(kept),
         "n_stable": n_stable, "n_unstable": len(kept) - n_stable,
         "stable_fraction": n_stable / len(kept) if kept else None,
         "stable_fraction_ci95": wilson(n_stable, len(kept)),
@@ -243,6 +249,11 @@ def main() -> None:
             merged.update({d: row[d] for d in row["settings"]})
             merged["settings"] |= row["settings"]
     rows = [done[i] for i in ids]
+    # (b) on the draw's first n_blind states only: a uniform sub-sample (a state past it may
+    # hold a label-blind outcome from a run with a larger --n-label-blind)
+    rows = [r if k < n_blind else {d: v for d, v in r.items() if d != "label_blind"}
+            for k, r in enumerate(rows)]
+    balanced = tuple(params.dataset.balance.unstable_causes)
     result: dict[str, Any] = {
         "n": len(rows), "n_label_blind": n_blind, "seed": args.seed, "pool_size": len(pool),
         "capture_weight": args.capture_weight, "search": "cold",
@@ -256,12 +267,18 @@ def main() -> None:
         "candidates": {name: candidate_summary(rows, label, series, params, args.n_boot,
                                                args.seed)
                        for name, (label, series) in CANDIDATES.items()},
+        "candidates_balanced_causes": {
+            name: candidate_summary(rows, label, series, params, args.n_boot, args.seed,
+                                    balanced)
+            for name, (label, series) in CANDIDATES.items()},
         "psv": {name: json.loads(text) for name, text in settings_json.items()},
         "label_fingerprint": {name: label_fingerprint(s, params.dataset.grid, resolve_backend())
                               for name, s in settings.items()},
         "solver_source_sha256": solver_source_digest(),
     }
-    for name, summary in result["candidates"].items():
+    for name, summary in [*result["candidates"].items(),
+                          *((f"{n} ({'+'.join(balanced)})", c)
+                            for n, c in result["candidates_balanced_causes"].items())]:
         print(f"{name:>26}: n {summary['n']}, stable {summary['stable_fraction']}, "
               f"crossing AUC {summary.get('crossing_roc_auc')}, "
               f"length AUC {summary.get('length_roc_auc')}, on a bound "
