@@ -27,7 +27,9 @@ each with a stratified bootstrap 95% interval (``modeling.bootstrap``):
 * the initial-state baseline's out-of-fold ROC AUC (the ten numbers of S1, the forest of
   ``model`` and the folds of ``cv`` in params.yaml) on the same states.
 
-``--n-label-blind`` labels (b) only on the first states of the seeded draw (a uniform
+``--set KEY=VALUE ...`` changes parameters of ``--params`` (the calibration sweep of
+docs/calibration.md); ``--pool`` must then be the pool of those parameters. ``--n-label-blind``
+labels (b) only on the first states of the seeded draw (a uniform
 sub-sample), so (b) and (c) are measured on fewer states than (a). States run in the draw's
 order, so a killed run leaves a uniform prefix. Rows are appended to ``--rows`` (JSON lines)
 as they finish, so a killed run resumes. The
@@ -52,9 +54,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
+import yaml  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from step_viability.config import load_params  # noqa: E402
+from step_viability.config import ParamsError, parse_params  # noqa: E402
 from step_viability.dataset.label_run import label_fingerprint, solver_source_digest  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS  # noqa: E402
@@ -180,6 +183,22 @@ def candidate_summary(rows: list[dict[str, Any]], label_design: str, series_desi
     return summary
 
 
+def params_with(path: Path, settings: list[str]) -> Any:
+    """The parameters of ``path`` with each ``KEY=VALUE`` of ``settings`` set (a dotted key,
+    a YAML value: ``psv.step_duration=[0.2,0.45]``), validated as params.yaml is."""
+    data = yaml.safe_load(path.read_text())
+    for pair in settings:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ParamsError(f"--set takes KEY=VALUE, got {pair!r}")
+        *parents, leaf = key.split(".")
+        section = data
+        for name in parents:
+            section = section.setdefault(name, {})
+        section[leaf] = yaml.safe_load(value)
+    return parse_params(data, f"{path} with --set {' '.join(settings)}")
+
+
 def git_commit() -> str | None:
     out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True)
     return out.stdout.strip() or None
@@ -190,6 +209,9 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="parameters changed from --params, e.g. "
+                        "psv.step_duration=[0.2,0.45] dataset.filters.capture_step_time=0.15")
     parser.add_argument("--pool", type=Path, default=None,
                         help="the conditions stage's pool (default: built from params.yaml)")
     parser.add_argument("--capture-weight", type=float, default=10.0,
@@ -205,7 +227,10 @@ def main() -> None:
     if args.n < 1 or args.capture_weight <= 0:
         parser.error("--n must be >= 1 and --capture-weight > 0")
 
-    params = load_params(args.params)
+    try:
+        params = params_with(args.params, args.set)
+    except ParamsError as error:
+        parser.error(str(error))
     settings = design_settings(params.psv, args.capture_weight)
     if args.pool is not None:
         pool = pq.read_table(args.pool)
@@ -256,6 +281,7 @@ def main() -> None:
     balanced = tuple(params.dataset.balance.unstable_causes)
     result: dict[str, Any] = {
         "n": len(rows), "n_label_blind": n_blind, "seed": args.seed, "pool_size": len(pool),
+        "set": args.set, "filters": params.dataset.filters.model_dump(),
         "capture_weight": args.capture_weight, "search": "cold",
         "wall_time_s": time.perf_counter() - clock,
         "load_average_1min": os.getloadavg()[0], "git_commit": git_commit(),
