@@ -51,6 +51,8 @@ stages:
       - data/conditions.parquet
     params:
       - psv
+      - profile
+      - profiles.${profile}
       - dataset.seed
     outs:
       - data/psv_library/shards:
@@ -81,6 +83,7 @@ stages:
       - profile
       - profiles.${profile}
       - dataset.label_sampling
+      - dataset.balance
       - dataset.coverage_bins
       - dataset.seed
     outs:
@@ -111,6 +114,7 @@ stages:
     params:
       - profile
       - profiles.${profile}
+      - dataset.balance
       - dataset.coverage_bins
       - dataset.seed
     outs:
@@ -273,7 +277,7 @@ stages:
         - cv
         - metrics
         - tuning
-        - profiles.${profile}.tuning_trials
+        - profiles.${profile}     # its tuning_trials (a key quick and paper leave out)
       outs:
         - ${reports}/tuning/${key}.json:
             cache: false
@@ -330,7 +334,7 @@ stages:
       - src/step_viability/robot/parameters.py   # the domain's physical bounds
       - src/step_viability/workspace.py
       - src/step_viability/report/figures.py
-      - data/steps.parquet
+      - data/steps.parquet    # also the certified plans: the fall rule's tolerances
       - data/features
       - ${reports}/oof
       - ${reports}/ablation
@@ -342,6 +346,8 @@ stages:
       - importance
       - ablation
       - champion
+      - psv.trunk_range       # the fall rule's bounds
+      - psv.min_com_height
     outs:
       - models/champion
       - ${reports}/serving/example_request.json

@@ -106,6 +106,8 @@ dataset:
     value_range: [-0.6, -0.2]     # border method only (and the report's bins)
     bins: 2                       # equal shares over [-0.6, -0.4] and [-0.4, -0.2]
     stop_at_n_per_class: true     # uniform: label the draw in order, stop once both classes have n_per_class (n_label caps it)
+  balance:
+    unstable_causes: [step2, capture_point]   # the unstable labels the balanced table holds; step1 falls show in their series (docs/dataset.md)
   coverage_bins: 2                # equal-width bins per state variable: 2^10 coverage cells
   seed: 0
 
@@ -116,18 +118,18 @@ profiles:
     n_label: 60
     n_per_class: 10
     n_holdout: 8                  # labelled held-out continuous states (docs/holdout.md)
+    unstable_causes: [step1, step2, capture_point]   # a smoke run balances every cause (its models are no benchmark)
+    n_library: 20                 # warm-start library states (null: psv.warm_start_library)
     tuning_trials: 12             # replaces tuning.n_trials: 10 start-up and 2 TPE trials (a smoke test of both)
     reports: reports/tiny         # git-ignored: a smoke run leaves the committed reports/ alone
   quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
     n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
     n_per_class: 250
     n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
-    tuning_trials: null           # null: tuning.n_trials (dvc.yaml reads every profile's key)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
     n_label: 23700                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
     n_per_class: 4000
     n_holdout: 1000               # labelled held-out continuous states (docs/holdout.md)
-    tuning_trials: null
     reports: reports/paper        # its results, beside the quick profile's reports/
 profile: quick
 reports: reports                  # the active profile's results directory (dvc.yaml paths)
@@ -195,6 +197,7 @@ champion:
   target_specificity: 0.95      # threshold: the lowest with out-of-fold specificity >= this
   min_samples: 150              # shortest planned step accepted (psv.step_duration min at 1 kHz)
   envelope_margin: 0.05         # in the domain: every feature within its training [min, max] widened by this fraction of max - min at each end (docs/serving.md)
+  fall_rule: true               # answer a step whose Q3 / CoM_y cross psv.trunk_range / min_com_height by more than any stable step of data/steps.parquet as unstable, naming the bound (docs/serving.md)
   model_name: step-viability
   alias: champion
   latency_calls: 2000           # single-step calls of the latency profile

@@ -31,7 +31,7 @@ TINY_OVERRIDES: dict[str, Any] = {
                                                                "stop_at_n_per_class": False}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},
     # results under reports/ like quick's, and tuning.n_trials as a test sets it
-    "profiles": {"tiny": {"n_label": 6, "n_per_class": 2, "reports": "reports",
+    "profiles": {"tiny": {"n_label": 6, "n_per_class": 2, "n_library": 3, "reports": "reports",
                           "tuning_trials": None}},
     "cv": {"n_splits": 2},
     "profile": "tiny",

@@ -17,7 +17,8 @@ from step_viability.psv.outcome import CONVERGED
 from step_viability.psv.params import PSVParams
 from step_viability.psv.search import solve_psv
 from step_viability.psv.trajectory import planned_channels, resimulate_step
-from step_viability.robot import RABBIT, build_model
+from step_viability.robot.model import build_model
+from step_viability.robot.parameters import RABBIT
 
 
 def _state(q1: float, q2: float, q3: float, q4: float, speeds: list[float]) -> np.ndarray:
@@ -52,7 +53,7 @@ def test_clearly_viable_condition_is_stable(viable_outcome):
     assert viable_outcome.label == 1
     assert viable_outcome.solver_status in CONVERGED
     assert viable_outcome.plan.margin < 0
-    assert viable_outcome.plan.d_cp_S3 < viable_outcome.plan.d_cp_S2
+    assert viable_outcome.plan.d_cp_S3 < viable_outcome.plan.d_cp_reference
 
 
 def test_clearly_unviable_condition_is_unstable(problem):
@@ -60,10 +61,12 @@ def test_clearly_unviable_condition_is_unstable(problem):
     assert outcome.status == "unstable"
     assert outcome.label == 0
     assert outcome.solver_status in CONVERGED
-    # the robot cannot keep its posture and contact limits: the fall slack is active
-    assert outcome.plan.violation > problem.settings.violation_tolerance
-    # "unstable" comes only after the whole search: every start was tried
-    assert outcome.attempts == len(problem.settings.initial_guess_fractions)
+    # the robot cannot keep its posture and contact limits in step 1: its fall slack is
+    # active at its least (the cause step1)
+    assert outcome.cause == "step1"
+    assert outcome.plan.violation_step1 > problem.settings.violation_tolerance
+    # "unstable" comes only after the whole search: every start, then phase 1
+    assert outcome.attempts > len(problem.settings.initial_guess_fractions)
     assert outcome.certificate_attempt is None
 
 
@@ -81,7 +84,7 @@ def test_plan_respects_torque_limits_and_touchdown(problem, viable_outcome):
 
 
 def test_post_impact_states_follow_the_impact_map(problem, viable_outcome):
-    from step_viability.robot import impact_map
+    from step_viability.robot.impact import impact_map
 
     sol = viable_outcome.solution
     s2, _ = post_impact_states(problem, sol)
