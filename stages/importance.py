@@ -11,7 +11,7 @@ Figure 4), ``top`` (the ``importance.top_k`` best, Figure 5); the CV metrics of 
 forests) and reports/importance/<family>/shap.csv (row_id, feature, shap, value of the
 explained steps). The report draws the figures of every family. MLflow: run
 ``importance@<family>`` with the 8 metrics and ``percent.<method>.<series>``, the per-series
-and top-k figures as artifacts.
+and top-k figures as artifacts. A progress bar on stderr counts the methods.
 """
 
 from __future__ import annotations
