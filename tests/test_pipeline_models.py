@@ -352,7 +352,8 @@ def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
         (k, folds[f"fold_{k}"]["roc_auc"]) for k in range(N_SPLITS)]
     for family in FAMILIES:
         tune_run = stages[f"tune@{family}"]
-        best = json.loads(workspace.tuning(family).read_text())["result"]["best_params"]
+        result = json.loads(workspace.tuning(family).read_text())["result"]
+        best = result["best_params"]
         # the tuned forest: model with the search's best, and model's trees (not searched)
         assert tune_run.data.params["model.max_depth"] == str(best["max_depth"])
         assert "n_estimators" not in best
@@ -360,10 +361,14 @@ def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
         assert train_stage.data.params["model.n_estimators"] == "12"
         low, high = (tune_run.data.metrics[f"gain.roc_auc_ci95_{end}"] for end in ("low", "high"))
         assert low <= tune_run.data.metrics["gain.roc_auc"] <= high
-        studies = [f"outer_{k}" for k in range(N_SPLITS)] + ["all_rows"]
-        for study in studies:
-            steps = client.get_metric_history(tune_run.info.run_id, f"inner_score.{study}")
-            assert sorted(m.step for m in steps) == list(range(N_TRIALS)), study
+        # every completed trial is a step of its study's metric; a pruned one has no score
+        for study in [f"outer_{k}" for k in range(N_SPLITS)] + ["all rows"]:
+            trials = [t for t in result["trials"] if t["study"] == study]
+            assert sorted(t["trial"] for t in trials) == list(range(N_TRIALS)), study
+            steps = client.get_metric_history(tune_run.info.run_id,
+                                              f"inner_score.{study.replace(' ', '_')}")
+            assert sorted(m.step for m in steps) == [t["trial"] for t in trials
+                                                     if not t["pruned"]], study
         assert "percent.mdi.Q3" in stages[f"importance@{family}"].data.metrics
     artifacts = {a.path for a in client.list_artifacts(stages["report"].info.run_id, "figures")}
     assert "figures/roc_families.png" in artifacts
