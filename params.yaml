@@ -3,7 +3,7 @@
 
 psv:
   intervals_per_step: 12        # Hermite-Simpson collocation intervals per step
-  step_duration: [0.15, 0.45]   # bounds on each step's free duration [s]; the minimum is also dt_min of the capturability filter unless dataset.filters.capture_step_time is set
+  step_duration: [0.225, 0.45]  # bounds on each step's free duration [s]: the five-link robot's shortest step, calibrated (docs/calibration.md)
   min_step_length: 0.02         # touchdown: swing foot at least this far ahead of the stance foot [m]
   max_step_length: 0.38         # ... and at most this far: 2*sqrt(L^2 - min_com_height^2); l_max of the filter [m]
   max_angular_velocity: 20.0    # bound on every link's angular velocity along both steps [rad/s]
@@ -96,10 +96,10 @@ dataset:
     speed_step: 3.0               # velocity lattice [rad/s] (paper)
     max_speed: 15.0               # unpublished: 15 gives a pool of 91,502 (12 gives 49,597; paper 74,618)
   filters:
-    # CoM height > psv.min_com_height; d_N uses psv.max_step_length and psv.step_duration[0]
+    # CoM height > psv.min_com_height; d_N uses psv.max_step_length and capture_step_time
     min_com_vertical_velocity: -0.6          # [m/s]
     max_capture_steps: 3          # N-step capturability, N <= 3
-    capture_step_time: null       # [s] dt_min of the point-mass capturability filter; null: psv.step_duration[0] (docs/calibration.md)
+    capture_step_time: 0.15       # [s] dt_min of the point-mass capturability filter, shorter than the robot's (docs/calibration.md); null: psv.step_duration[0]
   label_sampling:                 # where a subset (the profile's n_label set) is drawn: docs/dataset.md
     method: uniform               # uniform: the sample's stable fraction estimates the pool's; border: the band below
     variable: S1_dCoM_y           # CoM vertical velocity of S1 [m/s]: the border of the -0.6 filter
@@ -190,7 +190,7 @@ champion:
   latency_budget_ms: 0.5        # single-step p99 bound of rule latency_budget [ms]
   roc_auc_tie: 0.0              # candidates this close to the best ROC AUC are tied
   target_specificity: 0.95      # threshold: the lowest with out-of-fold specificity >= this
-  min_samples: 150              # shortest planned step accepted (psv.step_duration min at 1 kHz)
+  min_samples: 225              # shortest planned step accepted (psv.step_duration min at 1 kHz)
   envelope_margin: 0.05         # in the domain: every feature within its training [min, max] widened by this fraction of max - min at each end (docs/serving.md)
   fall_rule: true               # answer a step whose Q3 / CoM_y cross psv.trunk_range / min_com_height by more than any stable step of data/steps.parquet as unstable, naming the bound (docs/serving.md)
   model_name: step-viability

@@ -213,8 +213,9 @@ def test_a_certificate_resampled_onto_a_finer_mesh_certifies_there(problem, outc
     assert abs(refined.plan.T1 - outcome.plan.T1) < 0.02
 
 
-def test_one_parameter_drives_the_duration_bound_and_the_filter():
-    """psv.step_duration[0] is both the NLP's lower bound on T1, T2 and Δt_min of d_N."""
+def test_one_parameter_drives_the_duration_bound_and_the_filter_unless_it_has_its_own():
+    """psv.step_duration[0] is both the NLP's lower bound on T1, T2 and Δt_min of d_N, unless
+    dataset.filters.capture_step_time gives the point-mass filter its own Δt_min."""
     assert "min_step_time" not in FilterParams.model_fields
     assert "max_step_length" not in FilterParams.model_fields
     com = np.array([[0.05, 0.26, 0.9, 0.0]])
@@ -227,6 +228,9 @@ def test_one_parameter_drives_the_duration_bound_and_the_filter():
         assert lower["T1"][0] == lower["T2"][0] == t_min
     # a longer minimum step time shrinks d_N: the same state is less capturable
     assert ratios[0.25] > ratios[0.15]
+    own = FilterParams(capture_step_time=0.15)
+    longer = PSVParams(step_duration=(0.25, 0.45))
+    assert capture_ratio(com, own, longer, RABBIT.g)[0] == ratios[0.15]
 
 
 def test_fast_resimulation_matches_a_plain_rk4(problem, outcomes):

@@ -179,6 +179,7 @@ def test_psv_modules_import_without_a_cycle():
     assert "compiled" not in graph["problem"] and "backend" not in graph["compiled"]
     assert not {"compiled", "backend"} & graph["derivatives"]
     # each module imported first, alone, in a fresh interpreter
-    for module in ("derivatives", "compiled", "backend", "transcription", "problem", "solve"):
+    for module in ("derivatives", "compiled", "backend", "transcription", "problem", "search",
+                   "certificate", "starts", "outcome", "domain"):
         subprocess.run([sys.executable, "-c", f"import step_viability.psv.{module}"],
                        check=True, capture_output=True)
