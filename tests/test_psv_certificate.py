@@ -498,6 +498,33 @@ def test_a_refinement_that_does_not_converge_keeps_the_coarse_plan(monkeypatch):
     assert outcome.reason == "slack-free plan fails the re-simulation check"
 
 
+# a uniform pool state whose every step 1 keeps the bounds but no step 2 does (0.15 s steps)
+STEP2_STATE = np.array([-0.942, 0.0, 0.0, -0.628, -0.6777786806472401,
+                        -3.0, -3.0, -3.0, -3.0, -15.0])
+
+
+def test_a_step2_label_stores_a_step1_within_every_posture_bound_at_the_nodes():
+    """The stored step of a ``step2`` label is an executable step 1: its nodes keep every
+    posture row of the PSV (``psv.domain``) within the certificate's tolerance, and it
+    re-simulates; its failure is not in its series."""
+    import casadi as ca
+
+    from step_viability.psv.domain import posture, posture_bounds
+
+    settings = cold_search(PSVParams())
+    outcome = label_state(settings, STEP2_STATE)
+    assert (outcome.status, outcome.cause) == ("unstable", "step2")
+    assert outcome.plan.violation_step1 <= settings.violation_tolerance
+    assert outcome.plan.resimulation_error <= settings.max_resimulation_error
+    q = ca.SX.sym("q", N_Q)
+    rows = ca.Function("posture", [q], [ca.vertcat(*posture(build_model(), q, ca.SX.zeros(N_Q)))])
+    nodes = outcome.solution["q1"][:, 1:]  # node 0 is S1
+    values = np.asarray(rows.map(nodes.shape[1])(ca.DM(nodes))).T
+    lo, hi = posture_bounds(settings)
+    tolerance = settings.constraint_tolerance + settings.violation_tolerance
+    assert np.all(values >= lo - tolerance) and np.all(values <= hi + tolerance)
+
+
 def test_the_deep_lean_state_is_a_step1_fall_with_or_without_the_elastic_restart():
     """With one slack for both steps no default start converged on the deep-lean state, and
     only the elastic restart concluded; with a slack per step a default start converges and
