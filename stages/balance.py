@@ -38,8 +38,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     with stage_run("balance", params=tracked, record_path=layout.run_record("balance")):
         pool = pq.read_table(layout.conditions)
         coverage = CoverageGrid.of_pool(pool, dataset.coverage_bins)
-        selection = select_steps(layout.labels, profile.n_per_class, coverage, dataset.seed,
-                                 causes)
+        try:
+            selection = select_steps(layout.labels, profile.n_per_class, coverage,
+                                     dataset.seed, causes)
+        except ValueError as error:
+            print(f"error: {error}", file=sys.stderr)
+            raise SystemExit(2) from None
         write_steps(layout.labels, selection, layout.steps)
         report = balance_report(selection, layout.labels, pool)
         write_json(report, layout.dataset_report("balance"))

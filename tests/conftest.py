@@ -23,15 +23,17 @@ VENV_BIN = Path(sys.executable).parent
 
 # The tests' parameters: a coarse transcription (6 intervals a step, refined once to 12) and
 # a small grid (speeds down to −6 rad/s), so a solve takes about a second and the pool a few
-# seconds; labels drawn from the border band of the CoM vertical velocity, where both classes
-# are found among a handful of conditions.
+# seconds; steps from 0.15 s, where most states are stable; labels drawn from the border band
+# of the CoM vertical velocity, where both classes are found among a handful of conditions.
 TINY_OVERRIDES: dict[str, Any] = {
-    "psv": {"intervals_per_step": 6, "refinement_intervals": [12], "warm_start_library": 3},
+    "psv": {"intervals_per_step": 6, "refinement_intervals": [12], "warm_start_library": 3,
+            "step_duration": [0.15, 0.45]},
     "dataset": {"grid": {"max_speed": 6.0}, "label_sampling": {"method": "border",
                                                                "stop_at_n_per_class": False}},
     "compute": {"n_workers": 2, "shard_size": 1, "retries": 1},
     "profiles": {"tiny": {"n_label": 6, "n_per_class": 2, "n_library": 3}},
     "cv": {"n_splits": 2},
+    "champion": {"min_samples": 150},
     "profile": "tiny",
 }
 

@@ -181,6 +181,10 @@ def test_the_default_balanced_set_holds_no_step1_label_and_counts_them() -> None
     everything = balanced_selection(labels, 8, coverage, seed=0,
                                     unstable_causes=("step1", "step2", "capture_point"))
     assert (everything.n_per_class, everything.left_out) == (6, {})
+    only_falls = _labels([1] * 4 + [0] * 3, ["step1"] * 3)
+    with pytest.raises(ValueError, match="no unstable rows .*step1': 3.*n_label"):
+        balanced_selection(only_falls, 4, CoverageGrid.of_pool(only_falls, bins=2), seed=0,
+                           unstable_causes=BALANCED)
 
 
 def test_written_bytes_do_not_depend_on_how_rows_are_split(tmp_path: Path) -> None:

@@ -167,6 +167,13 @@ def balanced_selection(labels: pa.Table, n_per_class: int, coverage: CoverageGri
     cells = coverage.cells(labels)
     available = {"stable": int((label == STABLE).sum()), "unstable": int((label == UNSTABLE).sum())}
     n = min(n_per_class, *available.values())
+    if n == 0:
+        empty = min(available, key=available.get)
+        raise ValueError(
+            f"no balanced table: the labelled sample has no {empty} rows "
+            f"({available['stable']} stable, {available['unstable']} unstable of the causes "
+            f"{', '.join(unstable_causes)}; {left_out or 'none'} left out): raise the "
+            "profile's n_label or add causes to dataset.balance.unstable_causes")
     chosen = []
     for offset, value in enumerate((STABLE, UNSTABLE)):
         rows = np.flatnonzero(label == value)
