@@ -1,3 +1,9 @@
+# A stage's code deps are its script and the import closure of the script: every module it
+# may import, at any depth, with its packages and their package data. tests/test_dvc_deps.py
+# computes the closure and fails when a dep misses part of it, so an edit to any code a stage
+# runs reruns the stage. A directory stands for a package only when the closure holds all of
+# it; otherwise the files are listed, so that, for example, an edit to dataset/steps.py does
+# not relabel. Today every stage reaches psv/trajectory.py and robot/ through config.py.
 stages:
   # The active profile and its results directory, checked first: a run whose `reports` is not
   # its profile's stops here, before DVC removes any output under `reports` (docs/paper_profile.md).
@@ -5,7 +11,24 @@ stages:
     cmd: python stages/profile.py
     deps:
       - stages/profile.py
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/params.py
       - src/step_viability/config.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/psv/capture_point.py
+      - src/step_viability/psv/channels.py
+      - src/step_viability/psv/params.py
+      - src/step_viability/psv/trajectory.py
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/workspace.py
     params:
       - profile
       - reports
@@ -17,12 +40,28 @@ stages:
     cmd: python stages/conditions.py
     deps:
       - stages/conditions.py
-      - data/profile.json
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/params.py
       - src/step_viability/config.py
-      - src/step_viability/dataset
-      - src/step_viability/workspace.py
-      - src/step_viability/robot
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
       - src/step_viability/psv/capture_point.py
+      - src/step_viability/psv/channels.py
+      - src/step_viability/psv/params.py
+      - src/step_viability/psv/trajectory.py
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/tracking
+      - src/step_viability/workspace.py
+      - data/profile.json
     params:
       - dataset.grid
       - dataset.filters
@@ -41,12 +80,32 @@ stages:
     cmd: python stages/library.py
     deps:
       - stages/library.py
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/executor.py
+      - src/step_viability/compute/faults.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/compute/shards.py
       - src/step_viability/config.py
-      - src/step_viability/dataset
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/label_run.py
+      - src/step_viability/dataset/labelling.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/sampling.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/dataset/selection.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
       - src/step_viability/psv
       - src/step_viability/robot
-      - src/step_viability/compute
-      - src/step_viability/digest.py
+      - src/step_viability/section.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/stats.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - data/conditions.parquet
     params:
@@ -66,13 +125,32 @@ stages:
     cmd: python stages/label.py
     deps:
       - stages/label.py
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/executor.py
+      - src/step_viability/compute/faults.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/compute/shards.py
       - src/step_viability/config.py
-      - src/step_viability/dataset
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/label_run.py
+      - src/step_viability/dataset/labelling.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/sampling.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/dataset/selection.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
       - src/step_viability/psv
       - src/step_viability/robot
-      - src/step_viability/compute
-      - src/step_viability/digest.py
+      - src/step_viability/section.py
+      - src/step_viability/serving/params.py
       - src/step_viability/stats.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - data/conditions.parquet
       - data/psv_library.parquet
@@ -103,8 +181,33 @@ stages:
     cmd: python stages/balance.py
     deps:
       - stages/balance.py
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/executor.py
+      - src/step_viability/compute/faults.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/compute/shards.py
       - src/step_viability/config.py
-      - src/step_viability/dataset
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/label_run.py
+      - src/step_viability/dataset/labelling.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/sampling.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/dataset/selection.py
+      - src/step_viability/dataset/steps.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/psv
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/stats.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - data/labels.parquet
       - data/conditions.parquet
@@ -128,9 +231,33 @@ stages:
       cmd: python stages/featurize.py --family ${key}
       deps:
         - data/steps.parquet
-        - src/step_viability/features
-        - src/step_viability/workspace.py
         - stages/featurize.py
+        - src/step_viability/__init__.py
+        - src/step_viability/compute/params.py
+        - src/step_viability/config.py
+        - src/step_viability/dataset/grid.py
+        - src/step_viability/dataset/params.py
+        - src/step_viability/dataset/schema.py
+        - src/step_viability/features/_common.py
+        - src/step_viability/features/advanced.py
+        - src/step_viability/features/extract.py
+        - src/step_viability/features/params.py
+        - src/step_viability/features/registry.py
+        - src/step_viability/features/statistical.py
+        - src/step_viability/features/table.py
+        - src/step_viability/features/temporal.py
+        - src/step_viability/features/windows.py
+        - src/step_viability/modeling/metrics.py
+        - src/step_viability/modeling/params.py
+        - src/step_viability/psv/capture_point.py
+        - src/step_viability/psv/channels.py
+        - src/step_viability/psv/params.py
+        - src/step_viability/psv/trajectory.py
+        - src/step_viability/robot
+        - src/step_viability/section.py
+        - src/step_viability/serving/params.py
+        - src/step_viability/tracking
+        - src/step_viability/workspace.py
       params:
         - features.series
         - features.families.${key}
@@ -146,9 +273,31 @@ stages:
     deps:
       - data/steps.parquet
       - stages/train.py
-      - src/step_viability/modeling
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/bootstrap.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/design.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/groups.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
       - src/step_viability/persistence.py
-      - src/step_viability/dataset/schema.py   # the initial-state columns
+      - src/step_viability/psv/capture_point.py
+      - src/step_viability/psv/channels.py
+      - src/step_viability/psv/params.py
+      - src/step_viability/psv/trajectory.py
+      - src/step_viability/report/figures.py
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
     params:
       - dataset.grid.angle_step   # the lattice of cv.groups
@@ -180,8 +329,31 @@ stages:
         - data/features/${key}.parquet
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/train.py
-        - src/step_viability/modeling
+        - src/step_viability/__init__.py
+        - src/step_viability/compute/params.py
+        - src/step_viability/config.py
+        - src/step_viability/dataset/grid.py
+        - src/step_viability/dataset/params.py
+        - src/step_viability/dataset/schema.py
+        - src/step_viability/features/params.py
+        - src/step_viability/features/windows.py
+        - src/step_viability/modeling/bootstrap.py
+        - src/step_viability/modeling/cross_validation.py
+        - src/step_viability/modeling/design.py
+        - src/step_viability/modeling/estimators.py
+        - src/step_viability/modeling/groups.py
+        - src/step_viability/modeling/metrics.py
+        - src/step_viability/modeling/params.py
         - src/step_viability/persistence.py
+        - src/step_viability/psv/capture_point.py
+        - src/step_viability/psv/channels.py
+        - src/step_viability/psv/params.py
+        - src/step_viability/psv/trajectory.py
+        - src/step_viability/report/figures.py
+        - src/step_viability/robot
+        - src/step_viability/section.py
+        - src/step_viability/serving/params.py
+        - src/step_viability/tracking
         - src/step_viability/workspace.py
       params:
         - dataset.grid.angle_step   # the lattice of cv.groups
@@ -210,9 +382,32 @@ stages:
         - data/features/${key}.parquet
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/importance.py
-        - src/step_viability/modeling
-        - src/step_viability/workspace.py
+        - src/step_viability/__init__.py
+        - src/step_viability/compute/params.py
+        - src/step_viability/config.py
+        - src/step_viability/dataset/grid.py
+        - src/step_viability/dataset/params.py
+        - src/step_viability/dataset/schema.py
+        - src/step_viability/features/params.py
+        - src/step_viability/features/windows.py
+        - src/step_viability/modeling/bootstrap.py
+        - src/step_viability/modeling/cross_validation.py
+        - src/step_viability/modeling/design.py
+        - src/step_viability/modeling/estimators.py
+        - src/step_viability/modeling/groups.py
+        - src/step_viability/modeling/importance.py
+        - src/step_viability/modeling/metrics.py
+        - src/step_viability/modeling/params.py
+        - src/step_viability/psv/capture_point.py
+        - src/step_viability/psv/channels.py
+        - src/step_viability/psv/params.py
+        - src/step_viability/psv/trajectory.py
         - src/step_viability/report/figures.py
+        - src/step_viability/robot
+        - src/step_viability/section.py
+        - src/step_viability/serving/params.py
+        - src/step_viability/tracking
+        - src/step_viability/workspace.py
       params:
         - dataset.grid.angle_step   # the lattice of cv.groups
         - dataset.grid.speed_step
@@ -233,7 +428,31 @@ stages:
         - data/features/${key}.parquet
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/ablate.py
-        - src/step_viability/modeling
+        - src/step_viability/__init__.py
+        - src/step_viability/compute/params.py
+        - src/step_viability/config.py
+        - src/step_viability/dataset/grid.py
+        - src/step_viability/dataset/params.py
+        - src/step_viability/dataset/schema.py
+        - src/step_viability/features/params.py
+        - src/step_viability/features/windows.py
+        - src/step_viability/modeling/ablation.py
+        - src/step_viability/modeling/bootstrap.py
+        - src/step_viability/modeling/cross_validation.py
+        - src/step_viability/modeling/design.py
+        - src/step_viability/modeling/estimators.py
+        - src/step_viability/modeling/groups.py
+        - src/step_viability/modeling/importance.py
+        - src/step_viability/modeling/metrics.py
+        - src/step_viability/modeling/params.py
+        - src/step_viability/psv/capture_point.py
+        - src/step_viability/psv/channels.py
+        - src/step_viability/psv/params.py
+        - src/step_viability/psv/trajectory.py
+        - src/step_viability/robot
+        - src/step_viability/section.py
+        - src/step_viability/serving/params.py
+        - src/step_viability/tracking
         - src/step_viability/workspace.py
       params:
         - dataset.grid.angle_step   # the lattice of cv.groups
@@ -263,7 +482,30 @@ stages:
         - data/features/${key}.parquet
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/tune.py
-        - src/step_viability/modeling
+        - src/step_viability/__init__.py
+        - src/step_viability/compute/params.py
+        - src/step_viability/config.py
+        - src/step_viability/dataset/grid.py
+        - src/step_viability/dataset/params.py
+        - src/step_viability/dataset/schema.py
+        - src/step_viability/features/params.py
+        - src/step_viability/features/windows.py
+        - src/step_viability/modeling/bootstrap.py
+        - src/step_viability/modeling/cross_validation.py
+        - src/step_viability/modeling/design.py
+        - src/step_viability/modeling/estimators.py
+        - src/step_viability/modeling/groups.py
+        - src/step_viability/modeling/metrics.py
+        - src/step_viability/modeling/params.py
+        - src/step_viability/modeling/tuning.py
+        - src/step_viability/psv/capture_point.py
+        - src/step_viability/psv/channels.py
+        - src/step_viability/psv/params.py
+        - src/step_viability/psv/trajectory.py
+        - src/step_viability/robot
+        - src/step_viability/section.py
+        - src/step_viability/serving/params.py
+        - src/step_viability/tracking
         - src/step_viability/workspace.py
       params:
         - dataset.grid.angle_step   # the lattice of cv.groups
@@ -283,9 +525,51 @@ stages:
     cmd: python stages/report.py
     deps:
       - stages/report.py
-      - src/step_viability/report
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/executor.py
+      - src/step_viability/compute/faults.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/compute/shards.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/label_run.py
+      - src/step_viability/dataset/labelling.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/sampling.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/dataset/selection.py
+      - src/step_viability/dataset/steps.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/_common.py
+      - src/step_viability/features/advanced.py
+      - src/step_viability/features/extract.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/registry.py
+      - src/step_viability/features/statistical.py
+      - src/step_viability/features/temporal.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/ablation.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/importance.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
       - src/step_viability/modeling/results.py
-      - src/step_viability/serving/registry.py   # the champion's registry URI
+      - src/step_viability/persistence.py
+      - src/step_viability/psv
+      - src/step_viability/report
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/artifact.py
+      - src/step_viability/serving/classifier.py
+      - src/step_viability/serving/domain.py
+      - src/step_viability/serving/forest.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/serving/registry.py
+      - src/step_viability/stats.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - ${reports}/metrics
       - ${reports}/oof
@@ -322,14 +606,46 @@ stages:
     deps:
       - stages/register.py
       - src/step_viability/__init__.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/schema.py
       - src/step_viability/digest.py
+      - src/step_viability/features/_common.py
+      - src/step_viability/features/advanced.py
+      - src/step_viability/features/extract.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/registry.py
+      - src/step_viability/features/statistical.py
+      - src/step_viability/features/temporal.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/design.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/importance.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/modeling/results.py
       - src/step_viability/persistence.py
-      - src/step_viability/serving
-      - src/step_viability/features
-      - src/step_viability/modeling
-      - src/step_viability/robot/parameters.py   # the domain's physical bounds
-      - src/step_viability/workspace.py
+      - src/step_viability/psv/capture_point.py
+      - src/step_viability/psv/channels.py
+      - src/step_viability/psv/params.py
+      - src/step_viability/psv/trajectory.py
       - src/step_viability/report/figures.py
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/artifact.py
+      - src/step_viability/serving/champion.py
+      - src/step_viability/serving/classifier.py
+      - src/step_viability/serving/domain.py
+      - src/step_viability/serving/forest.py
+      - src/step_viability/serving/latency.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/serving/registry.py
+      - src/step_viability/serving/selection.py
+      - src/step_viability/tracking
+      - src/step_viability/workspace.py
       - data/steps.parquet
       - data/features
       - ${reports}/oof
@@ -362,10 +678,45 @@ stages:
     cmd: python stages/export.py
     deps:
       - stages/export.py
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/schema.py
       - src/step_viability/digest.py
+      - src/step_viability/features/_common.py
+      - src/step_viability/features/advanced.py
+      - src/step_viability/features/extract.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/registry.py
+      - src/step_viability/features/statistical.py
+      - src/step_viability/features/temporal.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/design.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/importance.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/modeling/results.py
       - src/step_viability/persistence.py
-      - src/step_viability/serving
-      - src/step_viability/features
+      - src/step_viability/psv/capture_point.py
+      - src/step_viability/psv/channels.py
+      - src/step_viability/psv/params.py
+      - src/step_viability/psv/trajectory.py
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/artifact.py
+      - src/step_viability/serving/c_export
+      - src/step_viability/serving/champion.py
+      - src/step_viability/serving/classifier.py
+      - src/step_viability/serving/domain.py
+      - src/step_viability/serving/forest.py
+      - src/step_viability/serving/latency.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/serving/selection.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - models/champion
       - data/steps.parquet
@@ -384,12 +735,33 @@ stages:
     cmd: python stages/holdout.py
     deps:
       - stages/holdout.py
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/executor.py
+      - src/step_viability/compute/faults.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/compute/shards.py
       - src/step_viability/config.py
-      - src/step_viability/dataset
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/holdout.py
+      - src/step_viability/dataset/label_run.py
+      - src/step_viability/dataset/labelling.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/sampling.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/dataset/selection.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
       - src/step_viability/psv
       - src/step_viability/robot
-      - src/step_viability/compute
-      - src/step_viability/digest.py
+      - src/step_viability/section.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/stats.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - data/conditions.parquet
       - data/psv_library.parquet

@@ -21,12 +21,14 @@ def module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def imported_modules(path: Path, modules: set[str], top_level: bool = False) -> set[str]:
+def imported_modules(path: Path, modules: set[str], top_level: bool = False,
+                     name: str | None = None) -> set[str]:
     """The ``modules`` that ``path`` imports: at any depth (a function-level import runs
     when the function does) or, with ``top_level``, the imports that run when the module is
     imported (module level, outside ``if TYPE_CHECKING``), which is what a cycle needs.
-    ``from package import submodule`` imports the submodule, not the package's names."""
-    name = module_name(path)
+    ``from package import submodule`` imports the submodule, not the package's names.
+    ``name`` is the module's name for a file outside the package (a stage script)."""
+    name = name or module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     tree = ast.parse(path.read_text(), filename=str(path))
     nodes = (ast.walk(tree) if not top_level else
