@@ -739,6 +739,6 @@ def test_the_conditions_stage_tracks_the_step_limits_the_filters_read():
 
     stage = yaml.safe_load(Path("dvc.yaml").read_text())["stages"]["conditions"]
     source = inspect.getsource(filters)
-    read = {name for name in PSVParams.model_fields if f"limits.{name}" in source}
+    read = {name for name in PSVParams.model_fields if f"psv.{name}" in source}
     assert read == {"min_com_height", "max_step_length", "step_duration"}
     assert {f"psv.{name}" for name in read} <= set(stage["params"])
