@@ -41,7 +41,7 @@ from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.features.table import METADATA_KEY
 from step_viability.tracking.runs import RunRecord
 from step_viability.tracking.store import tracking_uri
-from step_viability.workspace import Layout
+from step_viability.workspace import PathTable
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_FAMILIES = ("statistical", "temporal", "advanced")
@@ -331,7 +331,7 @@ def test_stage_writes_a_sorted_table_and_its_report_identically_on_rerun(stage_w
                                                                         feat_steps):
     tmp_path = stage_workspace
     ids = [17, 3, 12, 8, 5, 1, 30, 2, 40, 9]
-    first, second = Layout(tmp_path / "first"), Layout(tmp_path / "second")
+    first, second = PathTable(tmp_path / "first"), PathTable(tmp_path / "second")
     args = ["--family", "advanced", "--params", str(REPO / "params.yaml")]
     for layout in (first, second):
         _write_step_table(layout.steps, feat_steps, ids)
@@ -381,7 +381,7 @@ def test_stage_fails_on_a_bad_config_before_reading_any_step(stage_workspace, ca
     assert stopped.value.code == 2 and "unknown family 'nonexistent'" in capsys.readouterr().err
     assert not (tmp_path / "mlflow.db").exists()  # nothing was started
     with pytest.raises(FeatureConfigError, match="missing columns"):
-        steps = Layout(tmp_path).steps
+        steps = PathTable(tmp_path).steps
         steps.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.table({"condition_id": [1], "label": pa.array([1], pa.int8())}), steps)
         _stage().main(["--family", "statistical", "--params", str(REPO / "params.yaml"),
@@ -391,7 +391,7 @@ def test_stage_fails_on_a_bad_config_before_reading_any_step(stage_workspace, ca
 def test_stage_is_an_mlflow_run_with_the_family_and_its_counts(stage_workspace, feat_steps):
     tmp_path = stage_workspace
     ids = list(range(1, 11))
-    layout = Layout(tmp_path)
+    layout = PathTable(tmp_path)
     _write_step_table(layout.steps, feat_steps, ids)
     _stage().main(["--family", "statistical", "--params", str(REPO / "params.yaml"),
                    "--root", str(tmp_path)])

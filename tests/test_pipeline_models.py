@@ -52,7 +52,7 @@ from step_viability.report.leakage import (
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.tracking.runs import RunRecord
 from step_viability.tracking.store import tracking_uri
-from step_viability.workspace import Layout, write_json
+from step_viability.workspace import PathTable, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 FAMILIES = ("statistical", "temporal", "advanced")
@@ -89,7 +89,7 @@ def write_params(workspace: Path, overrides: dict[str, Any]) -> Path:
     return path
 
 
-def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> Layout:
+def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> PathTable:
     """A workspace (a dvc.yaml stub unless present, params.yaml) with data/steps.parquet and
     the three feature tables: 30 stable and 30 unstable steps whose label depends mostly on
     the trunk (Q3) and then the swing foot (PSW_x)."""
@@ -97,7 +97,7 @@ def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> Layout:
     if not (root / "dvc.yaml").exists():
         (root / "dvc.yaml").write_text("stages: {}\n")
     write_params(root, overrides)
-    layout = Layout(root)
+    layout = PathTable(root)
     rng = np.random.default_rng(7)
     n = 2 * N_PER_CLASS
     condition_id = np.sort(rng.choice(10_000, n, replace=False)).astype(np.int64)
@@ -142,7 +142,7 @@ def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> Layout:
     return layout
 
 
-def run_stages(layout: Layout, stages: dict[str, list[list[str]]]) -> None:
+def run_stages(layout: PathTable, stages: dict[str, list[list[str]]]) -> None:
     for name, argvs in stages.items():
         module = load_stage(name)
         for argv in argvs:
@@ -157,7 +157,7 @@ ALL_STAGES = {"train": [["--family", name] for name in NAMES],
 
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PathTable]:
     """The workspace after every modeling stage ran once, in process, from its directory
     (so the MLflow store is the workspace's ``mlflow.db``)."""
     root = tmp_path_factory.mktemp("pipeline") / "ws"
@@ -218,7 +218,7 @@ def test_a_family_named_like_the_baseline_stops_dvc_before_work(tmp_path: Path) 
     assert "reports/oof/initial.csv" in result.stderr and "baseline" in result.stderr
 
 
-def test_every_declared_output_exists(workspace: Layout) -> None:
+def test_every_declared_output_exists(workspace: PathTable) -> None:
     declared = declared_outputs()
     missing = [p for paths in declared.values() for p in paths
                if not (workspace.root / p).exists()]
@@ -228,7 +228,7 @@ def test_every_declared_output_exists(workspace: Layout) -> None:
         assert record.stage == stage
 
 
-def test_metrics_files_hold_the_8_metrics_for_every_model(workspace: Layout) -> None:
+def test_metrics_files_hold_the_8_metrics_for_every_model(workspace: PathTable) -> None:
     for name in NAMES:
         record = json.loads(workspace.metrics(name).read_text())
         assert set(record["metrics"]) == set(METRIC_NAMES)
@@ -270,7 +270,7 @@ def assert_metrics_match(stored: dict[str, float], oof: pd.DataFrame) -> None:
         assert stored[name] == pytest.approx(expected[name], abs=1e-12), name
 
 
-def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: Layout) -> None:
+def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: PathTable) -> None:
     for name in NAMES:
         oof = pd.read_csv(workspace.oof(name))
         record = json.loads(workspace.metrics(name).read_text())
@@ -288,7 +288,7 @@ def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: 
             assert_metrics_match(arms[arm], rows)
 
 
-def test_non_finite_column_is_dropped_and_no_row_is(workspace: Layout) -> None:
+def test_non_finite_column_is_dropped_and_no_row_is(workspace: PathTable) -> None:
     for family in FAMILIES:
         data = json.loads(workspace.metrics(family).read_text())["data"]
         assert data["dropped_columns"] == {NAN_COLUMN: 1}
@@ -296,7 +296,7 @@ def test_non_finite_column_is_dropped_and_no_row_is(workspace: Layout) -> None:
     assert json.loads(workspace.metrics("initial").read_text())["data"]["n_features"] == 10
 
 
-def test_saved_forest_reproduces_its_training_predictions(workspace: Layout) -> None:
+def test_saved_forest_reproduces_its_training_predictions(workspace: PathTable) -> None:
     model = load_model(workspace.model("initial"))
     table = pq.read_table(workspace.steps, columns=["condition_id", *INITIAL_STATE_COLUMNS])
     X = table.to_pandas().sort_values("condition_id").set_index("condition_id")
@@ -308,7 +308,7 @@ def test_saved_forest_reproduces_its_training_predictions(workspace: Layout) -> 
 
 
 def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     client = MlflowClient(tracking_uri(workspace.root))
     experiment = client.get_experiment_by_name("step-viability")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
@@ -370,7 +370,7 @@ EXPECTED_FIGURES = {"roc_families.png", "roc_ablation.png", "importance_by_serie
                     "tuning_trials.png"}
 
 
-def test_report_and_every_figure_exist(workspace: Layout) -> None:
+def test_report_and_every_figure_exist(workspace: PathTable) -> None:
     text = workspace.report.read_text()
     linked = set(re.findall(r"\]\(figures/([\w.-]+)\)", text))
     assert linked == EXPECTED_FIGURES
@@ -384,7 +384,7 @@ def test_report_and_every_figure_exist(workspace: Layout) -> None:
         assert heading in text
 
 
-def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layout) -> None:
+def test_report_states_the_conclusions_computed_from_the_metrics(workspace: PathTable) -> None:
     text = workspace.report.read_text()
     baseline = json.loads(workspace.metrics("initial").read_text())["metrics"]
     for family in FAMILIES:
@@ -427,7 +427,7 @@ def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layo
 
 
 def test_report_scores_the_oof_predictions_again_on_the_steps_starting_inside_the_trunk_range(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     found = json.loads(workspace.findings.read_text())["trunk_start"]
     steps = pq.read_table(workspace.steps, columns=["condition_id", "S1_Q3"]).to_pandas()
     lo, hi = found["trunk_range"]
@@ -446,7 +446,7 @@ def test_report_scores_the_oof_predictions_again_on_the_steps_starting_inside_th
 
 
 def test_report_scores_the_planned_series_crossing_of_the_posture_bounds(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     found = json.loads(workspace.findings.read_text())["plan_exceedance"]
     steps = pq.read_table(workspace.steps, columns=["label", "Q3", "CoM_y"]).to_pandas()
     lo, hi = -math.pi / 4, math.pi / 4  # params.yaml's psv.trunk_range, 0.231 m its floor
@@ -520,7 +520,7 @@ def digest(paths: list[Path]) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
 
 
-def test_rerun_gives_identical_bytes(workspace: Layout) -> None:
+def test_rerun_gives_identical_bytes(workspace: PathTable) -> None:
     outputs = [workspace.oof("initial"), workspace.metrics("initial"), workspace.roc("initial"),
                workspace.report, workspace.findings, *sorted(workspace.figures_dir.iterdir())]
     before = digest(outputs)
@@ -580,7 +580,7 @@ if __name__ == "__main__":
 
 
 def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     inputs = document.load_inputs(workspace, FAMILIES, "quick")
     coverage = {"S1_Q1": {"grid_values_covered": 0.5, "tv_distance": 0.1},
                 "S1_Q2": {"grid_values_covered": 1.0, "tv_distance": 0.3},

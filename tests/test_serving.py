@@ -59,7 +59,7 @@ from step_viability.serving.selection import (
     operating_point,
     select_champion,
 )
-from step_viability.workspace import Layout
+from step_viability.workspace import PathTable
 from test_pipeline_models import load_stage, run_stages, write_params
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,13 +125,13 @@ def featurize(root: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PathTable]:
     root = tmp_path_factory.mktemp("serving") / "ws"
     root.mkdir()
     (root / "dvc.yaml").write_text("stages: {}\n")
     write_params(root, OVERRIDES)
     steps, label = labelled_steps(N_STEPS, seed=1)
-    layout = Layout(root)
+    layout = PathTable(root)
     write_steps(layout.steps, steps, label)
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(root)
@@ -148,14 +148,14 @@ def held_out() -> tuple[list[dict[str, np.ndarray]], np.ndarray]:
     return labelled_steps(N_HELD_OUT, seed=2)
 
 
-def champion_record(layout: Layout) -> dict[str, Any]:
+def champion_record(layout: PathTable) -> dict[str, Any]:
     return json.loads((layout.root / "reports" / "serving" / "champion.json").read_text())
 
 
 # --- selection and operating point ---------------------------------------------------------
 
 
-def test_champion_is_the_best_top_k_candidate_with_the_fewest_sensors(workspace: Layout) -> None:
+def test_champion_is_the_best_top_k_candidate_with_the_fewest_sensors(workspace: PathTable) -> None:
     record = champion_record(workspace)
     rows = record["candidates"]
     # the scores, recomputed from the out-of-fold predictions the stages wrote
@@ -178,7 +178,7 @@ def test_champion_is_the_best_top_k_candidate_with_the_fewest_sensors(workspace:
     assert len(manifest.columns) == 3 and manifest.candidate == record["champion"]
 
 
-def test_threshold_is_the_lowest_meeting_the_target_specificity(workspace: Layout) -> None:
+def test_threshold_is_the_lowest_meeting_the_target_specificity(workspace: PathTable) -> None:
     point = champion_record(workspace)["operating_point"]
     manifest, _ = load_champion(workspace.root / "models" / "champion")
     family, method = manifest.family, manifest.method
@@ -236,7 +236,7 @@ def test_operating_point_brute_force() -> None:
 # --- fast path -------------------------------------------------------------------------------
 
 
-def test_flat_forest_equals_sklearn_on_every_held_out_row(workspace: Layout,
+def test_flat_forest_equals_sklearn_on_every_held_out_row(workspace: PathTable,
                                                           held_out: Any) -> None:
     manifest, forest = load_champion(workspace.root / "models" / "champion")
     classifier = manifest.classifier(forest)
@@ -298,7 +298,7 @@ def test_skops_files_are_byte_reproducible(tmp_path: Path) -> None:
 
 
 def test_c_export_gives_the_labels_of_python_on_every_held_out_step(
-        workspace: Layout, held_out: Any, tmp_path: Path) -> None:
+        workspace: PathTable, held_out: Any, tmp_path: Path) -> None:
     """The sources the export stage wrote, compiled again with gcc here: the labels,
     probabilities and domain decisions of Python on every held-out step and on the issue's
     physically impossible steps."""
@@ -322,7 +322,7 @@ def test_c_export_gives_the_labels_of_python_on_every_held_out_step(
     assert "generated" in (tmp_path / "step_viability.c").read_text()[:400].lower()
 
 
-def exported_harness(workspace: Layout, directory: Path) -> Path:
+def exported_harness(workspace: PathTable, directory: Path) -> Path:
     """The sources of the export stage compiled in ``directory``."""
     for path in (workspace.root / "models" / "embedded").iterdir():
         shutil.copy(path, directory)
@@ -351,7 +351,7 @@ def impossible_steps(held_out: Any) -> dict[str, dict[str, np.ndarray]]:
                                  {**step, "CoM_y": top}], strict=True))
 
 
-def test_training_and_held_out_steps_are_in_the_domain(workspace: Layout,
+def test_training_and_held_out_steps_are_in_the_domain(workspace: PathTable,
                                                        held_out: Any) -> None:
     """The register stage wrote the envelope of the balanced steps' features (as the served
     classifier computes them) and the robot's bounds: every training step is in the domain,
@@ -369,7 +369,7 @@ def test_training_and_held_out_steps_are_in_the_domain(workspace: Layout,
 
 
 def test_impossible_steps_are_answered_out_of_the_domain_in_process(
-        workspace: Layout, held_out: Any) -> None:
+        workspace: PathTable, held_out: Any) -> None:
     """Through the classifier and the registered pyfunc: in_domain false, stable false,
     p_stable 0 and the reason; a genuine step beside them is answered as before."""
     classifier = load_classifier(workspace.champion_dir)
@@ -403,7 +403,7 @@ def narrowed(classifier: StepClassifier, step: np.ndarray, column: int) -> StepC
                                                                       envelope=envelope))
 
 
-def test_a_feature_outside_the_training_envelope_names_its_column(workspace: Layout,
+def test_a_feature_outside_the_training_envelope_names_its_column(workspace: PathTable,
                                                                   held_out: Any) -> None:
     """A genuine step whose last feature lies just above the envelope: not in the domain,
     the column named, through the classifier and through the pyfunc's output table."""
@@ -440,7 +440,7 @@ def test_impossible_steps_are_answered_out_of_the_domain_over_http(
 
 
 def test_impossible_steps_are_answered_out_of_the_domain_in_c(
-        workspace: Layout, held_out: Any, tmp_path: Path) -> None:
+        workspace: PathTable, held_out: Any, tmp_path: Path) -> None:
     """Through the exported C: in_domain 0, label 0, p_stable 0 and the bound Python names."""
     classifier = load_classifier(workspace.champion_dir)
     steps = classifier.validated(list(impossible_steps(held_out).values()))
@@ -515,7 +515,7 @@ def test_register_stops_before_work_when_steps_are_shorter_than_min_samples(
     (root / "dvc.yaml").write_text("stages: {}\n")
     write_params(root, {**OVERRIDES, "champion": {"min_samples": 130}})
     steps, label = labelled_steps(20, seed=3)  # 120 to 320 samples
-    write_steps(Layout(root).steps, steps, label)
+    write_steps(PathTable(root).steps, steps, label)
     with pytest.raises(SystemExit) as stopped:
         load_stage("register").main(["--root", str(root), "--params", str(root / "params.yaml")])
     assert stopped.value.code == 2
@@ -525,7 +525,7 @@ def test_register_stops_before_work_when_steps_are_shorter_than_min_samples(
 # --- registry --------------------------------------------------------------------------------
 
 
-def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: Layout,
+def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: PathTable,
                                                                held_out: Any) -> None:
     client = MlflowClient()
     version = client.get_model_version_by_alias("step-viability", "champion")
@@ -553,7 +553,7 @@ def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: Layout
             model.predict(frame, params={"threshold": bad})
 
 
-def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: Layout,
+def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: PathTable,
                                                                   tmp_path: Path) -> None:
     """In a fresh process where casadi, dask, optuna and shap cannot be imported, the
     registered model loads from the code it carries and predicts."""
@@ -583,7 +583,7 @@ def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: Lay
     assert answer["p"] == manifest.classifier(forest).predict_step(body["dataframe_records"][0])
 
 
-def test_rerunning_register_does_not_add_a_version(workspace: Layout) -> None:
+def test_rerunning_register_does_not_add_a_version(workspace: PathTable) -> None:
     client = MlflowClient()
     artifact = workspace.root / "models" / "champion"
     before = {p.name: p.read_bytes() for p in artifact.iterdir()}
@@ -597,7 +597,7 @@ def test_rerunning_register_does_not_add_a_version(workspace: Layout) -> None:
     assert registry["new_version"] is False and registry["version"] == 1
 
 
-def test_an_experiment_registers_a_version_but_leaves_the_alias(workspace: Layout) -> None:
+def test_an_experiment_registers_a_version_but_leaves_the_alias(workspace: PathTable) -> None:
     """An experiment (``DVC_EXP_NAME`` set) with another forest size registers the new
     artifact as a version tagged with the experiment, and ``@champion`` stays; only the
     explicit promotion moves it. The committed params then restore the champion."""
@@ -645,7 +645,7 @@ def test_an_experiment_registers_a_version_but_leaves_the_alias(workspace: Layou
 
 
 def test_a_paper_run_registers_its_own_version_and_alias_and_leaves_the_quick_one(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     """The register stage on ``profile: paper`` (its results under ``reports/paper``) adds a
     version tagged ``profile=paper`` behind ``@champion-paper``, even for an artifact equal
     to the quick champion's, and ``@champion`` stays; promoting a paper version moves
@@ -655,7 +655,7 @@ def test_a_paper_run_registers_its_own_version_and_alias_and_leaves_the_quick_on
     client = MlflowClient()
     champion = client.get_model_version_by_alias("step-viability", "champion")
     assert champion.tags["profile"] == "quick"
-    paper_layout = Layout(workspace.root, Path("reports/paper"))
+    paper_layout = PathTable(workspace.root, Path("reports/paper"))
     for name in ("oof", "ablation", "importance", "metrics", "plots"):
         shutil.copytree(workspace.reports_dir / name, paper_layout.reports_dir / name)
     params = workspace.root / "params.yaml"
@@ -725,7 +725,7 @@ MAX_BODY_BYTES, MAX_ERROR_BYTES = 4_000_000, 2000
 
 
 @pytest.fixture(scope="module")
-def servers(workspace: Layout) -> Iterator[dict[str, str]]:
+def servers(workspace: PathTable) -> Iterator[dict[str, str]]:
     """The champion alias served on free loopback ports, both started at once: ``guarded``
     by the documented launcher (``serving.serve``, body limit and error cap lowered) and
     ``plain`` by ``mlflow models serve``."""
@@ -778,7 +778,7 @@ def as_json(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 @pytest.mark.parametrize("kind", ["guarded", "plain"])
-def test_served_champion_answers_like_in_process(workspace: Layout, servers: dict[str, str],
+def test_served_champion_answers_like_in_process(workspace: PathTable, servers: dict[str, str],
                                                  kind: str, held_out: Any) -> None:
     steps = held_out[0][:5]
     manifest, forest = load_champion(workspace.root / "models" / "champion")
@@ -868,7 +868,7 @@ def test_malformed_requests_get_4xx_with_a_message(servers: dict[str, str], kind
 
 
 def test_the_guard_answers_what_mlflow_would_answer_with_500_or_an_echo(
-        server: str, workspace: Layout) -> None:
+        server: str, workspace: PathTable) -> None:
     """Through the documented launcher: no Content-Type is JSON; deep nesting is a 400; an
     oversized body a 413; a big body that is not JSON, or a step quoting a long text, a 400
     no longer than the cap that still holds the model's message; undeclared params a 400."""
@@ -1004,7 +1004,7 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
     assert model.predict(frame)["p_stable"].between(0, 1).all()
     assert raw_steps(root / "data" / "steps.parquet", SERIES)[0]["Q3"].size == steps[0]["Q3"].size
 
-    layout, per_family = Layout(root), ("featurize", "train", "importance", "ablate", "tune")
+    layout, per_family = PathTable(root), ("featurize", "train", "importance", "ablate", "tune")
     with_mine = merge(params, {"features": {"families": {
         "mine": [{"name": "mean"}, {"name": "maximum"}]}}})
     (root / "params.yaml").write_text(yaml.safe_dump(with_mine, sort_keys=False))

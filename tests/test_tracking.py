@@ -30,11 +30,11 @@ from step_viability.tracking.runs import (
     log_metrics,
     pipeline_key,
     process_resources,
-    run_record_path,
     source_is_dirty,
     stage_run,
 )
-from step_viability.tracking.store import repository_root, tracking_uri
+from step_viability.tracking.store import repository_root, tracking_uri, workspace_root
+from step_viability.workspace import PathTable
 
 TESTS_DIR = Path(__file__).resolve().parent
 FAMILIES = ("initial", "tsfresh")
@@ -43,10 +43,13 @@ PARAMS_YAML = "compute:\n  n_workers: 2\nbalance:\n  n_per_class: 250\n"
 
 def run_stage(stage_name: str, fail: bool) -> None:
     """Entry point of the stage subprocesses: a stage run with metrics, nested per-family
-    runs and a JSON artifact; raises at the end when ``fail``."""
+    runs and a JSON artifact, its record under ``$STAGE_REPORTS`` (default ``reports``);
+    raises at the end when ``fail``."""
+    paths = PathTable(workspace_root(), Path(os.environ.get("STAGE_REPORTS", "reports")))
     with stage_run(stage_name, params={"balance": {"n_per_class": 250},
                                        "compute": ComputeParams(n_workers=2)},
-                   tags={"owner": "tests"}):
+                   tags={"owner": "tests"},
+                   record_path=paths.run_record(stage_name)):
         log_metrics({"counts": {"stable": np.int64(3), "unstable": 2}, "stable_fraction": 0.6})
         for family in FAMILIES:
             with child_run(family, params={"family": family}):
@@ -247,7 +250,8 @@ def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
     experiment_dir = make_workspace(root / ".dvc" / "tmp" / "exps" / "tmp1",
                                     PARAMS_YAML.replace("250", "4000"))
     returncode, output = finish(start_stage("label", experiment_dir, fail=True,
-                                            DVC_ROOT=str(root), DVC_EXP_NAME="paper-scale"))
+                                            DVC_ROOT=str(root), DVC_EXP_NAME="paper-scale",
+                                            STAGE_REPORTS="reports/paper"))
     assert returncode != 0
     assert "injected stage failure" in output
 
@@ -259,7 +263,8 @@ def test_queued_experiment_logs_to_the_dvc_root_store_and_records_failure(
     assert parent.info.run_name.startswith("pipeline paper-scale")
     assert (stage.info.status, parent.info.status) == ("FAILED", "FAILED")
     assert stage.data.metrics["resources.wall_s"] > 0  # a failed stage says what it used
-    record = RunRecord.read(experiment_dir / "reports" / "runs" / "label.json")
+    assert not (experiment_dir / "reports" / "runs").exists()  # the record follows the profile
+    record = RunRecord.read(experiment_dir / "reports" / "paper" / "runs" / "label.json")
     assert (record.run_id, record.parent_run_id) == (stage.info.run_id, parent.info.run_id)
     experiment = MlflowClient(tracking_uri(root)).get_experiment(record.experiment_id)
     assert experiment.artifact_location == (root / "mlartifacts").as_uri()
@@ -275,7 +280,6 @@ def test_tracking_uri_is_absolute_and_honours_dvc_root(
     assert repository_root() == workspace
     assert tracking_uri() == f"sqlite:///{workspace}/mlflow.db"
     assert tracking_uri().startswith("sqlite:////")
-    assert run_record_path("train@initial") == workspace / "reports/runs/train@initial.json"
 
     elsewhere = tmp_path / "real-root"
     monkeypatch.setenv("DVC_ROOT", str(elsewhere))
@@ -364,3 +368,12 @@ def test_process_resources_counts_the_cpu_of_a_running_child() -> None:
     finally:
         child.communicate("")
     assert counted >= 0.4  # psutil reads CPU times in clock ticks
+
+
+def test_a_stage_run_names_its_record_path() -> None:
+    """No default path: one would ignore the profile's ``reports`` directory."""
+    import inspect
+
+    record_path = inspect.signature(stage_run).parameters["record_path"]
+    assert record_path.default is inspect.Parameter.empty
+    assert record_path.kind is inspect.Parameter.KEYWORD_ONLY

@@ -11,7 +11,7 @@ Top-level sections (unknown keys are rejected at every level):
 * ``profile`` and ``profiles`` — the scale of a run:
   :class:`~step_viability.dataset.params.ProfileParams` by name
   (``quick`` by default, ``paper`` for the paper's 4000 + 4000);
-* ``reports`` — the directory of this run's results (``Layout.reports``). ``dvc.yaml``
+* ``reports`` — the directory of this run's results (``PathTable.reports``). ``dvc.yaml``
   interpolates it into every results path, and it must be the active profile's
   ``reports``, so a paper run (``-S profile=paper -S reports=reports/paper``) cannot
   overwrite the quick profile's committed results;
@@ -43,7 +43,7 @@ from step_viability.modeling.params import ModelingParams
 from step_viability.psv.params import PSVParams
 from step_viability.psv.trajectory import SAMPLE_RATE_HZ
 from step_viability.serving.params import ChampionParams
-from step_viability.workspace import DEFAULT_REPORTS, Layout
+from step_viability.workspace import DEFAULT_REPORTS, PathTable
 
 DEFAULT_PROFILE = "quick"
 
@@ -113,9 +113,9 @@ class Params(ModelingParams):
         """The profile ``profile`` names."""
         return self.profiles[self.profile]
 
-    def layout(self, root: Path) -> Layout:
+    def layout(self, root: Path) -> PathTable:
         """The stages' path table for the workspace ``root`` and this run's ``reports``."""
-        return Layout(root, self.reports)
+        return PathTable(root, self.reports)
 
     @property
     def modeling(self) -> ModelingParams:

@@ -1,4 +1,4 @@
-"""The workspace on disk: where every stage's inputs and outputs live (:class:`Layout`, the
+"""The workspace on disk: where every stage's inputs and outputs live (:class:`PathTable`, the
 one path table; ``dvc.yaml`` declares the same paths), the command line every stage shares
 (:func:`stage_parser`), and the one way files are written.
 
@@ -79,7 +79,7 @@ def checked_family(parser: argparse.ArgumentParser, family: str, choices: Sequen
 
 
 @dataclass(frozen=True)
-class Layout:
+class PathTable:
     """Every input and output path of the stages, under ``root`` (the workspace: the
     directory of ``dvc.yaml``). ``reports`` is the profile's results directory relative to
     ``root`` (params ``reports``: ``reports`` for the quick profile, ``reports/paper`` for the

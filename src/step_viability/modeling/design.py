@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 
 from step_viability.dataset.schema import ID_COLUMN, INITIAL_STATE_COLUMNS, LABEL_COLUMN
 from step_viability.features.params import INITIAL
-from step_viability.workspace import Layout
+from step_viability.workspace import PathTable
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ def finite_design(name: str, table: pd.DataFrame) -> Design:
                   table[LABEL_COLUMN].astype(int), dropped)
 
 
-def load_design(layout: Layout, name: str) -> Design:
+def load_design(layout: PathTable, name: str) -> Design:
     """The design matrix of a family, or of ``initial`` (module docstring)."""
     if name == INITIAL:
         columns = [ID_COLUMN, LABEL_COLUMN, *INITIAL_STATE_COLUMNS]

@@ -50,7 +50,7 @@ from step_viability.modeling.bootstrap import metrics_with_intervals
 from step_viability.modeling.cross_validation import assign_folds, cross_validate
 from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.params import CrossValidationParams, ForestParams, GroupScheme
-from step_viability.workspace import Layout
+from step_viability.workspace import PathTable
 
 GROUP_SCHEMES: tuple[GroupScheme, ...] = ("none", "posture", "block")
 # The lattice coordinates among the ten S1 columns: Q1..Q4 (positions), Q̇1..Q̇5 (speeds).
@@ -148,7 +148,7 @@ def table_states(path: Any, ids: np.ndarray) -> np.ndarray:
     return np.column_stack([rows[c].to_numpy() for c in INITIAL_STATE_COLUMNS])
 
 
-def design_groups(layout: Layout, ids: np.ndarray, cv: CrossValidationParams,
+def design_groups(layout: PathTable, ids: np.ndarray, cv: CrossValidationParams,
                   angle_step: float, speed_step: float) -> IntArray | None:
     """The ``cv.groups`` group of every design row ``ids`` (condition ids), from its S1 in
     ``data/steps.parquet`` on the lattice of ``angle_step`` and ``speed_step``

@@ -1,6 +1,6 @@
 """The result files of the per-family importance, ablate and tune stages read back, several
 families combined into one record: what the report shows and the champion is chosen from
-(paths: ``step_viability.workspace.Layout``)."""
+(paths: ``step_viability.workspace.PathTable``)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Any
 
 import pandas as pd
 
-from step_viability.workspace import Layout, read_json
+from step_viability.workspace import PathTable, read_json
 
 IMPORTANCE_TABLES = ("features", "by_series", "top")
 
@@ -27,7 +27,7 @@ class AblationResults:
     roc: pd.DataFrame
 
 
-def load_importance(layout: Layout, families: Sequence[str]) -> dict[str, Any]:
+def load_importance(layout: PathTable, families: Sequence[str]) -> dict[str, Any]:
     """The importance@<family> records of ``families`` as one: ``methods``, ``top_k``,
     ``cv_metrics`` per family and the tidy ``features``, ``by_series`` and ``top`` rows of every
     family (each row names its ``family``)."""
@@ -37,7 +37,7 @@ def load_importance(layout: Layout, families: Sequence[str]) -> dict[str, Any]:
             **{key: [row for r in records for row in r[key]] for key in IMPORTANCE_TABLES}}
 
 
-def load_ablation(layout: Layout, families: Sequence[str]) -> AblationResults:
+def load_ablation(layout: PathTable, families: Sequence[str]) -> AblationResults:
     """The ablate@<family> files of ``families`` combined (:class:`AblationResults`)."""
     metrics = [read_json(layout.ablation_metrics(family)) for family in families]
     return AblationResults(
@@ -50,7 +50,7 @@ def load_ablation(layout: Layout, families: Sequence[str]) -> AblationResults:
                       ignore_index=True))
 
 
-def load_tuning(layout: Layout, families: Sequence[str]) -> dict[str, Any]:
+def load_tuning(layout: PathTable, families: Sequence[str]) -> dict[str, Any]:
     """The tune@<family> records of ``families`` as one: the settings (``n_trials``,
     ``scoring``, ``inner_splits``), ``skipped`` (and its ``reason``) and, when not skipped,
     ``families.<family>`` → that family's ``result``."""

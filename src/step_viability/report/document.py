@@ -46,13 +46,13 @@ from step_viability.report.leakage import (
 from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
 from step_viability.workspace import (
     DEFAULT_REPORTS,
-    Layout,
     read_json,
     read_optional_json,
     write_bytes,
     write_json,
     write_text,
 )
+from step_viability.workspace import PathTable as Layout
 
 METRIC_LABELS = {"balanced_accuracy": "Balanced accuracy", "precision": "Precision",
                  "recall": "Recall", "f1": "F1 score", "specificity": "Specificity",

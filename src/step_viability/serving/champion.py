@@ -30,10 +30,10 @@ from step_viability.serving.domain import Envelope, StepDomain, physical_bounds
 from step_viability.serving.latency import timings_ms
 from step_viability.serving.params import ChampionParams
 from step_viability.serving.selection import ALL_FEATURES, Candidate
-from step_viability.workspace import Layout
+from step_viability.workspace import PathTable
 
 
-def load_candidates(layout: Layout, features: FeaturesParams,
+def load_candidates(layout: PathTable, features: FeaturesParams,
                     modeling: ModelingParams) -> list[Candidate]:
     """Every candidate of ``serving.selection``, in tie-break order: per family of
     ``features.families``, the full-family forest (reports/oof/<family>.csv) then each
@@ -62,7 +62,7 @@ def load_candidates(layout: Layout, features: FeaturesParams,
     return candidates
 
 
-def fit_candidate(layout: Layout, candidate: Candidate, modeling: ModelingParams,
+def fit_candidate(layout: PathTable, candidate: Candidate, modeling: ModelingParams,
                   n_jobs: int = 1) -> RandomForestClassifier:
     """The candidate's forest (``model`` parameters) fitted on every balanced step."""
     design = load_design(layout, candidate.family)
@@ -107,7 +107,7 @@ def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndar
             for i in np.flatnonzero(keep)]
 
 
-def candidate_p99(layout: Layout, candidates: Sequence[Candidate], features: FeaturesParams,
+def candidate_p99(layout: PathTable, candidates: Sequence[Candidate], features: FeaturesParams,
                   modeling: ModelingParams, settings: ChampionParams,
                   steps: Sequence[Mapping[str, np.ndarray]]) -> dict[str, float]:
     """Single-step p99 [ms] of every candidate's fast path (for ``rule: latency_budget``)."""
@@ -135,7 +135,7 @@ def check_step_lengths(steps: Sequence[Mapping[str, np.ndarray]], settings: Cham
             f"({settings.max_samples})")
 
 
-def provenance(layout: Layout, candidate: Candidate, point: Mapping[str, float],
+def provenance(layout: PathTable, candidate: Candidate, point: Mapping[str, float],
                hashed_params: Mapping[str, BaseModel], rule: str) -> dict[str, str]:
     """The version tags that say where the champion comes from: rule, candidate, features,
     hashes of the balanced steps, of the family's feature table and of ``hashed_params``

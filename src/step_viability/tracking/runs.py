@@ -39,7 +39,7 @@ from step_viability.tracking.store import (
     tracking_uri,
     workspace_root,
 )
-from step_viability.workspace import Layout, json_text, write_json
+from step_viability.workspace import json_text, write_json
 
 PIPELINE_KEY_TAG = "pipeline_key"
 RUN_KIND_TAG = "run_kind"
@@ -72,12 +72,6 @@ class RunRecord:
     def read(cls, path: Path) -> RunRecord:
         """Read a record written by :meth:`write`."""
         return cls(**json.loads(path.read_text()))
-
-
-def run_record_path(stage_name: str, workspace: Path | None = None) -> Path:
-    """``<workspace>/reports/runs/<stage_name>.json`` (``Layout.run_record``): declare it in
-    the stage's ``outs``."""
-    return Layout(workspace or workspace_root()).run_record(stage_name)
 
 
 def git_commit(directory: Path) -> str | None:
@@ -274,14 +268,15 @@ def stage_run(
     params: Mapping[str, Any] | BaseModel | None = None,
     tags: Mapping[str, str] | None = None,
     *,
-    record_path: Path | None = None,
+    record_path: Path,
 ) -> Iterator[mlflow.ActiveRun]:
     """Open the MLflow run of one DVC stage, under its pipeline execution's parent run.
 
     Creates the store if needed (once, under an inter-process lock), finds or creates the
     parent, points this process's MLflow at the store and the project's experiment, starts
     the stage run (tags ``stage``, ``pipeline_key``, ``run_kind=stage`` and ``tags``), logs
-    ``params`` and writes the run-id record (default :func:`run_record_path`). On the way out
+    ``params`` and writes the run-id record to ``record_path`` (``PathTable.run_record`` of the
+    stage's profile: a DVC output of the stage). On the way out
     it logs :func:`process_resources` as ``resources.*`` metrics. The run, and the parent,
     end ``FINISHED``, or ``FAILED`` if the block raises. Use one stage run per
     process; log with :func:`log_metrics` and friends, or the ``mlflow`` API, inside.
@@ -314,7 +309,7 @@ def stage_run(
                 experiment_name=EXPERIMENT_NAME,
                 pipeline_key=key,
                 tracking_uri=RELATIVE_TRACKING_URI,
-            ).write(record_path or run_record_path(stage_name, workspace))
+            ).write(record_path)
             log_params(params or {})
             try:
                 yield run
