@@ -12,6 +12,7 @@ stages:
     deps:
       - stages/profile.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
       - src/step_viability/dataset/grid.py
@@ -21,6 +22,7 @@ stages:
       - src/step_viability/features/windows.py
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
       - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
@@ -41,6 +43,7 @@ stages:
     deps:
       - stages/conditions.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
       - src/step_viability/dataset/filters.py
@@ -52,6 +55,7 @@ stages:
       - src/step_viability/features/windows.py
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
       - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
@@ -81,6 +85,7 @@ stages:
     deps:
       - stages/library.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/executor.py
       - src/step_viability/compute/faults.py
       - src/step_viability/compute/params.py
@@ -100,6 +105,7 @@ stages:
       - src/step_viability/features/windows.py
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
       - src/step_viability/psv
       - src/step_viability/robot
       - src/step_viability/section.py
@@ -126,6 +132,7 @@ stages:
     deps:
       - stages/label.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/executor.py
       - src/step_viability/compute/faults.py
       - src/step_viability/compute/params.py
@@ -145,6 +152,7 @@ stages:
       - src/step_viability/features/windows.py
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
       - src/step_viability/psv
       - src/step_viability/robot
       - src/step_viability/section.py
@@ -182,6 +190,7 @@ stages:
     deps:
       - stages/balance.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/executor.py
       - src/step_viability/compute/faults.py
       - src/step_viability/compute/params.py
@@ -202,6 +211,7 @@ stages:
       - src/step_viability/features/windows.py
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
       - src/step_viability/psv
       - src/step_viability/robot
       - src/step_viability/section.py
@@ -233,6 +243,7 @@ stages:
         - data/steps.parquet
         - stages/featurize.py
         - src/step_viability/__init__.py
+        - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
         - src/step_viability/dataset/grid.py
@@ -249,6 +260,7 @@ stages:
         - src/step_viability/features/windows.py
         - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
+        - src/step_viability/paths.py
         - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
@@ -274,6 +286,7 @@ stages:
       - data/steps.parquet
       - stages/train.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
       - src/step_viability/dataset/grid.py
@@ -288,6 +301,7 @@ stages:
       - src/step_viability/modeling/groups.py
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
       - src/step_viability/persistence.py
       - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
@@ -330,6 +344,7 @@ stages:
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/train.py
         - src/step_viability/__init__.py
+        - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
         - src/step_viability/dataset/grid.py
@@ -344,6 +359,7 @@ stages:
         - src/step_viability/modeling/groups.py
         - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
+        - src/step_viability/paths.py
         - src/step_viability/persistence.py
         - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
@@ -383,6 +399,7 @@ stages:
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/importance.py
         - src/step_viability/__init__.py
+        - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
         - src/step_viability/dataset/grid.py
@@ -398,6 +415,7 @@ stages:
         - src/step_viability/modeling/importance.py
         - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
+        - src/step_viability/paths.py
         - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
@@ -429,6 +447,7 @@ stages:
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/ablate.py
         - src/step_viability/__init__.py
+        - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
         - src/step_viability/dataset/grid.py
@@ -445,6 +464,7 @@ stages:
         - src/step_viability/modeling/importance.py
         - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
+        - src/step_viability/paths.py
         - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
@@ -483,6 +503,7 @@ stages:
         - data/steps.parquet   # S1 of every row: the groups of cv.groups
         - stages/tune.py
         - src/step_viability/__init__.py
+        - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
         - src/step_viability/dataset/grid.py
@@ -498,6 +519,7 @@ stages:
         - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
         - src/step_viability/modeling/tuning.py
+        - src/step_viability/paths.py
         - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
@@ -526,6 +548,7 @@ stages:
     deps:
       - stages/report.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/executor.py
       - src/step_viability/compute/faults.py
       - src/step_viability/compute/params.py
@@ -557,6 +580,7 @@ stages:
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/modeling/results.py
+      - src/step_viability/paths.py
       - src/step_viability/persistence.py
       - src/step_viability/psv
       - src/step_viability/report
@@ -606,6 +630,7 @@ stages:
     deps:
       - stages/register.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
       - src/step_viability/dataset/grid.py
@@ -627,6 +652,7 @@ stages:
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/modeling/results.py
+      - src/step_viability/paths.py
       - src/step_viability/persistence.py
       - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
@@ -679,6 +705,7 @@ stages:
     deps:
       - stages/export.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
       - src/step_viability/dataset/grid.py
@@ -700,6 +727,7 @@ stages:
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/modeling/results.py
+      - src/step_viability/paths.py
       - src/step_viability/persistence.py
       - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
@@ -736,6 +764,7 @@ stages:
     deps:
       - stages/holdout.py
       - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
       - src/step_viability/compute/executor.py
       - src/step_viability/compute/faults.py
       - src/step_viability/compute/params.py
@@ -756,6 +785,7 @@ stages:
       - src/step_viability/features/windows.py
       - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
       - src/step_viability/psv
       - src/step_viability/robot
       - src/step_viability/section.py

@@ -6,7 +6,7 @@
     python benchmarks/stage_resources.py --exp-name paper-run --attempts 3 --json PATH   # 2 kills
 
 Every stage run logs ``resources.wall_s``, ``resources.cpu_s``, ``resources.peak_rss_mb``
-and ``resources.peak_child_rss_mb`` when it ends (``tracking.runs.process_resources``: the stage
+and ``resources.peak_child_rss_mb`` when it ends (``tracking.log.process_resources``: the stage
 process's own peak and the largest peak of a finished child, e.g. a Dask worker; concurrent
 children are not summed). This script finds the pipeline's parent run (the latest one, or the
 one of ``DVC_EXP_NAME`` = ``--exp-name``), takes the last run of each stage below it and

@@ -17,13 +17,15 @@ from collections.abc import Sequence
 import mlflow
 import pandas as pd
 
+from step_viability.command_line import checked_family, stage_parser
 from step_viability.config import load_stage_params
 from step_viability.modeling.ablation import ablate
 from step_viability.modeling.design import load_design
 from step_viability.modeling.groups import design_groups
 from step_viability.modeling.metrics import evaluation_record
-from step_viability.tracking.runs import child_run, log_metrics, stage_run
-from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
+from step_viability.tracking.log import log_metrics
+from step_viability.tracking.runs import child_run, stage_run
+from step_viability.workspace import write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -15,11 +15,13 @@ from collections.abc import Sequence
 
 import pyarrow.parquet as pq
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import balance_report, select_steps, write_steps
-from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
-from step_viability.workspace import stage_parser, write_json
+from step_viability.tracking.log import log_json_artifact, log_metrics
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

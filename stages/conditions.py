@@ -11,11 +11,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.dataset.pool import build_pool
 from step_viability.robot.model import build_model
-from step_viability.tracking.runs import log_metrics, stage_run
-from step_viability.workspace import stage_parser, write_json, write_table
+from step_viability.tracking.log import log_metrics
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_json, write_table
 
 
 def main(argv: Sequence[str] | None = None) -> None:

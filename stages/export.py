@@ -21,6 +21,7 @@ from pathlib import Path
 
 import mlflow
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.serving.artifact import load_classifier
 from step_viability.serving.c_export.harness import (
@@ -31,8 +32,9 @@ from step_viability.serving.c_export.harness import (
 )
 from step_viability.serving.c_export.sources import write_c_sources
 from step_viability.serving.champion import raw_steps
-from step_viability.tracking.runs import log_metrics, stage_run
-from step_viability.workspace import stage_parser, write_json
+from step_viability.tracking.log import log_metrics
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_json
 
 TOLERANCE = 1e-6
 

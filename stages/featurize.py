@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 import mlflow
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.features.extract import plan_family
 from step_viability.features.params import FeatureConfigError
@@ -24,8 +25,8 @@ from step_viability.features.table import (
     read_step_table,
     write_feature_table,
 )
-from step_viability.tracking.runs import log_metrics, stage_run
-from step_viability.workspace import stage_parser
+from step_viability.tracking.log import log_metrics
+from step_viability.tracking.runs import stage_run
 
 
 def main(argv: Sequence[str] | None = None) -> None:

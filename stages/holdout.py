@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 import pyarrow.parquet as pq
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.dataset.holdout import (
     holdout_report,
@@ -28,8 +29,9 @@ from step_viability.dataset.holdout import (
     table_states,
 )
 from step_viability.robot.model import build_model
-from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
-from step_viability.workspace import stage_parser, write_json
+from step_viability.tracking.log import log_json_artifact, log_metrics
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_json
 
 
 def reserve_of(n: int) -> int:

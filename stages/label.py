@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 import pyarrow.parquet as pq
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.dataset.label_run import (
     label_pool,
@@ -28,13 +29,9 @@ from step_viability.dataset.label_run import (
 )
 from step_viability.dataset.params import sequential_stop
 from step_viability.dataset.selection import CoverageGrid, label_subset
-from step_viability.tracking.runs import (
-    log_figure_artifact,
-    log_json_artifact,
-    log_metrics,
-    stage_run,
-)
-from step_viability.workspace import stage_parser, write_figure, write_json
+from step_viability.tracking.log import log_figure_artifact, log_json_artifact, log_metrics
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_figure, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -17,11 +17,13 @@ from collections.abc import Sequence
 
 import pyarrow.parquet as pq
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.dataset.label_run import build_plan_library, library_report
 from step_viability.dataset.selection import library_subset
-from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
-from step_viability.workspace import stage_parser, write_json
+from step_viability.tracking.log import log_json_artifact, log_metrics
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

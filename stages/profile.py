@@ -14,8 +14,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
-from step_viability.workspace import stage_parser, write_json
+from step_viability.workspace import write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -30,6 +30,7 @@ import mlflow
 import pandas as pd
 from mlflow import MlflowClient
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.modeling.metrics import roc_points
 from step_viability.report.figures import champion_figure, save_png
@@ -67,15 +68,10 @@ from step_viability.serving.registry import (
     version_with_digest,
 )
 from step_viability.serving.selection import operating_point, select_champion
-from step_viability.tracking.runs import (
-    DVC_EXP_NAME_ENV,
-    EXPERIMENT_NAME_TAG,
-    git_commit,
-    log_metrics,
-    params_changed_since_commit,
-    stage_run,
-)
-from step_viability.workspace import stage_parser, write_json
+from step_viability.tracking.git import git_commit, params_changed_since_commit
+from step_viability.tracking.log import log_metrics
+from step_viability.tracking.runs import DVC_EXP_NAME_ENV, EXPERIMENT_NAME_TAG, stage_run
+from step_viability.workspace import write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -18,12 +18,13 @@ from collections.abc import Sequence
 
 import mlflow
 
+from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
 from step_viability.report.document import write_report
 from step_viability.robot.model import build_model
 from step_viability.serving.registry import model_uri, profile_alias
-from step_viability.tracking.runs import log_metrics, stage_run
-from step_viability.workspace import stage_parser
+from step_viability.tracking.log import log_metrics
+from step_viability.tracking.runs import stage_run
 
 
 def main(argv: Sequence[str] | None = None) -> None:

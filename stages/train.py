@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import mlflow
 from mlflow.models import infer_signature
 
+from step_viability.command_line import checked_family, stage_parser
 from step_viability.config import load_stage_params
 from step_viability.features.params import INITIAL
 from step_viability.modeling.cross_validation import assign_folds, cross_validate
@@ -28,8 +29,9 @@ from step_viability.modeling.groups import design_groups
 from step_viability.modeling.metrics import evaluate, evaluation_record
 from step_viability.persistence import SKOPS_TRUSTED_TYPES, save_model
 from step_viability.report.figures import roc_figure
-from step_viability.tracking.runs import log_figure_artifact, log_metrics, stage_run
-from step_viability.workspace import checked_family, stage_parser, write_csv, write_json
+from step_viability.tracking.log import log_figure_artifact, log_metrics
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_csv, write_json
 
 
 def main(argv: Sequence[str] | None = None) -> None:

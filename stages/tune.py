@@ -22,13 +22,15 @@ import mlflow
 import optuna
 import pandas as pd
 
+from step_viability.command_line import checked_family, stage_parser
 from step_viability.config import load_stage_params
 from step_viability.modeling.design import load_design
 from step_viability.modeling.groups import design_groups
 from step_viability.modeling.metrics import evaluation_record
 from step_viability.modeling.tuning import TrialCallback, tune, tuned_forest_params
-from step_viability.tracking.runs import log_metrics, log_params, stage_run
-from step_viability.workspace import checked_family, stage_parser, write_json
+from step_viability.tracking.log import log_metrics, log_params
+from step_viability.tracking.runs import stage_run
+from step_viability.workspace import write_json
 
 ALL_ROWS_STUDY = "all rows"
 

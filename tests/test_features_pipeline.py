@@ -39,9 +39,9 @@ from step_viability.features.params import (
 from step_viability.features.registry import FEATURES, feature_of
 from step_viability.features.synthetic import SERIES, synthetic_steps
 from step_viability.features.table import METADATA_KEY
+from step_viability.paths import PathTable
 from step_viability.tracking.runs import RunRecord
 from step_viability.tracking.store import tracking_uri
-from step_viability.workspace import PathTable
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_FAMILIES = ("statistical", "temporal", "advanced")

@@ -42,6 +42,7 @@ from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.modeling.metrics import METRIC_NAMES
 from step_viability.modeling.params import IMPORTANCE_METHODS, ForestParams, SearchSpace
+from step_viability.paths import PathTable
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper
 from step_viability.report.leakage import (
@@ -52,7 +53,7 @@ from step_viability.report.leakage import (
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.tracking.runs import RunRecord
 from step_viability.tracking.store import tracking_uri
-from step_viability.workspace import PathTable, write_json
+from step_viability.workspace import write_json
 
 REPO = Path(__file__).resolve().parents[1]
 FAMILIES = ("statistical", "temporal", "advanced")

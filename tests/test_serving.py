@@ -42,6 +42,7 @@ from step_viability.features.synthetic import synthetic_step
 from step_viability.modeling.metrics import METRIC_NAMES
 from step_viability.modeling.params import IMPORTANCE_METHODS
 from step_viability.modeling.results import load_ablation
+from step_viability.paths import PathTable
 from step_viability.persistence import canonical_skops, load_model, save_model
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.robot.parameters import RABBIT
@@ -59,7 +60,6 @@ from step_viability.serving.selection import (
     operating_point,
     select_champion,
 )
-from step_viability.workspace import PathTable
 from test_pipeline_models import load_stage, run_stages, write_params
 
 REPO = Path(__file__).resolve().parents[1]
@@ -683,7 +683,7 @@ def test_a_paper_run_registers_its_own_version_and_alias_and_leaves_the_quick_on
 
 
 def test_params_changed_since_commit_names_the_edited_keys(tmp_path: Path) -> None:
-    from step_viability.tracking.runs import params_changed_since_commit
+    from step_viability.tracking.git import params_changed_since_commit
 
     git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(tmp_path)]
     (tmp_path / "params.yaml").write_text("model:\n  n_estimators: 10\n  max_depth: 4\n"

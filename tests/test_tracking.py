@@ -19,6 +19,9 @@ from mlflow import MlflowClient
 from mlflow.entities import Run
 
 from step_viability.compute.params import ComputeParams
+from step_viability.paths import PathTable
+from step_viability.tracking.git import source_is_dirty
+from step_viability.tracking.log import log_json_artifact, log_metrics, process_resources
 from step_viability.tracking.runs import (
     EXPERIMENT_NAME_TAG,
     RUN_KIND_TAG,
@@ -26,15 +29,10 @@ from step_viability.tracking.runs import (
     PipelineExecution,
     RunRecord,
     child_run,
-    log_json_artifact,
-    log_metrics,
     pipeline_key,
-    process_resources,
-    source_is_dirty,
     stage_run,
 )
 from step_viability.tracking.store import repository_root, tracking_uri, workspace_root
-from step_viability.workspace import PathTable
 
 TESTS_DIR = Path(__file__).resolve().parent
 FAMILIES = ("initial", "tsfresh")

@@ -12,8 +12,8 @@ from pydantic import Field, model_validator
 
 from step_viability.dataset.grid import GridParams
 from step_viability.dataset.schema import POOL_SCHEMA
+from step_viability.paths import DEFAULT_REPORTS
 from step_viability.section import ParamsSection
-from step_viability.workspace import DEFAULT_REPORTS
 
 
 class FilterParams(ParamsSection):

@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 
 from step_viability.dataset.schema import ID_COLUMN, INITIAL_STATE_COLUMNS, LABEL_COLUMN
 from step_viability.features.params import INITIAL
-from step_viability.workspace import PathTable
+from step_viability.paths import PathTable
 
 
 @dataclass(frozen=True)

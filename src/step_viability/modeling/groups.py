@@ -50,7 +50,7 @@ from step_viability.modeling.bootstrap import metrics_with_intervals
 from step_viability.modeling.cross_validation import assign_folds, cross_validate
 from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.params import CrossValidationParams, ForestParams, GroupScheme
-from step_viability.workspace import PathTable
+from step_viability.paths import PathTable
 
 GROUP_SCHEMES: tuple[GroupScheme, ...] = ("none", "posture", "block")
 # The lattice coordinates among the ten S1 columns: Q1..Q4 (positions), Q̇1..Q̇5 (speeds).

@@ -10,7 +10,8 @@ from typing import Any
 
 import pandas as pd
 
-from step_viability.workspace import PathTable, read_json
+from step_viability.paths import PathTable
+from step_viability.workspace import read_json
 
 IMPORTANCE_TABLES = ("features", "by_series", "top")
 

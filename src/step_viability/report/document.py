@@ -27,6 +27,8 @@ from step_viability.features.params import INITIAL
 from step_viability.modeling.ablation import PCA_ARM
 from step_viability.modeling.metrics import METRIC_NAMES
 from step_viability.modeling.results import load_ablation, load_importance, load_tuning
+from step_viability.paths import DEFAULT_REPORTS
+from step_viability.paths import PathTable as Layout
 from step_viability.report import findings, paper
 from step_viability.report.figures import (
     label_of,
@@ -45,14 +47,12 @@ from step_viability.report.leakage import (
 )
 from step_viability.report.stick import PLANNED_STEP_CHANNELS, planned_step_figure
 from step_viability.workspace import (
-    DEFAULT_REPORTS,
     read_json,
     read_optional_json,
     write_bytes,
     write_json,
     write_text,
 )
-from step_viability.workspace import PathTable as Layout
 
 METRIC_LABELS = {"balanced_accuracy": "Balanced accuracy", "precision": "Precision",
                  "recall": "Recall", "f1": "F1 score", "specificity": "Specificity",

@@ -24,13 +24,13 @@ from step_viability.modeling.design import load_design
 from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.params import ModelingParams
 from step_viability.modeling.results import load_ablation, load_importance
+from step_viability.paths import PathTable
 from step_viability.robot.parameters import RABBIT, RobotParameters
 from step_viability.serving.artifact import ChampionManifest, champion_plan
 from step_viability.serving.domain import Envelope, StepDomain, physical_bounds
 from step_viability.serving.latency import timings_ms
 from step_viability.serving.params import ChampionParams
 from step_viability.serving.selection import ALL_FEATURES, Candidate
-from step_viability.workspace import PathTable
 
 
 def load_candidates(layout: PathTable, features: FeaturesParams,

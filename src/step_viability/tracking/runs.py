@@ -4,8 +4,10 @@ Each DVC stage is its own process, so a stage finds the parent of its pipeline e
 by the tag ``pipeline_key`` (a hash of the git commit, ``DVC_EXP_NAME`` and the content of
 ``params.yaml``) or creates it. :func:`stage_run` opens the stage's run under it and writes
 the run-id record ``reports/runs/<stage>.json``, a DVC output, so a stage restored from
-DVC's run cache still points at the run that produced it. Only the driver logs: never
-call these from Dask workers.
+DVC's run cache still points at the run that produced it. What a run logs is
+:mod:`step_viability.tracking.log`; what git says about the workspace,
+:mod:`step_viability.tracking.git`. Only the driver logs: never call these from Dask
+workers.
 """
 
 from __future__ import annotations
@@ -14,22 +16,19 @@ import hashlib
 import json
 import os
 import re
-import resource
-import subprocess
-import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
-from numbers import Real
 from pathlib import Path
 from typing import Any
 
 import mlflow
-import psutil
 import yaml
 from mlflow import MlflowClient
 from pydantic import BaseModel
 
+from step_viability.tracking.git import PARAMS_FILE_NAME, git_commit, source_is_dirty
+from step_viability.tracking.log import log_metrics, log_params, process_resources
 from step_viability.tracking.store import (
     EXPERIMENT_NAME,
     RELATIVE_TRACKING_URI,
@@ -39,7 +38,7 @@ from step_viability.tracking.store import (
     tracking_uri,
     workspace_root,
 )
-from step_viability.workspace import json_text, write_json
+from step_viability.workspace import write_json
 
 PIPELINE_KEY_TAG = "pipeline_key"
 RUN_KIND_TAG = "run_kind"
@@ -47,7 +46,6 @@ STAGE_TAG = "stage"
 GIT_COMMIT_TAG = "git_commit"
 EXPERIMENT_NAME_TAG = "dvc_exp_name"
 DVC_EXP_NAME_ENV = "DVC_EXP_NAME"
-PARAMS_FILE_NAME = "params.yaml"
 STAGE_NAME_PATTERN = re.compile(r"[\w@.+-]+")
 
 
@@ -72,48 +70,6 @@ class RunRecord:
     def read(cls, path: Path) -> RunRecord:
         """Read a record written by :meth:`write`."""
         return cls(**json.loads(path.read_text()))
-
-
-def git_commit(directory: Path) -> str | None:
-    """The commit checked out in ``directory``, or ``None`` (no git, no commit yet)."""
-    try:
-        result = subprocess.run(["git", "-C", str(directory), "rev-parse", "--verify", "HEAD"],
-                                capture_output=True, text=True, check=False)
-    except FileNotFoundError:
-        return None
-    return result.stdout.strip() if result.returncode == 0 else None
-
-
-def params_changed_since_commit(workspace: Path) -> list[str]:
-    """Dotted keys of ``params.yaml`` whose values differ from the committed file (``git show
-    HEAD:params.yaml``): what a ``dvc exp run -S …`` changed. Every key when git has no
-    committed params."""
-    current = flatten(yaml.safe_load((workspace / PARAMS_FILE_NAME).read_text()) or {})
-    try:
-        result = subprocess.run(["git", "show", f"HEAD:{PARAMS_FILE_NAME}"], cwd=workspace,
-                                capture_output=True, text=True, check=False)
-    except OSError:
-        return sorted(current)
-    committed = flatten(yaml.safe_load(result.stdout) or {}) if result.returncode == 0 else {}
-    return sorted(k for k in current.keys() | committed.keys()
-                  if current.get(k) != committed.get(k))
-
-
-SOURCE_PATHS = ("src", "stages", "dvc.yaml", "pyproject.toml")
-
-
-def source_is_dirty(directory: Path) -> bool:
-    """Whether a file of ``SOURCE_PATHS`` (the code and the pipeline) differs from the commit
-    checked out in ``directory``, or is new and not ignored; False without git. The
-    pipeline's own outputs (dvc.lock, reports/) do not count, nor does params.yaml (its hash
-    is a param of its own: a ``dvc exp run -S`` is not dirty code)."""
-    try:
-        result = subprocess.run(["git", "-C", str(directory), "status", "--porcelain",
-                                 "--untracked-files=normal", "--", *SOURCE_PATHS],
-                                capture_output=True, text=True, check=False)
-    except FileNotFoundError:
-        return False
-    return result.returncode == 0 and bool(result.stdout.strip())
 
 
 @dataclass(frozen=True)
@@ -191,75 +147,6 @@ def _find_or_create_parent(
     if execution.params_text is not None:
         client.log_text(parent.info.run_id, execution.params_text, PARAMS_FILE_NAME)
     return parent.info.run_id
-
-
-def flatten(mapping: Mapping[str, Any] | BaseModel, prefix: str = "") -> dict[str, Any]:
-    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: nested params or metrics as MLflow keys.
-    Pydantic models (params.yaml sections) count as mappings, at any level."""
-    if isinstance(mapping, BaseModel):
-        mapping = mapping.model_dump(mode="json")
-    flat: dict[str, Any] = {}
-    for key, value in mapping.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping | BaseModel):
-            flat.update(flatten(value, prefix=f"{name}."))
-        else:
-            flat[name] = value
-    return flat
-
-
-def log_params(params: Mapping[str, Any] | BaseModel) -> None:
-    """Log (nested) parameters, mappings or pydantic models such as params.yaml sections,
-    to the active run as dotted keys."""
-    flat = flatten(params)
-    if flat:
-        mlflow.log_params(flat)
-
-
-def log_metrics(metrics: Mapping[str, Any], step: int | None = None) -> None:
-    """Log (nested) numeric metrics to the active run as dotted keys; booleans count as
-    0/1, numpy scalars are accepted; anything else raises ``TypeError``."""
-    values: dict[str, float] = {}
-    for name, value in flatten(metrics).items():
-        if not isinstance(value, Real):
-            raise TypeError(f"metric {name!r} is not a number: {value!r}")
-        values[name] = float(value)
-    if values:
-        mlflow.log_metrics(values, step=step)
-
-
-def log_json_artifact(data: Any, artifact_file: str) -> None:
-    """Log ``data`` to the active run as a sorted, indented JSON artifact (numpy values and
-    paths are converted)."""
-    mlflow.log_text(json_text(data), artifact_file)
-
-
-def log_figure_artifact(figure: Any, artifact_file: str, dpi: int = 150) -> None:
-    """Log a matplotlib figure to the active run as an image artifact (PNG for ``.png``)."""
-    mlflow.log_figure(figure, artifact_file, save_kwargs={"dpi": dpi, "bbox_inches": "tight"})
-
-
-def process_resources() -> dict[str, float]:
-    """What this process has used so far: ``wall_s`` since it started (imports included),
-    ``cpu_s``, the CPU time (user + system) of its threads, of its ended children and of the
-    children still running (joblib's workers, say), so ``cpu_s / wall_s`` is the number of
-    cores kept busy on average; ``peak_rss_mb``, its own peak resident memory, and
-    ``peak_child_rss_mb``, the largest peak of a child process that has ended (a Dask worker
-    of a closed LocalCluster, say; 0 without one). Children running at the same time are not
-    summed: this is a per-process peak, not the stage's total."""
-    usage = {who: resource.getrusage(who) for who in (resource.RUSAGE_SELF,
-                                                      resource.RUSAGE_CHILDREN)}
-    cpu = sum(u.ru_utime + u.ru_stime for u in usage.values())
-    for child in psutil.Process().children(recursive=True):
-        try:
-            times = child.cpu_times()
-        except psutil.Error:  # ended meanwhile: counted in RUSAGE_CHILDREN once reaped
-            continue
-        cpu += times.user + times.system
-    return {"wall_s": time.time() - psutil.Process().create_time(),
-            "cpu_s": cpu,
-            "peak_rss_mb": usage[resource.RUSAGE_SELF].ru_maxrss / 1024,  # KiB on Linux
-            "peak_child_rss_mb": usage[resource.RUSAGE_CHILDREN].ru_maxrss / 1024}
 
 
 @contextmanager
