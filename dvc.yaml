@@ -58,6 +58,7 @@ stages:
       - src/step_viability/paths.py
       - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
+      - src/step_viability/psv/domain.py
       - src/step_viability/psv/params.py
       - src/step_viability/psv/trajectory.py
       - src/step_viability/robot

@@ -1,6 +1,6 @@
 """The result files of the per-family importance, ablate and tune stages read back, several
 families combined into one record: what the report shows and the champion is chosen from
-(paths: ``step_viability.workspace.PathTable``)."""
+(paths: ``step_viability.paths.PathTable``)."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ conclusions checked (``step_viability.report.findings``) and the figures it show
 ``reports/figures/``.
 
 :func:`write_report` reads the result files of the train, importance, ablate and tune stages
-(``step_viability.workspace.Layout``), the dataset reports when present, and the step
+(``step_viability.paths.PathTable``), the dataset reports when present, and the step
 table for the stick figures; the text holds no run ids or times, so equal results give an
 equal report.
 """
@@ -27,8 +27,7 @@ from step_viability.features.params import INITIAL
 from step_viability.modeling.ablation import PCA_ARM
 from step_viability.modeling.metrics import METRIC_NAMES
 from step_viability.modeling.results import load_ablation, load_importance, load_tuning
-from step_viability.paths import DEFAULT_REPORTS
-from step_viability.paths import PathTable as Layout
+from step_viability.paths import DEFAULT_REPORTS, PathTable
 from step_viability.report import findings, paper
 from step_viability.report.figures import (
     label_of,
@@ -93,7 +92,7 @@ class ReportInputs:
         return self.train[name]["metrics"]
 
 
-def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> ReportInputs:
+def load_inputs(layout: PathTable, families: Sequence[str], profile: str) -> ReportInputs:
     """Read the result files of every stage the report needs; the dataset reports are
     optional (``None`` when absent)."""
     names = (*families, INITIAL)
@@ -120,7 +119,7 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
     )
 
 
-def _baseline(layout: Layout, names: Sequence[str]) -> dict[str, Any] | None:
+def _baseline(layout: PathTable, names: Sequence[str]) -> dict[str, Any] | None:
     """The snapshot of ``layout.baseline_dir``, or None when there is none."""
     about = read_optional_json(layout.baseline_dir / "about.json")
     if about is None:
@@ -658,7 +657,7 @@ def pipeline_command(inputs: ReportInputs) -> str:
     return f"dvc exp run -S profile={inputs.profile} -S reports={inputs.reports}"
 
 
-def write_report(layout: Layout, families: Sequence[str], profile: str, robot: Any,
+def write_report(layout: PathTable, families: Sequence[str], profile: str, robot: Any,
                  trunk_range: tuple[float, float], min_com_height: float,
                  served_uri: str) -> dict[str, Any]:
     """Write ``reports/report.md``, its figures in ``reports/figures/`` and
