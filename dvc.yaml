@@ -20,7 +20,6 @@ stages:
       - src/step_viability/dataset/schema.py
       - src/step_viability/features/params.py
       - src/step_viability/features/windows.py
-      - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
       - src/step_viability/psv/capture_point.py
@@ -53,7 +52,6 @@ stages:
       - src/step_viability/dataset/schema.py
       - src/step_viability/features/params.py
       - src/step_viability/features/windows.py
-      - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
       - src/step_viability/psv/capture_point.py
@@ -104,7 +102,6 @@ stages:
       - src/step_viability/digest.py
       - src/step_viability/features/params.py
       - src/step_viability/features/windows.py
-      - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
       - src/step_viability/psv
@@ -151,7 +148,6 @@ stages:
       - src/step_viability/digest.py
       - src/step_viability/features/params.py
       - src/step_viability/features/windows.py
-      - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
       - src/step_viability/psv
@@ -210,7 +206,6 @@ stages:
       - src/step_viability/digest.py
       - src/step_viability/features/params.py
       - src/step_viability/features/windows.py
-      - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
       - src/step_viability/psv
@@ -259,7 +254,6 @@ stages:
         - src/step_viability/features/table.py
         - src/step_viability/features/temporal.py
         - src/step_viability/features/windows.py
-        - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
         - src/step_viability/paths.py
         - src/step_viability/psv/capture_point.py
@@ -784,7 +778,6 @@ stages:
       - src/step_viability/digest.py
       - src/step_viability/features/params.py
       - src/step_viability/features/windows.py
-      - src/step_viability/modeling/metrics.py
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
       - src/step_viability/psv

@@ -38,7 +38,12 @@ def module_path(module: str) -> str:
 def has_code(module: str) -> bool:
     """Whether the module holds a statement besides its docstring: one that holds none
     (an empty package ``__init__``) cannot change what a stage writes."""
-    body = ast.parse((ROOT / module_path(module)).read_text()).body
+    return file_has_code(module_path(module))
+
+
+def file_has_code(path: str) -> bool:
+    """:func:`has_code` of the Python file at the repository path ``path``."""
+    body = ast.parse((ROOT / path).read_text()).body
     return any(not (i == 0 and isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant))
                for i, node in enumerate(body))
 
@@ -77,18 +82,49 @@ def covered(path: str, deps: list[str]) -> bool:
     return any(path == dep or path.startswith(dep.rstrip("/") + "/") for dep in deps)
 
 
+def needed_files(name: str, stage: dict, graph: dict[str, set[str]]) -> set[str]:
+    """The stage's script, the modules of its import closure that hold code, and their
+    package data."""
+    script = SCRIPT.search(stage["cmd"])
+    assert script, f"{name}: no `python stages/<name>.py` in {stage['cmd']!r}"
+    modules = closure(script.group(1), graph)
+    return ({script.group(1)} | {module_path(m) for m in modules if has_code(m)}
+            | package_data(modules))
+
+
 def missing_deps(dvc: dict, graph: dict[str, set[str]]) -> dict[str, list[str]]:
     """Stage → the files of its import closure (and its script) that its deps miss."""
     missing = {}
     for name, stage in stages_of(dvc).items():
-        script = SCRIPT.search(stage["cmd"])
-        assert script, f"{name}: no `python stages/<name>.py` in {stage['cmd']!r}"
-        modules = closure(script.group(1), graph)
-        needed = ({script.group(1)} | {module_path(m) for m in modules if has_code(m)}
-                  | package_data(modules))
+        needed = needed_files(name, stage, graph)
         if absent := sorted(p for p in needed if not covered(p, stage.get("deps", []))):
             missing[name] = absent
     return missing
+
+
+def broad_deps(dvc: dict, graph: dict[str, set[str]]) -> dict[str, list[str]]:
+    """Stage → its code deps that reach past its closure: a file it cannot import, or a
+    directory holding a module with code that it cannot import (an edit there would rerun
+    the stage for nothing). A package's command line (``__main__.py``) counts as part of
+    the package (the label fingerprint hashes every file of ``psv/``)."""
+    broad = {}
+    for name, stage in stages_of(dvc).items():
+        needed = needed_files(name, stage, graph)
+        found = []
+        for dep in stage.get("deps", []):
+            if not dep.startswith(("src/", "stages/")):
+                continue
+            if (ROOT / dep).is_dir():
+                files = [str(p.relative_to(ROOT)) for p in (ROOT / dep).rglob("*.py")
+                         if p.name != "__main__.py"]
+                reaches_past = any(f not in needed and file_has_code(f) for f in files)
+            else:
+                reaches_past = dep not in needed
+            if reaches_past:
+                found.append(dep)
+        if found:
+            broad[name] = found
+    return broad
 
 
 @pytest.fixture(scope="module")
@@ -103,6 +139,19 @@ def graph() -> dict[str, set[str]]:
 
 def test_every_stage_lists_the_modules_it_imports(dvc: dict, graph: dict) -> None:
     assert missing_deps(dvc, graph) == {}
+
+
+def test_no_stage_lists_code_it_cannot_import(dvc: dict, graph: dict) -> None:
+    assert broad_deps(dvc, graph) == {}
+
+
+def test_the_check_sees_a_dep_broader_than_the_closure(dvc: dict, graph: dict) -> None:
+    edited = copy.deepcopy(dvc)
+    edited["stages"]["balance"]["deps"].append("src/step_viability/serving/registry.py")
+    edited["stages"]["conditions"]["deps"].append("src/step_viability/compute")
+    assert broad_deps(edited, graph) == {
+        "balance": ["src/step_viability/serving/registry.py"],
+        "conditions": ["src/step_viability/compute"]}
 
 
 def test_every_code_dep_exists(dvc: dict) -> None:

@@ -32,13 +32,8 @@ from step_viability.modeling.cross_validation import (
 )
 from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.importance import by_series, compute_importances, top_features, top_k
-from step_viability.modeling.metrics import (
-    METRIC_NAMES,
-    classification_metrics,
-    evaluate,
-    roc_points,
-)
-from step_viability.modeling.params import IMPORTANCE_METHODS, ModelingParams
+from step_viability.modeling.metrics import classification_metrics, evaluate, roc_points
+from step_viability.modeling.params import IMPORTANCE_METHODS, METRIC_NAMES, ModelingParams
 from step_viability.modeling.tuning import tune
 
 # shap's import trips a matplotlib PendingDeprecationWarning (shap 0.51's colour maps): not ours.

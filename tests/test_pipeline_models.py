@@ -40,8 +40,12 @@ from sklearn.metrics import (
 
 from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
-from step_viability.modeling.metrics import METRIC_NAMES
-from step_viability.modeling.params import IMPORTANCE_METHODS, ForestParams, SearchSpace
+from step_viability.modeling.params import (
+    IMPORTANCE_METHODS,
+    METRIC_NAMES,
+    ForestParams,
+    SearchSpace,
+)
 from step_viability.paths import PathTable
 from step_viability.persistence import load_model
 from step_viability.report import document, findings, paper

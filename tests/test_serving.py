@@ -39,8 +39,7 @@ from conftest import VENV_BIN, make_workspace, merge, ran_stages, run_dvc, stage
 from step_viability.config import ParamsError, parse_params
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
 from step_viability.features.synthetic import synthetic_step
-from step_viability.modeling.metrics import METRIC_NAMES
-from step_viability.modeling.params import IMPORTANCE_METHODS
+from step_viability.modeling.params import IMPORTANCE_METHODS, METRIC_NAMES
 from step_viability.modeling.results import load_ablation
 from step_viability.paths import PathTable
 from step_viability.persistence import canonical_skops, load_model, save_model

@@ -5,6 +5,7 @@ exists between modules."""
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -149,28 +150,191 @@ def test_no_package_imports_a_layer_it_must_know_nothing_of() -> None:
     assert layer_violations(import_graph()) == []
 
 
+ARCHITECTURE = PACKAGE.parents[1] / "docs" / "architecture.md"
+PLUMBING = {"step_viability.stats", "step_viability.section", "step_viability.digest",
+            "step_viability.persistence", "step_viability.paths", "step_viability.command_line",
+            "step_viability.workspace"}
+_PSV = "step_viability.psv."
+SEARCH = {f"{_PSV}search", f"{_PSV}starts"}
+SOLVERS = {f"{_PSV}{m}" for m in ("problem", "derivatives", "compiled", "backend",
+                                  "certificate", "starts", "search")}
+EVERYTHING = "everything else"
+# The terms of the "knows nothing of" column of docs/architecture.md's module table: the
+# modules (a package stands for its modules) and outside packages a module so described
+# never imports. EVERYTHING is every module but the plumbing.
+TERMS: dict[str, set[str]] = {
+    "—": set(),
+    EVERYTHING: set(),
+    "optimisation": {"step_viability.psv"},
+    "the robot": {"step_viability.robot"},
+    "the solver": SOLVERS | {f"{_PSV}transcription"},
+    "solvers": SOLVERS,
+    "how it was built": {f"{_PSV}{m}" for m in ("transcription", "derivatives", "compiled",
+                                                "backend")},
+    "how they are evaluated": {f"{_PSV}compiled", f"{_PSV}backend"},
+    "the search": SEARCH,
+    "labels": {"step_viability.dataset", f"{_PSV}search", f"{_PSV}outcome"},
+    "I/O": {"step_viability.workspace", "step_viability.paths"},
+    "Dask internals": {"dask", "distributed"},
+    "Dask": {"dask", "distributed", "step_viability.compute"},
+    "PSV": {"step_viability.psv", "step_viability.robot", "step_viability.dataset"},
+    "MLflow": {"mlflow", "step_viability.tracking"},
+    "the science": {"step_viability.psv", "step_viability.robot", "step_viability.dataset",
+                    "step_viability.features", "step_viability.modeling",
+                    "step_viability.report", "step_viability.config"},
+    "the robot's model (parameters only)": {"step_viability.robot.model",
+                                            "step_viability.robot.impact", "casadi"},
+}
+
+
+def module_table(text: str) -> list[tuple[list[str], list[str]]]:
+    """The rows of the module table of ``text`` (docs/architecture.md): the modules of the
+    first column (``psv/params.py`` is ``step_viability.psv.params``, ``compute/`` the
+    package) and the terms of the last."""
+    rows = []
+    for line in text.splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if not line.startswith("| `") or len(cells) < 3:
+            continue
+        names = [name.removesuffix(".py").rstrip("/").replace("/", ".")
+                 for name in re.findall(r"`([\w/]+(?:\.py|/))`", cells[0])]
+        rows.append(([f"step_viability.{name}" for name in names],
+                     [term.strip() for term in cells[-1].split(", ")]))
+    return rows
+
+
+def within(module: str, names: set[str]) -> bool:
+    """Whether ``module`` is one of ``names`` or in a package of them."""
+    return any(module == name or module.startswith(f"{name}.") for name in names)
+
+
+def outside_imports(path: Path) -> set[str]:
+    """The top-level names of the packages outside this one that ``path`` imports, at any
+    depth."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(alias.name.partition(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            found.add(node.module.partition(".")[0])
+    return found - {"step_viability", "__future__"} - set(sys.stdlib_module_names)
+
+
+def is_entry_point(path: Path) -> bool:
+    """A module run with ``python -m``: it may read params.yaml through ``config``."""
+    return path.name == "__main__.py" or any(
+        isinstance(node, ast.If) and ast.unparse(node.test) == "__name__ == '__main__'"
+        for node in ast.parse(path.read_text()).body)
+
+
+def module_violations(rows: list[tuple[list[str], list[str]]], graph: dict[str, set[str]],
+                      outside: dict[str, set[str]],
+                      entry_points: set[str]) -> list[str]:
+    """``module imports target (term)`` for every import of a module that a term of a row
+    covering it forbids; ``target`` is a module of the package or an outside package."""
+    found = []
+    for module, targets in graph.items():
+        for names, terms in rows:
+            if not within(module, set(names)):
+                continue
+            for term in terms:
+                forbidden = TERMS[term]
+                if term == EVERYTHING:
+                    forbidden = {"step_viability"}
+                for target in sorted(targets | outside.get(module, set())):
+                    allowed = (target in PLUMBING and term == EVERYTHING
+                               or target == "step_viability.config" and module in entry_points)
+                    if within(target, forbidden) and target != module and not allowed:
+                        found.append(f"{module} imports {target} ({term})")
+    return sorted(found)
+
+
+@pytest.fixture(scope="module")
+def architecture_rows() -> list[tuple[list[str], list[str]]]:
+    return module_table(ARCHITECTURE.read_text())
+
+
+def test_every_term_of_the_module_table_has_a_meaning(architecture_rows: list) -> None:
+    assert sorted({t for _, terms in architecture_rows for t in terms} - set(TERMS)) == []
+
+
+def test_the_module_table_names_every_module(architecture_rows: list) -> None:
+    listed = {name for names, _ in architecture_rows for name in names}
+    paths = {module_name(p): p for p in PACKAGE.rglob("*.py") if p.name != "__init__.py"}
+    assert sorted(m for m in paths if not within(m, listed)) == []
+    assert sorted(listed - set(paths) - {module_name(p) for p in PACKAGE.rglob("__init__.py")}
+                  ) == []
+
+
+def test_no_module_imports_what_the_module_table_says_it_knows_nothing_of(
+        architecture_rows: list) -> None:
+    paths = {module_name(p): p for p in PACKAGE.rglob("*.py")}
+    outside = {name: outside_imports(path) for name, path in paths.items()}
+    entry_points = {name for name, path in paths.items() if is_entry_point(path)}
+    assert module_violations(architecture_rows, import_graph(), outside, entry_points) == []
+
+
+def test_the_module_check_sees_a_forbidden_import() -> None:
+    text = ("| `serving/registry.py` | registry | the science |\n"
+            "| `stats.py`, `paths.py` | plumbing | everything else |\n"
+            "| `modeling/` | forests | MLflow, PSV |\n")
+    rows = module_table(text)
+    assert rows[2] == (["step_viability.modeling"], ["MLflow", "PSV"])
+    graph = {"step_viability.serving.registry": {"step_viability.config"},
+             "step_viability.serving.promote": {"step_viability.config"},
+             "step_viability.stats": {"step_viability.paths", "step_viability.robot"},
+             "step_viability.modeling.tuning": {"step_viability.dataset.schema"}}
+    outside = {"step_viability.modeling.tuning": {"mlflow", "optuna"}}
+    assert module_violations(rows, graph, outside, set()) == [
+        "step_viability.modeling.tuning imports mlflow (MLflow)",
+        "step_viability.modeling.tuning imports step_viability.dataset.schema (PSV)",
+        "step_viability.serving.registry imports step_viability.config (the science)",
+        "step_viability.stats imports step_viability.robot (everything else)"]
+    assert module_violations(rows, graph, outside, {"step_viability.serving.registry"}) == [
+        "step_viability.modeling.tuning imports mlflow (MLflow)",
+        "step_viability.modeling.tuning imports step_viability.dataset.schema (PSV)",
+        "step_viability.stats imports step_viability.robot (everything else)"]
+
+
 def test_the_graph_sees_a_known_import() -> None:
     graph = import_graph()
     assert "step_viability.psv.capture_point" in graph["step_viability.dataset.filters"]
 
 
-@pytest.mark.parametrize("module", ["step_viability.modeling", "step_viability.dataset.schema",
-                                    "step_viability.workspace", "step_viability.modeling.design"])
-def test_light_modules_load_without_the_solver(module: str) -> None:
+HEAVY = ("casadi", "numba", "optuna", "dask", "step_viability.psv.search")
+LIGHT_MODULES = ("step_viability.modeling", "step_viability.dataset.schema",
+                 "step_viability.workspace", "step_viability.paths",
+                 "step_viability.command_line", "step_viability.modeling.design",
+                 "step_viability.modeling.params", "step_viability.features.params",
+                 "step_viability.serving.params", "step_viability.compute.params",
+                 "step_viability.psv.params")
+# config reaches CasADi through dataset/params.py -> dataset/grid.py (GridParams beside
+# robot.model) and psv/trajectory.py (SAMPLE_RATE_HZ): both files give labels their meaning,
+# so they move with the next relabel; until then this case fails as expected.
+CONFIG_CASADI = pytest.param("step_viability.config", ("casadi",), marks=pytest.mark.xfail(
+    strict=True, reason="GridParams and SAMPLE_RATE_HZ still live beside CasADi"))
+
+
+def loaded(module: str, heavy: tuple[str, ...]) -> list[str]:
+    """Which of ``heavy`` a fresh interpreter has loaded after importing ``module``."""
     code = (f"import sys, {module}\n"
-            "heavy = ('casadi', 'step_viability.psv.search')\n"
-            "print(','.join(m for m in heavy if m in sys.modules))")
+            f"print(','.join(m for m in {heavy!r} if m in sys.modules))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=True)
-    assert result.stdout.strip() == "", f"{module} loads {result.stdout.strip()}"
+    return [name for name in result.stdout.strip().split(",") if name]
+
+
+@pytest.mark.parametrize(("module", "heavy"), [
+    *((module, HEAVY) for module in LIGHT_MODULES),
+    ("step_viability.config", tuple(m for m in HEAVY if m != "casadi")),
+    CONFIG_CASADI])
+def test_light_modules_load_without_the_solver(module: str, heavy: tuple[str, ...]) -> None:
+    assert loaded(module, heavy) == []
 
 
 def test_the_solver_check_would_see_casadi() -> None:
-    code = ("import sys, step_viability.psv.capture_point\n"
-            "print('casadi' in sys.modules)")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                            check=True)
-    assert result.stdout.strip() == "True"
+    assert loaded("step_viability.psv.capture_point", HEAVY) == ["casadi"]
+    assert loaded("step_viability.features.registry", HEAVY) == ["numba"]
 
 
 def test_the_served_model_carries_every_module_it_imports() -> None:

@@ -40,12 +40,10 @@ from step_viability.compute.params import ComputeParams
 from step_viability.dataset.params import DatasetParams, ProfileParams
 from step_viability.features.params import FeaturesParams
 from step_viability.modeling.params import ModelingParams
-from step_viability.paths import DEFAULT_REPORTS, PathTable
+from step_viability.paths import DEFAULT_PROFILE, DEFAULT_REPORTS, PathTable
 from step_viability.psv.params import PSVParams
 from step_viability.psv.trajectory import SAMPLE_RATE_HZ
 from step_viability.serving.params import ChampionParams
-
-DEFAULT_PROFILE = "quick"
 
 
 class ParamsError(ValueError):

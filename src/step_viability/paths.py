@@ -1,11 +1,14 @@
 """Where every stage's inputs and outputs live: :class:`PathTable`, the one path table
-(``dvc.yaml`` declares the same paths). Standard library only."""
+(``dvc.yaml`` declares the same paths), and the profile a run uses when params.yaml names
+none (``DEFAULT_PROFILE``) with its results directory (``DEFAULT_REPORTS``). Standard
+library only."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
+DEFAULT_PROFILE = "quick"
 DEFAULT_REPORTS = Path("reports")
 
 

@@ -36,8 +36,8 @@ from step_viability.modeling.cross_validation import (
 )
 from step_viability.modeling.estimators import make_forest, make_pca_forest
 from step_viability.modeling.importance import ImportanceResult, compute_importances, top_features
-from step_viability.modeling.metrics import METRIC_NAMES, Evaluation, evaluate
-from step_viability.modeling.params import ModelingParams
+from step_viability.modeling.metrics import Evaluation, evaluate
+from step_viability.modeling.params import METRIC_NAMES, ModelingParams
 
 PCA_ARM = "pca"
 

@@ -32,22 +32,12 @@ Both are NaN when the labels hold a single class (they are undefined there).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
-MetricName = Literal[
-    "balanced_accuracy",
-    "precision",
-    "recall",
-    "f1",
-    "specificity",
-    "npv",
-    "roc_auc",
-    "average_precision",
-]
-METRIC_NAMES: tuple[MetricName, ...] = get_args(MetricName)
+from step_viability.modeling.params import METRIC_NAMES
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,24 @@ The defaults are the paper-like configuration (section 3.1: a random forest, K =
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import Field, ValidationInfo, field_validator
 
-from step_viability.modeling.metrics import MetricName
 from step_viability.section import ParamsSection
+
+# The paper's Table 2 metrics, in its row order (computed in ``modeling.metrics``).
+MetricName = Literal[
+    "balanced_accuracy",
+    "precision",
+    "recall",
+    "f1",
+    "specificity",
+    "npv",
+    "roc_auc",
+    "average_precision",
+]
+METRIC_NAMES: tuple[MetricName, ...] = get_args(MetricName)
 
 ImportanceMethod = Literal["mdi", "extra_trees", "permutation", "shap"]
 IMPORTANCE_METHODS: tuple[ImportanceMethod, ...] = ("mdi", "extra_trees", "permutation", "shap")

@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 from step_viability.dataset.schema import ID_COLUMN, LABEL_COLUMN
 from step_viability.features.params import INITIAL
 from step_viability.modeling.ablation import PCA_ARM
-from step_viability.modeling.metrics import METRIC_NAMES
+from step_viability.modeling.params import METRIC_NAMES
 from step_viability.modeling.results import load_ablation, load_importance, load_tuning
 from step_viability.paths import DEFAULT_REPORTS, PathTable
 from step_viability.report import findings, paper

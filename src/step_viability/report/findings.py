@@ -17,7 +17,7 @@ from typing import Any
 import pandas as pd
 
 from step_viability.modeling.ablation import PCA_ARM
-from step_viability.modeling.metrics import METRIC_NAMES
+from step_viability.modeling.params import METRIC_NAMES
 from step_viability.report.paper import PAPER_DOMINANT_SERIES
 
 HEADLINE_METRICS = ("roc_auc", "balanced_accuracy")

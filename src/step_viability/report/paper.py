@@ -14,7 +14,7 @@ from __future__ import annotations
 from step_viability.dataset.label_run import PAPER_STABLE_FRACTION
 from step_viability.dataset.pool import PAPER_POOL_SIZE
 from step_viability.dataset.steps import PAPER_N_PER_CLASS
-from step_viability.modeling.metrics import METRIC_NAMES
+from step_viability.modeling.params import METRIC_NAMES
 
 __all__ = [
     "PAPER_DOMINANT_SERIES",

@@ -21,7 +21,8 @@ from mlflow import MlflowClient
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 
-from step_viability.config import DEFAULT_PROFILE, load_stage_params
+from step_viability.config import load_stage_params
+from step_viability.paths import DEFAULT_PROFILE
 from step_viability.serving.registry import PROFILE_TAG, model_uri, profile_alias
 from step_viability.tracking.runs import EXPERIMENT_NAME_TAG
 from step_viability.tracking.store import tracking_uri

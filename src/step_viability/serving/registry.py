@@ -34,7 +34,7 @@ from mlflow.types import DataType
 from mlflow.types.schema import ColSpec, ParamSchema, ParamSpec, Schema
 
 import step_viability
-from step_viability.config import DEFAULT_PROFILE
+from step_viability.paths import DEFAULT_PROFILE
 from step_viability.serving.artifact import CHAMPION_ARTIFACT, served_files
 
 DIGEST_TAG = "artifact_digest"
@@ -47,7 +47,7 @@ SERVED_PACKAGES = ("mlflow", "numba", "numpy", "pandas", "pydantic", "scikit-lea
 
 def profile_alias(alias: str, profile: str) -> str:
     """The alias a registration on ``profile`` points: ``alias`` for the default profile
-    (``config.DEFAULT_PROFILE``), ``<alias>-<profile>`` for any other."""
+    (``paths.DEFAULT_PROFILE``), ``<alias>-<profile>`` for any other."""
     return alias if profile == DEFAULT_PROFILE else f"{alias}-{profile}"
 
 
