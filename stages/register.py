@@ -63,14 +63,14 @@ from step_viability.serving.registry import (
     log_served_model,
     model_uri,
     profile_alias,
-    refresh_version,
+    record_registration,
     register_version,
     version_with_digest,
 )
 from step_viability.serving.selection import operating_point, select_champion
-from step_viability.tracking.git import git_commit, params_changed_since_commit
+from step_viability.tracking.git import git_commit
 from step_viability.tracking.log import log_metrics
-from step_viability.tracking.runs import DVC_EXP_NAME_ENV, EXPERIMENT_NAME_TAG, stage_run
+from step_viability.tracking.runs import DVC_EXP_NAME_ENV, stage_run
 from step_viability.workspace import write_json
 
 
@@ -138,20 +138,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         tags = {**origin, PROFILE_TAG: params.profile,
                 "git_commit": git_commit(layout.root) or "unknown",
                 **latency_tags(profile), DIGEST_TAG: digest}
-        if experiment is None:
-            version = refresh_version(client, version, alias, tags,
-                                      describe_version(manifest.candidate, tags, point, profile))
-        elif existing is None:  # an experiment's own version; the alias stays where it is
-            tags |= {EXPERIMENT_NAME_TAG: experiment,
-                     "params_changed": ",".join(params_changed_since_commit(layout.root))}
-            version = refresh_version(client, version, None, tags,
-                                      describe_version(manifest.candidate, tags, point, profile))
+        version, alias = record_registration(
+            client, version, new=existing is None, alias=alias, experiment=experiment,
+            tags=tags, workspace=layout.root,
+            description=lambda t: describe_version(manifest.candidate, t, point, profile))
         write_json(profile, serving_dir / "latency.json")
         save_png(champion_figure(roc_points(champion.oof["y_true"].to_numpy(),
                                             champion.oof["p_stable"].to_numpy()),
                                  point, times, pyfunc_times, champion.name),
                  serving_dir / "champion.png")
-        alias = alias if experiment is None else None
         registry = {"name": version.name, "version": int(version.version),
                     "alias": alias, "new_version": existing is None,
                     "model_uri": model_uri(version.name, alias=alias) if alias

@@ -48,7 +48,8 @@ from step_viability.modeling.params import (
 )
 from step_viability.paths import PathTable
 from step_viability.persistence import load_model
-from step_viability.report import document, findings, paper
+from step_viability.report import findings, markdown, paper
+from step_viability.report.inputs import load_inputs
 from step_viability.report.leakage import (
     plan_exceedance,
     plan_exceedance_summary,
@@ -472,7 +473,7 @@ def test_champion_section_names_the_registry_uri_it_is_given() -> None:
                 "operating_point": {"threshold": 0.3, "target_specificity": 0.95,
                                     "specificity": 0.96, "recall": 0.8, "precision": 0.9,
                                     "n_false_stable": 3}}
-    text = document.champion_section(champion, "models:/step-viability@champion-paper")
+    text = markdown.champion_section(champion, "models:/step-viability@champion-paper")
     assert "Served as `models:/step-viability@champion-paper`" in text
     assert "@champion`" not in text
 
@@ -586,7 +587,7 @@ if __name__ == "__main__":
 
 def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
         workspace: PathTable) -> None:
-    inputs = document.load_inputs(workspace, FAMILIES, "quick")
+    inputs = load_inputs(workspace, FAMILIES, "quick")
     coverage = {"S1_Q1": {"grid_values_covered": 0.5, "tv_distance": 0.1},
                 "S1_Q2": {"grid_values_covered": 1.0, "tv_distance": 0.3},
                 "S1_capture_ratio": {"grid_values_covered": None, "tv_distance": 0.2}}
@@ -603,7 +604,7 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
     audit = {"n": 200, "stable": 120, "unstable": 76, "false_unstable": 1,
              "false_unstable_rate": 1 / 76, "false_unstable_rate_ci95": [0.0003, 0.071],
              "false_stable": 0, "false_stable_rate": 0.0, "false_stable_rate_ci95": [0.0, 0.03]}
-    text = document.dataset_section(replace(inputs, dataset=dataset, audit=audit))
+    text = markdown.dataset_section(replace(inputs, dataset=dataset, audit=audit))
     assert "| pool (conditions passing the filters) | 91,502 | 74,618 | 1.23× the paper's |" \
         in text
     assert "| stable fraction of the labelled (95% interval) | 38.5% [35.0%, 42.0%] | 44.4% |" \
@@ -621,14 +622,14 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
                                                              {"series": "PSW_y"}]}},
                 "metrics": {name: {"metrics": {"roc_auc": 0.9}} for name in inputs.names}}
     dominant = {"overall": [{"series": "Q3"}, {"series": "PSW_x"}]}
-    changes = document.changes_section(replace(inputs, dataset=dataset, baseline=baseline),
+    changes = markdown.changes_section(replace(inputs, dataset=dataset, baseline=baseline),
                                        dominant)
     assert "| stable fraction of the labelled | 40.6% | 38.5% |  |" in changes
     auc = inputs.metrics(FAMILIES[0])["roc_auc"]
     assert f"| ROC AUC, {FAMILIES[0]} | 0.9000 | {auc:.4f} | {auc - 0.9:+.4f} |" in changes
     assert "| CoM_y, then PSW_y | Q3, then PSW_x |" in changes and "`abc1234`" in changes
-    assert document.changes_section(inputs, dominant) == ""
-    timing = document.solver_time_section(dataset["solver_time"], has_figure=True)
+    assert markdown.changes_section(inputs, dominant) == ""
+    timing = markdown.solver_time_section(dataset["solver_time"], has_figure=True)
     assert "| q50 | 0.700 |" in timing and "figures/solver_time.png" in timing
 
 

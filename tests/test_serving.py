@@ -696,6 +696,62 @@ def test_params_changed_since_commit_names_the_edited_keys(tmp_path: Path) -> No
     assert params_changed_since_commit(tmp_path) == ["model.n_estimators", "tuning.n_trials"]
 
 
+class RecordingClient:
+    """The registry calls of :func:`record_registration`, recorded instead of made."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, ...]] = []
+
+    def set_model_version_tag(self, name: str, version: str, key: str, value: str) -> None:
+        self.calls.append(("tag", key, value))
+
+    def update_model_version(self, name: str, version: str, description: str) -> None:
+        self.calls.append(("describe", description))
+
+    def set_registered_model_alias(self, name: str, alias: str, version: str) -> None:
+        self.calls.append(("alias", alias, version))
+
+    def get_model_version(self, name: str, version: str) -> Any:
+        return dataclasses.replace(VERSION, version=version)
+
+
+@dataclasses.dataclass(frozen=True)
+class FakeVersion:
+    name: str
+    version: str
+
+
+VERSION = FakeVersion("step-viability", "3")
+
+
+@pytest.mark.parametrize(("experiment", "new", "moved", "tagged"), [
+    (None, False, "champion", {"profile"}),
+    (None, True, "champion", {"profile"}),
+    ("exp-1", True, None, {"profile", "dvc_exp_name", "params_changed"}),
+    ("exp-1", False, None, set()),
+])
+def test_the_alias_moves_outside_experiments_only(tmp_path: Path, experiment: str | None,
+                                                  new: bool, moved: str | None,
+                                                  tagged: set[str]) -> None:
+    from step_viability.serving.registry import record_registration
+
+    (tmp_path / "params.yaml").write_text("model: {n_estimators: 10}\n")  # no git: all changed
+    client = RecordingClient()
+    version, alias = record_registration(
+        client, VERSION, new=new, alias="champion", experiment=experiment,
+        tags={"profile": "quick"}, workspace=tmp_path,
+        description=lambda tags: f"{len(tags)} tags")
+    assert (version, alias) == (VERSION, moved)
+    assert {call[1] for call in client.calls if call[0] == "tag"} == tagged
+    assert [call for call in client.calls if call[0] == "alias"] == (
+        [("alias", "champion", "3")] if moved else [])
+    if tagged:
+        assert ("describe", f"{len(tagged)} tags") in client.calls
+    if experiment and new:
+        assert ("tag", "dvc_exp_name", "exp-1") in client.calls
+        assert ("tag", "params_changed", "model.n_estimators") in client.calls
+
+
 # --- HTTP ------------------------------------------------------------------------------------
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from importlib.metadata import version as installed_version
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,8 @@ from mlflow.types.schema import ColSpec, ParamSchema, ParamSpec, Schema
 import step_viability
 from step_viability.paths import DEFAULT_PROFILE
 from step_viability.serving.artifact import CHAMPION_ARTIFACT, served_files
+from step_viability.tracking.git import params_changed_since_commit
+from step_viability.tracking.runs import EXPERIMENT_NAME_TAG
 
 DIGEST_TAG = "artifact_digest"
 PROFILE_TAG = "profile"
@@ -136,6 +138,26 @@ def refresh_version(client: MlflowClient, version: ModelVersion, alias: str | No
     if alias is not None:
         client.set_registered_model_alias(version.name, alias, version.version)
     return client.get_model_version(version.name, version.version)
+
+
+def record_registration(client: MlflowClient, version: ModelVersion, *, new: bool, alias: str,
+                        experiment: str | None, tags: Mapping[str, str],
+                        description: Callable[[Mapping[str, str]], str],
+                        workspace: Path) -> tuple[ModelVersion, str | None]:
+    """When the alias moves. Outside a DVC experiment (``experiment`` is None) ``version``
+    gets ``tags`` and ``description(tags)`` and ``alias`` points at it, new or not. In an
+    experiment the alias stays where it is: a ``new`` version (the experiment's own
+    artifact) is tagged ``dvc_exp_name`` and ``params_changed`` (the keys of params.yaml
+    the experiment changed in ``workspace``) as well; a version registered earlier is left
+    as it is. Returns the version and the alias that now points at it (None in an
+    experiment)."""
+    if experiment is None:
+        return refresh_version(client, version, alias, tags, description(tags)), alias
+    if new:
+        tags = {**tags, EXPERIMENT_NAME_TAG: experiment,
+                "params_changed": ",".join(params_changed_since_commit(workspace))}
+        return refresh_version(client, version, None, tags, description(tags)), None
+    return version, None
 
 
 def describe_version(candidate: str, provenance: Mapping[str, str],
