@@ -1,12 +1,13 @@
 # Two entry points, each creating the virtual environment when it is missing:
 #   make repro   install, then run the whole DVC pipeline on the default (quick) profile
 #   make test    install, then run the test suite
+# and make docs-figures, which redraws the figures of docs/ that the code draws.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(CURDIR)/$(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: repro test lint compare
+.PHONY: repro test lint compare docs-figures
 
 # What people compare across experiments (README "Results and runs"): dvc exp show keeps the
 # profile, the forest's size, every model's ROC AUC and balanced accuracy, the top-k arms'
@@ -30,3 +31,6 @@ lint: $(STAMP)
 
 compare: $(STAMP)
 	$(BIN)/dvc exp show --drop '.*' --keep '$(COMPARE_COLUMNS)' $(ARGS)
+
+docs-figures: $(STAMP)
+	$(BIN)/python -m step_viability.report.docs_figures --out docs/figures

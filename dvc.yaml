@@ -578,7 +578,15 @@ stages:
       - src/step_viability/paths.py
       - src/step_viability/persistence.py
       - src/step_viability/psv
-      - src/step_viability/report
+      - src/step_viability/report/analysis.py
+      - src/step_viability/report/document.py
+      - src/step_viability/report/figures.py
+      - src/step_viability/report/findings.py
+      - src/step_viability/report/inputs.py
+      - src/step_viability/report/leakage.py
+      - src/step_viability/report/markdown.py
+      - src/step_viability/report/paper.py
+      - src/step_viability/report/stick.py
       - src/step_viability/robot
       - src/step_viability/section.py
       - src/step_viability/serving/artifact.py

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -132,3 +134,16 @@ def test_impact_leaves_the_landing_foot_at_rest_and_relabels(model, impact_case)
     hip_after = np.asarray(model.points(result.q))[:, 2]
     np.testing.assert_allclose(hip_after, hip_before - landing, atol=1e-12)
     assert result.impulse[1] > 0  # the ground pushes the landing foot up
+
+
+def test_the_docs_figures_are_the_ones_the_code_draws(tmp_path: Path) -> None:
+    """``make docs-figures`` redraws docs/figures/sign_convention.png byte for byte, so the
+    committed figure is the current drawing of the sign convention."""
+    from step_viability.report.docs_figures import DOCS_FIGURES, write_docs_figures
+
+    written = write_docs_figures(tmp_path)
+    repository = Path(__file__).parents[1]
+    assert [p.name for p in written] == ["sign_convention.png"]
+    for path in written:
+        assert path.read_bytes() == (repository / DOCS_FIGURES / path.name).read_bytes()
+    assert "docs_figures --out docs/figures" in (repository / "Makefile").read_text()
