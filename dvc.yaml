@@ -549,6 +549,7 @@ stages:
       - src/step_viability/compute/params.py
       - src/step_viability/compute/shards.py
       - src/step_viability/config.py
+      - src/step_viability/dataset/fingerprint.py
       - src/step_viability/dataset/filters.py
       - src/step_viability/dataset/grid.py
       - src/step_viability/dataset/label_run.py
@@ -609,11 +610,12 @@ stages:
       - ${reports}/baseline                      # committed snapshot of an earlier run
       - ${reports}/serving/champion.json
       - data/steps.parquet
+      - data/psv_library.parquet                # the labeller's fingerprint
     params:
       - profile
       - features.families
-      - psv.trunk_range
-      - psv.min_com_height
+      - psv                                     # trunk_range, min_com_height, the labeller
+      - dataset.grid
       - champion.model_name
       - champion.alias
     outs:

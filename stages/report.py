@@ -8,8 +8,10 @@ figures in reports/figures/ and reports/findings.json (the paper's three conclus
 families vs the initial baseline, top-k vs PCA-k, the dominant series; and two shortcuts to
 the label: the out-of-fold ROC AUCs of reports/oof/ without the steps that start outside
 psv.trunk_range, and the ROC AUC of the planned series' crossing of the PSV's posture
-bounds). MLflow: run ``report`` with the findings as metrics and the report and figures as
-artifacts.
+bounds). The report says whether reports/benchmarks/label_audit.json measured today's
+labeller: its label fingerprint against the one of psv, dataset.grid and
+data/psv_library.parquet (unknown without the library file). MLflow: run ``report`` with the
+findings as metrics and the report and figures as artifacts.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import mlflow
 
 from step_viability.command_line import stage_parser
 from step_viability.config import load_stage_params
+from step_viability.dataset.fingerprint import labeller_fingerprint
 from step_viability.report.document import write_report
 from step_viability.robot.model import build_model
 from step_viability.serving.registry import model_uri, profile_alias
@@ -41,8 +44,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         champion = params.champion
         served_uri = model_uri(champion.model_name,
                                alias=profile_alias(champion.alias, params.profile))
+        try:
+            labeller = labeller_fingerprint(params.psv, params.dataset.grid, layout.plan_library)
+        except FileNotFoundError:  # psv.warm_start_library set and no library here
+            labeller = None
         found = write_report(layout, families, params.profile, build_model(),
-                             params.psv.trunk_range, params.psv.min_com_height, served_uri)
+                             params.psv.trunk_range, params.psv.min_com_height, served_uri,
+                             labeller)
         log_metrics({
             "families_beating_baseline": sum(c["beats"] for c in
                                              found["families_vs_baseline"].values()),

@@ -81,6 +81,21 @@ def test_dvc_repro_twice_does_nothing_the_second_time(reference: tuple[Path, str
     assert "Data and pipelines are up to date" in status, status
 
 
+def test_the_labeller_fingerprint_is_the_one_the_label_stage_wrote(
+        reference: tuple[Path, str]) -> None:
+    """What a benchmark records as ``label_fingerprint`` is the fingerprint of the label
+    stage's shards, and another setting gives another one."""
+    from step_viability.dataset.fingerprint import labeller_fingerprint
+
+    workspace, _ = reference
+    params = load_params(workspace / "params.yaml")
+    layout = params.layout(workspace)
+    written = json.loads((layout.label_shards / "manifest.json").read_text())["fingerprint"]
+    assert labeller_fingerprint(params.psv, params.dataset.grid, layout.plan_library) == written
+    other = params.psv.model_copy(update={"margin_tolerance": 2 * params.psv.margin_tolerance})
+    assert labeller_fingerprint(other, params.dataset.grid, layout.plan_library) != written
+
+
 def test_one_parent_run_with_a_child_per_stage(reference: tuple[Path, str]) -> None:
     workspace, _ = reference
     client = MlflowClient(tracking_uri(workspace))

@@ -572,6 +572,16 @@ def test_dominant_series_averages_over_families_and_methods() -> None:
     assert result["top_two_match_paper"] and result["first_matches_paper"]
 
 
+def test_the_labeller_line_dates_a_benchmark_by_its_fingerprint() -> None:
+    old, new = "0123456789ab" + "c" * 52, "fedcba987654" + "d" * 52
+    assert markdown.labeller_line("X", new, new) == "X was measured on the current labeller."
+    assert markdown.labeller_line("X", old, new) == (
+        "X was measured on an earlier labeller (fingerprint `0123456789ab`; the current one "
+        "is `fedcba987654`).")
+    assert markdown.labeller_line("X", None, new) == "X does not record which labeller it measured."
+    assert "not known here" in markdown.labeller_line("X", old, None)
+
+
 def test_paper_tables_as_printed() -> None:
     assert paper.TABLE2["statistical"]["roc_auc"] == 0.9526
     assert paper.TABLE2["initial"]["specificity"] == 0.6800
@@ -614,6 +624,12 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
     assert ("| false-unstable rate of the labels (label audit, 95% interval) | 1.3% [0.0%, 7.1%]"
             " | not reported | 1 of 76 unstable labels of 200 uniform pool conditions |") in text
     assert "| false-stable rate of the labels (label audit, 95% interval) | 0.0%" in text
+    assert ("The label audit (`reports/benchmarks/label_audit.json`) does not record which "
+            "labeller it measured.") in text
+    dated = markdown.dataset_section(replace(inputs, dataset=dataset, label_fingerprint="a" * 64,
+                                             audit={**audit, "label_fingerprint": "a" * 64}))
+    assert "`reports/benchmarks/label_audit.json`) was measured on the current labeller." \
+        in dated
     assert "| balanced steps per class | 250 | 4,000 | 500 steps |" in text
     assert "| 75.0% |" in text and "0.300" in text and "Not available" not in text
     baseline = {"about": {"commit": "abc1234", "labels": "old labels", "sampling": "a band"},

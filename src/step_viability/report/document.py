@@ -62,13 +62,14 @@ def draw_figures(inputs: ReportInputs, steps: Mapping[str, Mapping[str, Any]],
 
 def write_report(layout: PathTable, families: Sequence[str], profile: str, robot: Any,
                  trunk_range: tuple[float, float], min_com_height: float,
-                 served_uri: str) -> dict[str, Any]:
+                 served_uri: str, label_fingerprint: str | None = None) -> dict[str, Any]:
     """Write ``reports/report.md``, its figures in ``reports/figures/`` and
     ``reports/findings.json``; returns the findings: the three checked conclusions and the
     two shortcuts of :mod:`step_viability.report.leakage` (PSV bounds ``trunk_range``,
     ``min_com_height``). ``served_uri`` is the registry URI of the profile's champion
-    (``models:/<name>@<alias>``)."""
-    inputs = load_inputs(layout, families, profile)
+    (``models:/<name>@<alias>``); ``label_fingerprint`` is today's labeller's (None: not
+    known), against which the report dates the label audit."""
+    inputs = load_inputs(layout, families, profile, label_fingerprint)
     steps = planned_steps(layout.steps)
     figures_dir = layout.figures_dir
     if figures_dir.exists():

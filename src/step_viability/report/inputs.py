@@ -45,6 +45,7 @@ class ReportInputs:
     dataset: dict[str, Mapping[str, Any] | None]  # conditions, labels, balance, solver_time
     champion: Mapping[str, Any] | None            # reports/serving/champion.json (register)
     audit: Mapping[str, Any] | None = None        # reports/benchmarks/label_audit.json
+    label_fingerprint: str | None = None          # today's labeller's (None: not known)
     baseline: Mapping[str, Any] | None = None     # reports/baseline/ (an earlier run)
 
     @property
@@ -55,9 +56,12 @@ class ReportInputs:
         return self.train[name]["metrics"]
 
 
-def load_inputs(layout: PathTable, families: Sequence[str], profile: str) -> ReportInputs:
+def load_inputs(layout: PathTable, families: Sequence[str], profile: str,
+                label_fingerprint: str | None = None) -> ReportInputs:
     """Read the result files of every stage the report needs; the dataset reports are
-    optional (``None`` when absent)."""
+    optional (``None`` when absent). ``label_fingerprint`` is today's labeller's
+    (``dataset.fingerprint.labeller_fingerprint``), to tell whether the label audit measured
+    it."""
     names = (*families, INITIAL)
     shap_tables = [pd.read_csv(layout.shap(f)).assign(family=f) for f in families]
     ablation = load_ablation(layout, families)
@@ -78,6 +82,7 @@ def load_inputs(layout: PathTable, families: Sequence[str], profile: str) -> Rep
                  for name in DATASET_REPORTS},
         champion=read_optional_json(layout.champion_record),
         audit=read_optional_json(layout.label_audit),
+        label_fingerprint=label_fingerprint,
         baseline=_baseline(layout, names),
     )
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from step_viability.dataset.fingerprint import FINGERPRINT_KEY
 from step_viability.modeling.ablation import PCA_ARM
 from step_viability.modeling.params import METRIC_NAMES
 from step_viability.paths import DEFAULT_REPORTS
@@ -96,6 +97,21 @@ def _verdict(comparison: Mapping[str, Any], subject: str, reference: str) -> str
             f"{comparison['reference_balanced_accuracy']:.4f} "
             f"({_signed(comparison['delta_balanced_accuracy'])}); higher on "
             f"{comparison['n_metrics_higher']} of {len(METRIC_NAMES)} metrics.")
+
+
+def labeller_line(subject: str, recorded: str | None, current: str | None) -> str:
+    """Whether ``subject``, a hand-run label-quality benchmark, measured today's labeller: its
+    ``recorded`` label fingerprint against the ``current`` one (``None``: not known here,
+    as without the warm-start library file)."""
+    if recorded is None:
+        return f"{subject} does not record which labeller it measured."
+    if current is None:
+        return (f"{subject} was measured on the labeller with fingerprint `{recorded[:12]}`; "
+                "the current labeller's fingerprint is not known here.")
+    if recorded == current:
+        return f"{subject} was measured on the current labeller."
+    return (f"{subject} was measured on an earlier labeller (fingerprint `{recorded[:12]}`; "
+            f"the current one is `{current[:12]}`).")
 
 
 def conclusions_section(result: Mapping[str, Any], k: int) -> str:
@@ -255,6 +271,9 @@ def dataset_section(inputs: ReportInputs) -> str:
     text = ["## Dataset", ""]
     if rows:
         text += [_table(["quantity", "this project", "paper", "note"], rows), ""]
+    if audit:
+        text += [labeller_line("The label audit (`reports/benchmarks/label_audit.json`)",
+                               audit.get(FINGERPRINT_KEY), inputs.label_fingerprint), ""]
     if missing:
         text += [f"Not available: {', '.join(missing)} (the dataset stages did not run here).",
                  ""]
