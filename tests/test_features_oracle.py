@@ -391,7 +391,7 @@ def test_hurst_rs_leaves_out_windows_of_equal_samples_exactly(run, unbiased):
     """A window of equal samples has R = 0 (left out); computed about a float mean that misses
     their value, its profile grows linearly and R/S = n - 1 (ddof 0) instead.
 
-    The issue's series ("levels 0.53 + 0.001 k, N = 180": ours 0.9453, nolds 0.9404, exact
+    The reported series ("levels 0.53 + 0.001 k, N = 180": ours 0.9453, nolds 0.9404, exact
     1.0369) is not reproduced by equal runs of any length 1-90 at the default windows
     (8, 9, ..., 41). 18 levels x 10 samples is fine even before the fix (the float means of its
     constant windows happen to hit the level); 12 x 15, for instance, gave 0.9378 (nolds 0.9199)

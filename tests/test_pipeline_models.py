@@ -180,7 +180,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PathTable]:
 
 
 def declared_outputs() -> dict[str, list[str]]:
-    """Per stage of this issue (MLflow run name → the paths dvc.yaml declares as outs,
+    """Per modeling stage (MLflow run name → the paths dvc.yaml declares as outs,
     metrics and plots), the per-family stages expanded over this workspace's families."""
     stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
 
@@ -651,7 +651,7 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
 
 @pytest.mark.slow
 def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> None:
-    """``dvc repro`` of this issue's stages (the dataset and feature stages dropped from
+    """``dvc repro`` of the modeling stages (the dataset and feature stages dropped from
     dvc.yaml, their outputs written synthetically) on one feature family: every stage runs
     and a second repro has nothing to do. (More families are more branches of the same
     stages: tests/test_serving.py adds one under DVC.)"""

@@ -33,8 +33,8 @@ from step_viability.robot import RABBIT, build_model
 from step_viability.robot.model import N_Q, forward_dynamics
 
 # Two conditions the first-converged-attempt labeller called unstable although viable plans
-# exist under the bounds of the time, step durations in [0.15, 0.45] s (issue "Trustworthy
-# PSV labels"). The issue also reports 2331927 viable with both steps in [0.25, 0.45] s: that
+# exist under the bounds of the time, step durations in [0.15, 0.45] s. 2331927 was also
+# reported viable with both steps in [0.25, 0.45] s: that
 # plan exists at 12 intervals but re-simulates 0.9-1.2 rad off, and at 24 and 36 intervals
 # every start needs the fall slack, so it is no certificate (docs/psv.md).
 REGRESSION = {

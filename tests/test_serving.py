@@ -299,8 +299,8 @@ def test_skops_files_are_byte_reproducible(tmp_path: Path) -> None:
 def test_c_export_gives_the_labels_of_python_on_every_held_out_step(
         workspace: PathTable, held_out: Any, tmp_path: Path) -> None:
     """The sources the export stage wrote, compiled again with gcc here: the labels,
-    probabilities and domain decisions of Python on every held-out step and on the issue's
-    physically impossible steps."""
+    probabilities and domain decisions of Python on every held-out step and on the
+    physically impossible steps of ``IMPOSSIBLE``."""
     executable = exported_harness(workspace, tmp_path)
     manifest, forest = load_champion(workspace.root / "models" / "champion")
     classifier = manifest.classifier(forest)
@@ -330,7 +330,7 @@ def exported_harness(workspace: PathTable, directory: Path) -> Path:
 
 # --- the domain ------------------------------------------------------------------------------
 
-# The issue's reproductions (HTTP 200 "stable" before the domain) and a CoM one double above
+# The reported reproductions (HTTP 200 "stable" before the domain) and a CoM one double above
 # the robot's reach: name → the reason the answer must give.
 IMPOSSIBLE = {
     "all four series constant at 1.0": "CoM_y max 1 m above the robot's reach (0.3899 m)",
