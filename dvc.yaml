@@ -164,6 +164,7 @@ stages:
       - profile
       - profiles.${profile}
       - dataset.label_sampling
+      - dataset.balance
       - dataset.coverage_bins
       - dataset.seed
     outs:
@@ -220,6 +221,7 @@ stages:
     params:
       - profile
       - profiles.${profile}
+      - dataset.balance
       - dataset.coverage_bins
       - dataset.seed
     outs:
