@@ -3,7 +3,7 @@
 # computes the closure and fails when a dep misses part of it, so an edit to any code a stage
 # runs reruns the stage. A directory stands for a package only when the closure holds all of
 # it; otherwise the files are listed, so that, for example, an edit to dataset/steps.py does
-# not relabel. Today every stage reaches psv/trajectory.py and robot/ through config.py.
+# not relabel. Today every stage reaches psv/trajectory.py and robot/model.py through config.py.
 stages:
   # The active profile and its results directory, checked first: a run whose `reports` is not
   # its profile's stops here, before DVC removes any output under `reports` (docs/paper_profile.md).
@@ -26,7 +26,8 @@ stages:
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
       - src/step_viability/psv/trajectory.py
-      - src/step_viability/robot
+      - src/step_viability/robot/model.py
+      - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/params.py
       - src/step_viability/workspace.py
@@ -59,7 +60,8 @@ stages:
       - src/step_viability/psv/domain.py
       - src/step_viability/psv/params.py
       - src/step_viability/psv/trajectory.py
-      - src/step_viability/robot
+      - src/step_viability/robot/model.py
+      - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/params.py
       - src/step_viability/tracking
@@ -114,6 +116,8 @@ stages:
       - data/conditions.parquet
     params:
       - psv
+      - profile
+      - profiles.${profile}
       - dataset.seed
     outs:
       - data/psv_library/shards:
@@ -262,7 +266,8 @@ stages:
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
         - src/step_viability/psv/trajectory.py
-        - src/step_viability/robot
+        - src/step_viability/robot/model.py
+        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -305,7 +310,8 @@ stages:
       - src/step_viability/psv/params.py
       - src/step_viability/psv/trajectory.py
       - src/step_viability/report/figures.py
-      - src/step_viability/robot
+      - src/step_viability/robot/model.py
+      - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/params.py
       - src/step_viability/tracking
@@ -363,7 +369,8 @@ stages:
         - src/step_viability/psv/params.py
         - src/step_viability/psv/trajectory.py
         - src/step_viability/report/figures.py
-        - src/step_viability/robot
+        - src/step_viability/robot/model.py
+        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -418,7 +425,8 @@ stages:
         - src/step_viability/psv/params.py
         - src/step_viability/psv/trajectory.py
         - src/step_viability/report/figures.py
-        - src/step_viability/robot
+        - src/step_viability/robot/model.py
+        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -466,7 +474,8 @@ stages:
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
         - src/step_viability/psv/trajectory.py
-        - src/step_viability/robot
+        - src/step_viability/robot/model.py
+        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -521,7 +530,8 @@ stages:
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
         - src/step_viability/psv/trajectory.py
-        - src/step_viability/robot
+        - src/step_viability/robot/model.py
+        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -595,6 +605,7 @@ stages:
       - src/step_viability/serving/artifact.py
       - src/step_viability/serving/classifier.py
       - src/step_viability/serving/domain.py
+      - src/step_viability/serving/falls.py
       - src/step_viability/serving/forest.py
       - src/step_viability/serving/params.py
       - src/step_viability/serving/registry.py
@@ -666,12 +677,14 @@ stages:
       - src/step_viability/psv/params.py
       - src/step_viability/psv/trajectory.py
       - src/step_viability/report/figures.py
-      - src/step_viability/robot
+      - src/step_viability/robot/model.py
+      - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/artifact.py
       - src/step_viability/serving/champion.py
       - src/step_viability/serving/classifier.py
       - src/step_viability/serving/domain.py
+      - src/step_viability/serving/falls.py
       - src/step_viability/serving/forest.py
       - src/step_viability/serving/latency.py
       - src/step_viability/serving/params.py
@@ -679,7 +692,7 @@ stages:
       - src/step_viability/serving/selection.py
       - src/step_viability/tracking
       - src/step_viability/workspace.py
-      - data/steps.parquet
+      - data/steps.parquet    # also the certified plans: the fall rule's tolerances
       - data/features
       - ${reports}/oof
       - ${reports}/ablation
@@ -691,6 +704,8 @@ stages:
       - importance
       - ablation
       - champion
+      - psv.trunk_range       # the fall rule's bounds
+      - psv.min_com_height
     outs:
       - models/champion
       - ${reports}/serving/example_request.json
@@ -740,13 +755,15 @@ stages:
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
       - src/step_viability/psv/trajectory.py
-      - src/step_viability/robot
+      - src/step_viability/robot/model.py
+      - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/artifact.py
       - src/step_viability/serving/c_export
       - src/step_viability/serving/champion.py
       - src/step_viability/serving/classifier.py
       - src/step_viability/serving/domain.py
+      - src/step_viability/serving/falls.py
       - src/step_viability/serving/forest.py
       - src/step_viability/serving/latency.py
       - src/step_viability/serving/params.py
