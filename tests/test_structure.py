@@ -182,6 +182,8 @@ TERMS: dict[str, set[str]] = {
     "the science": {"step_viability.psv", "step_viability.robot", "step_viability.dataset",
                     "step_viability.features", "step_viability.modeling",
                     "step_viability.report", "step_viability.config"},
+    "the PSV (plain numbers from the register stage)": {"step_viability.psv",
+                                                        "step_viability.config"},
     "the robot's model (parameters only)": {"step_viability.robot.model",
                                             "step_viability.robot.impact", "casadi"},
 }
