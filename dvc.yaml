@@ -3,7 +3,7 @@
 # computes the closure and fails when a dep misses part of it, so an edit to any code a stage
 # runs reruns the stage. A directory stands for a package only when the closure holds all of
 # it; otherwise the files are listed, so that, for example, an edit to dataset/steps.py does
-# not relabel. Today every stage reaches psv/trajectory.py and robot/model.py through config.py.
+# not relabel. config.py loads no CasADi: a stage that does not label reaches no psv/ solver code.
 stages:
   # The active profile and its results directory, checked first: a run whose `reports` is not
   # its profile's stops here, before DVC removes any output under `reports` (docs/paper_profile.md).
@@ -15,19 +15,14 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
-      - src/step_viability/dataset/grid.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/features/params.py
       - src/step_viability/features/windows.py
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
-      - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
-      - src/step_viability/psv/trajectory.py
-      - src/step_viability/robot/model.py
-      - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/params.py
       - src/step_viability/workspace.py
@@ -59,7 +54,6 @@ stages:
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/domain.py
       - src/step_viability/psv/params.py
-      - src/step_viability/psv/trajectory.py
       - src/step_viability/robot/model.py
       - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
@@ -248,7 +242,6 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
-        - src/step_viability/dataset/grid.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/_common.py
@@ -262,12 +255,8 @@ stages:
         - src/step_viability/features/windows.py
         - src/step_viability/modeling/params.py
         - src/step_viability/paths.py
-        - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
-        - src/step_viability/psv/trajectory.py
-        - src/step_viability/robot/model.py
-        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -291,7 +280,6 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
-      - src/step_viability/dataset/grid.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/features/params.py
@@ -305,13 +293,9 @@ stages:
       - src/step_viability/modeling/params.py
       - src/step_viability/paths.py
       - src/step_viability/persistence.py
-      - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
-      - src/step_viability/psv/trajectory.py
       - src/step_viability/report/figures.py
-      - src/step_viability/robot/model.py
-      - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/params.py
       - src/step_viability/tracking
@@ -350,7 +334,6 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
-        - src/step_viability/dataset/grid.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -364,13 +347,9 @@ stages:
         - src/step_viability/modeling/params.py
         - src/step_viability/paths.py
         - src/step_viability/persistence.py
-        - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
-        - src/step_viability/psv/trajectory.py
         - src/step_viability/report/figures.py
-        - src/step_viability/robot/model.py
-        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -406,7 +385,6 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
-        - src/step_viability/dataset/grid.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -420,13 +398,9 @@ stages:
         - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
         - src/step_viability/paths.py
-        - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
-        - src/step_viability/psv/trajectory.py
         - src/step_viability/report/figures.py
-        - src/step_viability/robot/model.py
-        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -455,7 +429,6 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
-        - src/step_viability/dataset/grid.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -470,12 +443,8 @@ stages:
         - src/step_viability/modeling/metrics.py
         - src/step_viability/modeling/params.py
         - src/step_viability/paths.py
-        - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
-        - src/step_viability/psv/trajectory.py
-        - src/step_viability/robot/model.py
-        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -512,7 +481,6 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
-        - src/step_viability/dataset/grid.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -526,12 +494,8 @@ stages:
         - src/step_viability/modeling/params.py
         - src/step_viability/modeling/tuning.py
         - src/step_viability/paths.py
-        - src/step_viability/psv/capture_point.py
         - src/step_viability/psv/channels.py
         - src/step_viability/psv/params.py
-        - src/step_viability/psv/trajectory.py
-        - src/step_viability/robot/model.py
-        - src/step_viability/robot/parameters.py
         - src/step_viability/section.py
         - src/step_viability/serving/params.py
         - src/step_viability/tracking
@@ -651,7 +615,6 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
-      - src/step_viability/dataset/grid.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/digest.py
@@ -672,12 +635,9 @@ stages:
       - src/step_viability/modeling/results.py
       - src/step_viability/paths.py
       - src/step_viability/persistence.py
-      - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
-      - src/step_viability/psv/trajectory.py
       - src/step_viability/report/figures.py
-      - src/step_viability/robot/model.py
       - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/artifact.py
@@ -730,7 +690,6 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
-      - src/step_viability/dataset/grid.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/digest.py
@@ -751,11 +710,8 @@ stages:
       - src/step_viability/modeling/results.py
       - src/step_viability/paths.py
       - src/step_viability/persistence.py
-      - src/step_viability/psv/capture_point.py
       - src/step_viability/psv/channels.py
       - src/step_viability/psv/params.py
-      - src/step_viability/psv/trajectory.py
-      - src/step_viability/robot/model.py
       - src/step_viability/robot/parameters.py
       - src/step_viability/section.py
       - src/step_viability/serving/artifact.py

@@ -309,14 +309,7 @@ LIGHT_MODULES = ("step_viability.modeling", "step_viability.dataset.schema",
                  "step_viability.command_line", "step_viability.modeling.design",
                  "step_viability.modeling.params", "step_viability.features.params",
                  "step_viability.serving.params", "step_viability.compute.params",
-                 "step_viability.psv.params")
-# config reaches CasADi through dataset/params.py -> dataset/grid.py (GridParams beside
-# robot.model) and psv/trajectory.py (SAMPLE_RATE_HZ): both files give labels their meaning,
-# so they move with the next relabel; until then this case fails as expected.
-CONFIG_CASADI = pytest.param("step_viability.config", ("casadi",), marks=pytest.mark.xfail(
-    strict=True, reason="GridParams and SAMPLE_RATE_HZ still live beside CasADi"))
-
-
+                 "step_viability.psv.params", "step_viability.config")
 def loaded(module: str, heavy: tuple[str, ...]) -> list[str]:
     """Which of ``heavy`` a fresh interpreter has loaded after importing ``module``."""
     code = (f"import sys, {module}\n"
@@ -326,12 +319,9 @@ def loaded(module: str, heavy: tuple[str, ...]) -> list[str]:
     return [name for name in result.stdout.strip().split(",") if name]
 
 
-@pytest.mark.parametrize(("module", "heavy"), [
-    *((module, HEAVY) for module in LIGHT_MODULES),
-    ("step_viability.config", tuple(m for m in HEAVY if m != "casadi")),
-    CONFIG_CASADI])
-def test_light_modules_load_without_the_solver(module: str, heavy: tuple[str, ...]) -> None:
-    assert loaded(module, heavy) == []
+@pytest.mark.parametrize("module", LIGHT_MODULES)
+def test_light_modules_load_without_the_solver(module: str) -> None:
+    assert loaded(module, HEAVY) == []
 
 
 def test_the_solver_check_would_see_casadi() -> None:

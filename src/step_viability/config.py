@@ -41,8 +41,8 @@ from step_viability.dataset.params import DatasetParams, ProfileParams
 from step_viability.features.params import FeaturesParams
 from step_viability.modeling.params import ModelingParams
 from step_viability.paths import DEFAULT_PROFILE, DEFAULT_REPORTS, PathTable
+from step_viability.psv.channels import SAMPLE_RATE_HZ
 from step_viability.psv.params import PSVParams
-from step_viability.psv.trajectory import SAMPLE_RATE_HZ
 from step_viability.serving.params import ChampionParams
 
 

@@ -26,26 +26,9 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-from pydantic import Field, model_validator
 
+from step_viability.dataset.params import GridParams
 from step_viability.robot.model import RobotModel
-from step_viability.section import ParamsSection
-
-
-class GridParams(ParamsSection):
-    """Lattice steps and the (unpublished) velocity range: the ``dataset.grid`` section of
-    params.yaml (see docs/dataset.md for the choice of ``max_speed``)."""
-
-    angle_step: float = Field(0.3140, gt=0.0, le=1.0, description="position lattice [rad]")
-    speed_step: float = Field(3.0, gt=0.0, description="velocity lattice [rad/s]")
-    max_speed: float = Field(15.0, gt=0.0, description="largest joint speed magnitude [rad/s]")
-
-    @model_validator(mode="after")
-    def _at_least_one_speed(self) -> GridParams:
-        if self.max_speed < self.speed_step:
-            raise ValueError(f"max_speed ({self.max_speed}) must be >= speed_step "
-                             f"({self.speed_step}): the grid would have no velocity")
-        return self
 
 
 def _lattice(lo_open: float, hi_closed: float, step: float) -> np.ndarray:

@@ -1,5 +1,5 @@
 """The ``dataset`` section of params.yaml and the profiles: the grid and filters of section
-2.3 (:class:`~step_viability.dataset.grid.GridParams`, :class:`FilterParams`), where in the
+2.3 (:class:`GridParams`, :class:`FilterParams`), where in the
 pool to label, the coverage cells and the seed of every random choice of the conditions,
 label and balance stages; and :class:`ProfileParams`, the scale of a run (docs/dataset.md)."""
 
@@ -10,10 +10,25 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from step_viability.dataset.grid import GridParams
 from step_viability.dataset.schema import POOL_SCHEMA
 from step_viability.paths import DEFAULT_REPORTS
 from step_viability.section import ParamsSection
+
+
+class GridParams(ParamsSection):
+    """Lattice steps and the (unpublished) velocity range: the ``dataset.grid`` section of
+    params.yaml (see docs/dataset.md for the choice of ``max_speed``)."""
+
+    angle_step: float = Field(0.3140, gt=0.0, le=1.0, description="position lattice [rad]")
+    speed_step: float = Field(3.0, gt=0.0, description="velocity lattice [rad/s]")
+    max_speed: float = Field(15.0, gt=0.0, description="largest joint speed magnitude [rad/s]")
+
+    @model_validator(mode="after")
+    def _at_least_one_speed(self) -> GridParams:
+        if self.max_speed < self.speed_step:
+            raise ValueError(f"max_speed ({self.max_speed}) must be >= speed_step "
+                             f"({self.speed_step}): the grid would have no velocity")
+        return self
 
 
 class FilterParams(ParamsSection):

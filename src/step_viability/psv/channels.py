@@ -5,6 +5,8 @@ light module (no CasADi): the dataset's schema names its list columns after them
 
 from __future__ import annotations
 
+SAMPLE_RATE_HZ = 1000.0  # samples per second of every channel
+
 CHANNELS = (
     *(f"Q{i}" for i in range(1, 6)),
     *(f"dQ{i}" for i in range(1, 6)),

@@ -23,11 +23,9 @@ import casadi as ca
 import numpy as np
 
 from step_viability.psv.capture_point import capture_point
-from step_viability.psv.channels import CHANNELS
+from step_viability.psv.channels import CHANNELS, SAMPLE_RATE_HZ
 from step_viability.robot.model import N_Q, N_U, RobotModel, build_model
 from step_viability.robot.parameters import RobotParameters
-
-SAMPLE_RATE_HZ = 1000.0
 
 
 def sample_times(duration: float, rate_hz: float = SAMPLE_RATE_HZ) -> np.ndarray:
