@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
+from step_viability.dataset.fingerprint import FINGERPRINT_KEY, labeller_fingerprint  # noqa: E402
 from step_viability.dataset.labelling import library_reference, read_library  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.psv.params import PSVParams  # noqa: E402
@@ -222,6 +223,8 @@ def main() -> None:
     result = report(records, params.psv, args.refine, args.strong_intervals, len(pool),
                     args.seed)
     result["library_digest"] = None if library is None else library[1]
+    result[FINGERPRINT_KEY] = labeller_fingerprint(
+        params.psv, params.dataset.grid, args.library or params.layout(Path(".")).plan_library)
     for key in ("n", "stable", "unstable", "failed", "stable_fraction", "false_unstable_rate",
                 "false_unstable_rate_ci95", "false_stable_rate", "false_stable_rate_ci95",
                 "default_mean_iterations", "default_mean_s"):

@@ -34,7 +34,8 @@ sub-sample), so (b) and (c) are measured on fewer states than (a). States run in
 order, so a killed run leaves a uniform prefix. Rows are appended to ``--rows`` (JSON lines)
 as they finish, so a killed run resumes. The
 JSON records the load average, the settings of each design, the label fingerprint of each
-(the cold search's: settings, grid, backend, solver source) and the git commit.
+as the cold search (``cold_label_fingerprint``: settings, grid, backend, solver source; the
+search without the library) and the git commit.
 """
 
 from __future__ import annotations
@@ -298,8 +299,9 @@ def main() -> None:
                                     balanced)
             for name, (label, series) in CANDIDATES.items()},
         "psv": {name: json.loads(text) for name, text in settings_json.items()},
-        "label_fingerprint": {name: label_fingerprint(s, params.dataset.grid, resolve_backend())
-                              for name, s in settings.items()},
+        "cold_label_fingerprint": {name: label_fingerprint(s, params.dataset.grid,
+                                                           resolve_backend())
+                                   for name, s in settings.items()},
         "solver_source_sha256": solver_source_digest(),
     }
     for name, summary in [*result["candidates"].items(),

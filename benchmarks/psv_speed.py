@@ -39,6 +39,7 @@ import yaml  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from step_viability.config import load_params  # noqa: E402
+from step_viability.dataset.fingerprint import FINGERPRINT_KEY, labeller_fingerprint  # noqa: E402
 from step_viability.dataset.labelling import library_for  # noqa: E402
 from step_viability.dataset.pool import build_pool, pool_states  # noqa: E402
 from step_viability.psv.backend import cached_problem  # noqa: E402
@@ -107,6 +108,7 @@ def main() -> None:
     if args.versus:
         result["versus"]["psv_changes"] = dict(changes)
     result["load_average_1min"] = os.getloadavg()[0]
+    result[FINGERPRINT_KEY] = labeller_fingerprint(params.psv, params.dataset.grid, args.library)
     print(f"{'conditions':>22}: {args.n} from a pool of {len(pool)}")
     for key in ("mean_iterations", "mean_s", "median_s", "p95_s", "max_s",
                 "worst_resim_error_rad"):
