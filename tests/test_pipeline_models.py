@@ -40,10 +40,15 @@ from sklearn.metrics import (
 
 from conftest import VENV_BIN, make_workspace, ran_stages, run_dvc
 from step_viability.dataset.schema import INITIAL_STATE_COLUMNS
-from step_viability.modeling.metrics import METRIC_NAMES
-from step_viability.modeling.params import IMPORTANCE_METHODS, ForestParams
+from step_viability.modeling.params import (
+    IMPORTANCE_METHODS,
+    METRIC_NAMES,
+    ForestParams,
+)
+from step_viability.paths import PathTable
 from step_viability.persistence import load_model
-from step_viability.report import document, findings, paper
+from step_viability.report import findings, markdown, paper
+from step_viability.report.inputs import load_inputs
 from step_viability.report.leakage import (
     plan_exceedance,
     plan_exceedance_summary,
@@ -52,7 +57,7 @@ from step_viability.report.leakage import (
 from step_viability.report.stick import PLANNED_STEP_CHANNELS
 from step_viability.tracking.runs import RunRecord
 from step_viability.tracking.store import tracking_uri
-from step_viability.workspace import Layout, write_json
+from step_viability.workspace import write_json
 
 REPO = Path(__file__).resolve().parents[1]
 FAMILIES = ("statistical", "temporal", "advanced")
@@ -89,7 +94,7 @@ def write_params(workspace: Path, overrides: dict[str, Any]) -> Path:
     return path
 
 
-def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> Layout:
+def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> PathTable:
     """A workspace (a dvc.yaml stub unless present, params.yaml) with data/steps.parquet and
     the three feature tables: 30 stable and 30 unstable steps whose label depends mostly on
     the trunk (Q3) and then the swing foot (PSW_x)."""
@@ -97,7 +102,7 @@ def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> Layout:
     if not (root / "dvc.yaml").exists():
         (root / "dvc.yaml").write_text("stages: {}\n")
     write_params(root, overrides)
-    layout = Layout(root)
+    layout = PathTable(root)
     rng = np.random.default_rng(7)
     n = 2 * N_PER_CLASS
     condition_id = np.sort(rng.choice(10_000, n, replace=False)).astype(np.int64)
@@ -142,7 +147,7 @@ def synthetic_workspace(root: Path, overrides: dict[str, Any]) -> Layout:
     return layout
 
 
-def run_stages(layout: Layout, stages: dict[str, list[list[str]]]) -> None:
+def run_stages(layout: PathTable, stages: dict[str, list[list[str]]]) -> None:
     for name, argvs in stages.items():
         module = load_stage(name)
         for argv in argvs:
@@ -157,7 +162,7 @@ ALL_STAGES = {"train": [["--family", name] for name in NAMES],
 
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PathTable]:
     """The workspace after every modeling stage ran once, in process, from its directory
     (so the MLflow store is the workspace's ``mlflow.db``)."""
     root = tmp_path_factory.mktemp("pipeline") / "ws"
@@ -174,7 +179,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
 
 
 def declared_outputs() -> dict[str, list[str]]:
-    """Per stage of this issue (MLflow run name → the paths dvc.yaml declares as outs,
+    """Per modeling stage (MLflow run name → the paths dvc.yaml declares as outs,
     metrics and plots), the per-family stages expanded over this workspace's families."""
     stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
 
@@ -214,7 +219,7 @@ def test_a_family_named_like_the_baseline_stops_dvc_before_work(tmp_path: Path) 
     assert "reports/oof/initial.csv" in result.stderr and "baseline" in result.stderr
 
 
-def test_every_declared_output_exists(workspace: Layout) -> None:
+def test_every_declared_output_exists(workspace: PathTable) -> None:
     declared = declared_outputs()
     missing = [p for paths in declared.values() for p in paths
                if not (workspace.root / p).exists()]
@@ -224,7 +229,7 @@ def test_every_declared_output_exists(workspace: Layout) -> None:
         assert record.stage == stage
 
 
-def test_metrics_files_hold_the_8_metrics_for_every_model(workspace: Layout) -> None:
+def test_metrics_files_hold_the_8_metrics_for_every_model(workspace: PathTable) -> None:
     for name in NAMES:
         record = json.loads(workspace.metrics(name).read_text())
         assert set(record["metrics"]) == set(METRIC_NAMES)
@@ -266,7 +271,7 @@ def assert_metrics_match(stored: dict[str, float], oof: pd.DataFrame) -> None:
         assert stored[name] == pytest.approx(expected[name], abs=1e-12), name
 
 
-def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: Layout) -> None:
+def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: PathTable) -> None:
     for name in NAMES:
         oof = pd.read_csv(workspace.oof(name))
         record = json.loads(workspace.metrics(name).read_text())
@@ -284,7 +289,7 @@ def test_metrics_equal_sklearn_on_the_stored_out_of_fold_predictions(workspace: 
             assert_metrics_match(arms[arm], rows)
 
 
-def test_non_finite_column_is_dropped_and_no_row_is(workspace: Layout) -> None:
+def test_non_finite_column_is_dropped_and_no_row_is(workspace: PathTable) -> None:
     for family in FAMILIES:
         data = json.loads(workspace.metrics(family).read_text())["data"]
         assert data["dropped_columns"] == {NAN_COLUMN: 1}
@@ -292,7 +297,7 @@ def test_non_finite_column_is_dropped_and_no_row_is(workspace: Layout) -> None:
     assert json.loads(workspace.metrics("initial").read_text())["data"]["n_features"] == 10
 
 
-def test_saved_forest_reproduces_its_training_predictions(workspace: Layout) -> None:
+def test_saved_forest_reproduces_its_training_predictions(workspace: PathTable) -> None:
     model = load_model(workspace.model("initial"))
     table = pq.read_table(workspace.steps, columns=["condition_id", *INITIAL_STATE_COLUMNS])
     X = table.to_pandas().sort_values("condition_id").set_index("condition_id")
@@ -304,7 +309,7 @@ def test_saved_forest_reproduces_its_training_predictions(workspace: Layout) -> 
 
 
 def test_mlflow_parent_holds_every_stage_and_children_with_the_8_metrics(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     client = MlflowClient(tracking_uri(workspace.root))
     experiment = client.get_experiment_by_name("step-viability")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
@@ -381,7 +386,7 @@ EXPECTED_FIGURES = {"roc_families.png", "roc_ablation.png", "importance_by_serie
                     "tuning_trials.png"}
 
 
-def test_report_and_every_figure_exist(workspace: Layout) -> None:
+def test_report_and_every_figure_exist(workspace: PathTable) -> None:
     text = workspace.report.read_text()
     linked = set(re.findall(r"\]\(figures/([\w.-]+)\)", text))
     assert linked == EXPECTED_FIGURES
@@ -395,7 +400,7 @@ def test_report_and_every_figure_exist(workspace: Layout) -> None:
         assert heading in text
 
 
-def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layout) -> None:
+def test_report_states_the_conclusions_computed_from_the_metrics(workspace: PathTable) -> None:
     text = workspace.report.read_text()
     baseline = json.loads(workspace.metrics("initial").read_text())["metrics"]
     for family in FAMILIES:
@@ -448,7 +453,7 @@ def test_report_states_the_conclusions_computed_from_the_metrics(workspace: Layo
 
 
 def test_report_scores_the_oof_predictions_again_on_the_steps_starting_inside_the_trunk_range(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     found = json.loads(workspace.findings.read_text())["trunk_start"]
     steps = pq.read_table(workspace.steps, columns=["condition_id", "S1_Q3"]).to_pandas()
     lo, hi = found["trunk_range"]
@@ -467,7 +472,7 @@ def test_report_scores_the_oof_predictions_again_on_the_steps_starting_inside_th
 
 
 def test_report_scores_the_planned_series_crossing_of_the_posture_bounds(
-        workspace: Layout) -> None:
+        workspace: PathTable) -> None:
     found = json.loads(workspace.findings.read_text())["plan_exceedance"]
     steps = pq.read_table(workspace.steps, columns=["label", "Q3", "CoM_y"]).to_pandas()
     lo, hi = -math.pi / 4, math.pi / 4  # params.yaml's psv.trunk_range, 0.231 m its floor
@@ -488,7 +493,7 @@ def test_champion_section_names_the_registry_uri_it_is_given() -> None:
                 "operating_point": {"threshold": 0.3, "target_specificity": 0.95,
                                     "specificity": 0.96, "recall": 0.8, "precision": 0.9,
                                     "n_false_stable": 3}}
-    text = document.champion_section(champion, "models:/step-viability@champion-paper")
+    text = markdown.champion_section(champion, "models:/step-viability@champion-paper")
     assert "Served as `models:/step-viability@champion-paper`" in text
     assert "@champion`" not in text
 
@@ -541,7 +546,7 @@ def digest(paths: list[Path]) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
 
 
-def test_rerun_gives_identical_bytes(workspace: Layout) -> None:
+def test_rerun_gives_identical_bytes(workspace: PathTable) -> None:
     outputs = [workspace.oof("initial"), workspace.metrics("initial"), workspace.roc("initial"),
                workspace.report, workspace.findings, *sorted(workspace.figures_dir.iterdir())]
     before = digest(outputs)
@@ -587,6 +592,16 @@ def test_dominant_series_averages_over_families_and_methods() -> None:
     assert result["top_two_match_paper"] and result["first_matches_paper"]
 
 
+def test_the_labeller_line_dates_a_benchmark_by_its_fingerprint() -> None:
+    old, new = "0123456789ab" + "c" * 52, "fedcba987654" + "d" * 52
+    assert markdown.labeller_line("X", new, new) == "X was measured on the current labeller."
+    assert markdown.labeller_line("X", old, new) == (
+        "X was measured on an earlier labeller (fingerprint `0123456789ab`; the current one "
+        "is `fedcba987654`).")
+    assert markdown.labeller_line("X", None, new) == "X does not record which labeller it measured."
+    assert "not known here" in markdown.labeller_line("X", old, None)
+
+
 def test_paper_tables_as_printed() -> None:
     assert paper.TABLE2["statistical"]["roc_auc"] == 0.9526
     assert paper.TABLE2["initial"]["specificity"] == 0.6800
@@ -601,8 +616,8 @@ if __name__ == "__main__":
 
 
 def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
-        workspace: Layout) -> None:
-    inputs = document.load_inputs(workspace, FAMILIES, "quick")
+        workspace: PathTable) -> None:
+    inputs = load_inputs(workspace, FAMILIES, "quick")
     coverage = {"S1_Q1": {"grid_values_covered": 0.5, "tv_distance": 0.1},
                 "S1_Q2": {"grid_values_covered": 1.0, "tv_distance": 0.3},
                 "S1_capture_ratio": {"grid_values_covered": None, "tv_distance": 0.2}}
@@ -619,7 +634,7 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
     audit = {"n": 200, "stable": 120, "unstable": 76, "false_unstable": 1,
              "false_unstable_rate": 1 / 76, "false_unstable_rate_ci95": [0.0003, 0.071],
              "false_stable": 0, "false_stable_rate": 0.0, "false_stable_rate_ci95": [0.0, 0.03]}
-    text = document.dataset_section(replace(inputs, dataset=dataset, audit=audit))
+    text = markdown.dataset_section(replace(inputs, dataset=dataset, audit=audit))
     assert "| pool (conditions passing the filters) | 91,502 | 74,618 | 1.23× the paper's |" \
         in text
     assert "| stable fraction of the labelled (95% interval) | 38.5% [35.0%, 42.0%] | 44.4% |" \
@@ -629,6 +644,12 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
     assert ("| false-unstable rate of the labels (label audit, 95% interval) | 1.3% [0.0%, 7.1%]"
             " | not reported | 1 of 76 unstable labels of 200 uniform pool conditions |") in text
     assert "| false-stable rate of the labels (label audit, 95% interval) | 0.0%" in text
+    assert ("The label audit (`reports/benchmarks/label_audit.json`) does not record which "
+            "labeller it measured.") in text
+    dated = markdown.dataset_section(replace(inputs, dataset=dataset, label_fingerprint="a" * 64,
+                                             audit={**audit, "label_fingerprint": "a" * 64}))
+    assert "`reports/benchmarks/label_audit.json`) was measured on the current labeller." \
+        in dated
     assert "| balanced steps per class | 250 | 4,000 | 500 steps |" in text
     assert "| 75.0% |" in text and "0.300" in text and "Not available" not in text
     baseline = {"about": {"commit": "abc1234", "labels": "old labels", "sampling": "a band"},
@@ -637,20 +658,20 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
                                                              {"series": "PSW_y"}]}},
                 "metrics": {name: {"metrics": {"roc_auc": 0.9}} for name in inputs.names}}
     dominant = {"overall": [{"series": "Q3"}, {"series": "PSW_x"}]}
-    changes = document.changes_section(replace(inputs, dataset=dataset, baseline=baseline),
+    changes = markdown.changes_section(replace(inputs, dataset=dataset, baseline=baseline),
                                        dominant)
     assert "| stable fraction of the labelled | 40.6% | 38.5% |  |" in changes
     auc = inputs.metrics(FAMILIES[0])["roc_auc"]
     assert f"| ROC AUC, {FAMILIES[0]} | 0.9000 | {auc:.4f} | {auc - 0.9:+.4f} |" in changes
     assert "| CoM_y, then PSW_y | Q3, then PSW_x |" in changes and "`abc1234`" in changes
-    assert document.changes_section(inputs, dominant) == ""
-    timing = document.solver_time_section(dataset["solver_time"], has_figure=True)
+    assert markdown.changes_section(inputs, dominant) == ""
+    timing = markdown.solver_time_section(dataset["solver_time"], has_figure=True)
     assert "| q50 | 0.700 |" in timing and "figures/solver_time.png" in timing
 
 
 @pytest.mark.slow
 def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> None:
-    """``dvc repro`` of this issue's stages (the dataset and feature stages dropped from
+    """``dvc repro`` of the modeling stages (the dataset and feature stages dropped from
     dvc.yaml, their outputs written synthetically) on one feature family: every stage runs
     and a second repro has nothing to do. (More families are more branches of the same
     stages: tests/test_serving.py adds one under DVC.)"""

@@ -25,6 +25,7 @@ from step_viability.modeling.design import load_design
 from step_viability.modeling.estimators import make_forest
 from step_viability.modeling.params import ModelingParams
 from step_viability.modeling.results import load_ablation, load_importance
+from step_viability.paths import PathTable
 from step_viability.robot.parameters import RABBIT, RobotParameters
 from step_viability.serving.artifact import ChampionManifest, champion_plan
 from step_viability.serving.domain import Envelope, StepDomain, physical_bounds
@@ -37,10 +38,9 @@ from step_viability.serving.falls import (
 from step_viability.serving.latency import timings_ms
 from step_viability.serving.params import ChampionParams
 from step_viability.serving.selection import ALL_FEATURES, Candidate
-from step_viability.workspace import Layout
 
 
-def load_candidates(layout: Layout, features: FeaturesParams,
+def load_candidates(layout: PathTable, features: FeaturesParams,
                     modeling: ModelingParams) -> list[Candidate]:
     """Every candidate of ``serving.selection``, in tie-break order: per family of
     ``features.families``, the full-family forest (reports/oof/<family>.csv) then each
@@ -69,7 +69,7 @@ def load_candidates(layout: Layout, features: FeaturesParams,
     return candidates
 
 
-def fit_candidate(layout: Layout, candidate: Candidate, modeling: ModelingParams,
+def fit_candidate(layout: PathTable, candidate: Candidate, modeling: ModelingParams,
                   n_jobs: int = 1) -> RandomForestClassifier:
     """The candidate's forest (``model`` parameters) fitted on every balanced step."""
     design = load_design(layout, candidate.family)
@@ -147,7 +147,7 @@ def raw_steps(steps_path: Path, series: Sequence[str]) -> list[dict[str, np.ndar
             for i in np.flatnonzero(keep)]
 
 
-def candidate_p99(layout: Layout, candidates: Sequence[Candidate], features: FeaturesParams,
+def candidate_p99(layout: PathTable, candidates: Sequence[Candidate], features: FeaturesParams,
                   modeling: ModelingParams, settings: ChampionParams,
                   steps: Sequence[Mapping[str, np.ndarray]],
                   falls: FallRule | None) -> dict[str, float]:
@@ -178,7 +178,7 @@ def check_step_lengths(steps: Sequence[Mapping[str, np.ndarray]], settings: Cham
             f"({settings.max_samples})")
 
 
-def provenance(layout: Layout, candidate: Candidate, point: Mapping[str, float],
+def provenance(layout: PathTable, candidate: Candidate, point: Mapping[str, float],
                hashed_params: Mapping[str, BaseModel], rule: str) -> dict[str, str]:
     """The version tags that say where the champion comes from: rule, candidate, features,
     hashes of the balanced steps, of the family's feature table and of ``hashed_params``
