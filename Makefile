@@ -10,8 +10,9 @@ STAMP := $(VENV)/.installed
 
 # What people compare across experiments (README "Results and runs"): dvc exp show keeps the
 # profile, the forest's size, every model's ROC AUC and balanced accuracy, the top-k arms'
-# ROC AUC, the champion and its operating point, the pool and the stable fraction.
-COMPARE_COLUMNS := Experiment|Created|profile$$|model\.(n_estimators|max_depth)$$|.*:metrics\.(roc_auc|balanced_accuracy)$$|.*metrics\.json:arms\.[a-z_]+\.roc_auc$$|champion$$|operating_point\.(roc_auc|threshold)$$|stable_fraction$$|pool_size$$
+# ROC AUC, the champion and its operating point, the pool and the stable fraction, and every
+# model's held-out ROC AUC beside its out-of-fold one with the served refusal share (docs/holdout.md).
+COMPARE_COLUMNS := Experiment|Created|profile$$|model\.(n_estimators|max_depth)$$|.*:metrics\.(roc_auc|balanced_accuracy)$$|.*metrics\.json:arms\.[a-z_]+\.roc_auc$$|champion$$|operating_point\.(roc_auc|threshold)$$|stable_fraction$$|pool_size$$|holdout\.models\.[^.]+\.(roc_auc|oof_roc_auc)$$|holdout\.refusal_share$$
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)

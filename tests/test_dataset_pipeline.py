@@ -30,10 +30,18 @@ from conftest import make_workspace, stage_environment, tiny_params
 from step_viability.compute import ComputeParams
 from step_viability.compute.faults import FAULT_DIR_ENV, FAULTS_ENV
 from step_viability.config import load_params
+from step_viability.dataset.holdout import (
+    HOLDOUT_ID,
+    label_holdout,
+    sample_holdout_states,
+    shared_states,
+    table_states,
+)
 from step_viability.dataset.label_run import label_pool, label_report
 from step_viability.dataset.schema import LABELS_SCHEMA, STEPS_SCHEMA
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import select_steps, write_steps
+from step_viability.robot.model import build_model
 from step_viability.stats import inverse_sampling_interval
 from step_viability.tracking import tracking_uri
 from step_viability.workspace import write_table
@@ -271,3 +279,53 @@ def test_a_retried_fault_heals_and_a_permanent_one_is_a_failed_row_balance_drops
     steps = pq.read_table(tmp_path / "steps.parquet")
     assert broken not in steps["condition_id"].to_pylist()
     assert np.all(steps["label"].is_valid().to_numpy(zero_copy_only=False))
+
+
+def test_the_holdout_stage_labels_continuous_states_no_training_table_holds(
+        reference: tuple[Path, str]) -> None:
+    """``dvc repro holdout`` (the tiny profile's handful): the held-out rows are keyed by
+    ``holdout_id``, as many are decided as the profile asks, and none of their states is in
+    the pool, the labels, the balanced steps or the library (checked on the states); a
+    second run has nothing to do."""
+    workspace, _ = reference
+    run([DVC, "repro", "holdout"], workspace)
+    params = load_params(workspace / "params.yaml")
+    table = pq.read_table(workspace / "data" / "holdout.parquet")
+    assert table.column_names[0] == HOLDOUT_ID and "condition_id" not in table.column_names
+    assert table[HOLDOUT_ID].to_pylist() == list(range(len(table)))
+    status = table["status"].to_pylist()
+    assert len(status) - status.count("failed") == params.active_profile.n_holdout > 0
+    states = table_states(table)
+    for name in ("conditions", "labels", "steps", "psv_library"):
+        other = table_states(pq.read_table(workspace / "data" / f"{name}.parquet"))
+        assert not shared_states(states, other).any(), name
+    report = json.loads((workspace / "reports" / "dataset" / "holdout.json").read_text())
+    assert report["in_training_tables"] == {"pool": 0}
+    assert report["counts"]["stable"] + report["counts"]["unstable"] == len(status) - status.count(
+        "failed")
+    assert "Running stage" not in run([DVC, "repro", "holdout"], workspace).stdout
+
+
+def test_a_held_out_state_that_keeps_failing_is_replaced_by_the_next_one(
+        reference: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    workspace, _ = reference
+    params = load_params(workspace / "params.yaml")
+    dataset = params.dataset
+    draw = sample_holdout_states(8, dataset.grid, dataset.filters, params.psv, build_model(),
+                                 dataset.seed)
+    monkeypatch.delenv("DASK_SCHEDULER_ADDRESS", raising=False)
+    monkeypatch.setenv(FAULTS_ENV, "always=1")
+    monkeypatch.setenv(FAULT_DIR_ENV, str(tmp_path))
+    output = tmp_path / "holdout.parquet"
+    run_counts = label_holdout(draw.states, 3, params.psv, dataset.grid,
+                               ComputeParams(n_workers=2, retries=0, shard_size=1),
+                               tmp_path / "holdout", output, "a sampler", progress=False,
+                               library_path=workspace / "data" / "psv_library.parquet")
+    rows = pq.read_table(output).to_pylist()
+    assert [r[HOLDOUT_ID] for r in rows] == [0, 1, 2, 3]
+    assert [r["status"] == "failed" for r in rows] == [False, True, False, False]
+    assert run_counts["n_failed"] == 1 and run_counts["n_labelled"] == 4
+    stage_rows = {r[HOLDOUT_ID]: r for r in
+                  pq.read_table(workspace / "data" / "holdout.parquet").to_pylist()}
+    for row in (rows[0], rows[2]):  # the same state, settings and library: the same row
+        assert row == stage_rows[row[HOLDOUT_ID]]

@@ -26,7 +26,7 @@ from step_viability.dataset.schema import ID_COLUMN, LABEL_COLUMN
 from step_viability.features.params import INITIAL
 from step_viability.modeling import METRIC_NAMES, PCA_ARM
 from step_viability.modeling.results import load_ablation, load_importance, load_tuning
-from step_viability.report import findings, paper
+from step_viability.report import findings, offgrid, paper
 from step_viability.report.figures import (
     label_of,
     roc_figure,
@@ -83,6 +83,8 @@ class ReportInputs:
     champion: Mapping[str, Any] | None            # reports/serving/champion.json (register)
     audit: Mapping[str, Any] | None = None        # reports/benchmarks/label_audit.json
     baseline: Mapping[str, Any] | None = None     # reports/baseline/ (an earlier run)
+    holdout: Mapping[str, Any] | None = None      # reports/holdout/scores.json (holdout_score)
+    cv_groups: Mapping[str, Any] | None = None    # reports/holdout/cv_groups.json (cv_groups)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -116,6 +118,8 @@ def load_inputs(layout: Layout, families: Sequence[str], profile: str) -> Report
         champion=read_optional_json(layout.champion_record),
         audit=read_optional_json(layout.label_audit),
         baseline=_baseline(layout, names),
+        holdout=read_optional_json(layout.holdout_result("scores")),
+        cv_groups=read_optional_json(layout.holdout_result("cv_groups")),
     )
 
 
@@ -646,6 +650,8 @@ def draw_figures(inputs: ReportInputs, steps: Mapping[str, Mapping[str, Any]],
                                for family, result in inputs.tuning["families"].items()
                                for trial in result["trials"]])
         figures["tuning_trials.png"] = tuning_figure(trials, inputs.tuning["scoring"])
+    if inputs.holdout is not None:
+        figures[offgrid.FIGURE] = offgrid.offgrid_figure(inputs.holdout)
     return figures
 
 
@@ -687,6 +693,7 @@ def write_report(layout: Layout, families: Sequence[str], profile: str, robot: A
         "paper_table3_repeated_arms": list(paper.repeated_table3_arms()),
         "trunk_start": trunk_start_summary(plans, inputs.oof, trunk_range, INITIAL),
         "plan_exceedance": plan_exceedance_summary(plans, trunk_range, min_com_height),
+        "holdout": offgrid.offgrid_findings(inputs.holdout, inputs.cv_groups),
     }
     sections = [
         "# Step viability: this project's results beside the paper's", "",
@@ -701,6 +708,7 @@ def write_report(layout: Layout, families: Sequence[str], profile: str, robot: A
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
         differences_section(inputs),
         shortcuts_section(result["trunk_start"], result["plan_exceedance"], inputs.names),
+        offgrid.offgrid_section(inputs.holdout, inputs.cv_groups),
         tuning_section(inputs), champion_section(inputs.champion, served_uri), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], solver_png.is_file()),
     ]

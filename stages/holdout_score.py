@@ -1,0 +1,155 @@
+"""Stage holdout_score: every classifier on the held-out continuous states, beside its
+out-of-fold figure.
+
+    python stages/holdout_score.py
+
+Reads data/holdout.parquet (the holdout stage) and first checks, on the states themselves,
+that no held-out state is in data/labels.parquet, data/steps.parquet or the warm-start
+library (it stops otherwise). Scores the three families' forests (models/<family>.skops), the
+initial-state baseline (models/initial.skops), the top-k arm of every importance method and
+the PCA-k arm of the champion's family (each refit on the whole balanced set, with the
+full-data top-k of reports/importance) and the served champion at its operating point
+(models/champion, through StepClassifier.answer_step). The steps the served visible-fall
+rule answers are counted apart (the rule's accuracy on them); the others are scored as
+labelled and as a class-balanced resample, with bootstrap 95% intervals (modeling/offgrid.py,
+docs/holdout.md). Writes reports/holdout/scores.json (every figure), reports/holdout/
+metrics.json (DVC metrics: the headline figures under ``holdout``) and
+reports/holdout/latency.json (the champion's latency on held-out against grid steps:
+measured, hence not cached). MLflow: run ``holdout_score`` with the metrics as
+``holdout.*`` and the latency as ``holdout_latency.*``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+
+from step_viability.config import load_stage_params
+from step_viability.dataset.holdout import shared_states, table_states
+from step_viability.modeling.offgrid import HeldOutSet, compare_scores
+from step_viability.serving.artifact import load_champion
+from step_viability.serving.champion import raw_steps
+from step_viability.serving.offgrid import (
+    fall_summary,
+    paired_latency,
+    predictions_off_grid,
+    refusal_summary,
+    served_answers,
+)
+from step_viability.tracking import log_json_artifact, log_metrics, stage_run
+from step_viability.workspace import stage_parser, write_json
+
+HEADLINE = ("roc_auc", "balanced_accuracy", "specificity", "recall")
+
+
+def leaked_states(held_out: np.ndarray, tables: dict[str, Any]) -> dict[str, int]:
+    """Per training table (name → parquet path), how many held-out states it holds."""
+    return {name: int(shared_states(held_out, table_states(pq.read_table(path))).sum())
+            for name, path in tables.items()}
+
+
+def headline(record: dict[str, Any]) -> dict[str, float]:
+    """The DVC metrics of one model: held-out, class-balanced and out-of-fold figures."""
+    out = {name: record["holdout"][name] for name in HEADLINE}
+    for name in HEADLINE[:2]:
+        out[f"{name}_ci95_low"], out[f"{name}_ci95_high"] = record["holdout"][f"{name}_ci95"]
+    return {**out, "balanced_roc_auc": record["holdout_balanced"]["roc_auc"],
+            "oof_roc_auc": record["oof"]["roc_auc"],
+            "oof_balanced_accuracy": record["oof"]["balanced_accuracy"],
+            "delta_roc_auc": record["delta_roc_auc"]}
+
+
+def unstable_causes(held_out: HeldOutSet) -> dict[str, int] | None:
+    """How many unstable held-out steps have each cause (None: the labels carry none)."""
+    if held_out.causes is None:
+        return None
+    causes = [c or "none" for c, label in zip(held_out.causes, held_out.y, strict=True)
+              if label == 0]
+    return {c: causes.count(c) for c in sorted(set(causes))}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = stage_parser(__doc__)
+    args = parser.parse_args(argv)
+    params = load_stage_params(args.params)
+    layout, modeling = params.layout(args.root), params.modeling
+    settings = modeling.holdout
+    series = tuple(params.features.series)
+
+    held_out = HeldOutSet.read(layout.holdout, series)
+    tables = {"labels": layout.labels, "steps": layout.steps, "library": layout.plan_library}
+    leaks = leaked_states(held_out.states, {k: v for k, v in tables.items() if v.is_file()})
+    if any(leaks.values()):
+        parser.exit(2, f"error: held-out states found in training tables: {leaks}\n")
+    if len(held_out) == 0:
+        parser.exit(2, "error: the held-out set has no labelled state (profiles."
+                       f"{params.profile}.n_holdout is {params.active_profile.n_holdout})\n")
+
+    tracked = {"profile": params.profile, "holdout": settings, "metrics": modeling.metrics,
+               "model": modeling.model, "ablation": modeling.ablation}
+    with stage_run("holdout_score", params=tracked,
+                   record_path=layout.run_record("holdout_score")):
+        manifest, forest = load_champion(layout.champion_dir)
+        classifier = manifest.classifier(forest)
+        answers = served_answers(classifier, [held_out.step(i) for i in range(len(held_out))])
+        rows, predictions = predictions_off_grid(layout, params.features, modeling, held_out,
+                                                 answers, manifest, classifier.threshold,
+                                                 args.n_jobs)
+        y = held_out.y[rows]
+        models = {name: compare_scores(p.oof, y, p.p_stable, p.threshold, settings.bootstrap,
+                                       settings.seed) for name, p in predictions.items()}
+        falls = answers["visible_fall"].to_numpy() != ""
+        status = pq.read_table(layout.holdout, columns=["status"])["status"].to_pylist()
+        grid_steps = raw_steps(layout.steps, series)
+        scores = {
+            "n_labelled": len(status),
+            "counts": {s: status.count(s) for s in ("stable", "unstable", "failed")},
+            "unstable_causes": unstable_causes(held_out),
+            "evaluated": {"n": int(rows.size), "n_stable": int(np.sum(y == 1)),
+                          "n_unstable": int(np.sum(y == 0)),
+                          "unstable_causes": unstable_causes(held_out.subset(rows)),
+                          "excluded_visible_falls": int(falls.sum()),
+                          "excluded_undefined_features":
+                              int(len(held_out) - falls.sum() - rows.size)},
+            "models": models,
+            "champion": {"candidate": manifest.candidate, "family": manifest.family,
+                         "method": manifest.method, "threshold": classifier.threshold,
+                         "served_accuracy": float(np.mean(answers["stable"].to_numpy(bool)
+                                                          == (held_out.y == 1)))},
+            "visible_falls": fall_summary(answers, held_out.y, held_out.causes),
+            "refusals": refusal_summary(answers),
+            "grid_refusals": refusal_summary(served_answers(classifier, grid_steps)),
+            "bootstrap": {"replicates": settings.bootstrap, "seed": settings.seed,
+                          "level": 0.95, "stratified": True},
+        }
+        metrics = {"holdout": {"n": int(rows.size), "refusal_share": scores["refusals"]["share"],
+                               "visible_falls": scores["visible_falls"]["n"],
+                               "models": {name: headline(r) for name, r in models.items()}}}
+        write_json(scores, layout.holdout_result("scores"))
+        write_json(metrics, layout.holdout_result("metrics"))
+
+        latency = paired_latency(classifier.predict_step,
+                                 {"holdout": [held_out.step(i) for i in rows],
+                                  "grid": grid_steps},
+                                 params.champion.latency_calls, params.champion.latency_seed)
+        latency["load_average_1min"] = os.getloadavg()[0]
+        write_json(latency, layout.holdout_result("latency"))
+        log_metrics(metrics)
+        log_metrics({"holdout_latency": latency})
+        log_json_artifact(scores, "scores.json")
+    table = pd.DataFrame({name: {"oof": r["oof"]["roc_auc"], "held-out": r["holdout"]["roc_auc"],
+                                 "low": r["holdout"]["roc_auc_ci95"][0],
+                                 "high": r["holdout"]["roc_auc_ci95"][1]}
+                          for name, r in models.items()}).T
+    print(f"holdout_score: {rows.size} held-out steps scored ({int(falls.sum())} visible "
+          f"falls apart), refusal share {scores['refusals']['share']}\n"
+          f"{table.to_string(float_format='%.4f')}")
+
+
+if __name__ == "__main__":
+    main()
