@@ -28,7 +28,7 @@ from step_viability.dataset.holdout import (
     table_states,
 )
 from step_viability.robot.model import build_model
-from step_viability.tracking import log_json_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_json
 
 
