@@ -25,7 +25,7 @@ from step_viability.features.params import INITIAL
 from step_viability.modeling.design import load_design
 from step_viability.modeling.groups import lattice_indices, scheme_comparison, table_states
 from step_viability.serving.artifact import load_champion
-from step_viability.tracking import log_metrics, stage_run
+from step_viability.tracking.runs import log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_json
 
 CHAMPION = "champion"  # the champion's deployed features, the same under every scheme

@@ -12,16 +12,14 @@ full-data top-k of reports/importance) and the served champion at its operating 
 (models/champion, through StepClassifier.answer_step). The steps the served visible-fall
 rule answers are counted apart (the rule's accuracy on them); the others are scored as
 labelled and as a class-balanced resample, with bootstrap 95% intervals (modeling/offgrid.py,
-docs/holdout.md). Writes reports/holdout/scores.json (every figure), reports/holdout/
-metrics.json (DVC metrics: the headline figures under ``holdout``) and
-reports/holdout/latency.json (the champion's latency on held-out against grid steps:
-measured, hence not cached). MLflow: run ``holdout_score`` with the metrics as
-``holdout.*`` and the latency as ``holdout_latency.*``.
+docs/holdout.md). Writes reports/holdout/scores.json (every figure) and
+reports/holdout/metrics.json (DVC metrics: the headline figures under ``holdout``). MLflow:
+run ``holdout_score`` with the metrics as ``holdout.*``. The champion's latency on held-out
+against grid steps is measured by benchmarks/holdout_latency.py.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -35,13 +33,13 @@ from step_viability.modeling.offgrid import HeldOutSet, compare_scores
 from step_viability.serving.artifact import load_champion
 from step_viability.serving.champion import raw_steps
 from step_viability.serving.offgrid import (
+    fall_rule_served,
     fall_summary,
-    paired_latency,
     predictions_off_grid,
     refusal_summary,
     served_answers,
 )
-from step_viability.tracking import log_json_artifact, log_metrics, stage_run
+from step_viability.tracking.runs import log_json_artifact, log_metrics, stage_run
 from step_viability.workspace import stage_parser, write_json
 
 HEADLINE = ("roc_auc", "balanced_accuracy", "specificity", "recall")
@@ -105,7 +103,6 @@ def main(argv: Sequence[str] | None = None) -> None:
                                        settings.seed) for name, p in predictions.items()}
         falls = answers["visible_fall"].to_numpy() != ""
         status = pq.read_table(layout.holdout, columns=["status"])["status"].to_pylist()
-        grid_steps = raw_steps(layout.steps, series)
         scores = {
             "n_labelled": len(status),
             "counts": {s: status.count(s) for s in ("stable", "unstable", "failed")},
@@ -121,9 +118,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                          "method": manifest.method, "threshold": classifier.threshold,
                          "served_accuracy": float(np.mean(answers["stable"].to_numpy(bool)
                                                           == (held_out.y == 1)))},
-            "visible_falls": fall_summary(answers, held_out.y, held_out.causes),
+            "visible_falls": fall_summary(answers, held_out.y, held_out.causes,
+                                          fall_rule_served(classifier)),
             "refusals": refusal_summary(answers),
-            "grid_refusals": refusal_summary(served_answers(classifier, grid_steps)),
+            "grid_refusals": refusal_summary(served_answers(classifier,
+                                                          raw_steps(layout.steps, series))),
             "bootstrap": {"replicates": settings.bootstrap, "seed": settings.seed,
                           "level": 0.95, "stratified": True},
         }
@@ -132,15 +131,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                "models": {name: headline(r) for name, r in models.items()}}}
         write_json(scores, layout.holdout_result("scores"))
         write_json(metrics, layout.holdout_result("metrics"))
-
-        latency = paired_latency(classifier.predict_step,
-                                 {"holdout": [held_out.step(i) for i in rows],
-                                  "grid": grid_steps},
-                                 params.champion.latency_calls, params.champion.latency_seed)
-        latency["load_average_1min"] = os.getloadavg()[0]
-        write_json(latency, layout.holdout_result("latency"))
         log_metrics(metrics)
-        log_metrics({"holdout_latency": latency})
         log_json_artifact(scores, "scores.json")
     table = pd.DataFrame({name: {"oof": r["oof"]["roc_auc"], "held-out": r["holdout"]["roc_auc"],
                                  "low": r["holdout"]["roc_auc_ci95"][0],

@@ -6,7 +6,9 @@ the given steps; p50/p95/p99/max in milliseconds (``time.perf_counter_ns``). Bat
 of ``predict_proba`` on batches of ``batch`` validated steps. The scikit-learn reference path
 computes the same features and calls ``RandomForestClassifier.predict_proba`` instead; the
 pyfunc path calls the loaded MLflow model on a one-row DataFrame (MLflow's wrapper, the
-table conversion and the output table included).
+table conversion and the output table included). Paired sets (held-out against grid steps,
+say): alternating rounds in one process, so that a change in the machine's load falls on
+every set alike.
 """
 
 from __future__ import annotations
@@ -84,3 +86,19 @@ def pyfunc_timings_ms(model: Any, steps: Sequence[RawStep], calls: int,
     steps drawn (seeded) from ``steps``: what a caller of the served model in process pays."""
     frames = [pd.DataFrame([dict(step)]) for step in steps]
     return timings_ms(lambda i: model.predict(frames[i]), range(len(frames)), calls, seed)
+
+
+def paired_latency(predict: Callable[[Any], object],
+                   sets: Mapping[str, Sequence[Any]], calls: int, seed: int,
+                   rounds: int = 4) -> dict[str, dict[str, float]]:
+    """Single-step wall times [ms] of ``predict`` on each named set of steps, measured in
+    ``rounds`` alternating rounds of ``calls // rounds`` calls per set (each round seeded
+    from ``seed``); the quantiles of ``latency.quantiles_ms`` per set."""
+    times: dict[str, list[np.ndarray]] = {name: [] for name in sets}
+    per_round = max(1, calls // rounds)
+    for r in range(rounds):
+        for s, (name, steps) in enumerate(sets.items()):
+            times[name].append(timings_ms(predict, steps, per_round, seed + 1000 * r + s))
+    return {name: {**quantiles_ms(np.concatenate(parts)), "calls": per_round * rounds,
+                   "n_distinct_steps": len(sets[name])}
+            for name, parts in times.items()}

@@ -29,14 +29,20 @@ importance stage, as the champion's refit), and the champion as served (``p_stab
 answer, 0 outside the domain, at its registered threshold). Every model is scored on the
 same held-out steps: those without a visible fall whose features every model can compute.
 
-**Latency** is measured in one process, alternating rounds of held-out and grid steps so
-that a change in the machine's load falls on both (:func:`paired_latency`).
+**The visible-fall hook.** The served rule lives in ``serving.falls`` and reaches the answer
+as ``Answer.visible_fall`` (the bound crossed, ``""`` for none). :func:`answered_fall` reads
+it where the served classifier has one and gives ``""`` otherwise, so that with a champion
+registered before the rule no step is set apart and the rule's accuracy is reported as not
+available (``fall_summary``'s ``rule_served``).
+
+The latency on held-out against grid steps is a measurement, not a result: it is
+``benchmarks/holdout_latency.py`` (``serving.latency.paired_latency``).
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,16 +51,15 @@ import pandas as pd
 
 from step_viability.features.extract import plan_family
 from step_viability.features.params import INITIAL, FeaturesParams
-from step_viability.modeling import make_forest, make_pca_forest
 from step_viability.modeling.cross_validation import stable_probability
 from step_viability.modeling.design import Design, load_design
+from step_viability.modeling.estimators import make_forest, make_pca_forest
 from step_viability.modeling.offgrid import HeldOutSet, family_matrix, initial_matrix
 from step_viability.modeling.params import ModelingParams
 from step_viability.modeling.results import load_ablation, load_importance
 from step_viability.persistence import load_model
 from step_viability.serving.artifact import ChampionManifest
-from step_viability.serving.classifier import StepClassifier, StepInputError
-from step_viability.serving.latency import quantiles_ms, timings_ms
+from step_viability.serving.classifier import Answer, StepClassifier, StepInputError
 from step_viability.serving.selection import ALL_FEATURES
 from step_viability.stats import clopper_pearson
 from step_viability.workspace import Layout
@@ -63,6 +68,19 @@ CHAMPION = "champion"
 
 ANSWER_COLUMNS = ("p_stable", "stable", "in_domain", "domain_bound", "visible_fall",
                   "undefined")
+
+
+def fall_rule_served(classifier: StepClassifier) -> bool:
+    """Whether ``classifier`` applies the served visible-fall rule (``serving.falls``): its
+    ``falls`` rule is set. False for a classifier built before the rule existed."""
+    return getattr(classifier, "falls", None) is not None
+
+
+def answered_fall(answer: Answer) -> str:
+    """The hook of the served visible-fall rule: the bound ``answer``'s series visibly
+    cross (``Answer.visible_fall`` of ``serving.falls``), ``""`` when they do not or when
+    the served answer carries no such rule."""
+    return str(getattr(answer, "visible_fall", "") or "")
 
 
 def served_answers(classifier: StepClassifier,
@@ -80,15 +98,16 @@ def served_answers(classifier: StepClassifier,
             continue
         bound = names[answer.first_bound] if answer.first_bound >= 0 else ""
         rows.append((answer.p_stable, answer.stable, answer.in_domain, bound,
-                     answer.visible_fall, False))
+                     answered_fall(answer), False))
     return pd.DataFrame(rows, columns=list(ANSWER_COLUMNS))
 
 
 def fall_summary(answers: pd.DataFrame, y: np.ndarray,
-                 causes: Sequence[str | None] | None) -> dict[str, Any]:
+                 causes: Sequence[str | None] | None, rule_served: bool) -> dict[str, Any]:
     """The held-out steps the rule answers (``answers.visible_fall`` not empty): how many,
     per bound, per class and, when the labels carry causes, per cause of the unstable ones;
-    and the rule's accuracy (module docstring)."""
+    the rule's accuracy (module docstring); and ``rule_served``, whether the served
+    classifier applies the rule at all (:func:`fall_rule_served`)."""
     falls = answers["visible_fall"].to_numpy() != ""
     y = np.asarray(y).astype(int)
     n, n_unstable = int(falls.sum()), int(np.sum(falls & (y == 0)))
@@ -98,6 +117,7 @@ def fall_summary(answers: pd.DataFrame, y: np.ndarray,
                                                                       strict=True)
                                         if f and label == 0).items()))
     return {
+        "rule_served": rule_served,
         "n": n,
         "per_bound": dict(sorted(Counter(answers.loc[falls, "visible_fall"]).items())),
         "n_unstable": n_unstable,
@@ -122,22 +142,6 @@ def refusal_summary(answers: pd.DataFrame) -> dict[str, Any]:
         "bounds": dict(sorted(Counter(considered.loc[refused, "domain_bound"]).items())),
         "n_undefined": int(considered["undefined"].sum()),
     }
-
-
-def paired_latency(predict: Callable[[Any], object],
-                   sets: Mapping[str, Sequence[Any]], calls: int, seed: int,
-                   rounds: int = 4) -> dict[str, dict[str, float]]:
-    """Single-step wall times [ms] of ``predict`` on each named set of steps, measured in
-    ``rounds`` alternating rounds of ``calls // rounds`` calls per set (each round seeded
-    from ``seed``); the quantiles of ``latency.quantiles_ms`` per set."""
-    times: dict[str, list[np.ndarray]] = {name: [] for name in sets}
-    per_round = max(1, calls // rounds)
-    for r in range(rounds):
-        for s, (name, steps) in enumerate(sets.items()):
-            times[name].append(timings_ms(predict, steps, per_round, seed + 1000 * r + s))
-    return {name: {**quantiles_ms(np.concatenate(parts)), "calls": per_round * rounds,
-                   "n_distinct_steps": len(sets[name])}
-            for name, parts in times.items()}
 
 
 @dataclass(frozen=True, eq=False)
