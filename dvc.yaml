@@ -294,6 +294,7 @@ stages:
       - ${reports}/ablation
       - ${reports}/tuning
       - ${reports}/dataset
+      - ${reports}/holdout                       # holdout_score and cv_groups
       - reports/benchmarks/label_audit.json   # committed by benchmarks/label_audit.py
       - ${reports}/baseline                      # committed snapshot of an earlier run
       - ${reports}/serving/champion.json
@@ -413,4 +414,67 @@ stages:
       - ${reports}/runs/holdout.json
     metrics:
       - ${reports}/dataset/holdout.json:
+          cache: false
+
+  # Every classifier on the held-out states beside its out-of-fold figure (docs/holdout.md):
+  # the families, the baseline, the champion family's top-k and PCA-k arms refit on the whole
+  # balanced set, the served champion; bootstrap intervals, visible falls apart, refusals.
+  holdout_score:
+    cmd: python stages/holdout_score.py --n-jobs 2
+    deps:
+      - stages/holdout_score.py
+      - src/step_viability/modeling
+      - src/step_viability/features
+      - src/step_viability/serving
+      - src/step_viability/dataset/holdout.py
+      - src/step_viability/stats.py
+      - src/step_viability/workspace.py
+      - data/holdout.parquet
+      - data/labels.parquet
+      - data/steps.parquet
+      - data/psv_library.parquet
+      - data/features
+      - models/champion
+      # written with models/<name>.skops by train@<family> and baseline: every family of
+      # features.families and the baseline, without naming them here
+      - ${reports}/oof
+      - ${reports}/ablation
+      - ${reports}/importance
+    params:
+      - profile
+      - features
+      - model
+      - metrics
+      - ablation
+      - holdout
+    outs:
+      - ${reports}/holdout/scores.json:
+          cache: false
+      - ${reports}/runs/holdout_score.json
+    metrics:
+      - ${reports}/holdout/metrics.json:
+          cache: false
+
+  # The champion's family under random and grouped CV (cv.groups none, posture, block) with
+  # the share of test states that have a grid neighbour in their training folds.
+  cv_groups:
+    cmd: python stages/cv_groups.py --n-jobs 2
+    deps:
+      - stages/cv_groups.py
+      - src/step_viability/modeling
+      - src/step_viability/workspace.py
+      - data/steps.parquet
+      - data/features
+      - models/champion
+    params:
+      - dataset.grid.angle_step   # the lattice of the groups and of the neighbours
+      - dataset.grid.speed_step
+      - model
+      - cv
+      - metrics
+      - holdout
+    outs:
+      - ${reports}/runs/cv_groups.json
+    metrics:
+      - ${reports}/holdout/cv_groups.json:
           cache: false

@@ -52,13 +52,17 @@ def leaked_states(held_out: np.ndarray, tables: dict[str, Any]) -> dict[str, int
 
 
 def headline(record: dict[str, Any]) -> dict[str, float]:
-    """The DVC metrics of one model: held-out, class-balanced and out-of-fold figures."""
-    out = {name: record["holdout"][name] for name in HEADLINE}
-    for name in HEADLINE[:2]:
-        out[f"{name}_ci95_low"], out[f"{name}_ci95_high"] = record["holdout"][f"{name}_ci95"]
+    """The DVC metrics of one model: held-out, class-balanced and out-of-fold figures (the
+    out-of-fold ones only when the held-out set has one class)."""
+    out = {"oof_roc_auc": record["oof"]["roc_auc"],
+           "oof_balanced_accuracy": record["oof"]["balanced_accuracy"]}
+    held = record["holdout"]
+    if held is None:
+        return out
+    out |= {name: held[name] for name in HEADLINE}
+    for name in HEADLINE:
+        out[f"{name}_ci95_low"], out[f"{name}_ci95_high"] = held[f"{name}_ci95"]
     return {**out, "balanced_roc_auc": record["holdout_balanced"]["roc_auc"],
-            "oof_roc_auc": record["oof"]["roc_auc"],
-            "oof_balanced_accuracy": record["oof"]["balanced_accuracy"],
             "delta_roc_auc": record["delta_roc_auc"]}
 
 
@@ -133,9 +137,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json(metrics, layout.holdout_result("metrics"))
         log_metrics(metrics)
         log_json_artifact(scores, "scores.json")
-    table = pd.DataFrame({name: {"oof": r["oof"]["roc_auc"], "held-out": r["holdout"]["roc_auc"],
-                                 "low": r["holdout"]["roc_auc_ci95"][0],
-                                 "high": r["holdout"]["roc_auc_ci95"][1]}
+    table = pd.DataFrame({name: {"oof": r["oof"]["roc_auc"],
+                                 **({} if r["holdout"] is None else
+                                    {"held-out": r["holdout"]["roc_auc"],
+                                     "low": r["holdout"]["roc_auc_ci95"][0],
+                                     "high": r["holdout"]["roc_auc_ci95"][1]})}
                           for name, r in models.items()}).T
     print(f"holdout_score: {rows.size} held-out steps scored ({int(falls.sum())} visible "
           f"falls apart), refusal share {scores['refusals']['share']}\n"

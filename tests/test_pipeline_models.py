@@ -643,6 +643,7 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     pipeline["stages"]["report"]["deps"].remove("${reports}/serving/champion.json")
     pipeline["stages"]["report"]["deps"].remove("reports/benchmarks/label_audit.json")
     pipeline["stages"]["report"]["deps"].remove("${reports}/baseline")
+    pipeline["stages"]["report"]["deps"].remove("${reports}/holdout")  # holdout_score, cv_groups
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     family = FAMILIES[0]
     layout = synthetic_workspace(root, {**MODELING_OVERRIDES, "features": {

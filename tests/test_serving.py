@@ -986,7 +986,7 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
             "register", "export")
     pipeline["stages"] = {name: pipeline["stages"][name] for name in keep}
     for absent in ("reports/benchmarks/label_audit.json", "${reports}/baseline",
-                   "${reports}/dataset"):
+                   "${reports}/dataset", "${reports}/holdout"):
         pipeline["stages"]["report"]["deps"].remove(absent)
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     steps, label = labelled_steps(N_STEPS, seed=1)

@@ -17,7 +17,9 @@ at the model's threshold t (a step is predicted stable iff p_stable > t):
 - ``holdout_balanced``: a seeded class-balanced resample of them
   (``bootstrap.balanced_resample``), the mix of the balanced training steps;
 
-and the gap Δ = ROC AUC(held-out) − ROC AUC(out-of-fold).
+and the gap Δ = ROC AUC(held-out) − ROC AUC(out-of-fold). A held-out set with one class
+only (a handful of states, say) has no ROC AUC and no interval: its two held-out entries
+and Δ are ``None``.
 """
 
 from __future__ import annotations
@@ -111,13 +113,22 @@ def compare_scores(oof: pd.DataFrame, y_holdout: np.ndarray, p_holdout: np.ndarr
     ``delta_roc_auc`` = held-out − out-of-fold."""
     y_holdout = np.asarray(y_holdout).astype(int)
     p_holdout = np.asarray(p_holdout, dtype=float)
-    balanced = balanced_resample(y_holdout, seed)
-    out = {
+    out: dict[str, Any] = {
         "oof": metrics_with_intervals(oof["y_true"].to_numpy(), oof["p_stable"].to_numpy(),
                                       threshold, n_boot, seed),
-        "holdout": metrics_with_intervals(y_holdout, p_holdout, threshold, n_boot, seed),
-        "holdout_balanced": metrics_with_intervals(y_holdout[balanced], p_holdout[balanced],
-                                                   threshold, n_boot, seed),
+        "holdout": None, "holdout_balanced": None, "delta_roc_auc": None,
     }
+    if not has_both_classes(y_holdout):
+        return out
+    balanced = balanced_resample(y_holdout, seed)
+    out["holdout"] = metrics_with_intervals(y_holdout, p_holdout, threshold, n_boot, seed)
+    out["holdout_balanced"] = metrics_with_intervals(y_holdout[balanced], p_holdout[balanced],
+                                                     threshold, n_boot, seed)
     out["delta_roc_auc"] = out["holdout"]["roc_auc"] - out["oof"]["roc_auc"]
     return out
+
+
+def has_both_classes(y: np.ndarray) -> bool:
+    """Whether the labels ``y`` (1 = stable) hold at least one row of each class."""
+    y = np.asarray(y).astype(int)
+    return bool(np.any(y == 1) and np.any(y == 0))

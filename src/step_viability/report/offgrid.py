@@ -21,6 +21,9 @@ from step_viability.report.figures import COLORS  # noqa: E402
 
 FIGURE = "offgrid_roc_auc.png"
 CHAMPION = "champion"
+FINDINGS_METRICS = ("roc_auc", "roc_auc_ci95", "balanced_accuracy", "balanced_accuracy_ci95",
+                    "specificity", "specificity_ci95", "recall", "recall_ci95", "threshold",
+                    "n", "n_stable", "n_unstable")
 
 
 def _num(value: float | None, digits: int = 4) -> str:
@@ -31,8 +34,14 @@ def _interval(values: list[float] | None, digits: int = 4) -> str:
     return "" if values is None else f" [{values[0]:.{digits}f}, {values[1]:.{digits}f}]"
 
 
-def _with_interval(record: Mapping[str, Any], name: str) -> str:
+def _with_interval(record: Mapping[str, Any] | None, name: str) -> str:
+    if record is None:
+        return "—"
     return _num(record[name]) + _interval(record.get(f"{name}_ci95"))
+
+
+def _signed(value: float | None) -> str:
+    return "—" if value is None else f"{value:+.4f}"
 
 
 def _percent(value: float | None) -> str:
@@ -59,10 +68,10 @@ def offgrid_figure(scores: Mapping[str, Any]) -> Figure:
     bars and the diagonal (no loss off the grid)."""
     figure = Figure(figsize=(6.0, 5.6))
     ax = figure.subplots()
-    models = scores["models"]
+    models = {name: r for name, r in scores["models"].items() if r["holdout"] is not None}
     lows = [min(r["oof"]["roc_auc_ci95"][0], r["holdout"]["roc_auc_ci95"][0])
             for r in models.values()]
-    low = max(0.0, min(lows) - 0.02)
+    low = max(0.0, min(lows, default=0.5) - 0.02)
     ax.plot([low, 1.0], [low, 1.0], ls="--", color="0.6", lw=0.8, label="held-out = out-of-fold")
     for color, (name, record) in zip(COLORS * 2, models.items(), strict=False):
         x, y = record["oof"]["roc_auc"], record["holdout"]["roc_auc"]
@@ -75,6 +84,9 @@ def offgrid_figure(scores: Mapping[str, Any]) -> Figure:
     ax.set_aspect("equal")
     ax.set_xlabel("out-of-fold ROC AUC (balanced grid steps)")
     ax.set_ylabel("held-out ROC AUC (continuous states)")
+    if not models:
+        ax.text(0.5 * (low + 1.0), 0.5 * (low + 1.0), "held-out set with one class only:\n"
+                "no held-out ROC AUC", ha="center", va="center", fontsize=8)
     ax.legend(loc="lower right", fontsize=7)
     ax.set_title("Off the grid: ROC AUC with 95% bootstrap intervals")
     figure.tight_layout()
@@ -91,11 +103,8 @@ def offgrid_findings(scores: Mapping[str, Any] | None,
     out = {key: scores[key] for key in ("n_labelled", "counts", "unstable_causes",
                                         "evaluated", "champion", "visible_falls", "refusals",
                                         "grid_refusals")}
-    out["models"] = {name: {part: {m: record[part][m] for m in
-                                   ("roc_auc", "roc_auc_ci95", "balanced_accuracy",
-                                    "balanced_accuracy_ci95", "specificity",
-                                    "specificity_ci95", "recall", "recall_ci95", "threshold",
-                                    "n", "n_stable", "n_unstable")}
+    out["models"] = {name: {part: None if record[part] is None else
+                            {m: record[part][m] for m in FINDINGS_METRICS}
                             for part in ("oof", "holdout", "holdout_balanced")}
                      | {"delta_roc_auc": record["delta_roc_auc"]}
                      for name, record in scores["models"].items()}
@@ -157,11 +166,13 @@ def offgrid_section(scores: Mapping[str, Any] | None,
         oof, held, balanced = record["oof"], record["holdout"], record["holdout_balanced"]
         rows.append([f"**{name}**" if name == CHAMPION else name,
                      _with_interval(oof, "roc_auc"), _with_interval(held, "roc_auc"),
-                     f"{record['delta_roc_auc']:+.4f}", _with_interval(balanced, "roc_auc"),
+                     _signed(record["delta_roc_auc"]), _with_interval(balanced, "roc_auc"),
                      _with_interval(oof, "balanced_accuracy"),
-                     _with_interval(held, "balanced_accuracy"), f"{held['threshold']:.4g}",
+                     _with_interval(held, "balanced_accuracy"), f"{oof['threshold']:.4g}",
                      _with_interval(held, "specificity"), _with_interval(held, "recall")])
-    fall_text = (f"{falls['n']} held-out steps visibly fall (the served rule answers them "
+    fall_text = ("The served champion applies no visible-fall rule, so no step is set apart "
+                 "as a visible fall." if not falls.get("rule_served", True) else
+                 f"{falls['n']} held-out steps visibly fall (the served rule answers them "
                  f"`stable: false`: {falls['n_unstable']} are labelled unstable, "
                  f"{falls['n_stable']} stable, a rule accuracy of "
                  f"{_percent(falls['rule_accuracy'])}"
@@ -201,9 +212,9 @@ def offgrid_section(scores: Mapping[str, Any] | None,
                    if refusals["bounds"] else "")
         + f". On the balanced grid steps it refuses {grid['n_refused']} of {grid['n']}. "
         "Answering every decided held-out step as served (rule, domain, forest), it is "
-        f"right on {_percent(champion['served_accuracy'])}. Its latency on held-out against "
-        "grid steps, measured in alternating rounds in one process, is in "
-        "[holdout/latency.json](holdout/latency.json) (measured, so not copied here).", "",
+        f"right on {_percent(champion['served_accuracy'])}. Its single-step latency on "
+        "held-out against grid steps is a measurement of the machine, not a result: "
+        "`benchmarks/holdout_latency.py --json` gives its p50 and p99 on both.", "",
     ]
     if cv_groups is not None:
         text += cv_groups_text(cv_groups)
