@@ -422,12 +422,58 @@ stages:
   holdout_score:
     cmd: python stages/holdout_score.py --n-jobs 2
     deps:
+      # the script's import closure (tests/test_dvc_deps.py); dataset.holdout, for the check
+      # of the states, brings the PSV
       - stages/holdout_score.py
-      - src/step_viability/modeling
-      - src/step_viability/features
-      - src/step_viability/serving
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/executor.py
+      - src/step_viability/compute/faults.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/compute/shards.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
       - src/step_viability/dataset/holdout.py
+      - src/step_viability/dataset/label_run.py
+      - src/step_viability/dataset/labelling.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/sampling.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/dataset/selection.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/_common.py
+      - src/step_viability/features/advanced.py
+      - src/step_viability/features/extract.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/registry.py
+      - src/step_viability/features/statistical.py
+      - src/step_viability/features/temporal.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/bootstrap.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/design.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/importance.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/offgrid.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/modeling/results.py
+      - src/step_viability/persistence.py
+      - src/step_viability/psv
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/artifact.py
+      - src/step_viability/serving/champion.py
+      - src/step_viability/serving/classifier.py
+      - src/step_viability/serving/domain.py
+      - src/step_viability/serving/forest.py
+      - src/step_viability/serving/latency.py
+      - src/step_viability/serving/offgrid.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/serving/selection.py
       - src/step_viability/stats.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - data/holdout.parquet
       - data/labels.parquet
@@ -443,8 +489,7 @@ stages:
     params:
       - profile
       - features
-      - model
-      - metrics
+      - model         # the top-k and PCA-k arms refit here
       - ablation
       - holdout
     outs:
@@ -460,8 +505,43 @@ stages:
   cv_groups:
     cmd: python stages/cv_groups.py --n-jobs 2
     deps:
+      # the script's import closure (tests/test_dvc_deps.py)
       - stages/cv_groups.py
-      - src/step_viability/modeling
+      - src/step_viability/__init__.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/_common.py
+      - src/step_viability/features/advanced.py
+      - src/step_viability/features/extract.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/registry.py
+      - src/step_viability/features/statistical.py
+      - src/step_viability/features/temporal.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/bootstrap.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/design.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/groups.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/persistence.py
+      - src/step_viability/psv/capture_point.py
+      - src/step_viability/psv/channels.py
+      - src/step_viability/psv/params.py
+      - src/step_viability/psv/trajectory.py
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/artifact.py
+      - src/step_viability/serving/classifier.py
+      - src/step_viability/serving/domain.py
+      - src/step_viability/serving/forest.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/tracking
       - src/step_viability/workspace.py
       - data/steps.parquet
       - data/features

@@ -11,8 +11,8 @@ the PCA-k arm of the champion's family (each refit on the whole balanced set, wi
 full-data top-k of reports/importance) and the served champion at its operating point
 (models/champion, through StepClassifier.answer_step). The steps the served visible-fall
 rule answers are counted apart (the rule's accuracy on them); the others are scored as
-labelled and as a class-balanced resample, with bootstrap 95% intervals (modeling/offgrid.py,
-docs/holdout.md). Writes reports/holdout/scores.json (every figure) and
+labelled and as a class-balanced resample, every model at the champion's registered
+threshold, with bootstrap 95% intervals (modeling/offgrid.py, docs/holdout.md). Writes reports/holdout/scores.json (every figure) and
 reports/holdout/metrics.json (DVC metrics: the headline figures under ``holdout``). MLflow:
 run ``holdout_score`` with the metrics as ``holdout.*``. The champion's latency on held-out
 against grid steps is measured by benchmarks/holdout_latency.py.
@@ -92,19 +92,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.exit(2, "error: the held-out set has no labelled state (profiles."
                        f"{params.profile}.n_holdout is {params.active_profile.n_holdout})\n")
 
-    tracked = {"profile": params.profile, "holdout": settings, "metrics": modeling.metrics,
-               "model": modeling.model, "ablation": modeling.ablation}
+    tracked = {"profile": params.profile, "holdout": settings, "model": modeling.model,
+               "ablation": modeling.ablation}
     with stage_run("holdout_score", params=tracked,
                    record_path=layout.run_record("holdout_score")):
         manifest, forest = load_champion(layout.champion_dir)
         classifier = manifest.classifier(forest)
         answers = served_answers(classifier, [held_out.step(i) for i in range(len(held_out))])
         rows, predictions = predictions_off_grid(layout, params.features, modeling, held_out,
-                                                 answers, manifest, classifier.threshold,
-                                                 args.n_jobs)
+                                                 answers, manifest, args.n_jobs)
         y = held_out.y[rows]
-        models = {name: compare_scores(p.oof, y, p.p_stable, p.threshold, settings.bootstrap,
-                                       settings.seed) for name, p in predictions.items()}
+        models = {name: compare_scores(p.oof, y, p.p_stable, classifier.threshold,
+                                       settings.bootstrap, settings.seed)
+                  for name, p in predictions.items()}
         falls = answers["visible_fall"].to_numpy() != ""
         status = pq.read_table(layout.holdout, columns=["status"])["status"].to_pylist()
         scores = {
@@ -130,8 +130,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             "bootstrap": {"replicates": settings.bootstrap, "seed": settings.seed,
                           "level": 0.95, "stratified": True},
         }
-        metrics = {"holdout": {"n": int(rows.size), "refusal_share": scores["refusals"]["share"],
-                               "visible_falls": scores["visible_falls"]["n"],
+        share = scores["refusals"]["share"]  # None when every held-out step visibly falls
+        metrics = {"holdout": {"n": int(rows.size), "visible_falls": scores["visible_falls"]["n"],
+                               **({} if share is None else {"refusal_share": share}),
                                "models": {name: headline(r) for name, r in models.items()}}}
         write_json(scores, layout.holdout_result("scores"))
         write_json(metrics, layout.holdout_result("metrics"))

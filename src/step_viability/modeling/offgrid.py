@@ -9,7 +9,8 @@ read, computed exactly as for the balanced steps (``features.extract`` on the sa
 
 :func:`compare_scores` scores one model three ways, each with stratified bootstrap 95%
 intervals (``modeling.bootstrap``) of ROC AUC, balanced accuracy, specificity and recall
-at the model's threshold t (a step is predicted stable iff p_stable > t):
+at a threshold t (a step is predicted stable iff p_stable > t; the holdout_score stage
+scores every model at the champion's operating point):
 
 - ``oof``: its out-of-fold predictions on the balanced grid steps (what the report has
   given so far);

@@ -168,7 +168,7 @@ def offgrid_section(scores: Mapping[str, Any] | None,
                      _with_interval(oof, "roc_auc"), _with_interval(held, "roc_auc"),
                      _signed(record["delta_roc_auc"]), _with_interval(balanced, "roc_auc"),
                      _with_interval(oof, "balanced_accuracy"),
-                     _with_interval(held, "balanced_accuracy"), f"{oof['threshold']:.4g}",
+                     _with_interval(held, "balanced_accuracy"),
                      _with_interval(held, "specificity"), _with_interval(held, "recall")])
     fall_text = ("The served champion applies no visible-fall rule, so no step is set apart "
                  "as a visible fall." if not falls.get("rule_served", True) else
@@ -196,13 +196,14 @@ def offgrid_section(scores: Mapping[str, Any] | None,
         "balanced grid steps; 95% intervals by the stratified bootstrap "
         f"({scores['bootstrap']['replicates']} replicates). The forests are those the train "
         "stage saved; the top-k and PCA arms of the champion's family are refit on its whole "
-        "balanced set; the champion is the served classifier at its operating point "
-        f"(threshold {champion['threshold']:.4g}; a step outside its domain counts as "
-        "predicted unstable); the others at `metrics.threshold`.", "",
+        "balanced set; the champion is the served classifier (a step outside its domain "
+        "counts as predicted unstable). Balanced accuracy, specificity and recall are those "
+        f"of every model at the champion's operating point, p_stable > {champion['threshold']:.4g}.",
+        "",
         _table(["model", "OOF ROC AUC [95%]", "held-out ROC AUC [95%]", "Δ",
                 "held-out, balanced ROC AUC [95%]", "OOF balanced accuracy [95%]",
-                "held-out balanced accuracy [95%]", "threshold",
-                "held-out specificity [95%]", "held-out recall [95%]"], rows), "",
+                "held-out balanced accuracy [95%]", "held-out specificity [95%]",
+                "held-out recall [95%]"], rows), "",
         f"![Out-of-fold against held-out ROC AUC](figures/{FIGURE})", "",
         "*Out-of-fold against held-out ROC AUC per model (95% intervals)*", "",
         f"**The served model on continuous states.** Of the {refusals['n']} held-out steps "

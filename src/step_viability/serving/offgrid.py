@@ -26,8 +26,9 @@ the initial-state baseline as the train stage saved them, the top-k forest of ev
 importance method and the PCA-k forest of the champion's family, each refit on the whole
 balanced set (the ablate stage keeps no arm models; top-k = the full-data ranking of the
 importance stage, as the champion's refit), and the champion as served (``p_stable`` of its
-answer, 0 outside the domain, at its registered threshold). Every model is scored on the
-same held-out steps: those without a visible fall whose features every model can compute.
+answer, 0 outside the domain). Every model is scored on the same held-out steps, those
+without a visible fall whose features every model can compute, and at the same threshold,
+the champion's registered operating point t*: a step is predicted stable iff p_stable > t*.
 
 **The visible-fall hook.** The served rule lives in ``serving.falls`` and reaches the answer
 as ``Answer.visible_fall`` (the bound crossed, ``""`` for none). :func:`answered_fall` reads
@@ -147,11 +148,10 @@ def refusal_summary(answers: pd.DataFrame) -> dict[str, Any]:
 @dataclass(frozen=True, eq=False)
 class Prediction:
     """One model off the grid: its out-of-fold table (``y_true``, ``p_stable``) on the
-    balanced grid steps, its ``p_stable`` on the scored held-out steps and its threshold."""
+    balanced grid steps and its ``p_stable`` on the scored held-out steps."""
 
     oof: pd.DataFrame
     p_stable: np.ndarray
-    threshold: float
 
 
 def scored_rows(held_out: HeldOutSet, answers: pd.DataFrame,
@@ -166,25 +166,23 @@ def scored_rows(held_out: HeldOutSet, answers: pd.DataFrame,
 
 def predictions_off_grid(layout: Layout, features: FeaturesParams, modeling: ModelingParams,
                          held_out: HeldOutSet, answers: pd.DataFrame,
-                         manifest: ChampionManifest, threshold: float,
+                         manifest: ChampionManifest,
                          n_jobs: int = 1) -> tuple[np.ndarray, dict[str, Prediction]]:
     """The scored rows (:func:`scored_rows`) and every model's :class:`Prediction` on them
     (module docstring), by name: the families, ``initial``, ``<family>/top-<method>`` and
-    ``<family>/pca`` of the champion's family, and ``champion`` (``answers``' p_stable at
-    ``threshold``, the registered one); the others at ``metrics.threshold``."""
+    ``<family>/pca`` of the champion's family, and ``champion`` (``answers``' p_stable)."""
     families = list(features.families)
     matrices = {family: family_matrix(plan_family(features, family), held_out)
                 for family in families}
     matrices[INITIAL] = initial_matrix(held_out)
     designs = {name: load_design(layout, name) for name in [*families, INITIAL]}
     rows = scored_rows(held_out, answers, matrices, designs)
-    at = modeling.metrics.threshold
 
     def inputs(name: str, columns: Sequence[str] | None = None) -> pd.DataFrame:
         return matrices[name].iloc[rows][list(columns or designs[name].X.columns)]
 
     out = {name: Prediction(pd.read_csv(layout.oof(name)),
-                            stable_probability(load_model(layout.model(name)), inputs(name)), at)
+                            stable_probability(load_model(layout.model(name)), inputs(name)))
            for name in [*families, INITIAL]}
     family, k = manifest.family, modeling.ablation.k
     design = designs[family]
@@ -195,11 +193,11 @@ def predictions_off_grid(layout: Layout, features: FeaturesParams, modeling: Mod
         chosen = list(top.sort_values("rank")["feature"])
         forest = make_forest(modeling.model, n_jobs).fit(design.X[chosen], design.y)
         out[f"{family}/top-{method}"] = Prediction(
-            arms[arms["arm"] == method], stable_probability(forest, inputs(family, chosen)), at)
+            arms[arms["arm"] == method], stable_probability(forest, inputs(family, chosen)))
     pca = make_pca_forest(modeling.model, k, n_jobs).fit(design.X, design.y)
     out[f"{family}/pca"] = Prediction(arms[arms["arm"] == "pca"],
-                                      stable_probability(pca, inputs(family)), at)
+                                      stable_probability(pca, inputs(family)))
     champion_oof = (out[family].oof if manifest.method == ALL_FEATURES
                     else arms[arms["arm"] == manifest.method])
-    out[CHAMPION] = Prediction(champion_oof, answers["p_stable"].to_numpy()[rows], threshold)
+    out[CHAMPION] = Prediction(champion_oof, answers["p_stable"].to_numpy()[rows])
     return rows, out
