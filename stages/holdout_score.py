@@ -12,10 +12,11 @@ full-data top-k of reports/importance) and the served champion at its operating 
 (models/champion, through StepClassifier.answer_step). The steps the served visible-fall
 rule answers are counted apart (the rule's accuracy on them); the others are scored as
 labelled and as a class-balanced resample, every model at the champion's registered
-threshold, with bootstrap 95% intervals (modeling/offgrid.py, docs/holdout.md). Writes reports/holdout/scores.json (every figure) and
-reports/holdout/metrics.json (DVC metrics: the headline figures under ``holdout``). MLflow:
-run ``holdout_score`` with the metrics as ``holdout.*``. The champion's latency on held-out
-against grid steps is measured by benchmarks/holdout_latency.py.
+threshold, with bootstrap 95% intervals (modeling/offgrid.py, docs/holdout.md). Writes
+reports/holdout/scores.json (every figure) and reports/holdout/metrics.json (DVC metrics:
+the headline figures under ``holdout``). MLflow: run ``holdout_score`` with the metrics as
+``holdout.*``. The champion's latency on held-out against grid steps is measured by
+benchmarks/holdout_latency.py.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ on the states, and the report's section and findings on the stages' outputs."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -19,6 +20,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from mlflow import MlflowClient
 from sklearn.metrics import roc_auc_score
 
 from step_viability.config import load_params
@@ -32,6 +34,8 @@ from step_viability.persistence import load_model
 from step_viability.report import offgrid
 from step_viability.serving.artifact import load_champion
 from step_viability.serving.offgrid import fall_summary, refusal_summary, served_answers
+from step_viability.tracking.runs import RunRecord, flatten
+from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import Layout
 from test_pipeline_models import load_stage, run_stages, write_params
 from test_serving import FAMILIES, OVERRIDES, SERIES, featurize, labelled_steps, write_steps
@@ -138,17 +142,24 @@ def test_the_baseline_and_the_champion_scores_are_those_of_their_predictions(
         workspace: Layout, scores: dict[str, Any]) -> None:
     """Recomputed here: the baseline's forest on the held-out S1 states, the champion's
     served answers (0 outside its domain); the ROC AUCs equal scikit-learn's, on the rows in
-    holdout_id order with the failed row left out, and the refusal share is the champion's."""
+    holdout_id order with the failed row left out; every model's recall and specificity are
+    at the champion's threshold, and the refusal share is the champion's."""
     assert scores["evaluated"]["n"] == N_HELD_OUT - 1  # every synthetic feature is defined
     held = HeldOutSet.read(workspace.holdout, SERIES)
     assert list(held.ids) == [i for i in range(N_HELD_OUT) if i != 3]
     initial = load_model(workspace.model("initial"))
     X = pd.DataFrame(held.states, columns=list(INITIAL_STATE_COLUMNS))
     p_initial = stable_probability(initial, X)
-    assert scores["models"]["initial"]["holdout"]["roc_auc"] == pytest.approx(
-        roc_auc_score(held.y, p_initial), abs=1e-12)
+    baseline = scores["models"]["initial"]["holdout"]
+    assert baseline["roc_auc"] == pytest.approx(roc_auc_score(held.y, p_initial), abs=1e-12)
     manifest, forest = load_champion(workspace.champion_dir)
     classifier = manifest.classifier(forest)
+    t = classifier.threshold
+    assert t != load_params(workspace.root / "params.yaml").modeling.metrics.threshold
+    assert baseline["recall"] == pytest.approx(np.mean(p_initial[held.y == 1] > t))
+    assert baseline["specificity"] == pytest.approx(np.mean(p_initial[held.y == 0] <= t))
+    assert {r[part]["threshold"] for r in scores["models"].values()
+            for part in ("oof", "holdout", "holdout_balanced")} == {classifier.threshold}
     answers = [classifier.answer_step(held.step(i)) for i in range(len(held))]
     p_champion = np.array([a.p_stable for a in answers])
     champion = scores["models"]["champion"]["holdout"]
@@ -182,6 +193,44 @@ def test_every_figure_has_its_interval_and_the_oof_one_is_the_train_stage_s(
     assert metrics["models"]["champion"]["roc_auc"] == scores["models"]["champion"][
         "holdout"]["roc_auc"]
     assert metrics["refusal_share"] == scores["refusals"]["share"]
+
+
+def test_the_scores_are_logged_to_mlflow_as_holdout(workspace: Layout,
+                                                   scores: dict[str, Any]) -> None:
+    """The stage's MLflow run holds every headline figure as ``holdout.*``, equal to
+    reports/holdout/metrics.json, and scores.json as an artifact."""
+    record = RunRecord.read(workspace.run_record("holdout_score"))
+    client = MlflowClient(tracking_uri(workspace.root))
+    logged = client.get_run(record.run_id).data.metrics
+    metrics = json.loads(workspace.holdout_result("metrics").read_text())
+    assert {k: v for k, v in logged.items() if k.startswith("holdout.")} == pytest.approx(
+        flatten(metrics))
+    champion = scores["models"]["champion"]
+    assert logged["holdout.models.champion.roc_auc"] == pytest.approx(
+        champion["holdout"]["roc_auc"])
+    assert logged["holdout.models.champion.oof_roc_auc"] == pytest.approx(
+        champion["oof"]["roc_auc"])
+    assert logged["holdout.models.champion.roc_auc_ci95_low"] == pytest.approx(
+        champion["holdout"]["roc_auc_ci95"][0])
+    assert "scores.json" in {a.path for a in client.list_artifacts(record.run_id)}
+
+
+def test_the_latency_benchmark_times_held_out_and_grid_steps(workspace: Layout,
+                                                             tmp_path: Path) -> None:
+    spec = importlib.util.spec_from_file_location(
+        "holdout_latency", Path(__file__).resolve().parents[1] / "benchmarks" /
+        "holdout_latency.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    result = module.measure(workspace.root, workspace.root / "params.yaml", calls=40, rounds=2,
+                            seed=0)
+    assert result["holdout"]["n_distinct_steps"] == N_HELD_OUT - 1
+    assert result["grid"]["n_distinct_steps"] == N_STEPS
+    for name in ("holdout", "grid"):
+        assert result[name]["calls"] == 40
+        assert 0 < result[name]["p50_ms"] <= result[name]["p99_ms"]
+    assert result["holdout_over_grid"]["p99"] == pytest.approx(
+        result["holdout"]["p99_ms"] / result["grid"]["p99_ms"])
 
 
 def test_a_rerun_gives_identical_bytes(workspace: Layout) -> None:

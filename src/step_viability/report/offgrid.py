@@ -198,7 +198,8 @@ def offgrid_section(scores: Mapping[str, Any] | None,
         "stage saved; the top-k and PCA arms of the champion's family are refit on its whole "
         "balanced set; the champion is the served classifier (a step outside its domain "
         "counts as predicted unstable). Balanced accuracy, specificity and recall are those "
-        f"of every model at the champion's operating point, p_stable > {champion['threshold']:.4g}.",
+        "of every model at the champion's operating point, p_stable > "
+        f"{champion['threshold']:.4g}.",
         "",
         _table(["model", "OOF ROC AUC [95%]", "held-out ROC AUC [95%]", "Δ",
                 "held-out, balanced ROC AUC [95%]", "OOF balanced accuracy [95%]",
