@@ -5,7 +5,7 @@ the share of held-out states that have a grid neighbour in their training folds.
 
 For every scheme of cv.groups (none, posture, block of cv.block_size lattice steps;
 modeling/groups.py), the same cv.n_splits and cv.seed: the folds of the balanced steps, the
-leak (held-out states with a grid neighbour, one lattice step in one coordinate, in their
+leak (test states with a grid neighbour, one lattice step in one coordinate, in their
 training folds) and the out-of-fold metrics, with bootstrap 95% intervals, of three forests:
 the champion family's full-feature forest, the champion's own features (its deployed top-k,
 chosen on all rows: the same columns under every scheme) and the initial-state baseline.

@@ -142,8 +142,8 @@ class Layout:
         return self.root / "data" / "holdout"
 
     def holdout_result(self, name: str) -> Path:
-        """``scores``, ``metrics`` or ``latency`` of the holdout_score stage, or
-        ``cv_groups``: the grouped against random CV."""
+        """``scores`` or ``metrics`` of the holdout_score stage, or ``cv_groups``: the
+        grouped against random CV."""
         return self.reports_dir / "holdout" / f"{name}.json"
 
     def features(self, family: str) -> Path:

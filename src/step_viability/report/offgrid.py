@@ -143,7 +143,7 @@ def cv_groups_text(cv_groups: Mapping[str, Any]) -> list[str]:
         f"`block` keeps cubes of {cv_groups['block_size']} lattice steps a side (nine "
         "coordinates) together. No split keeps every pair of grid neighbours (one lattice "
         "step in one coordinate) together, so the table measures the leak: the share of "
-        "held-out steps with a grid neighbour in their training folds, beside the share with "
+        "test steps with a grid neighbour in their training folds, beside the share with "
         "a neighbour anywhere among the balanced steps (its ceiling). The champion's "
         "features are its deployed top-k, chosen on all rows, fixed under every scheme.", "",
         _table(["scheme", "groups", "neighbour in training folds", "any neighbour",
