@@ -1,5 +1,5 @@
 """Stage cv_groups: the champion's family under random and grouped cross-validation, with
-the share of held-out states that have a grid neighbour in their training folds.
+the share of test states that have a grid neighbour in their training folds.
 
     python stages/cv_groups.py
 
