@@ -43,7 +43,8 @@ from test_serving import FAMILIES, OVERRIDES, SERIES, featurize, labelled_steps,
 N_STEPS, N_HELD_OUT = 120, 60
 STAGES = {
     "train": [["--family", family] for family in (*FAMILIES, "initial")],
-    **{stage: [["--family", family] for family in FAMILIES] for stage in ("importance", "ablate")},
+    **{stage: [["--family", family] for family in FAMILIES]
+       for stage in ("importance", "ablate", "tune")},
     "register": [[]],
 }
 CAUSES = ("step1", "step2", "capture_point", None)
@@ -96,7 +97,8 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
     root = tmp_path_factory.mktemp("offgrid") / "ws"
     root.mkdir()
     (root / "dvc.yaml").write_text("stages: {}\n")
-    write_params(root, {**OVERRIDES, "holdout": {"bootstrap": 300, "seed": 1}})
+    write_params(root, {**OVERRIDES, "holdout": {"bootstrap": 300, "seed": 1},
+                        "tuning": {"n_trials": 0}})
     layout = Layout(root)
     steps, label = labelled_steps(N_STEPS, seed=1)
     write_steps(layout.steps, steps, label, planned=True)
@@ -109,7 +111,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Layout]:
         for key in [k for k in os.environ if k.startswith(("MLFLOW_", "DVC_"))]:
             patch.delenv(key)
         featurize(root)
-        run_stages(layout, {**STAGES, "holdout_score": [[]], "cv_groups": [[]]})
+        run_stages(layout, {**STAGES, "holdout_score": [[]], "cv_groups": [[]], "report": [[]]})
         yield layout
 
 
@@ -365,3 +367,14 @@ def test_the_report_section_and_findings(workspace: Layout, scores: dict[str, An
     figure.savefig(tmp_path / offgrid.FIGURE)
     assert (tmp_path / offgrid.FIGURE).stat().st_size > 0
     assert "Not available" in offgrid.offgrid_section(None, None)
+
+
+def test_the_report_stage_writes_the_section_the_figure_and_the_findings(
+        workspace: Layout, scores: dict[str, Any]) -> None:
+    cv = json.loads(workspace.holdout_result("cv_groups").read_text())
+    report = workspace.report.read_text()
+    assert offgrid.offgrid_section(scores, cv) in report
+    assert (workspace.figures_dir / offgrid.FIGURE).stat().st_size > 0
+    found = json.loads(workspace.findings.read_text())["holdout"]
+    assert found == json.loads(json.dumps(offgrid.offgrid_findings(scores, cv)))
+    assert found["n_labelled"] == N_HELD_OUT and found["counts"]["failed"] == 1

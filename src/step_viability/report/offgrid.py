@@ -73,12 +73,16 @@ def offgrid_figure(scores: Mapping[str, Any]) -> Figure:
             for r in models.values()]
     low = max(0.0, min(lows, default=0.5) - 0.02)
     ax.plot([low, 1.0], [low, 1.0], ls="--", color="0.6", lw=0.8, label="held-out = out-of-fold")
-    for color, (name, record) in zip(COLORS * 2, models.items(), strict=False):
+    # the champion last, on top: it often shares its point with the arm it was picked from
+    order = sorted(models, key=lambda name: name == CHAMPION)
+    for color, name in zip(COLORS * 2, order, strict=False):
+        record, champion = models[name], name == CHAMPION
         x, y = record["oof"]["roc_auc"], record["holdout"]["roc_auc"]
         (xl, xh), (yl, yh) = record["oof"]["roc_auc_ci95"], record["holdout"]["roc_auc_ci95"]
         ax.errorbar([x], [y], xerr=[[x - xl], [xh - x]], yerr=[[y - yl], [yh - y]],
-                    fmt="D" if name == CHAMPION else "o", color=color, ms=5, capsize=2,
-                    lw=1, label=name)
+                    fmt="D" if champion else "o", color="black" if champion else color,
+                    mfc="none" if champion else color, ms=9 if champion else 5, capsize=2,
+                    lw=1, zorder=3 if champion else 2, label=name)
     ax.set_xlim(low, 1.0)
     ax.set_ylim(low, 1.0)
     ax.set_aspect("equal")
@@ -125,7 +129,8 @@ def cv_groups_text(cv_groups: Mapping[str, Any]) -> list[str]:
     schemes = cv_groups["schemes"]
     names = list(next(iter(schemes.values()))["models"])
     rows = []
-    for scheme, result in schemes.items():
+    for scheme in sorted(schemes, key=lambda s: s != "none"):  # random CV first
+        result = schemes[scheme]
         leak = result["leak"]
         rows.append([f"`{scheme}`" + (" (active)" if scheme == cv_groups["active"] else ""),
                      str(result["n_groups"]),
