@@ -12,7 +12,9 @@ import json
 import os
 import shutil
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -33,7 +35,12 @@ from step_viability.modeling.params import IMPORTANCE_METHODS
 from step_viability.persistence import load_model
 from step_viability.report import offgrid
 from step_viability.serving.artifact import load_champion
-from step_viability.serving.offgrid import fall_summary, refusal_summary, served_answers
+from step_viability.serving.offgrid import (
+    fall_summary,
+    refusal_summary,
+    scored_rows,
+    served_answers,
+)
 from step_viability.tracking.runs import RunRecord, flatten
 from step_viability.tracking.store import tracking_uri
 from step_viability.workspace import Layout
@@ -285,19 +292,31 @@ def test_one_class_held_out_has_no_held_out_figures() -> None:
 
 
 def test_the_scoring_of_known_scores() -> None:
-    """Scores that rank every stable row above every unstable one but one, which is below
-    two: ROC AUC 1 − 2/(n₁ n₀); at t = 0.5 recall and specificity by hand; the
-    class-balanced resample keeps every unstable row."""
+    """Out of fold, scores that separate the classes (ROC AUC 1); held out, scores that rank
+    every stable row above every unstable one but the stable .3, which is below two: ROC AUC
+    1 − 2/(n₁ n₀) = 15/16, Δ = −1/16; at t = 0.5 recall 7/8, specificity 1, balanced accuracy
+    15/16; the class-balanced resample keeps every unstable row and four stable ones, and its
+    figures are those of its rows."""
+    oof = pd.DataFrame({"y_true": [1, 1, 1, 0, 0, 0], "p_stable": [.9, .8, .7, .3, .2, .1]})
     y = np.array([1] * 8 + [0] * 4)
     p = np.array([.9, .8, .85, .7, .95, .6, .65, .3, .1, .2, .4, .35])
-    oof = pd.DataFrame({"y_true": y, "p_stable": p})
     record = compare_scores(oof, y, p, 0.5, 500, 0)
+    assert record["oof"]["roc_auc"] == 1.0 and record["oof"]["balanced_accuracy"] == 1.0
     held = record["holdout"]
-    assert held["roc_auc"] == pytest.approx(1 - 2 / 32)  # .3 is below .35 and .4
+    assert held["roc_auc"] == pytest.approx(15 / 16)
     assert held["recall"] == pytest.approx(7 / 8) and held["specificity"] == 1.0
-    assert record["delta_roc_auc"] == 0.0
+    assert held["balanced_accuracy"] == pytest.approx(15 / 16)
+    assert record["delta_roc_auc"] == pytest.approx(-1 / 16)
+    assert (held["n"], held["n_stable"], held["n_unstable"], held["threshold"]) == (12, 8, 4, .5)
+    low, high = held["roc_auc_ci95"]
+    assert low < 15 / 16 <= high <= 1.0
     rows = balanced_resample(y, 0)
     assert set(np.flatnonzero(y == 0)) <= set(rows) and len(rows) == 8
+    balanced = record["holdout_balanced"]
+    assert (balanced["n_stable"], balanced["n_unstable"]) == (4, 4)
+    stable = p[rows][y[rows] == 1]
+    assert balanced["recall"] == pytest.approx(np.mean(stable > .5))
+    assert balanced["roc_auc"] == pytest.approx(roc_auc_score(y[rows], p[rows]))
 
 
 def test_refusals_and_visible_falls_are_counted_apart() -> None:
@@ -314,6 +333,40 @@ def test_refusals_and_visible_falls_are_counted_apart() -> None:
                          [None, "step2", "step1", "step1", None], rule_served=True)
     assert falls["n"] == 1 and falls["rule_accuracy"] == 1.0
     assert falls["unstable_causes"] == {"step1": 1}
+
+
+@dataclass(frozen=True)
+class _FallAnswer:
+    """An answer as the served visible-fall rule gives it (``visible_fall`` names the bound)."""
+
+    p_stable: float
+    stable: bool
+    visible_fall: str
+    in_domain: bool = True
+    first_bound: int = -1
+
+
+def test_steps_the_served_rule_answers_are_set_apart_through_the_hook() -> None:
+    """A classifier whose answers name a visible fall: those steps are neither refused nor
+    scored, and the rule's accuracy is the share of them labelled unstable."""
+    names = ("Q3 below psv.trunk_range", "")
+    steps = [{"i": np.array([float(i)])} for i in range(6)]
+    classifier = SimpleNamespace(
+        domain=SimpleNamespace(bound_names=lambda: ("CoM_y max",)),
+        answer_step=lambda step: _FallAnswer(0.0 if int(step["i"][0]) < 3 else 0.8,
+                                             int(step["i"][0]) >= 3,
+                                             names[int(step["i"][0]) >= 3]))
+    answers = served_answers(classifier, steps)
+    assert answers["visible_fall"].tolist() == [names[0]] * 3 + [""] * 3
+    assert refusal_summary(answers)["n"] == 3
+    falls = fall_summary(answers, np.array([0, 0, 1, 1, 1, 0]), None, rule_served=True)
+    assert (falls["n"], falls["n_unstable"], falls["per_bound"]) == (3, 2, {names[0]: 3})
+    assert falls["rule_accuracy"] == pytest.approx(2 / 3)
+    held = HeldOutSet(np.arange(6), np.array([0, 0, 1, 1, 1, 0]), None, np.zeros((6, 10)),
+                      {"i": [s["i"] for s in steps]})
+    X = pd.DataFrame({"x": np.arange(6.0)})
+    rows = scored_rows(held, answers, {"m": X}, {"m": SimpleNamespace(X=X)})
+    assert rows.tolist() == [3, 4, 5]
 
 
 def test_served_answers_of_the_champion(workspace: Layout) -> None:
