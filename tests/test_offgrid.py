@@ -251,20 +251,27 @@ def test_a_rerun_gives_identical_bytes(workspace: Layout) -> None:
     assert [p.read_bytes() for p in paths] == before
 
 
-def test_a_held_out_state_in_a_training_table_stops_the_scoring(workspace: Layout,
-                                                                tmp_path: Path) -> None:
-    """A held-out state placed in data/steps.parquet under another id, off by 1e-12 in
-    every coordinate: the stage finds it on the states and stops."""
+@pytest.mark.parametrize("table", ["labels", "steps", "library"])
+def test_a_held_out_state_in_a_training_table_stops_the_scoring(
+        workspace: Layout, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        table: str) -> None:
+    """A held-out state placed in a training table (the balanced steps, the labels, the
+    warm-start library) under a grid id, off by 1e-12 in every coordinate: the stage finds
+    it on the states and stops, naming the table."""
     copy = Layout(tmp_path / "ws")
     shutil.copytree(workspace.root, copy.root)
     steps = pq.read_table(copy.steps).to_pandas()
     held = HeldOutSet.read(copy.holdout, SERIES)
     for j, column in enumerate(INITIAL_STATE_COLUMNS):
         steps.loc[5, column] = held.states[7, j] + 1e-12
-    pq.write_table(pa.Table.from_pandas(steps, preserve_index=False), copy.steps)
+    path = {"labels": copy.labels, "steps": copy.steps, "library": copy.plan_library}[table]
+    columns = list(steps.columns) if table == "steps" else ["condition_id",
+                                                            *INITIAL_STATE_COLUMNS]
+    pq.write_table(pa.Table.from_pandas(steps[columns], preserve_index=False), path)
     with pytest.raises(SystemExit) as stopped:
         score(copy)
     assert stopped.value.code == 2
+    assert f"'{table}': 1" in capsys.readouterr().err
 
 
 def test_a_table_keyed_by_condition_id_is_not_a_held_out_set(tmp_path: Path) -> None:
