@@ -37,6 +37,7 @@ from step_viability.report import offgrid
 from step_viability.serving.artifact import load_champion
 from step_viability.serving.offgrid import (
     fall_summary,
+    held_out_probability,
     refusal_summary,
     scored_rows,
     served_answers,
@@ -272,6 +273,31 @@ def test_a_held_out_state_in_a_training_table_stops_the_scoring(
         score(copy)
     assert stopped.value.code == 2
     assert f"'{table}': 1" in capsys.readouterr().err
+
+
+def test_a_held_out_set_of_one_class_is_scored_out_of_fold_only(workspace: Layout,
+                                                                 tmp_path: Path) -> None:
+    """A handful of stable held-out states (the tiny profile's case): every model keeps its
+    out-of-fold figures and has no held-out ones, the DVC metrics only the out-of-fold, and
+    the report says so in its table and its figure."""
+    copy = Layout(tmp_path / "ws")
+    shutil.copytree(workspace.root, copy.root)
+    steps, label = labelled_steps(40, seed=2)
+    stable = [step for step, y in zip(steps, label, strict=True) if y == 1][:6]
+    pq.write_table(held_out_table(stable, np.ones(6, int), seed=3), copy.holdout)
+    score(copy)
+    scores = json.loads(copy.holdout_result("scores").read_text())
+    assert scores["counts"] == {"stable": 5, "unstable": 0, "failed": 1}
+    for record in scores["models"].values():
+        assert record["holdout"] is None and record["delta_roc_auc"] is None
+        assert record["oof"]["roc_auc"] is not None
+    metrics = json.loads(copy.holdout_result("metrics").read_text())["holdout"]
+    assert set(metrics["models"]["champion"]) == {"oof_roc_auc", "oof_balanced_accuracy"}
+    text = offgrid.offgrid_section(scores, None)
+    assert "| **champion** |" in text and "| — |" in text
+    offgrid.offgrid_figure(scores).savefig(tmp_path / offgrid.FIGURE)
+    assert held_out_probability(load_model(copy.model("initial")),
+                                pd.DataFrame(columns=list(INITIAL_STATE_COLUMNS))).size == 0
 
 
 def test_a_table_keyed_by_condition_id_is_not_a_held_out_set(tmp_path: Path) -> None:

@@ -164,6 +164,12 @@ def scored_rows(held_out: HeldOutSet, answers: pd.DataFrame,
     return np.flatnonzero(keep)
 
 
+def held_out_probability(estimator: Any, X: pd.DataFrame) -> np.ndarray:
+    """``cross_validation.stable_probability`` of ``estimator`` on the rows ``X``; empty when
+    no held-out row is scored (every one set apart), where scikit-learn would refuse."""
+    return stable_probability(estimator, X) if len(X) else np.zeros(0)
+
+
 def predictions_off_grid(layout: Layout, features: FeaturesParams, modeling: ModelingParams,
                          held_out: HeldOutSet, answers: pd.DataFrame,
                          manifest: ChampionManifest,
@@ -182,7 +188,7 @@ def predictions_off_grid(layout: Layout, features: FeaturesParams, modeling: Mod
         return matrices[name].iloc[rows][list(columns or designs[name].X.columns)]
 
     out = {name: Prediction(pd.read_csv(layout.oof(name)),
-                            stable_probability(load_model(layout.model(name)), inputs(name)))
+                            held_out_probability(load_model(layout.model(name)), inputs(name)))
            for name in [*families, INITIAL]}
     family, k = manifest.family, modeling.ablation.k
     design = designs[family]
@@ -193,10 +199,10 @@ def predictions_off_grid(layout: Layout, features: FeaturesParams, modeling: Mod
         chosen = list(top.sort_values("rank")["feature"])
         forest = make_forest(modeling.model, n_jobs).fit(design.X[chosen], design.y)
         out[f"{family}/top-{method}"] = Prediction(
-            arms[arms["arm"] == method], stable_probability(forest, inputs(family, chosen)))
+            arms[arms["arm"] == method], held_out_probability(forest, inputs(family, chosen)))
     pca = make_pca_forest(modeling.model, k, n_jobs).fit(design.X, design.y)
     out[f"{family}/pca"] = Prediction(arms[arms["arm"] == "pca"],
-                                      stable_probability(pca, inputs(family)))
+                                      held_out_probability(pca, inputs(family)))
     champion_oof = (out[family].oof if manifest.method == ALL_FEATURES
                     else arms[arms["arm"] == manifest.method])
     out[CHAMPION] = Prediction(champion_oof, answers["p_stable"].to_numpy()[rows])
