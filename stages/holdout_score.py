@@ -67,15 +67,6 @@ def headline(record: dict[str, Any]) -> dict[str, float]:
             "delta_roc_auc": record["delta_roc_auc"]}
 
 
-def unstable_causes(held_out: HeldOutSet) -> dict[str, int] | None:
-    """How many unstable held-out steps have each cause (None: the labels carry none)."""
-    if held_out.causes is None:
-        return None
-    causes = [c or "none" for c, label in zip(held_out.causes, held_out.y, strict=True)
-              if label == 0]
-    return {c: causes.count(c) for c in sorted(set(causes))}
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     parser = stage_parser(__doc__)
     args = parser.parse_args(argv)
@@ -111,10 +102,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         scores = {
             "n_labelled": len(status),
             "counts": {s: status.count(s) for s in ("stable", "unstable", "failed")},
-            "unstable_causes": unstable_causes(held_out),
+            "unstable_causes": held_out.unstable_causes(),
             "evaluated": {"n": int(rows.size), "n_stable": int(np.sum(y == 1)),
                           "n_unstable": int(np.sum(y == 0)),
-                          "unstable_causes": unstable_causes(held_out.subset(rows)),
+                          "unstable_causes": held_out.subset(rows).unstable_causes(),
                           "excluded_visible_falls": int(falls.sum()),
                           "excluded_undefined_features":
                               int(len(held_out) - falls.sum() - rows.size)},
@@ -123,8 +114,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                          "method": manifest.method, "threshold": classifier.threshold,
                          "served_accuracy": float(np.mean(answers["stable"].to_numpy(bool)
                                                           == (held_out.y == 1)))},
-            "visible_falls": fall_summary(answers, held_out.y, held_out.causes,
-                                          fall_rule_served(classifier)),
+            "visible_falls": fall_summary(answers, held_out, fall_rule_served(classifier)),
             "refusals": refusal_summary(answers),
             "grid_refusals": refusal_summary(served_answers(classifier,
                                                           raw_steps(layout.steps, series))),

@@ -362,8 +362,9 @@ def test_refusals_and_visible_falls_are_counted_apart() -> None:
     refusals = refusal_summary(answers)
     assert (refusals["n"], refusals["n_refused"]) == (4, 1)
     assert refusals["share"] == 0.25 and refusals["bounds"] == {"CoM_y max": 1}
-    falls = fall_summary(answers, np.array([1, 0, 0, 0, 1]),
-                         [None, "step2", "step1", "step1", None], rule_served=True)
+    held = HeldOutSet(np.arange(5), np.array([1, 0, 0, 0, 1]),
+                      [None, "step2", "step1", "step1", None], np.zeros((5, 10)), {})
+    falls = fall_summary(answers, held, rule_served=True)
     assert falls["n"] == 1 and falls["rule_accuracy"] == 1.0
     assert falls["unstable_causes"] == {"step1": 1}
 
@@ -392,11 +393,11 @@ def test_steps_the_served_rule_answers_are_set_apart_through_the_hook() -> None:
     answers = served_answers(classifier, steps)
     assert answers["visible_fall"].tolist() == [names[0]] * 3 + [""] * 3
     assert refusal_summary(answers)["n"] == 3
-    falls = fall_summary(answers, np.array([0, 0, 1, 1, 1, 0]), None, rule_served=True)
-    assert (falls["n"], falls["n_unstable"], falls["per_bound"]) == (3, 2, {names[0]: 3})
-    assert falls["rule_accuracy"] == pytest.approx(2 / 3)
     held = HeldOutSet(np.arange(6), np.array([0, 0, 1, 1, 1, 0]), None, np.zeros((6, 10)),
                       {"i": [s["i"] for s in steps]})
+    falls = fall_summary(answers, held, rule_served=True)
+    assert (falls["n"], falls["n_unstable"], falls["per_bound"]) == (3, 2, {names[0]: 3})
+    assert falls["rule_accuracy"] == pytest.approx(2 / 3) and falls["unstable_causes"] is None
     X = pd.DataFrame({"x": np.arange(6.0)})
     rows = scored_rows(held, answers, {"m": X}, {"m": SimpleNamespace(X=X)})
     assert rows.tolist() == [3, 4, 5]

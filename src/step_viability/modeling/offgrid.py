@@ -25,6 +25,7 @@ and Δ are ``None``.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,6 +83,15 @@ class HeldOutSet:
     def step(self, i: int) -> dict[str, np.ndarray]:
         """Step ``i`` as the served model takes it: ``{series: samples}``."""
         return {name: values[i] for name, values in self.series.items()}
+
+    def unstable_causes(self) -> dict[str, int] | None:
+        """How many unstable steps have each cause (``"none"``: a row without one), by
+        cause; ``None`` when the labels carry no causes."""
+        if self.causes is None:
+            return None
+        return dict(sorted(Counter(c or "none" for c, label in zip(self.causes, self.y,
+                                                                   strict=True)
+                                   if label == 0).items()))
 
     def subset(self, rows: np.ndarray) -> HeldOutSet:
         """The rows ``rows`` (indices or a mask) of this set."""

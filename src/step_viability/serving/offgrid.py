@@ -103,27 +103,21 @@ def served_answers(classifier: StepClassifier,
     return pd.DataFrame(rows, columns=list(ANSWER_COLUMNS))
 
 
-def fall_summary(answers: pd.DataFrame, y: np.ndarray,
-                 causes: Sequence[str | None] | None, rule_served: bool) -> dict[str, Any]:
-    """The held-out steps the rule answers (``answers.visible_fall`` not empty): how many,
-    per bound, per class and, when the labels carry causes, per cause of the unstable ones;
-    the rule's accuracy (module docstring); and ``rule_served``, whether the served
-    classifier applies the rule at all (:func:`fall_rule_served`)."""
+def fall_summary(answers: pd.DataFrame, held_out: HeldOutSet,
+                 rule_served: bool) -> dict[str, Any]:
+    """The steps of ``held_out`` the rule answers (``answers.visible_fall``, one row per
+    step, not empty): how many, per bound, per class and, when the labels carry causes, per
+    cause of the unstable ones; the rule's accuracy (module docstring); and ``rule_served``,
+    whether the served classifier applies the rule at all (:func:`fall_rule_served`)."""
     falls = answers["visible_fall"].to_numpy() != ""
-    y = np.asarray(y).astype(int)
-    n, n_unstable = int(falls.sum()), int(np.sum(falls & (y == 0)))
-    per_cause = None
-    if causes is not None:
-        per_cause = dict(sorted(Counter(str(c) for c, f, label in zip(causes, falls, y,
-                                                                      strict=True)
-                                        if f and label == 0).items()))
+    n, n_unstable = int(falls.sum()), int(np.sum(falls & (held_out.y == 0)))
     return {
         "rule_served": rule_served,
         "n": n,
         "per_bound": dict(sorted(Counter(answers.loc[falls, "visible_fall"]).items())),
         "n_unstable": n_unstable,
         "n_stable": n - n_unstable,
-        "unstable_causes": per_cause,
+        "unstable_causes": held_out.subset(falls).unstable_causes(),
         "rule_accuracy": n_unstable / n if n else None,
         "rule_accuracy_ci95": clopper_pearson(n_unstable, n) if n else None,
     }
