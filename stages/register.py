@@ -5,14 +5,17 @@
 Candidates and rule: ``champion:`` of params.yaml (docs/serving.md). Writes the artifact
 models/champion/{champion.json,forest.skops} (champion.json holds the domain the served model
 checks: the robot's physical bounds and the envelope of the balanced steps' features, widened
-by ``champion.envelope_margin``), reports/serving/champion.json (DVC metrics:
-every candidate's out-of-fold ROC AUC, the champion, its operating point),
+by ``champion.envelope_margin``; and, with ``champion.fall_rule``, the visible-fall rule:
+``psv.trunk_range`` and ``psv.min_com_height`` with the largest excess over them of any
+stable balanced step of data/steps.parquet as tolerances), reports/serving/champion.json
+(DVC metrics: every candidate's out-of-fold ROC AUC, the champion, its operating point, the
+fall rule),
 reports/serving/example_request.json (a request body for the scoring server: the first
 balanced step), reports/serving/latency.json (the latency profile; measured, so not cached,
 which also keeps DVC's run cache from skipping the registration),
 reports/serving/registry.json (name, version, alias, model URI) and
-reports/serving/champion.png. MLflow: run ``register`` with
-the operating point and latency as metrics, the pyfunc (models-from-code) logged when its
+reports/serving/champion.png. MLflow: run ``register`` with the operating point, latency
+and the fall rule's tolerances as metrics, the pyfunc (models-from-code) logged when its
 artifact is new, registered as a version of ``champion.model_name`` with the alias
 ``champion.alias`` (``<alias>-<profile>`` for a profile other than quick), the profile name
 and latency profile in the version's tags and description. In a DVC experiment
@@ -43,6 +46,7 @@ from step_viability.serving.champion import (
     candidate_p99,
     champion_manifest,
     check_step_lengths,
+    fall_rule,
     fit_candidate,
     load_candidates,
     provenance,
@@ -92,15 +96,17 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     tracked = {"champion": settings, "model": modeling.model, "ablation": modeling.ablation}
     with stage_run("register", params=tracked, record_path=layout.run_record("register")):
+        falls = (fall_rule(layout.steps, params.psv.trunk_range, params.psv.min_com_height)
+                 if settings.fall_rule else None)
         candidates = load_candidates(layout, params.features, modeling)
-        p99 = (candidate_p99(layout, candidates, params.features, modeling, settings, steps)
-               if settings.rule == "latency_budget" else None)
+        p99 = (candidate_p99(layout, candidates, params.features, modeling, settings, steps,
+                             falls) if settings.rule == "latency_budget" else None)
         selection = select_champion(candidates, settings, p99)
         champion = selection.champion
         point = operating_point(champion.oof["y_true"], champion.oof["p_stable"],
                                 settings.target_specificity)
         forest = fit_candidate(layout, champion, modeling, args.n_jobs)
-        manifest = champion_manifest(champion, params.features, point, settings, steps)
+        manifest = champion_manifest(champion, params.features, point, settings, steps, falls)
         save_champion(manifest, forest, champion_dir)
         classifier = manifest.classifier(forest)
         origin = provenance(layout, champion, point, {
@@ -110,7 +116,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json({"rule": selection.rule, "champion": champion.name, "provenance": origin,
                     "folds_using_each_feature": champion.fold_agreement(modeling.cv.n_splits),
                     "n_folds": modeling.cv.n_splits,
-                    "operating_point": point, "candidates": selection.table},
+                    "operating_point": point, "candidates": selection.table,
+                    "fall_rule": None if falls is None else falls.to_json()},
                    layout.champion_record)
         example = [{s: steps[0][s].tolist() for s in manifest.series}]
         write_json({"dataframe_records": example}, serving_dir / "example_request.json")
@@ -164,7 +171,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json(registry, serving_dir / "registry.json")
         mlflow.log_params({"family": champion.family, "candidate": champion.name,
                            "artifact_digest": digest})
-        log_metrics({**point, "latency": profile})  # roc_auc etc. as in the train runs
+        log_metrics({**point, "latency": profile,  # roc_auc etc. as in the train runs
+                     **({} if falls is None else {"fall_rule": {
+                         "tolerance_q3_rad": falls.tolerance,
+                         "tolerance_com_y_m": falls.com_height_tolerance}})})
         for path in (layout.champion_record, serving_dir / "latency.json",
                      champion_dir / MANIFEST_FILE):
             mlflow.log_artifact(str(path))

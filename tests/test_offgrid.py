@@ -12,7 +12,6 @@ import json
 import os
 import shutil
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -35,6 +34,8 @@ from step_viability.modeling.params import IMPORTANCE_METHODS
 from step_viability.persistence import load_model
 from step_viability.report import offgrid
 from step_viability.serving.artifact import load_champion
+from step_viability.serving.classifier import Answer
+from step_viability.serving.falls import FALL_BOUNDS, Fall
 from step_viability.serving.offgrid import (
     fall_summary,
     held_out_probability,
@@ -369,28 +370,21 @@ def test_refusals_and_visible_falls_are_counted_apart() -> None:
     assert falls["unstable_causes"] == {"step1": 1}
 
 
-@dataclass(frozen=True)
-class _FallAnswer:
-    """An answer as the served visible-fall rule gives it (``visible_fall`` names the bound)."""
-
-    p_stable: float
-    stable: bool
-    visible_fall: str
-    in_domain: bool = True
-    first_bound: int = -1
-
-
 def test_steps_the_served_rule_answers_are_set_apart_through_the_hook() -> None:
-    """A classifier whose answers name a visible fall: those steps are neither refused nor
-    scored, and the rule's accuracy is the share of them labelled unstable."""
-    names = ("Q3 below psv.trunk_range", "")
+    """A classifier whose answers carry a visible fall (``Answer.fall``, as the served rule
+    gives them): those steps are neither refused nor scored, and the rule's accuracy is the
+    share of them labelled unstable."""
     steps = [{"i": np.array([float(i)])} for i in range(6)]
-    classifier = SimpleNamespace(
-        domain=SimpleNamespace(bound_names=lambda: ("CoM_y max",)),
-        answer_step=lambda step: _FallAnswer(0.0 if int(step["i"][0]) < 3 else 0.8,
-                                             int(step["i"][0]) >= 3,
-                                             names[int(step["i"][0]) >= 3]))
+    fall = Fall(0, -1.7)
+
+    def answer_step(step: dict[str, np.ndarray]) -> Answer:
+        falls = step["i"][0] < 3
+        return Answer(0.0 if falls else 0.8, not falls, (), fall if falls else None)
+
+    classifier = SimpleNamespace(domain=SimpleNamespace(bound_names=lambda: ("CoM_y max",)),
+                                 answer_step=answer_step)
     answers = served_answers(classifier, steps)
+    names = (FALL_BOUNDS[0], "")
     assert answers["visible_fall"].tolist() == [names[0]] * 3 + [""] * 3
     assert refusal_summary(answers)["n"] == 3
     held = HeldOutSet(np.arange(6), np.array([0, 0, 1, 1, 1, 0]), None, np.zeros((6, 10)),
@@ -404,8 +398,7 @@ def test_steps_the_served_rule_answers_are_set_apart_through_the_hook() -> None:
 
 
 def test_served_answers_of_the_champion(workspace: Layout) -> None:
-    """Without the served visible-fall rule no step is set apart; every answer is the
-    classifier's own."""
+    """Every row is the classifier's own answer, its visible fall included."""
     manifest, forest = load_champion(workspace.champion_dir)
     classifier = manifest.classifier(forest)
     steps = labelled_steps(5, seed=9)[0]
@@ -413,8 +406,7 @@ def test_served_answers_of_the_champion(workspace: Layout) -> None:
     expected = [classifier.answer_step(s) for s in steps]
     assert answers["p_stable"].tolist() == [a.p_stable for a in expected]
     assert answers["in_domain"].tolist() == [a.in_domain for a in expected]
-    if getattr(classifier, "falls", None) is None:
-        assert (answers["visible_fall"] == "").all()
+    assert answers["visible_fall"].tolist() == [a.visible_fall for a in expected]
 
 
 def test_cv_groups_random_scheme_is_the_train_stage_s_and_groups_stay_whole(

@@ -30,11 +30,11 @@ answer, 0 outside the domain). Every model is scored on the same held-out steps,
 without a visible fall whose features every model can compute, and at the same threshold,
 the champion's registered operating point t*: a step is predicted stable iff p_stable > t*.
 
-**The visible-fall hook.** The served rule lives in ``serving.falls`` and reaches the answer
-as ``Answer.visible_fall`` (the bound crossed, ``""`` for none). :func:`answered_fall` reads
-it where the served classifier has one and gives ``""`` otherwise, so that with a champion
-registered before the rule no step is set apart and the rule's accuracy is reported as not
-available (``fall_summary``'s ``rule_served``).
+**The visible-fall hook.** The served rule lives in ``serving.falls``; the answers are read
+through its hook ``serving.falls.answered_fall`` (the bound crossed, ``""`` for none), which
+gives ``""`` for every step of a classifier without the rule (``StepClassifier.falls`` is
+``None``): then no step is set apart and the rule's accuracy is reported as not available
+(``fall_summary``'s ``rule_served``).
 
 The latency on held-out against grid steps is a measurement, not a result: it is
 ``benchmarks/holdout_latency.py`` (``serving.latency.paired_latency``).
@@ -60,7 +60,8 @@ from step_viability.modeling.params import ModelingParams
 from step_viability.modeling.results import load_ablation, load_importance
 from step_viability.persistence import load_model
 from step_viability.serving.artifact import ChampionManifest
-from step_viability.serving.classifier import Answer, StepClassifier, StepInputError
+from step_viability.serving.classifier import StepClassifier, StepInputError
+from step_viability.serving.falls import answered_fall
 from step_viability.serving.selection import ALL_FEATURES
 from step_viability.stats import clopper_pearson
 from step_viability.workspace import Layout
@@ -73,15 +74,8 @@ ANSWER_COLUMNS = ("p_stable", "stable", "in_domain", "domain_bound", "visible_fa
 
 def fall_rule_served(classifier: StepClassifier) -> bool:
     """Whether ``classifier`` applies the served visible-fall rule (``serving.falls``): its
-    ``falls`` rule is set. False for a classifier built before the rule existed."""
-    return getattr(classifier, "falls", None) is not None
-
-
-def answered_fall(answer: Answer) -> str:
-    """The hook of the served visible-fall rule: the bound ``answer``'s series visibly
-    cross (``Answer.visible_fall`` of ``serving.falls``), ``""`` when they do not or when
-    the served answer carries no such rule."""
-    return str(getattr(answer, "visible_fall", "") or "")
+    ``falls`` rule is set."""
+    return classifier.falls is not None
 
 
 def served_answers(classifier: StepClassifier,
