@@ -473,6 +473,7 @@ stages:
       - src/step_viability/serving/champion.py
       - src/step_viability/serving/classifier.py
       - src/step_viability/serving/domain.py
+      - src/step_viability/serving/falls.py
       - src/step_viability/serving/forest.py
       - src/step_viability/serving/latency.py
       - src/step_viability/serving/offgrid.py
@@ -545,6 +546,7 @@ stages:
       - src/step_viability/serving/artifact.py
       - src/step_viability/serving/classifier.py
       - src/step_viability/serving/domain.py
+      - src/step_viability/serving/falls.py
       - src/step_viability/serving/forest.py
       - src/step_viability/serving/params.py
       - src/step_viability/tracking
