@@ -213,8 +213,9 @@ def test_a_certificate_resampled_onto_a_finer_mesh_certifies_there(problem, outc
     assert abs(refined.plan.T1 - outcome.plan.T1) < 0.02
 
 
-def test_one_parameter_drives_the_duration_bound_and_the_filter():
-    """psv.step_duration[0] is both the NLP's lower bound on T1, T2 and Δt_min of d_N."""
+def test_one_parameter_drives_the_duration_bound_and_the_filter_unless_it_has_its_own():
+    """psv.step_duration[0] is both the NLP's lower bound on T1, T2 and Δt_min of d_N, unless
+    dataset.filters.capture_step_time gives the point-mass filter its own Δt_min."""
     assert "min_step_time" not in FilterParams.model_fields
     assert "max_step_length" not in FilterParams.model_fields
     com = np.array([[0.05, 0.26, 0.9, 0.0]])
@@ -227,6 +228,9 @@ def test_one_parameter_drives_the_duration_bound_and_the_filter():
         assert lower["T1"][0] == lower["T2"][0] == t_min
     # a longer minimum step time shrinks d_N: the same state is less capturable
     assert ratios[0.25] > ratios[0.15]
+    own = FilterParams(capture_step_time=0.15)
+    longer = PSVParams(step_duration=(0.25, 0.45))
+    assert capture_ratio(com, own, longer, RABBIT.g)[0] == ratios[0.15]
 
 
 def test_fast_resimulation_matches_a_plain_rk4(problem, outcomes):
@@ -492,6 +496,33 @@ def test_a_refinement_that_does_not_converge_keeps_the_coarse_plan(monkeypatch):
     outcome = solve_psv(COARSE, S1_ANY, [np.zeros(3)], [FINE])
     assert outcome.status == "failed" and outcome.attempts == 2 and outcome.iterations == 110
     assert outcome.reason == "slack-free plan fails the re-simulation check"
+
+
+# a uniform pool state whose every step 1 keeps the bounds but no step 2 does (0.15 s steps)
+STEP2_STATE = np.array([-0.942, 0.0, 0.0, -0.628, -0.6777786806472401,
+                        -3.0, -3.0, -3.0, -3.0, -15.0])
+
+
+def test_a_step2_label_stores_a_step1_within_every_posture_bound_at_the_nodes():
+    """The stored step of a ``step2`` label is an executable step 1: its nodes keep every
+    posture row of the PSV (``psv.domain``) within the certificate's tolerance, and it
+    re-simulates; its failure is not in its series."""
+    import casadi as ca
+
+    from step_viability.psv.domain import posture, posture_bounds
+
+    settings = cold_search(PSVParams())
+    outcome = label_state(settings, STEP2_STATE)
+    assert (outcome.status, outcome.cause) == ("unstable", "step2")
+    assert outcome.plan.violation_step1 <= settings.violation_tolerance
+    assert outcome.plan.resimulation_error <= settings.max_resimulation_error
+    q = ca.SX.sym("q", N_Q)
+    rows = ca.Function("posture", [q], [ca.vertcat(*posture(build_model(), q, ca.SX.zeros(N_Q)))])
+    nodes = outcome.solution["q1"][:, 1:]  # node 0 is S1
+    values = np.asarray(rows.map(nodes.shape[1])(ca.DM(nodes))).T
+    lo, hi = posture_bounds(settings)
+    tolerance = settings.constraint_tolerance + settings.violation_tolerance
+    assert np.all(values >= lo - tolerance) and np.all(values <= hi + tolerance)
 
 
 def test_the_deep_lean_state_is_a_step1_fall_with_or_without_the_elastic_restart():
