@@ -9,7 +9,7 @@ from typing import Any
 import pandas as pd
 
 from step_viability.features.params import INITIAL
-from step_viability.report import findings, paper
+from step_viability.report import findings, offgrid, paper
 from step_viability.report.inputs import ReportInputs
 from step_viability.report.leakage import plan_exceedance_summary, trunk_start_summary
 
@@ -20,7 +20,8 @@ def report_findings(inputs: ReportInputs, plans: pd.DataFrame, trunk_range: tupl
     initial-condition baseline, top-k against PCA-k, the dominant series), the repeated
     columns of the paper's Table 3, and the two shortcuts of
     :mod:`step_viability.report.leakage` on ``plans`` (``inputs.plan_table``) with the PSV
-    bounds ``trunk_range`` and ``min_com_height``."""
+    bounds ``trunk_range`` and ``min_com_height``, and the held-out scores
+    (:mod:`step_viability.report.offgrid`)."""
     return {
         "families_vs_baseline": findings.families_vs_baseline(
             {name: inputs.metrics(name) for name in inputs.names}, INITIAL),
@@ -30,4 +31,5 @@ def report_findings(inputs: ReportInputs, plans: pd.DataFrame, trunk_range: tupl
         "paper_table3_repeated_arms": list(paper.repeated_table3_arms()),
         "trunk_start": trunk_start_summary(plans, inputs.oof, trunk_range, INITIAL),
         "plan_exceedance": plan_exceedance_summary(plans, trunk_range, min_com_height),
+        "holdout": offgrid.offgrid_findings(inputs.holdout, inputs.cv_groups),
     }

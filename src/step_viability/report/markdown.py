@@ -17,7 +17,7 @@ from step_viability.dataset.fingerprint import FINGERPRINT_KEY
 from step_viability.modeling.ablation import PCA_ARM
 from step_viability.modeling.params import METRIC_NAMES
 from step_viability.paths import DEFAULT_REPORTS
-from step_viability.report import paper
+from step_viability.report import offgrid, paper
 from step_viability.report.figures import label_of
 from step_viability.report.inputs import ReportInputs
 from step_viability.report.leakage import PLAN_SERIES
@@ -531,6 +531,7 @@ def render_report(inputs: ReportInputs, result: Mapping[str, Any],
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
         differences_section(inputs),
         shortcuts_section(result["trunk_start"], result["plan_exceedance"], inputs.names),
+        offgrid.offgrid_section(inputs.holdout, inputs.cv_groups),
         tuning_section(inputs), champion_section(inputs.champion, served_uri), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], has_solver_figure),
     ]
