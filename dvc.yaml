@@ -562,6 +562,7 @@ stages:
       - src/step_viability/report/inputs.py
       - src/step_viability/report/leakage.py
       - src/step_viability/report/markdown.py
+      - src/step_viability/report/offgrid.py
       - src/step_viability/report/paper.py
       - src/step_viability/report/stick.py
       - src/step_viability/robot
@@ -583,6 +584,7 @@ stages:
       - ${reports}/ablation
       - ${reports}/tuning
       - ${reports}/dataset
+      - ${reports}/holdout                       # holdout_score and cv_groups
       - reports/benchmarks/label_audit.json   # committed by benchmarks/label_audit.py
       - ${reports}/baseline                      # committed snapshot of an earlier run
       - ${reports}/serving/champion.json
@@ -794,4 +796,150 @@ stages:
       - ${reports}/runs/holdout.json
     metrics:
       - ${reports}/dataset/holdout.json:
+          cache: false
+
+  # Every classifier on the held-out states beside its out-of-fold figure (docs/holdout.md):
+  # the families, the baseline, the champion family's top-k and PCA-k arms refit on the whole
+  # balanced set, the served champion; bootstrap intervals, visible falls apart, refusals.
+  holdout_score:
+    cmd: python stages/holdout_score.py --n-jobs 2
+    deps:
+      # the script's import closure (tests/test_dvc_deps.py); dataset.holdout, for the check
+      # of the states, brings the PSV
+      - stages/holdout_score.py
+      - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
+      - src/step_viability/compute/executor.py
+      - src/step_viability/compute/faults.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/compute/shards.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/filters.py
+      - src/step_viability/dataset/grid.py
+      - src/step_viability/dataset/holdout.py
+      - src/step_viability/dataset/label_run.py
+      - src/step_viability/dataset/labelling.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/pool.py
+      - src/step_viability/dataset/sampling.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/dataset/selection.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/_common.py
+      - src/step_viability/features/advanced.py
+      - src/step_viability/features/extract.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/registry.py
+      - src/step_viability/features/statistical.py
+      - src/step_viability/features/temporal.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/bootstrap.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/design.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/importance.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/offgrid.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/modeling/results.py
+      - src/step_viability/paths.py
+      - src/step_viability/persistence.py
+      - src/step_viability/psv
+      - src/step_viability/robot
+      - src/step_viability/section.py
+      - src/step_viability/serving/artifact.py
+      - src/step_viability/serving/champion.py
+      - src/step_viability/serving/classifier.py
+      - src/step_viability/serving/domain.py
+      - src/step_viability/serving/falls.py
+      - src/step_viability/serving/forest.py
+      - src/step_viability/serving/latency.py
+      - src/step_viability/serving/offgrid.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/serving/selection.py
+      - src/step_viability/stats.py
+      - src/step_viability/tracking
+      - src/step_viability/workspace.py
+      - data/holdout.parquet
+      - data/labels.parquet
+      - data/steps.parquet
+      - data/psv_library.parquet
+      - data/features
+      - models/champion
+      # written with models/<name>.skops by train@<family> and baseline: every family of
+      # features.families and the baseline, without naming them here
+      - ${reports}/oof
+      - ${reports}/ablation
+      - ${reports}/importance
+    params:
+      - profile
+      - features
+      - model         # the top-k and PCA-k arms refit here
+      - ablation
+      - holdout
+    outs:
+      - ${reports}/holdout/scores.json:
+          cache: false
+      - ${reports}/runs/holdout_score.json
+    metrics:
+      - ${reports}/holdout/metrics.json:
+          cache: false
+
+  # The champion's family under random and grouped CV (cv.groups none, posture, block) with
+  # the share of test states that have a grid neighbour in their training folds.
+  cv_groups:
+    cmd: python stages/cv_groups.py --n-jobs 2
+    deps:
+      # the script's import closure (tests/test_dvc_deps.py)
+      - stages/cv_groups.py
+      - src/step_viability/__init__.py
+      - src/step_viability/command_line.py
+      - src/step_viability/compute/params.py
+      - src/step_viability/config.py
+      - src/step_viability/dataset/params.py
+      - src/step_viability/dataset/schema.py
+      - src/step_viability/digest.py
+      - src/step_viability/features/_common.py
+      - src/step_viability/features/advanced.py
+      - src/step_viability/features/extract.py
+      - src/step_viability/features/params.py
+      - src/step_viability/features/registry.py
+      - src/step_viability/features/statistical.py
+      - src/step_viability/features/temporal.py
+      - src/step_viability/features/windows.py
+      - src/step_viability/modeling/bootstrap.py
+      - src/step_viability/modeling/cross_validation.py
+      - src/step_viability/modeling/design.py
+      - src/step_viability/modeling/estimators.py
+      - src/step_viability/modeling/groups.py
+      - src/step_viability/modeling/metrics.py
+      - src/step_viability/modeling/params.py
+      - src/step_viability/paths.py
+      - src/step_viability/persistence.py
+      - src/step_viability/psv/channels.py
+      - src/step_viability/psv/params.py
+      - src/step_viability/robot/parameters.py
+      - src/step_viability/section.py
+      - src/step_viability/serving/artifact.py
+      - src/step_viability/serving/classifier.py
+      - src/step_viability/serving/domain.py
+      - src/step_viability/serving/falls.py
+      - src/step_viability/serving/forest.py
+      - src/step_viability/serving/params.py
+      - src/step_viability/tracking
+      - src/step_viability/workspace.py
+      - data/steps.parquet
+      - data/features
+      - models/champion
+    params:
+      - dataset.grid.angle_step   # the lattice of the groups and of the neighbours
+      - dataset.grid.speed_step
+      - model
+      - cv
+      - metrics
+      - holdout
+    outs:
+      - ${reports}/runs/cv_groups.json
+    metrics:
+      - ${reports}/holdout/cv_groups.json:
           cache: false

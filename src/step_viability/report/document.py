@@ -12,6 +12,7 @@ from typing import Any
 import pandas as pd
 
 from step_viability.paths import PathTable
+from step_viability.report import offgrid
 from step_viability.report.analysis import report_findings
 from step_viability.report.figures import (
     roc_figure,
@@ -57,6 +58,8 @@ def draw_figures(inputs: ReportInputs, steps: Mapping[str, Mapping[str, Any]],
                                for family, result in inputs.tuning["families"].items()
                                for trial in result["trials"]])
         figures["tuning_trials.png"] = tuning_figure(trials, inputs.tuning["scoring"])
+    if inputs.holdout is not None:
+        figures[offgrid.FIGURE] = offgrid.offgrid_figure(inputs.holdout)
     return figures
 
 

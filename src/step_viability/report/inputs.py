@@ -47,6 +47,8 @@ class ReportInputs:
     audit: Mapping[str, Any] | None = None        # reports/benchmarks/label_audit.json
     label_fingerprint: str | None = None          # today's labeller's (None: not known)
     baseline: Mapping[str, Any] | None = None     # reports/baseline/ (an earlier run)
+    holdout: Mapping[str, Any] | None = None      # reports/holdout/scores.json (holdout_score)
+    cv_groups: Mapping[str, Any] | None = None    # reports/holdout/cv_groups.json (cv_groups)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -84,6 +86,8 @@ def load_inputs(layout: PathTable, families: Sequence[str], profile: str,
         audit=read_optional_json(layout.label_audit),
         label_fingerprint=label_fingerprint,
         baseline=_baseline(layout, names),
+        holdout=read_optional_json(layout.holdout_result("scores")),
+        cv_groups=read_optional_json(layout.holdout_result("cv_groups")),
     )
 
 
