@@ -280,6 +280,7 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
+      - src/step_viability/modeling/sklearn_threads.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/features/params.py
@@ -334,6 +335,7 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
+        - src/step_viability/modeling/sklearn_threads.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -385,6 +387,7 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
+        - src/step_viability/modeling/sklearn_threads.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -429,6 +432,7 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
+        - src/step_viability/modeling/sklearn_threads.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -481,6 +485,7 @@ stages:
         - src/step_viability/command_line.py
         - src/step_viability/compute/params.py
         - src/step_viability/config.py
+        - src/step_viability/modeling/sklearn_threads.py
         - src/step_viability/dataset/params.py
         - src/step_viability/dataset/schema.py
         - src/step_viability/features/params.py
@@ -525,6 +530,9 @@ stages:
       - src/step_viability/compute/params.py
       - src/step_viability/compute/shards.py
       - src/step_viability/config.py
+      - src/step_viability/modeling/bootstrap.py
+      - src/step_viability/modeling/sklearn_threads.py
+      - src/step_viability/modeling/tuning.py
       - src/step_viability/dataset/fingerprint.py
       - src/step_viability/dataset/filters.py
       - src/step_viability/dataset/grid.py
@@ -617,6 +625,7 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
+      - src/step_viability/modeling/sklearn_threads.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/digest.py
@@ -692,6 +701,7 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
+      - src/step_viability/modeling/sklearn_threads.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/digest.py
@@ -814,6 +824,7 @@ stages:
       - src/step_viability/compute/params.py
       - src/step_viability/compute/shards.py
       - src/step_viability/config.py
+      - src/step_viability/modeling/sklearn_threads.py
       - src/step_viability/dataset/filters.py
       - src/step_viability/dataset/grid.py
       - src/step_viability/dataset/holdout.py
@@ -896,6 +907,7 @@ stages:
       - src/step_viability/command_line.py
       - src/step_viability/compute/params.py
       - src/step_viability/config.py
+      - src/step_viability/modeling/sklearn_threads.py
       - src/step_viability/dataset/params.py
       - src/step_viability/dataset/schema.py
       - src/step_viability/digest.py
