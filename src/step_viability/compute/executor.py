@@ -331,8 +331,8 @@ def map_to_parquet(
     class in it (or at all items), cancels what is still running and writes that prefix
     only. The prefix
     depends on the rows alone, not on their timing, so the output is the same whatever the
-    interruptions. The bar's total is then the prefix length projected from the counts so
-    far.
+    interruptions. The bar's total is then the prefix length projected from the counts
+    known at the start (all items when none is), and it never shrinks while the map runs.
     """
     started = time.perf_counter()
     settings = settings or ComputeParams()
@@ -396,7 +396,7 @@ def map_to_parquet(
             try:
                 for n_arrived, future in enumerate(completed, start=1):
                     record(future)
-                    bar.total = max(prefix.projected_length(), bar.n + 1)
+                    bar.total = max(bar.total, bar.n + 1)  # a total that never shrinks
                     bar.set_postfix(dict(sorted(status_counts.items())), refresh=False)
                     bar.update(1)
                     if prefix.complete:
