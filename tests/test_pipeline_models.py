@@ -686,6 +686,8 @@ def test_dvc_repro_runs_the_modeling_stages_and_caches_them(tmp_path: Path) -> N
     pipeline["stages"]["report"]["deps"].remove("reports/benchmarks/label_audit.json")
     pipeline["stages"]["report"]["deps"].remove("${reports}/baseline")
     pipeline["stages"]["report"]["deps"].remove("${reports}/holdout")  # holdout_score, cv_groups
+    # no library stage here: the report then calls today's labeller unknown
+    pipeline["stages"]["report"]["deps"].remove("data/psv_library.parquet")
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     family = FAMILIES[0]
     layout = synthetic_workspace(root, {**MODELING_OVERRIDES, "features": {

@@ -603,7 +603,7 @@ def test_champion_params_are_validated_naming_the_parameter() -> None:
                                  ("target_specificity", 1.5, "champion.target_specificity"),
                                  ("alias", "latest", "champion.alias"),
                                  ("colour", "red", "champion.colour"),
-                                 ("min_samples", 151, "champion.min_samples"),
+                                 ("min_samples", 226, "champion.min_samples"),
                                  ("max_samples", 450, "champion.max_samples"),
                                  ("fall_rule", "often", "champion.fall_rule"),
                                  ("fall_rule", 1, "champion.fall_rule")):
