@@ -1167,7 +1167,7 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
             "register", "export")
     pipeline["stages"] = {name: pipeline["stages"][name] for name in keep}
     for absent in ("reports/benchmarks/label_audit.json", "${reports}/baseline",
-                   "${reports}/dataset", "${reports}/holdout"):
+                   "${reports}/dataset", "${reports}/holdout", "data/psv_library.parquet"):
         pipeline["stages"]["report"]["deps"].remove(absent)
     (root / "dvc.yaml").write_text(yaml.safe_dump(pipeline, sort_keys=False))
     steps, label = balanced_steps()
