@@ -268,13 +268,15 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def _params_file(tmp_path: Path, warm_start_library: int | None, coarse: bool = False) -> Path:
-    """params.yaml with ``warm_start_library`` (and no min-slack starts); ``coarse``: with
-    the tests' meshes (6 intervals, refined to 12: tests/conftest.py), so that a
+    """params.yaml with ``warm_start_library``; ``coarse``: with the tests' meshes and step
+    times (6 intervals, refined to 12, steps from 0.15 s: tests/conftest.py), so that a
     command-line process builds two small problems instead of the three default ones
     (≈ 19 s)."""
     params = yaml.safe_load(Path("params.yaml").read_text())
     params["psv"] |= {**(TINY_OVERRIDES["psv"] if coarse else {}),
                       "warm_start_library": warm_start_library}
+    if coarse:
+        params["champion"] |= TINY_OVERRIDES["champion"]  # admits the 0.15 s steps
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params, sort_keys=False))
     return path
