@@ -55,6 +55,7 @@ not, computing the same floating-point operations with the default C flags: see
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -232,6 +233,25 @@ def _classified(check: PlanCheck, settings: PSVParams) -> tuple[str, str | None,
     return "unstable", "step2", "executable step 1, step 2 needs the fall slack"
 
 
+def _outcome(status: str, cause: str | None, reason: str, attempts: Sequence[_Attempt],
+             started: float, default_mesh: int, attempt: _Attempt | None = None,
+             on: PSVProblem | None = None, certificate_attempt: int | None = None,
+             ) -> PSVOutcome:
+    """The outcome of a search that made ``attempts`` since ``started`` (perf_counter), its
+    plan that of ``attempt`` solved on ``on``; the reason names a mesh other than
+    ``default_mesh``."""
+    if attempt is not None and on.settings.intervals_per_step != default_mesh:
+        reason += f" on the refined mesh of {on.settings.intervals_per_step} intervals"
+    return PSVOutcome(
+        status=status, cause=cause, reason=reason,
+        plan=NO_PLAN if attempt is None else attempt.check,
+        solver_status=(attempt.solver_status if attempt is not None
+                       else attempts[-1].solver_status if attempts else ""),
+        iterations=sum(a.iterations for a in attempts), attempts=len(attempts),
+        certificate_attempt=certificate_attempt, wall_time_s=time.perf_counter() - started,
+        solution=None if attempt is None else on.unpack(attempt.w))
+
+
 def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray] | None = None,
               refined: Sequence[PSVProblem] = (), library: PlanLibrary | None = None,
               warm: PSVProblem | None = None) -> PSVOutcome:
@@ -274,18 +294,9 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
     def outcome(status: str, cause: str | None, reason: str, attempt: _Attempt | None = None,
                 on: PSVProblem = problem, certificate_attempt: int | None = None,
                 ) -> PSVOutcome:
-        mesh = on.settings.intervals_per_step
-        if attempt is not None and mesh != settings.intervals_per_step:
-            reason += f" on the refined mesh of {mesh} intervals"
-        reason += suffix
-        return PSVOutcome(
-            status=status, cause=cause, reason=reason,
-            plan=NO_PLAN if attempt is None else attempt.check,
-            solver_status=(attempt.solver_status if attempt is not None
-                           else attempts[-1].solver_status if attempts else ""),
-            iterations=sum(a.iterations for a in attempts), attempts=len(attempts),
-            certificate_attempt=certificate_attempt, wall_time_s=time.perf_counter() - clock,
-            solution=None if attempt is None else on.unpack(attempt.w))
+        result = _outcome(status, cause, reason, attempts, clock,
+                          settings.intervals_per_step, attempt, on, certificate_attempt)
+        return dataclasses.replace(result, reason=result.reason + suffix)
 
     outside = bound_violated_by_s1(settings, s1)
     if outside is not None:
@@ -390,17 +401,8 @@ def label_planned_step(problem: PSVProblem, s1: np.ndarray,
 
     def outcome(status: str, cause: str | None, reason: str, attempt: _Attempt | None,
                 on: PSVProblem, certificate_attempt: int | None = None) -> PSVOutcome:
-        mesh = on.settings.intervals_per_step
-        if attempt is not None and mesh != settings.intervals_per_step:
-            reason += f" on the refined mesh of {mesh} intervals"
-        return PSVOutcome(
-            status=status, cause=cause, reason=reason,
-            plan=NO_PLAN if attempt is None else attempt.check,
-            solver_status=(attempt.solver_status if attempt is not None
-                           else attempts[-1].solver_status if attempts else ""),
-            iterations=sum(a.iterations for a in attempts), attempts=len(attempts),
-            certificate_attempt=certificate_attempt, wall_time_s=time.perf_counter() - clock,
-            solution=None if attempt is None else on.unpack(attempt.w))
+        return _outcome(status, cause, reason, attempts, clock, settings.intervals_per_step,
+                        attempt, on, certificate_attempt)
 
     outside = bound_violated_by_s1(settings, s1)
     if outside is not None:
