@@ -72,6 +72,7 @@ from step_viability.psv.search import label_state  # noqa: E402
 from step_viability.psv.trajectory import planned_channels  # noqa: E402
 from step_viability.report.leakage import plan_exceedance  # noqa: E402
 from step_viability.robot.model import build_model  # noqa: E402
+from step_viability.stats import wilson  # noqa: E402
 from step_viability.workspace import write_json  # noqa: E402
 
 ON_A_BOUND = -1e-6
@@ -113,16 +114,6 @@ def label_one(task: tuple[int, list[float], dict[str, str]]) -> dict[str, Any]:
                        "margin": record["margin"], "iterations": outcome.iterations,
                        "wall_time_s": outcome.wall_time_s}
     return row
-
-
-def wilson(k: int, n: int) -> list[float] | None:
-    """The Wilson 95% interval of a proportion k/n."""
-    if n == 0:
-        return None
-    z, p = 1.959964, k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return [centre - half, centre + half]
 
 
 def initial_state_auc(states: np.ndarray, y: np.ndarray, params: Any) -> dict[str, Any] | None:

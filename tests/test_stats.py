@@ -52,3 +52,12 @@ def test_inverse_sampling_covers_the_probability_of_a_stopped_sample():
 def test_inverse_sampling_without_a_success_has_no_interval():
     assert inverse_sampling_interval(0, 5) == [None, None]
     assert inverse_sampling_interval(3, 2) == [None, None]
+
+
+def test_the_wilson_interval_holds_the_proportion_and_matches_a_known_value():
+    from step_viability.stats import wilson
+
+    low, high = wilson(21, 148)
+    assert 0 < low < 21 / 148 < high < 1
+    assert (round(low, 4), round(high, 4)) == (0.0947, 0.2072)
+    assert wilson(0, 10)[0] == 0.0 and wilson(3, 0) is None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from scipy.stats import beta
 
 
@@ -38,3 +40,15 @@ def inverse_sampling_interval(successes: int, trials: int,
     high = 1.0 if successes == trials else float(beta.ppf(1 - alpha / 2, successes,
                                                           trials - successes))
     return [low, high]
+
+
+def wilson(k: int, n: int) -> list[float] | None:
+    """The Wilson score 95% interval of a proportion k/n (None when n = 0):
+
+        (p + z²/2n ± z·√(p(1 − p)/n + z²/4n²)) / (1 + z²/n),   z = 1.96."""
+    if n == 0:
+        return None
+    z, p = 1.959964, k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [centre - half, centre + half]
