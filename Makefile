@@ -7,6 +7,10 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(CURDIR)/$(VENV)/bin
 STAMP := $(VENV)/.installed
+# This checkout's src/ first on the path, also in every subprocess (DVC stages, Dask workers):
+# a virtual environment copied from another checkout keeps that checkout in its editable-install
+# .pth file, and its code must not stand in for this one's.
+RUN_ENV := PATH="$(BIN):$$PATH" PYTHONPATH="$(CURDIR)/src" OMP_NUM_THREADS=1
 
 .PHONY: install repro test lint compare docs-figures
 
@@ -25,10 +29,10 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 repro: $(STAMP)
-	PATH="$(BIN):$$PATH" OMP_NUM_THREADS=1 $(BIN)/dvc repro
+	$(RUN_ENV) $(BIN)/dvc repro
 
 test: $(STAMP)
-	PATH="$(BIN):$$PATH" OMP_NUM_THREADS=1 $(BIN)/python -m pytest
+	$(RUN_ENV) $(BIN)/python -m pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check src stages tests benchmarks
