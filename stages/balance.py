@@ -6,7 +6,9 @@ variable space, as the step table the featurize stage reads.
 reads data/labels.parquet and data/conditions.parquet; writes data/steps.parquet and
 reports/dataset/balance.json (counts, a warning when a class had fewer than n_per_class, the
 unstable causes balanced (dataset.balance.unstable_causes) and those left out, the stable
-fraction of the labelled sample against the paper's 44.4%, per-variable coverage).
+fraction of the labelled sample against the paper's 44.4%, per-variable coverage, and the
+steps outside the PSV's domain at t = 0, checked again on the steps: none when the pool
+filter held).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from step_viability.config import load_stage_params
 from step_viability.dataset.params import balanced_causes
 from step_viability.dataset.selection import CoverageGrid
 from step_viability.dataset.steps import balance_report, select_steps, write_steps
+from step_viability.robot.model import build_model
 from step_viability.tracking.log import log_json_artifact, log_metrics
 from step_viability.tracking.runs import stage_run
 from step_viability.workspace import write_json
@@ -47,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(f"error: {error}", file=sys.stderr)
             raise SystemExit(2) from None
         write_steps(layout.labels, selection, layout.steps)
-        report = balance_report(selection, layout.labels, pool)
+        report = balance_report(selection, layout.labels, pool, build_model(), params.psv)
         write_json(report, layout.dataset_report("balance"))
         log_json_artifact(report, "balance.json")
         log_metrics({"n_per_class": report["n_per_class"], "n_steps": report["n_steps"],

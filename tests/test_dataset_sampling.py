@@ -27,6 +27,7 @@ from step_viability.dataset.selection import (
     label_sample_size,
     label_subset,
 )
+from step_viability.dataset.steps import domain_check
 from step_viability.psv.params import PSVParams
 from step_viability.robot.model import N_Q, build_model
 from step_viability.robot.parameters import RABBIT
@@ -87,6 +88,12 @@ def test_a_state_outside_the_psv_domain_at_t0_is_filtered_out_not_labelled(
     q3 = table["S1_Q3"].to_numpy()
     assert np.all((q3 >= psv.trunk_range[0]) & (q3 <= psv.trunk_range[1]))
     assert report["n_after_filter"]["capturability"] > report["n_after_filter"]["psv_domain"]
+    # the balance report checks the selected steps again, on their own initial states
+    steps = pa.table({c: [lean[i], bent[i], upright[i], upright[i]]
+                      for i, c in enumerate(INITIAL_STATE_COLUMNS)})
+    assert domain_check(model, steps, psv) == {"n": 2, "by_bound": {"stance_knee": 1,
+                                                                    "trunk_angle": 1}}
+    assert domain_check(model, table.slice(0, 50), psv) == {"n": 0, "by_bound": {}}
 
 
 def test_round_robin_gives_equal_shares_capped_by_small_strata() -> None:

@@ -50,6 +50,7 @@ from step_viability.persistence import load_model
 from step_viability.report import findings, markdown, paper
 from step_viability.report.inputs import load_inputs
 from step_viability.report.leakage import (
+    leak_scores,
     plan_exceedance,
     plan_exceedance_summary,
     trunk_start_summary,
@@ -517,8 +518,28 @@ def test_plan_exceedance_summary_scores_minus_e_as_a_classifier() -> None:
     assert found["roc_auc"] == pytest.approx({"all": 1.0, "inside": 1.0})
     assert found["per_class"]["stable"]["share_crossing"] == 0.5
     assert found["per_class"]["unstable"]["quantiles"]["q50"] == pytest.approx(0.2)
+    # every series two samples long: the length tells nothing
+    assert found["length_roc_auc"] == 0.5
     steps.loc[1, "Q3"] = [0.0, 1.5]  # a stable plan crossing further than both unstable
     assert plan_exceedance_summary(steps, (-0.8, 0.8), 0.25)["roc_auc"]["all"] == 0.5
+    # the stable steps shorter than the unstable: the length is oriented, so 1 either way
+    steps["Q3"] = [[0.0] * 3, [0.0] * 4, [0.0] * 6, [0.0] * 5]
+    assert plan_exceedance_summary(steps, (-0.8, 0.8), 0.25)["length_roc_auc"] == 1.0
+    steps["Q3"] = steps["Q3"][::-1].to_list()
+    assert plan_exceedance_summary(steps, (-0.8, 0.8), 0.25)["length_roc_auc"] == 1.0
+
+
+def test_leak_scores_set_every_model_beside_the_untrained_scores() -> None:
+    exceedance = {"roc_auc": {"all": 0.91, "inside": 0.9}, "length_roc_auc": 0.7}
+    found = leak_scores(exceedance, {"initial": 0.8, "temporal": 0.95, "advanced": 0.85},
+                        "initial", 0)
+    assert found["scores"] == {"crossing": 0.91, "length": 0.7, "initial_state": 0.8}
+    assert not found["crossing_within_rule"] and found["n_balanced_outside_domain"] == 0
+    assert set(found["models"]) == {"temporal", "advanced"}
+    assert found["models"]["advanced"]["gap_vs_crossing"] == pytest.approx(-0.06)
+    assert found["models"]["temporal"]["gap_vs_initial_state"] == pytest.approx(0.15)
+    exceedance["roc_auc"]["all"] = 0.90  # at the rule's bound: within it
+    assert leak_scores(exceedance, {"initial": 0.8}, "initial", None)["crossing_within_rule"]
 
 
 def test_trunk_start_summary_drops_the_steps_outside_the_closed_range() -> None:
@@ -623,9 +644,14 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
                 "S1_capture_ratio": {"grid_values_covered": None, "tv_distance": 0.2}}
     dataset = {
         "conditions": {"pool_size": 91_502, "grid": {"max_speed": 18.0},
-                       "step_limits": {"min_step_time": 0.175}},
+                       "step_limits": {"min_step_time": 0.175},
+                       "filters": {"capture_step_time": 0.15}},
         "labels": {"n_labelled": 800, "counts": {"stable": 300, "unstable": 480, "failed": 20},
-                   "stable_fraction": 300 / 780, "stable_fraction_ci95": [0.35, 0.42]},
+                   "stable_fraction": 300 / 780, "stable_fraction_ci95": [0.35, 0.42],
+                   "causes": {"step1": {"n": 400, "share_of_decided": 400 / 780,
+                                        "share_ci95": [0.48, 0.55], "balanced": False},
+                              "step2": {"n": 80, "share_of_decided": 80 / 780,
+                                        "share_ci95": [0.08, 0.13], "balanced": True}}},
         "balance": {"n_per_class": 250, "n_per_class_requested": 250, "n_steps": 500,
                     "short_of_requested": False, "coverage": coverage},
         "solver_time": {"n": 780, "mean_s": 0.8, "total_s": 624.0, "q00_s": 0.2,
@@ -639,7 +665,12 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
         in text
     assert "| stable fraction of the labelled (95% interval) | 38.5% [35.0%, 42.0%] | 44.4% |" \
         in text
-    assert "| minimum step time T_min (PSV bound and Δt_min of d_3) [s] | 0.175 |" in text
+    assert "| the robot's minimum step time (PSV bound on T₁, T₂) [s] | 0.175 |" in text
+    assert "| the point mass's minimum step time (Δt_min of the 3-step filter) [s] | 0.150 |" \
+        in text
+    assert ("| unstable, cause `step1`: share of the decided (95% interval) | 51.3% [48.0%, "
+            "55.0%] | not reported | 400 labels; not balanced (counted only) |") in text
+    assert "| unstable, cause `step2`: share of the decided (95% interval) | 10.3%" in text
     assert "| grid joint-speed range [rad/s] | 18.0 |" in text
     assert ("| false-unstable rate of the labels (label audit, 95% interval) | 1.3% [0.0%, 7.1%]"
             " | not reported | 1 of 76 unstable labels of 200 uniform pool conditions |") in text

@@ -12,6 +12,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from step_viability.dataset.filters import outside_domain
 from step_viability.dataset.label_run import PAPER_STABLE_FRACTION
 from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_COLUMNS, STEPS_SCHEMA
 from step_viability.dataset.selection import (
@@ -20,6 +21,8 @@ from step_viability.dataset.selection import (
     balanced_selection,
     coverage_report,
 )
+from step_viability.psv.params import PSVParams
+from step_viability.robot.model import RobotModel
 from step_viability.workspace import row_groups, write_batches
 
 PAPER_N_PER_CLASS = 4000
@@ -43,11 +46,23 @@ def write_steps(labels_path: Path, selection: BalancedSelection, steps_path: Pat
     write_batches(chosen, STEPS_SCHEMA, steps_path)
 
 
-def balance_report(selection: BalancedSelection, labels_path: Path,
-                   pool: pa.Table) -> dict[str, Any]:
+def domain_check(model: RobotModel, chosen: pa.Table, psv: PSVParams) -> dict[str, Any]:
+    """The selected steps (rows of ``chosen`` with the initial-state columns) whose S1 is
+    outside the PSV's domain at t = 0 (``dataset.filters.outside_domain``, checked again on
+    the steps themselves): their number, and per posture bound how many."""
+    states = np.column_stack([chosen[c].to_numpy() for c in INITIAL_STATE_COLUMNS])
+    violated = outside_domain(model, states, psv)
+    names, counts = np.unique(violated[violated != ""], return_counts=True)
+    return {"n": int(np.sum(violated != "")),
+            "by_bound": dict(zip(names.tolist(), counts.tolist(), strict=True))}
+
+
+def balance_report(selection: BalancedSelection, labels_path: Path, pool: pa.Table,
+                   model: RobotModel, psv: PSVParams) -> dict[str, Any]:
     """Counts, whether a class was short, the unstable causes balanced and the unstable rows
-    left out per cause, the labelled sample's stable fraction against the paper's, and
-    per-variable coverage of the selection against the pool."""
+    left out per cause, the labelled sample's stable fraction against the paper's,
+    per-variable coverage of the selection against the pool, and the selected steps outside
+    the PSV's domain at t = 0 (:func:`domain_check`, none when the pool filter held)."""
     labels = pq.read_table(labels_path, columns=list(SELECTION_COLUMNS))
     available = selection.available
     decided = available["stable"] + available["unstable"]
@@ -71,4 +86,5 @@ def balance_report(selection: BalancedSelection, labels_path: Path,
         "paper_stable_fraction": PAPER_STABLE_FRACTION,
         "paper_n_per_class": PAPER_N_PER_CLASS,
         "coverage": coverage_report(chosen, pool, columns),
+        "outside_domain": domain_check(model, chosen, psv),
     }

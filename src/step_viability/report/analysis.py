@@ -11,7 +11,11 @@ import pandas as pd
 from step_viability.features.params import INITIAL
 from step_viability.report import findings, offgrid, paper
 from step_viability.report.inputs import ReportInputs
-from step_viability.report.leakage import plan_exceedance_summary, trunk_start_summary
+from step_viability.report.leakage import (
+    leak_scores,
+    plan_exceedance_summary,
+    trunk_start_summary,
+)
 
 
 def report_findings(inputs: ReportInputs, plans: pd.DataFrame, trunk_range: tuple[float, float],
@@ -22,14 +26,19 @@ def report_findings(inputs: ReportInputs, plans: pd.DataFrame, trunk_range: tupl
     :mod:`step_viability.report.leakage` on ``plans`` (``inputs.plan_table``) with the PSV
     bounds ``trunk_range`` and ``min_com_height``, and the held-out scores
     (:mod:`step_viability.report.offgrid`)."""
+    metrics = {name: inputs.metrics(name) for name in inputs.names}
+    exceedance = plan_exceedance_summary(plans, trunk_range, min_com_height)
+    balance = inputs.dataset["balance"] or {}
+    outside = balance.get("outside_domain")
     return {
-        "families_vs_baseline": findings.families_vs_baseline(
-            {name: inputs.metrics(name) for name in inputs.names}, INITIAL),
+        "families_vs_baseline": findings.families_vs_baseline(metrics, INITIAL),
         "top_k_vs_pca": findings.top_k_vs_pca(inputs.ablation["families"]),
         "dominant_series": findings.dominant_series(
             pd.DataFrame(inputs.importance["by_series"])),
         "paper_table3_repeated_arms": list(paper.repeated_table3_arms()),
         "trunk_start": trunk_start_summary(plans, inputs.oof, trunk_range, INITIAL),
-        "plan_exceedance": plan_exceedance_summary(plans, trunk_range, min_com_height),
+        "plan_exceedance": exceedance,
+        "leak_scores": leak_scores(exceedance, {name: m["roc_auc"] for name, m in metrics.items()},
+                                   INITIAL, None if outside is None else outside["n"]),
         "holdout": offgrid.offgrid_findings(inputs.holdout, inputs.cv_groups),
     }

@@ -28,7 +28,14 @@ trunk and CoM-height bounds,
 and :func:`plan_exceedance_summary` scores −e_i as a classifier that was never trained:
 ROC AUC(y, −e) says how far the label can be read off the planned series' extremes alone.
 A stable plan meets the bounds at its collocation nodes only, so its sampled series may
-cross them slightly between nodes.
+cross them slightly between nodes. Beside it, the series length (the step time T₁, as many
+samples as milliseconds) is scored the same way, oriented: max(A, 1 − A) with
+A = ROC AUC(y, T₁).
+
+**The benchmark's test.** :func:`leak_scores` sets every model beside the three scores that
+need no learned feature (the crossing score −e, the length-only score and the
+initial-state baseline) with the gaps, and checks the rule that the planned series do not
+give the label away: ROC AUC(y, −e) ≤ :data:`MAX_CROSSING_ROC_AUC`.
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ START_TRUNK = "S1_Q3"
 OOF_ID = OOF_COLUMNS[0]  # the step's condition id
 PLAN_SERIES = ("Q3", "CoM_y")
 EXCEEDANCE_QUANTILES = (0.1, 0.5, 0.9)
+MAX_CROSSING_ROC_AUC = 0.90  # the crossing score's ROC AUC above this: the series show the label
 
 
 def starts_outside_trunk_range(start_trunk: np.ndarray,
@@ -106,7 +114,8 @@ def plan_exceedance_summary(steps: pd.DataFrame, trunk_range: tuple[float, float
                             min_com_height: float) -> dict[str, Any]:
     """For the steps (``condition_id``, ``label``, ``S1_Q3`` and the series ``Q3``,
     ``CoM_y``): the ROC AUC of −e on all steps and on those that start inside
-    ``trunk_range``, and per class the share of plans with e > 0 and quantiles of e."""
+    ``trunk_range``, the oriented ROC AUC of the series length, and per class the share of
+    plans with e > 0 and quantiles of e."""
     e = np.array([plan_exceedance(q, c, trunk_range, min_com_height)
                   for q, c in zip(steps["Q3"], steps["CoM_y"], strict=True)])
     y = steps[LABEL_COLUMN].to_numpy().astype(int)
@@ -115,9 +124,11 @@ def plan_exceedance_summary(steps: pd.DataFrame, trunk_range: tuple[float, float
     def roc_auc(rows: np.ndarray) -> float:  # rank-based: −e is a score, not a probability
         return classification_metrics(y[rows], -e[rows])["roc_auc"]
 
+    length = classification_metrics(y, np.array([len(q) for q in steps["Q3"]], dtype=float))
     return {
         "min_com_height": float(min_com_height),
         "roc_auc": {"all": roc_auc(np.ones(len(y), dtype=bool)), "inside": roc_auc(inside)},
+        "length_roc_auc": max(length["roc_auc"], 1.0 - length["roc_auc"]),
         "per_class": {
             name: {"n": int(np.sum(y == label)),
                    "share_crossing": float(np.mean(e[y == label] > 0)),
@@ -127,4 +138,24 @@ def plan_exceedance_summary(steps: pd.DataFrame, trunk_range: tuple[float, float
                                                      EXCEEDANCE_QUANTILES).tolist(),
                                          strict=True))}
             for name, label in (("stable", STABLE), ("unstable", UNSTABLE)) if np.any(y == label)},
+    }
+
+
+def leak_scores(exceedance: Mapping[str, Any], roc_auc: Mapping[str, float], baseline: str,
+                n_outside_domain: int | None) -> dict[str, Any]:
+    """The scores that need no learned feature (``exceedance`` of
+    :func:`plan_exceedance_summary`, the ``baseline`` model's ROC AUC) beside every model of
+    ``roc_auc`` (name → out-of-fold ROC AUC) with its gaps to each, the number of balanced
+    steps outside the PSV's domain at t = 0 (``balance.json``; None if not recorded), and
+    whether the crossing score stays at or below :data:`MAX_CROSSING_ROC_AUC`."""
+    untrained = {"crossing": exceedance["roc_auc"]["all"],
+                 "length": exceedance["length_roc_auc"], "initial_state": roc_auc[baseline]}
+    return {
+        "n_balanced_outside_domain": n_outside_domain,
+        "scores": untrained,
+        "max_crossing_roc_auc": MAX_CROSSING_ROC_AUC,
+        "crossing_within_rule": bool(untrained["crossing"] <= MAX_CROSSING_ROC_AUC),
+        "models": {name: {"roc_auc": auc,
+                          **{f"gap_vs_{score}": auc - value for score, value in untrained.items()}}
+                   for name, auc in roc_auc.items() if name != baseline},
     }

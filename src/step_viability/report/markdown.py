@@ -212,8 +212,30 @@ def shortcuts_section(trunk_start: Mapping[str, Any], exceedance: Mapping[str, A
         "Scored as a classifier that was never trained, −e reaches ROC AUC "
         f"{_num(exceedance['roc_auc']['all'])} on all steps and "
         f"{_num(exceedance['roc_auc']['inside'])} on the steps that start inside the trunk "
-        "range.", "",
+        "range; the series length alone (the step time T₁, oriented) reaches "
+        f"{_num(exceedance['length_roc_auc'])}.", "",
         _table(["class", "steps", "e > 0", *(f"e, {k}" for k in quantiles)], crossing), "",
+    ])
+
+
+def leak_section(leaks: Mapping[str, Any]) -> str:
+    """Every model beside the three scores that need no learned feature, with the gaps, and
+    the crossing rule (:func:`step_viability.report.leakage.leak_scores`)."""
+    scores, bound = leaks["scores"], leaks["max_crossing_roc_auc"]
+    outside = leaks["n_balanced_outside_domain"]
+    rows = [[label_of(name), _num(m["roc_auc"]),
+             *(_signed(m[f"gap_vs_{score}"]) for score in scores)]
+            for name, m in leaks["models"].items()]
+    return "\n".join([
+        "### Every model beside the scores that need no learned feature", "",
+        f"The crossing score −e: ROC AUC {_num(scores['crossing'])}; the length-only score: "
+        f"{_num(scores['length'])}; the initial-state baseline: "
+        f"{_num(scores['initial_state'])}. The benchmark's rule, the crossing score at most "
+        f"{bound:.2f} (the planned series do not show the label): "
+        + _yes(leaks["crossing_within_rule"]) + ". Balanced steps outside the PSV's domain "
+        "at t = 0, checked again on the steps: "
+        + ("not recorded" if outside is None else str(outside)) + ".", "",
+        _table(["model", "ROC AUC", "− crossing", "− length", "− initial state"], rows), "",
     ])
 
 
@@ -224,9 +246,14 @@ def dataset_section(inputs: ReportInputs) -> str:
     rows = []
     if conditions:
         limits, grid = conditions["step_limits"], conditions["grid"]
-        rows.append(["minimum step time T_min (PSV bound and Δt_min of d_3) [s]",
+        rows.append(["the robot's minimum step time (PSV bound on T₁, T₂) [s]",
                      _num(limits["min_step_time"], 3), "not published",
                      "calibrated (docs/calibration.md)"])
+        capture_time = conditions.get("filters", {}).get("capture_step_time")
+        if capture_time is not None:
+            rows.append(["the point mass's minimum step time (Δt_min of the 3-step filter) [s]",
+                         _num(capture_time, 3), "not published",
+                         "an optimistic pre-filter (docs/calibration.md)"])
         rows.append(["grid joint-speed range [rad/s]", _num(grid["max_speed"], 1),
                      "not published", "calibrated (docs/calibration.md)"])
         rows.append(["pool (conditions passing the filters)", f"{conditions['pool_size']:,}",
@@ -245,6 +272,13 @@ def dataset_section(inputs: ReportInputs) -> str:
                      _percent(paper.PAPER_STABLE_FRACTION),
                      ("estimates the pool's (a uniform sample); " if estimates else "")
                      + "failed solves excluded"])
+        for cause, share in (labels.get("causes") or {}).items():
+            low, high = share["share_ci95"]
+            rows.append([f"unstable, cause `{cause}`: share of the decided (95% interval)",
+                         f"{_percent(share['share_of_decided'])} [{_percent(low)}, "
+                         f"{_percent(high)}]", "not reported",
+                         f"{share['n']} labels; "
+                         + ("balanced" if share["balanced"] else "not balanced (counted only)")])
     audit = inputs.audit
     if audit:
         for kind, base in (("unstable", "unstable"), ("stable", "stable")):
@@ -549,6 +583,7 @@ def render_report(inputs: ReportInputs, result: Mapping[str, Any],
         importance_section(inputs, dominant), table3_section(inputs, result["top_k_vs_pca"]),
         differences_section(inputs),
         shortcuts_section(result["trunk_start"], result["plan_exceedance"], inputs.names),
+        leak_section(result["leak_scores"]),
         offgrid.offgrid_section(inputs.holdout, inputs.cv_groups),
         tuning_section(inputs), champion_section(inputs.champion, served_uri), steps_section(steps),
         solver_time_section(inputs.dataset["solver_time"], has_solver_figure),
