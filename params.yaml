@@ -122,8 +122,8 @@ profiles:
     n_library: 20                 # warm-start library states (null: psv.warm_start_library)
     tuning_trials: 12             # replaces tuning.n_trials: 10 start-up and 2 TPE trials (a smoke test of both)
     reports: reports/tiny         # git-ignored: a smoke run leaves the committed reports/ alone
-  quick:                          # the default: the whole dvc repro in about half an hour on 2 cores
-    n_label: 1600                 # at most: stops at the 250th unstable label, about 1,250 (docs/dataset.md)
+  quick:                          # the default: the whole dvc repro in about 1.5 h on 2 cores (docs/dataset.md)
+    n_label: 2000                 # at most: stops once 250 stable and 250 step2/capture_point labels are in (docs/dataset.md)
     n_per_class: 250
     n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
