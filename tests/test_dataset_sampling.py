@@ -24,6 +24,7 @@ from step_viability.dataset.schema import CAPTURE_RATIO_COLUMN, INITIAL_STATE_CO
 from step_viability.dataset.selection import (
     CoverageGrid,
     balanced_selection,
+    label_budget_size,
     label_sample_size,
     label_subset,
 )
@@ -329,3 +330,15 @@ def test_label_sample_size_leaves_the_minority_class_enough_rows() -> None:
     assert label_sample_size(1000, swapped) == label_sample_size(1000, counts)
     with pytest.raises(ValueError, match="both classes"):
         label_sample_size(1000, {"stable": 900, "unstable": 0, "failed": 0})
+    # decided rows that neither class takes (causes left out) dilute the minority's share
+    diluted = {**counts, "not_balanced": 980}
+    assert label_sample_size(1000, diluted, margin=1.0, round_to=1) > 1.9 * n
+
+
+def test_a_label_budget_buys_whole_hundreds_of_labels_at_the_measured_rate() -> None:
+    assert label_budget_size(6300.0, 2, 3.5) == 3600
+    assert label_budget_size(6300.0, 2, 3.5, round_to=1) == 3600
+    assert label_budget_size(6299.0, 2, 3.5) == 3500
+    assert label_budget_size(100.0, 1, 2.0, round_to=1) == 50
+    with pytest.raises(ValueError, match="mean_label_s > 0"):
+        label_budget_size(6300.0, 2, 0.0)

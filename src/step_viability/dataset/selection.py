@@ -113,7 +113,9 @@ def label_sample_size(n_per_class: int, counts: Mapping[str, int], margin: float
                       round_to: int = 100) -> int:
     """The size of a uniform sample of the pool from which both classes can give
     ``n_per_class`` steps, sized from a calibration sample's ``counts`` (``stable``,
-    ``unstable``, ``failed``, e.g. the quick profile's uniform labels):
+    ``unstable``, ``failed``, and optionally ``not_balanced``: decided rows that neither class
+    takes, such as the unstable rows of causes left out of the balanced set; e.g. the quick
+    profile's uniform labels):
 
         n = ⌈ n_per_class · margin / (q_lo · (1 − f_hi)) ⌉, rounded up to ``round_to``,
 
@@ -121,7 +123,7 @@ def label_sample_size(n_per_class: int, counts: Mapping[str, int], margin: float
     decided rows, and f_hi the upper end of that of the failed rows' share of all rows. The
     ``margin`` leaves the coverage selection a choice and absorbs a pool whose fraction sits
     below the calibration interval."""
-    decided = counts["stable"] + counts["unstable"]
+    decided = counts["stable"] + counts["unstable"] + counts.get("not_balanced", 0)
     minority = min(counts["stable"], counts["unstable"])
     q_low = clopper_pearson(minority, decided)[0]
     f_high = clopper_pearson(counts["failed"], decided + counts["failed"])[1]
@@ -130,6 +132,19 @@ def label_sample_size(n_per_class: int, counts: Mapping[str, int], margin: float
                          "needs rows of both classes")
     n = math.ceil(n_per_class * margin / (q_low * (1 - f_high)))
     return -(-n // round_to) * round_to
+
+
+def label_budget_size(budget_s: float, n_workers: int, mean_label_s: float,
+                      round_to: int = 100) -> int:
+    """How many labels a time budget buys: ``budget_s`` of wall time on ``n_workers``
+    single-threaded workers at ``mean_label_s`` of solver time per label (measured, e.g. the
+    quick profile's ``solver_time.json``),
+
+        n = ⌊ budget_s · n_workers / mean_label_s ⌋, rounded down to ``round_to``."""
+    if budget_s <= 0 or n_workers < 1 or mean_label_s <= 0:
+        raise ValueError(f"a label budget needs budget_s > 0, n_workers >= 1 and "
+                         f"mean_label_s > 0, got {budget_s}, {n_workers}, {mean_label_s}")
+    return int(budget_s * n_workers / mean_label_s) // round_to * round_to
 
 
 @dataclass(frozen=True)
