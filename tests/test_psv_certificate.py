@@ -384,6 +384,10 @@ def _scripted(monkeypatch, script: list[tuple[str, dict | None]]):
     for phase in ("step1_alone", "step1_held"):  # the fake solver ignores the bounds
         monkeypatch.setattr(search, phase, lambda problem, w: None)
     monkeypatch.setattr(search, "step1_slack_free", lambda problem: None)
+    monkeypatch.setattr(search, "_phase2_start", lambda problem, s1, w: np.zeros(3))
+    monkeypatch.setattr(search, "_step2_starts", lambda problem, s1, plan: [np.zeros(3)] * 3)
+    if search.elastic_guess is elastic_guess:  # unless the test watches the restarts itself
+        monkeypatch.setattr(search, "elastic_guess", lambda problem, s1, w: np.zeros(3))
     return calls
 
 
@@ -441,7 +445,8 @@ def test_every_unstable_outcome_gets_the_cause_of_its_phases(monkeypatch):
     ``capture_point``: both within the bounds, margin ≥ 0); otherwise phase 1 (step 1
     alone) decides ``step1`` when step 1 needs its slack at its least, and from an
     executable step 1 phase 2 (σ₁ held at 0) decides ``step2``, ``capture_point`` or
-    ``stable``."""
+    ``stable``; when phase 2 keeps no executable step 1, the step-2 search from phase 1's
+    step 1 does (``failed`` when none of its starts converged)."""
     def run(entries):
         calls = _scripted(monkeypatch, entries)
         return calls, solve_psv(COARSE, S1_ANY, [np.zeros(3)], [])
@@ -459,10 +464,22 @@ def test_every_unstable_outcome_gets_the_cause_of_its_phases(monkeypatch):
     assert (outcome.status, outcome.cause) == ("unstable", "capture_point")
     calls, outcome = run([("", FALLS1), ("", FALLS), ("", {})])  # phase 2 certifies
     assert (outcome.status, outcome.cause, outcome.certificate_attempt) == ("stable", None, 3)
-    # phase 2 keeps no executable step 1: the executable step 1 of phase 1 stands, step2
-    calls, outcome = run([("", FALLS1), ("", FALLS), ("", FALLS1)])
-    assert (outcome.status, outcome.cause) == ("unstable", "step2")
+    # phase 2 keeps no executable step 1: step 2 is searched from phase 1's step 1, held
+    calls, outcome = run([("", FALLS1), ("", FALLS), ("", FALLS1), ("", FALLS), ("", FALLS),
+                          ("", FALLS)])
+    assert (outcome.status, outcome.cause, len(calls)) == ("unstable", "step2", 6)
+    assert outcome.reason == "executable step 1, step 2 needs the fall slack"
     assert outcome.plan.constraint_violation_step1 == 0.0
+    calls, outcome = run([("", FALLS1), ("", FALLS), (None, None), ("", FALLS), ("", {})])
+    assert (outcome.status, outcome.certificate_attempt, len(calls)) == ("stable", 5, 5)
+    # ... every step-2 start (and the elastic restart) proven infeasible: step2, a proof
+    calls, outcome = run([("", FALLS1), ("", FALLS), ("", None), *[("", "infeasible")] * 4])
+    assert (outcome.status, outcome.cause, len(calls)) == ("unstable", "step2", 7)
+    assert outcome.reason == "executable step 1, every step-2 start from it proven infeasible"
+    # ... no step-2 start converged: a search that did not finish is no label
+    calls, outcome = run([("", FALLS1), ("", FALLS), ("", None), *[("", None)] * 4])
+    assert (outcome.status, outcome.cause, len(calls)) == ("failed", None, 7)
+    assert outcome.reason == "executable step 1, no step-2 start from it converged"
     # a slack-free step 1 that never re-simulates is no label
     calls, outcome = run([("", FALLS1), ("", {"resimulation_error": 0.5, **FALLS})])
     assert outcome.status == "failed" and outcome.cause is None

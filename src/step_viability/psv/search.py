@@ -23,7 +23,12 @@ re-simulates within ``max_resimulation_error``. When the search ends unstable:
    every start proven infeasible: cause ``step1``. A slack-free step 1 that fails the
    re-simulation on the finest mesh: ``failed``;
 3. from an executable step 1 of phase 1, *phase 2* solves the whole problem with σ₁ held at
-   0 (its bound): a certificate (``stable``), cause ``step2`` or ``capture_point`` as in 1.
+   0 (its bound), from phase 1's plan with σ₂ and s_m raised to satisfy their rows (the
+   elastic start): a certificate (``stable``), cause ``step2`` or ``capture_point`` as in 1;
+4. when phase 2 keeps no executable step 1 (IPOPT did not converge, or moved step 1 off
+   it), step 2 is searched with phase 1's step 1 held (the step-2 starts of the planned
+   step, below): classified as in 1; ``step2`` when every step-2 start is proven
+   infeasible; ``failed`` when none converged (a search that did not finish is no label).
 
 So the order is exact for the plans the search finds: the least σ₁ first, then σ₂ and the
 margin with σ₁ at that least value; the weight ρ₁ ≫ ρ₂ only makes the first search end
@@ -360,17 +365,73 @@ def solve_psv(problem: PSVProblem, s1: np.ndarray, guesses: Sequence[np.ndarray]
         on = phase1.problem if least is phase1.attempt else solved_on
         return outcome("unstable", "step1", "no step 1 within the bounds (least σ₁ > 0)",
                        least, on)
-    on = phase1.problem
-    final = _attempt(on, s1, phase1.attempt.w, step1_slack_free(on))
+    on, step1 = phase1.problem, phase1.attempt.w
+    final = _attempt(on, s1, _phase2_start(on, s1, step1), step1_slack_free(on))
     attempts.append(final)
-    if final.check is None or not final.check.step1_executable(on.settings):
-        # phase 2 kept no executable step 1: the executable one of phase 1 stands alone
-        return outcome("unstable", "step2",
-                       "executable step 1, phase 2 found no step 2 from it", phase1.attempt,
-                       on)
-    status, cause, reason = _classified(final.check, on.settings)
-    return outcome(status, cause, reason, final, on,
-                   len(attempts) if status == "stable" else None)
+    if final.check is not None and final.check.step1_executable(on.settings):
+        status, cause, reason = _classified(final.check, on.settings)
+        return outcome(status, cause, reason, final, on,
+                       len(attempts) if status == "stable" else None)
+    # phase 2 kept no executable step 1: step 2 from the executable step 1 of phase 1, held
+    step2 = _search_step2(on, s1, step1, attempts)
+    if step2.best is None:
+        if step2.infeasible:
+            return outcome("unstable", "step2", "executable step 1, every step-2 start from "
+                           "it proven infeasible", phase1.attempt, on)
+        return outcome("failed", None, "executable step 1, no step-2 start from it converged",
+                       phase1.attempt, on)
+    status, cause, reason = _classified(step2.best.check, on.settings)
+    return outcome(status, cause, reason, step2.best, on,
+                   step2.number if status == "stable" else None)
+
+
+def _phase2_start(problem: PSVProblem, s1: np.ndarray, step1: np.ndarray) -> np.ndarray:
+    """The start of phase 2 from the decision vector ``step1`` of phase 1 (its step 2 as the
+    search left it, σ₂ and s_m at 0): σ₂ and s_m raised to the least values that satisfy the
+    rows of step 2 and the margin (:func:`elastic_guess`), σ₁ at 0 (its bound), so IPOPT
+    starts inside every inequality that a slack relaxes."""
+    values = problem.unpack(elastic_guess(problem, s1, step1))
+    return problem.pack(values | {"violation1": np.array([0.0])})
+
+
+@dataclass(frozen=True)
+class _Step2:
+    """What a search of step 2 with step 1 held found: the best converged attempt (``rank``)
+    and its attempt number, or none, then whether every start proved infeasibility."""
+
+    best: _Attempt | None
+    number: int | None
+    infeasible: bool
+
+
+def _search_step2(problem: PSVProblem, s1: np.ndarray, plan: np.ndarray,
+                  attempts: list[_Attempt]) -> _Step2:
+    """Step 2 and the margin with step 1 of ``plan`` held (:func:`step1_held`), from the
+    starts of :func:`_step2_starts` in order until a certificate, then (``elastic_restart``,
+    if none converged) the elastic restart from the first."""
+    settings = problem.settings
+    held = step1_held(problem, plan)
+    starts = _step2_starts(problem, s1, plan)
+    best: tuple | None = None
+    tried = []
+    for w0 in starts:
+        attempt = _attempt(problem, s1, w0, held)
+        attempts.append(attempt)
+        tried.append(attempt)
+        if attempt.check is not None:
+            order = rank(attempt.check, settings)
+            if best is None or order < best[0]:
+                best = (order, attempt, len(attempts))
+            if attempt.check.is_certificate(settings):
+                break
+    if best is None and settings.elastic_restart:
+        attempt = _attempt(problem, s1, elastic_guess(problem, s1, starts[0]), held)
+        attempts.append(attempt)
+        if attempt.check is not None:
+            best = (None, attempt, len(attempts))
+    if best is None:
+        return _Step2(None, None, all(a.solver_status == INFEASIBLE for a in tried))
+    return _Step2(best[1], best[2], False)
 
 
 def _step2_starts(problem: PSVProblem, s1: np.ndarray, plan: np.ndarray) -> list[np.ndarray]:
@@ -417,32 +478,16 @@ def label_planned_step(problem: PSVProblem, s1: np.ndarray,
         reason = ("every planner start proven infeasible" if planned.attempt is None
                   else "the planned step needs the fall slack (least σ₁ > 0)")
         return outcome("unstable", "step1", reason, planned.attempt, planned.problem or problem)
-    on, plan = planned.problem, planned.attempt.w
-    best: tuple | None = None
-    for w0 in _step2_starts(on, s1, plan):
-        attempt = _attempt(on, s1, w0, step1_held(on, plan))
-        attempts.append(attempt)
-        if attempt.check is not None:
-            order = rank(attempt.check, on.settings)
-            if best is None or order < best[0]:
-                best = (order, attempt, len(attempts))
-            if attempt.check.is_certificate(on.settings):
-                break
-    if best is None and settings.elastic_restart:
-        w0 = elastic_guess(on, s1, _step2_starts(on, s1, plan)[0])
-        attempt = _attempt(on, s1, w0, step1_held(on, plan))
-        attempts.append(attempt)
-        if attempt.check is not None:
-            best = (None, attempt, len(attempts))
-    if best is None:
-        step2_attempts = attempts[-len(settings.initial_guess_fractions):]
-        if all(a.solver_status == INFEASIBLE for a in step2_attempts):
+    on = planned.problem
+    step2 = _search_step2(on, s1, planned.attempt.w, attempts)
+    if step2.best is None:
+        if step2.infeasible:
             return outcome("unstable", "step2", "every step-2 start proven infeasible",
                            planned.attempt, on)
         return outcome("failed", None, "no step-2 start converged", planned.attempt, on)
-    _, attempt, number = best
-    status, cause, reason = _classified(attempt.check, on.settings)
-    return outcome(status, cause, reason, attempt, on, number if status == "stable" else None)
+    status, cause, reason = _classified(step2.best.check, on.settings)
+    return outcome(status, cause, reason, step2.best, on,
+                   step2.number if status == "stable" else None)
 
 
 def refined_settings(settings: PSVParams) -> list[PSVParams]:
