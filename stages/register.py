@@ -64,6 +64,7 @@ from step_viability.serving.registry import (
     PROFILE_TAG,
     describe_version,
     latency_tags,
+    load_served_model,
     log_served_model,
     model_uri,
     profile_alias,
@@ -131,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         times = timings_ms(classifier.predict_step, steps, settings.latency_calls,
                            settings.latency_seed)
-        served = mlflow.pyfunc.load_model(model_uri(version.name, version=version.version))
+        served = load_served_model(model_uri(version.name, version=version.version))
         pyfunc_times = pyfunc_timings_ms(served, steps, settings.latency_calls,
                                          settings.latency_seed)
         profile = {**latency_profile(classifier, steps, times, settings.latency_batch,

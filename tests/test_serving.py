@@ -54,7 +54,13 @@ from step_viability.serving.domain import Envelope, max_com_height
 from step_viability.serving.falls import FALL_BOUNDS
 from step_viability.serving.forest import flatten_forest, predict_stable
 from step_viability.serving.params import ChampionParams
-from step_viability.serving.registry import model_uri, profile_alias, register_version
+from step_viability.serving.registry import (
+    load_served_model,
+    model_uri,
+    profile_alias,
+    python_path_kept,
+    register_version,
+)
 from step_viability.serving.selection import (
     ALL_FEATURES,
     Candidate,
@@ -397,7 +403,7 @@ def test_impossible_steps_are_answered_out_of_the_domain_in_process(
         answer = classifier.answer_step(step)
         assert (answer.in_domain, answer.stable, answer.p_stable) == (False, False, 0.0), name
         assert IMPOSSIBLE[name] in answer.domain, (name, answer.domain)
-    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+    model = load_served_model("models:/step-viability@champion")
     genuine = held_out[0][1]
     served = model.predict(pd.DataFrame([*steps.values(), genuine]))
     assert list(served.columns) == ["p_stable", "stable", "in_domain", "domain", "visible_fall"]
@@ -436,7 +442,7 @@ def test_a_feature_outside_the_training_envelope_names_its_column(workspace: Pat
     assert "above the training envelope" in answer.domain
     assert tight.domain.bound_names()[answer.violations[0].bound].startswith(
         f"{classifier.columns[column]} <= ")
-    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+    model = load_served_model("models:/step-viability@champion")
     model.unwrap_python_model().classifier = tight
     served = model.predict(pd.DataFrame(held_out[0][:1]))
     assert served.iloc[0].tolist() == [0.0, False, False, answer.domain, ""]
@@ -539,7 +545,7 @@ def test_visible_falls_are_answered_unstable_in_every_path(workspace: PathTable,
             assert (answer.stable, answer.p_stable, answer.in_domain, answer.domain) == (
                 False, 0.0, True, "")
 
-    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+    model = load_served_model("models:/step-viability@champion")
     served = model.predict(pd.DataFrame(steps))
     assert served["visible_fall"].tolist() == names
     assert served.values.tolist() == [[a.p_stable, a.stable, a.in_domain, a.domain,
@@ -643,8 +649,13 @@ def test_registry_alias_loads_and_predicts_like_the_classifier(workspace: PathTa
     frame = pd.DataFrame([{s: step[s].tolist() for s in SERIES} for step in held_out[0][:40]])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+        path_before = list(sys.path)
+        model = load_served_model("models:/step-viability@champion")
         served = model.predict(frame)
+    # MLflow put the model's code directory (a part of the package) first on sys.path, and
+    # the loader took it off again: Dask workers spawned later in this process import the
+    # whole package
+    assert sys.path == path_before
     # predict's DataFrame hint: MLflow neither asks for hints nor infers an input schema
     assert not [w for w in caught if "type hint" in str(w.message)], caught
     assert model.metadata.get_input_schema() is None
@@ -676,7 +687,7 @@ def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: Pat
         sys.meta_path.insert(0, Blocked())
         import json, mlflow, pandas as pd
         mlflow.set_tracking_uri("sqlite:///{workspace.root / 'mlflow.db'}")
-        model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+        model = load_served_model("models:/step-viability@champion")
         import step_viability
         body = json.load(open("{workspace.serving_dir / 'example_request.json'}"))
         p = model.predict(pd.DataFrame(body["dataframe_records"]))["p_stable"][0]
@@ -1179,7 +1190,7 @@ def test_dvc_repro_registers_once_and_a_new_family_gets_every_stage(tmp_path: Pa
     version = client.get_model_version_by_alias("step-viability", "champion")
     assert float(version.tags["latency.p99_ms"]) > 0
     mlflow.set_tracking_uri(f"sqlite:///{root / 'mlflow.db'}")
-    model = mlflow.pyfunc.load_model("models:/step-viability@champion")
+    model = load_served_model("models:/step-viability@champion")
     held = labelled_steps(10, seed=2)[0]
     frame = pd.DataFrame([{s: step[s].tolist() for s in SERIES} for step in held])
     assert model.predict(frame)["p_stable"].between(0, 1).all()
@@ -1296,3 +1307,16 @@ def test_a_missing_alias_is_one_line_naming_the_stores_aliases(tmp_path: Path, m
     assert stopped.value.code == 2
     err = _without_mlflow_log(capsys.readouterr().err)
     assert len(err.strip().splitlines()) == 1 and "@champion-tiny (version 1)" in err, err
+
+
+def test_a_model_code_directory_does_not_stay_on_the_python_path() -> None:
+    """MLflow prepends a loaded model's code directory to ``sys.path`` for good (what
+    ``mlflow.pyfunc.load_model`` and ``log_model`` do); inside ``python_path_kept`` it is
+    taken off again."""
+    from mlflow.utils.model_utils import _add_code_to_system_path
+
+    before = list(sys.path)
+    with python_path_kept():
+        _add_code_to_system_path("/a/model/code")
+        assert sys.path[0] == "/a/model/code"
+    assert sys.path == before

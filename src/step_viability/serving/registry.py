@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import re
 import shutil
+import sys
 import tempfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from importlib.metadata import version as installed_version
 from pathlib import Path
 from typing import Any
@@ -123,6 +125,27 @@ def signature() -> ModelSignature:
                           params=ParamSchema([ParamSpec("threshold", DataType.double, None)]))
 
 
+@contextmanager
+def python_path_kept() -> Iterator[None]:
+    """``sys.path`` as it was, on exit. MLflow puts a model's code directory first on
+    ``sys.path`` when it loads the model (``log_model`` does too, to check the input example)
+    and leaves it there; the served model carries only part of ``step_viability``, so a
+    module imported later in this process, or a Dask worker spawned later (it starts with
+    this process's ``sys.path``), would find that partial copy instead of the package."""
+    saved = list(sys.path)
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
+
+
+def load_served_model(uri: str) -> mlflow.pyfunc.PyFuncModel:
+    """The pyfunc at ``uri``, loaded without leaving its code directory on ``sys.path``
+    (:func:`python_path_kept`)."""
+    with python_path_kept():
+        return mlflow.pyfunc.load_model(uri)
+
+
 def log_served_model(artifact_dir: Path, series: Sequence[str],
                      input_example: pd.DataFrame) -> mlflow.models.model.ModelInfo:
     """Log the pyfunc in the active run: the package files of ``SERVED_SOURCES`` (nothing
@@ -136,12 +159,13 @@ def log_served_model(artifact_dir: Path, series: Sequence[str],
             target = code / path.relative_to(package)
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(path, target)
-        return mlflow.pyfunc.log_model(
-            name="model", python_model=str(PYFUNC_FILE),
-            artifacts={CHAMPION_ARTIFACT: str(artifact_dir)},
-            code_paths=[str(code)], signature=signature(), input_example=input_example,
-            metadata={"input_series": list(series), "sample_rate_hz": 1000},
-            pip_requirements=[f"{p}=={installed_version(p)}" for p in SERVED_PACKAGES])
+        with python_path_kept():
+            return mlflow.pyfunc.log_model(
+                name="model", python_model=str(PYFUNC_FILE),
+                artifacts={CHAMPION_ARTIFACT: str(artifact_dir)},
+                code_paths=[str(code)], signature=signature(), input_example=input_example,
+                metadata={"input_series": list(series), "sample_rate_hz": 1000},
+                pip_requirements=[f"{p}=={installed_version(p)}" for p in SERVED_PACKAGES])
 
 
 def version_with_digest(client: MlflowClient, name: str, digest: str,
