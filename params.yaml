@@ -123,7 +123,7 @@ profiles:
     tuning_trials: 12             # replaces tuning.n_trials: 10 start-up and 2 TPE trials (a smoke test of both)
     reports: reports/tiny         # git-ignored: a smoke run leaves the committed reports/ alone
   quick:                          # the default: the whole dvc repro in about 1.5 h on 2 cores (docs/dataset.md)
-    n_label: 2000                 # at most: stops once 250 stable and 250 step2/capture_point labels are in (docs/dataset.md)
+    n_label: 1200                 # at most: stops once 250 stable and 250 step2/capture_point labels are in; ~115 step2 in 1,200 (docs/dataset.md)
     n_per_class: 250
     n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool

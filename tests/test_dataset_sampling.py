@@ -304,17 +304,32 @@ def test_balance_from_a_uniform_sample_spreads_each_class_evenly_over_the_cells(
         assert taken[open_cells].min() >= taken.max() - 1
 
 
-def test_the_paper_cap_is_sized_from_the_quick_profile_labels() -> None:
-    """The quick labels are a sequential sample stopped by its minority class inside its cap,
-    and the paper profile's cap is what ``label_sample_size`` gives from them."""
+# The paper profile's label stage gets 1 h 30 min of the 1 h 45 min that the library and the
+# label stage share (the library's 200 cold states take about 10 min on 2 workers).
+PAPER_LABEL_BUDGET_S = 5400.0
+
+
+def test_the_paper_cap_is_what_its_budget_buys_from_the_quick_profile_labels() -> None:
+    """The quick labels are a sequential sample stopped by its short class (stable against
+    the unstable rows of the balanced causes) inside its cap. The paper profile's cap is the
+    smaller of the sample that could give n_per_class per class (``label_sample_size``, the
+    unstable rows of other causes counted as decided but taken by neither class) and the
+    labels its time budget buys at the quick labels' mean solver time
+    (``label_budget_size``)."""
     root = Path(__file__).resolve().parents[1]
     params = load_params(root / "params.yaml")
     report = json.loads((root / "reports" / "dataset" / "labels.json").read_text())
-    counts, quick, paper = report["counts"], params.profiles["quick"], params.profiles["paper"]
+    solver = json.loads((root / "reports" / "dataset" / "solver_time.json").read_text())
+    quick, paper = params.profiles["quick"], params.profiles["paper"]
     assert params.dataset.label_sampling.stop_at_n_per_class
-    assert report["stopping_class"] == "unstable" and counts["unstable"] == quick.n_per_class
-    assert report["n_labelled"] == sum(counts.values()) < quick.n_label
-    assert paper.n_label == label_sample_size(paper.n_per_class, counts)
+    assert report["n_labelled"] == sum(report["counts"].values()) <= quick.n_label
+    balanced = sum(c["n"] for c in report["causes"].values() if c["balanced"])
+    counts = {"stable": report["counts"]["stable"], "unstable": balanced,
+              "failed": report["counts"]["failed"],
+              "not_balanced": report["counts"]["unstable"] - balanced}
+    assert paper.n_label == min(label_sample_size(paper.n_per_class, counts),
+                                label_budget_size(PAPER_LABEL_BUDGET_S,
+                                                  params.compute.n_workers, solver["mean_s"]))
 
 
 def test_label_sample_size_leaves_the_minority_class_enough_rows() -> None:
