@@ -127,7 +127,7 @@ profiles:
     n_per_class: 250
     n_holdout: 200                # labelled held-out continuous states (docs/holdout.md)
   paper:                          # section 2.3: 4000 + 4000 from a uniform sample of the pool
-    n_label: 23700                # at most (the stop decides): label_sample_size(4000, quick's counts), docs/dataset.md; null = the whole pool (a cluster)
+    n_label: 2600                 # at most: what 1 h 30 min of the label stage buys at the quick labels' 4.13 s per label on 2 workers (label_budget_size; label_sample_size would ask 53,200), docs/dataset.md
     n_per_class: 4000
     n_holdout: 1000               # labelled held-out continuous states (docs/holdout.md)
     reports: reports/paper        # its results, beside the quick profile's reports/

@@ -24,7 +24,7 @@ def test_the_repository_params_load_with_quick_as_default() -> None:
     params = load_params(REPO_ROOT / "params.yaml")
     assert params.profile == "quick"
     assert set(params.profiles) >= {"quick", "paper"}
-    assert params.profiles["paper"].n_label == 23700  # sized: test_dataset_sampling
+    assert params.profiles["paper"].n_label == 2600  # sized: test_dataset_sampling
     assert params.profiles["paper"].n_per_class == 4000
     assert params.layout(Path("w")).metrics("initial") == Path("w/reports/metrics/initial.json")
     paper = parse_params(merge(repo_params(), {"profile": "paper", "reports": "reports/paper"}))
