@@ -687,7 +687,7 @@ def test_served_model_loads_without_the_solver_and_modeling_stack(workspace: Pat
         sys.meta_path.insert(0, Blocked())
         import json, mlflow, pandas as pd
         mlflow.set_tracking_uri("sqlite:///{workspace.root / 'mlflow.db'}")
-        model = load_served_model("models:/step-viability@champion")
+        model = mlflow.pyfunc.load_model("models:/step-viability@champion")
         import step_viability
         body = json.load(open("{workspace.serving_dir / 'example_request.json'}"))
         p = model.predict(pd.DataFrame(body["dataframe_records"]))["p_stable"][0]
