@@ -163,19 +163,20 @@ def test_threaded_forests_keep_the_warning_filters_whole(informative_table):
     """A forest on two threads, and two forests predicting at once, with a thread switch
     every microsecond: scikit-learn's per-task ``catch_warnings`` then interleaves, and
     unguarded it leaves ``warnings.filters`` empty (every later task then warns that
-    ``delayed`` should be used with ``Parallel``). Made by ``make_forest``, the filters stay
-    as they were and nothing warns."""
+    ``delayed`` should be used with ``Parallel``). The tasks' own ``catch_warnings``
+    (``check_array``'s) interleave too, so a lock around the wrapper alone still lost the
+    filters now and then. Made by ``make_forest``, every filter stays and nothing warns."""
     X, y = informative_table
     interval = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            before = len(warnings.filters)
+            before = list(warnings.filters)
             for seed in range(8):
                 forest = make_forest(small_params(model={"random_state": seed}).model, 2)
                 stable_probability(forest.fit(X, y), X)
-                assert len(warnings.filters) >= before
+                assert set(before) <= set(warnings.filters)
     finally:
         sys.setswitchinterval(interval)
     assert not [w for w in caught if "sklearn.utils.parallel.delayed" in str(w.message)]

@@ -6,46 +6,35 @@ empties the filters (``warnings.resetwarnings``) and adds back those captured wh
 started. ``catch_warnings`` swaps the module-global ``warnings.filters`` and is not
 thread-safe before Python's context-aware warnings: when two threads (a forest with
 ``n_jobs`` > 1, or two forests predicting on two threads) interleave those steps, one of them
-restores a list another was still refilling. ``warnings.filters`` can then end up empty;
-every later loop captures the empty list, and every task warns that
+restores a list another had emptied or was still refilling. ``warnings.filters`` can then
+end up empty; every later loop captures the empty list, and every task warns that
 "``sklearn.utils.parallel.delayed`` should be used with ``sklearn.utils.parallel.Parallel``"
 (thousands of lines from one stage, at random, because a thread switch has to land inside
-those few statements).
+those few statements). A lock around the wrapper's set-up is not enough: the tasks
+themselves enter ``catch_warnings`` (``check_array`` does, to turn ``ComplexWarning`` into
+an error) and interleave with another thread's reset.
 
-:func:`guard_warning_filters` wraps ``_FuncWrapper.__call__`` so that its set-up and its
-restore run under one process-wide lock, released while the task itself runs: the trees
-still fit in parallel, and every ``catch_warnings`` enters and leaves with the filters whole.
+A task that runs in this process shares the caller's filters anyway (they are global), so
+re-installing them does nothing but open that race. :func:`guard_warning_filters` replaces
+``_FuncWrapper.__call__`` *in this process* by one that applies only scikit-learn's
+configuration; a process-based backend unpickles the class in the worker, where the original
+call still installs the captured filters. Without the reset no filter is ever removed: the
+worst an interleaving of the tasks' own ``catch_warnings`` can do is leave one of their
+filters behind (``('error', ComplexWarning)``; ``warnings`` keeps no duplicates).
 """
 
 from __future__ import annotations
 
 import functools
 import sys
-import threading
-from collections.abc import Callable
 from typing import Any
 
+from sklearn import config_context
 from sklearn.utils import parallel as sklearn_parallel
-
-_LOCK = threading.Lock()
-
-
-def _unlocked(function: Callable[..., Any]) -> Callable[..., Any]:
-    """``function`` run with the lock released (the caller holds it)."""
-
-    @functools.wraps(function)
-    def run(*args: Any, **kwargs: Any) -> Any:
-        _LOCK.release()
-        try:
-            return function(*args, **kwargs)
-        finally:
-            _LOCK.acquire()
-
-    return run
 
 
 def guard_warning_filters() -> bool:
-    """Wrap ``_FuncWrapper.__call__`` once per process (module docstring); ``False`` when
+    """Replace ``_FuncWrapper.__call__`` once per process (module docstring); ``False`` when
     there is nothing to guard: warnings are context-aware (``sys.flags``), or this
     scikit-learn has no ``_FuncWrapper``."""
     wrapper = getattr(sklearn_parallel, "_FuncWrapper", None)
@@ -56,15 +45,10 @@ def guard_warning_filters() -> bool:
         return True
 
     @functools.wraps(call)
-    def guarded(self: Any, *args: Any, **kwargs: Any) -> Any:
-        task = self.function
-        self.function = _unlocked(task)
-        try:
-            with _LOCK:
-                return call(self, *args, **kwargs)
-        finally:
-            self.function = task
+    def in_process(self: Any, *args: Any, **kwargs: Any) -> Any:
+        with config_context(**getattr(self, "config", {})):
+            return self.function(*args, **kwargs)
 
-    guarded._guarded = True  # type: ignore[attr-defined]
-    wrapper.__call__ = guarded
+    in_process._guarded = True  # type: ignore[attr-defined]
+    wrapper.__call__ = in_process
     return True
