@@ -16,8 +16,14 @@ limits), labels each with the default settings (``psv``), then audits every labe
   re-simulates within the bound with a 5× finer integrator step. Otherwise it is a *false
   stable*.
 
+A ``step1`` label is a *false step1* when either strong search finds an executable step 1
+(its outcome is stable, or unstable with cause ``step2`` or ``capture_point``).
+
 Rates come with exact (Clopper–Pearson) 95% intervals. Each condition's record is appended to
 ``--records`` (JSON lines) as it finishes, so an interrupted audit resumes where it stopped.
+Conditions run in the seeded draw's order, so the records of a stopped audit hold a uniform
+prefix of the draw: ``--prefix`` reports on the longest finished prefix (then ``n`` in the
+JSON is its length, and ``n_drawn`` the audit's ``--n``).
 """
 
 from __future__ import annotations
@@ -125,6 +131,12 @@ def _read_records(path: Path | None) -> dict[int, dict[str, Any]]:
     return records
 
 
+def _found_executable_step1(record: dict[str, Any]) -> bool:
+    """Whether a strong search of an unstable ``record`` found an executable step 1."""
+    return any(audit["status"] == "stable" or audit.get("cause") in ("step2", "capture_point")
+               for key, audit in record["audit"].items() if key in ("strong", "strong_fine"))
+
+
 def report(records: list[dict[str, Any]], settings: PSVParams, refine: int,
            strong_intervals: int, pool_size: int, seed: int) -> dict[str, Any]:
     """The audit's figures (module docstring) from per-condition records."""
@@ -134,6 +146,8 @@ def report(records: list[dict[str, Any]], settings: PSVParams, refine: int,
     failed = [r for r in records if r["default"]["status"] == "failed"]
     false_unstable = sum(r["certified_by_audit"] for r in unstable)
     false_stable = sum(not r["confirmed"] for r in stable)
+    step1 = [r for r in unstable if r["default"].get("cause") == "step1"]
+    false_step1 = [r for r in step1 if _found_executable_step1(r)]
     iterations = np.array([r["default"]["iterations"] for r in records])
     times = np.array([r["default"]["wall_time_s"] for r in records])
     decided = status["stable"] + status["unstable"]
@@ -152,6 +166,12 @@ def report(records: list[dict[str, Any]], settings: PSVParams, refine: int,
         "false_stable": false_stable,
         "false_stable_rate": false_stable / len(stable) if stable else None,
         "false_stable_rate_ci95": clopper_pearson(false_stable, len(stable)),
+        "step1": len(step1),
+        "false_step1": len(false_step1),
+        "false_step1_rate": len(false_step1) / len(step1) if step1 else None,
+        "false_step1_rate_ci95": clopper_pearson(len(false_step1), len(step1)),
+        "false_step1_ids": [r["condition_id"] for r in false_step1],
+        "cause_counts": dict(Counter(r["default"].get("cause") for r in unstable)),
         "failed_resolved_by_audit": sum(r["certified_by_audit"] for r in failed),
         "false_unstable_ids": [r["condition_id"] for r in unstable if r["certified_by_audit"]],
         "false_stable_ids": [r["condition_id"] for r in stable if not r["confirmed"]],
@@ -193,19 +213,26 @@ def main() -> None:
     parser.add_argument("--library", type=Path, default=None,
                         help="the default search's warm-start library (psv.warm_start_library; "
                              "default: the library stage's output)")
+    parser.add_argument("--prefix", action="store_true",
+                        help="solve nothing: report on the longest finished prefix of the "
+                             "draw in --records")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
+    if args.prefix and args.records is None:
+        parser.error("--prefix reads --records: give it")
 
     params = load_params(args.params)
     # read and checked here, before any work; the workers get its path and digest
     library = library_reference(params.psv,
                                 args.library or params.layout(Path(".")).plan_library)
     pool, _ = build_pool(params.dataset.grid, params.dataset.filters, params.psv, build_model())
-    rows = np.sort(np.random.default_rng(args.seed).choice(len(pool), size=args.n,
-                                                           replace=False))
+    rows = np.random.default_rng(args.seed).choice(len(pool), size=args.n, replace=False)
     ids = pool["condition_id"].to_numpy()[rows]
     states = pool_states(pool.take(rows))
     done = _read_records(args.records)
+    if args.prefix:
+        finished = next((k for k, i in enumerate(ids) if int(i) not in done), len(ids))
+        ids, states = ids[:finished], states[:finished]
     todo = [(int(i), s) for i, s in zip(ids, states, strict=True) if int(i) not in done]
     settings_json = params.psv.model_dump_json()
     with ProcessPoolExecutor(args.workers) as executor:
@@ -219,14 +246,16 @@ def main() -> None:
             if args.records:
                 with args.records.open("a") as handle:
                     handle.write(json.dumps(record) + "\n")
-    records = [done[int(i)] for i in ids]
+    records = [done[int(i)] for i in np.sort(ids)]
     result = report(records, params.psv, args.refine, args.strong_intervals, len(pool),
                     args.seed)
+    result["n_drawn"] = args.n
     result["library_digest"] = None if library is None else library[1]
     result[FINGERPRINT_KEY] = labeller_fingerprint(
         params.psv, params.dataset.grid, args.library or params.layout(Path(".")).plan_library)
     for key in ("n", "stable", "unstable", "failed", "stable_fraction", "false_unstable_rate",
                 "false_unstable_rate_ci95", "false_stable_rate", "false_stable_rate_ci95",
+                "false_step1_rate", "false_step1_rate_ci95",
                 "default_mean_iterations", "default_mean_s"):
         print(f"{key:>26}: {result[key]}")
     if args.json:
