@@ -31,8 +31,10 @@ install: $(STAMP)
 repro: $(STAMP)
 	$(RUN_ENV) $(BIN)/dvc repro
 
+# Two pytest workers, one test file each at a time (a file's module fixtures are built once):
+# CI has two cores, and most tests keep one busy while waiting on a subprocess or a server.
 test: $(STAMP)
-	$(RUN_ENV) $(BIN)/python -m pytest
+	$(RUN_ENV) $(BIN)/python -m pytest -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check src stages tests benchmarks
