@@ -677,10 +677,15 @@ def test_dataset_and_solver_time_sections_set_the_dataset_beside_the_paper(
     assert "| false-stable rate of the labels (label audit, 95% interval) | 0.0%" in text
     assert ("The label audit (`reports/benchmarks/label_audit.json`) does not record which "
             "labeller it measured.") in text
-    dated = markdown.dataset_section(replace(inputs, dataset=dataset, label_fingerprint="a" * 64,
-                                             audit={**audit, "label_fingerprint": "a" * 64}))
+    assert "false-step1" not in text  # an audit from before the causes has no such rate
+    dated = markdown.dataset_section(replace(
+        inputs, dataset=dataset, label_fingerprint="a" * 64,
+        audit={**audit, "label_fingerprint": "a" * 64, "step1": 40, "false_step1": 1,
+               "false_step1_rate": 1 / 40, "false_step1_rate_ci95": [0.0006, 0.13]}))
     assert "`reports/benchmarks/label_audit.json`) was measured on the current labeller." \
         in dated
+    assert ("| false-step1 rate of the labels (label audit, 95% interval) | 2.5% [0.1%, 13.0%]"
+            " | not reported | 1 of 40 step1 labels of 200 uniform pool conditions |") in dated
     assert "| balanced steps per class | 250 | 4,000 | 500 steps |" in text
     assert "| 75.0% |" in text and "0.300" in text and "Not available" not in text
     baseline = {"about": {"commit": "abc1234", "labels": "old labels", "sampling": "a band"},

@@ -281,7 +281,10 @@ def dataset_section(inputs: ReportInputs) -> str:
                          + ("balanced" if share["balanced"] else "not balanced (counted only)")])
     audit = inputs.audit
     if audit:
-        for kind, base in (("unstable", "unstable"), ("stable", "stable")):
+        kinds = [("unstable", "unstable"), ("stable", "stable")]
+        if audit.get("false_step1_rate") is not None:  # audits since causes exist
+            kinds.append(("step1", "step1"))
+        for kind, base in kinds:
             rate, (low, high) = audit[f"false_{kind}_rate"], audit[f"false_{kind}_rate_ci95"]
             rows.append([f"false-{kind} rate of the labels (label audit, 95% interval)",
                          f"{_percent(rate)} [{_percent(low)}, {_percent(high)}]",
